@@ -1,0 +1,1 @@
+"""HTTP and WebSocket routers. Thin: they validate, call the study engine, and answer."""

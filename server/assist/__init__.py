@@ -1,0 +1,1 @@
+"""Assistance policies (none, blended, PSN) and learnability estimators phi_zpd."""

@@ -1,0 +1,399 @@
+"""Learnability estimators phi_zpd by the paper's two-model approach (Sections 3.2, 4, 5).
+
+rho_sa is fitted on states of assisted episodes and rho_ua on states of unassisted ones, each
+state labelled with the return that followed it; phi_zpd(s) = normalise(rho_sa(s) - rho_ua(s)).
+
+Normalisation is affine and anchored at a zero gap: phi = clip(gap / scale, 0, 1), with `scale`
+the 95th percentile of the positive gaps over the training states. Why affine, not the sigmoid of
+Section 3.2: a sigmoid maps a zero gap to 0.5 and depends on the units of the return, whereas a
+state whose assisted and unassisted returns are equal (too easy or too hard) must get the
+*lowest* learnability; Section 4 itself uses an affine normalisation. A negative gap (assistance
+hurts) is clipped to 0 for the same reason: help there teaches nothing.
+
+Three implementations behind one interface: LinearZPD (racing), TableZPD (parking), MLPZPD
+(generic; LunarLander)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+SCALE_QUANTILE = 95.0
+
+
+def _as_2d(states: np.ndarray) -> np.ndarray:
+    s = np.asarray(states, dtype=float)
+    if s.ndim == 1:
+        s = s[None, :]
+    if s.ndim != 2:
+        raise ValueError(f"states must be (N, d), got shape {s.shape}")
+    return s
+
+
+def _check_fit_inputs(
+    states_sa: np.ndarray, returns_sa: np.ndarray, states_ua: np.ndarray, returns_ua: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    xs, xu = _as_2d(states_sa), _as_2d(states_ua)
+    rs, ru = np.asarray(returns_sa, float).ravel(), np.asarray(returns_ua, float).ravel()
+    if len(xs) != len(rs) or len(xu) != len(ru):
+        raise ValueError("each state needs exactly one return")
+    if len(xs) == 0 or len(xu) == 0:
+        raise ValueError("phi_zpd needs both assisted and unassisted states")
+    if xs.shape[1] != xu.shape[1]:
+        raise ValueError("assisted and unassisted states differ in dimension")
+    if not (np.isfinite(xs).all() and np.isfinite(xu).all()):
+        raise ValueError("states contain NaN or inf")
+    if not (np.isfinite(rs).all() and np.isfinite(ru).all()):
+        raise ValueError("returns contain NaN or inf")
+    return xs, rs, xu, ru
+
+
+class ZPDEstimator:
+    """Common part: the gap rho_sa - rho_ua and its affine normalisation into [0, 1]."""
+
+    kind = "base"
+
+    def __init__(self) -> None:
+        self.scale: float | None = None
+
+    # -- to implement --------------------------------------------------------------------
+    def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def gap(self, states: np.ndarray) -> np.ndarray:
+        """rho_sa(s) - rho_ua(s): predicted return gained by assistance."""
+        raise NotImplementedError
+
+    def _params(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    @classmethod
+    def _from_params(cls, p: dict[str, Any]) -> ZPDEstimator:
+        raise NotImplementedError
+
+    # -- shared --------------------------------------------------------------------------
+    def fit(
+        self,
+        states_sa: np.ndarray,
+        returns_sa: np.ndarray,
+        states_ua: np.ndarray,
+        returns_ua: np.ndarray,
+    ) -> ZPDEstimator:
+        xs, rs, xu, ru = _check_fit_inputs(states_sa, returns_sa, states_ua, returns_ua)
+        self._fit_models(xs, rs, xu, ru)
+        g = self.gap(np.concatenate([xs, xu]))
+        pos = g[g > 0]
+        self.scale = float(np.percentile(pos, SCALE_QUANTILE)) if len(pos) else 1.0
+        if self.scale <= 0:
+            self.scale = 1.0
+        return self
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        """phi_zpd(s) in [0, 1] for states (N, d) -> (N,)."""
+        if self.scale is None:
+            raise RuntimeError("phi_zpd estimator is not fitted")
+        return np.clip(self.gap(_as_2d(states)) / self.scale, 0.0, 1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "scale": self.scale, **self._params()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ZPDEstimator:
+        est = cls._from_params(d)
+        est.scale = None if d.get("scale") is None else float(d["scale"])
+        return est
+
+
+# -- racing: linear regression on state features including velocity --------------------------
+
+
+class LinearZPD(ZPDEstimator):
+    """rho(s) = w . f(s), ridge least squares, with f(s) = [1, v, v^2, g_k(x, y), v g_k(x, y)]:
+    Gaussian bumps g_k at `centres` along the track make a linear model able to vary over the
+    track, and the v-products let learnability depend on speed there (Section 5.1).
+
+    States are the sim's vehicle state (N, 7): x, y, yaw, vx, vy, yaw_rate, steer."""
+
+    kind = "linear"
+
+    def __init__(
+        self,
+        centres: np.ndarray | None = None,
+        n_centres: int = 48,
+        width: float | None = None,
+        ridge: float = 1e-2,
+    ) -> None:
+        super().__init__()
+        self.centres = None if centres is None else np.asarray(centres, float).reshape(-1, 2)
+        self.n_centres = n_centres
+        self.width = width
+        self.ridge = ridge
+        self.w_sa: np.ndarray | None = None
+        self.w_ua: np.ndarray | None = None
+        self.v_scale = 1.0
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        s = _as_2d(states)
+        if self.centres is None or self.width is None:
+            raise RuntimeError("LinearZPD has no feature centres yet")
+        xy = s[:, :2]
+        v = np.hypot(s[:, 3], s[:, 4])[:, None] / self.v_scale
+        d2 = ((xy[:, None, :] - self.centres[None, :, :]) ** 2).sum(-1)
+        g = np.exp(-0.5 * d2 / self.width**2)
+        return np.hstack([np.ones_like(v), v, v**2, g, v * g])
+
+    def _choose_centres(self, xy: np.ndarray) -> None:
+        # Farthest-point sampling spreads the bumps evenly over the visited part of the world.
+        k = min(self.n_centres, len(xy))
+        idx = [0]
+        d = ((xy - xy[0]) ** 2).sum(1)
+        for _ in range(1, k):
+            i = int(np.argmax(d))
+            idx.append(i)
+            d = np.minimum(d, ((xy - xy[i]) ** 2).sum(1))
+        self.centres = xy[idx].copy()
+
+    def _solve(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        f = self.features(x)
+        a = f.T @ f + self.ridge * len(f) * np.eye(f.shape[1])
+        a[0, 0] -= self.ridge * len(f)  # do not shrink the intercept
+        return np.linalg.solve(a, f.T @ r)
+
+    def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
+        allx = np.concatenate([xs, xu])
+        if self.centres is None:
+            self._choose_centres(allx[:, :2])
+        if self.width is None:
+            c = self.centres
+            if len(c) > 1:
+                dc = np.sqrt(((c[:, None] - c[None]) ** 2).sum(-1))
+                np.fill_diagonal(dc, np.inf)
+                self.width = float(np.median(dc.min(1)))
+            else:
+                self.width = 10.0
+        self.v_scale = max(float(np.hypot(allx[:, 3], allx[:, 4]).max()), 1e-6)
+        self.w_sa = self._solve(xs, rs)
+        self.w_ua = self._solve(xu, ru)
+
+    def gap(self, states: np.ndarray) -> np.ndarray:
+        if self.w_sa is None or self.w_ua is None:
+            raise RuntimeError("LinearZPD is not fitted")
+        return self.features(states) @ (self.w_sa - self.w_ua)
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            "centres": None if self.centres is None else self.centres.tolist(),
+            "width": self.width,
+            "ridge": self.ridge,
+            "v_scale": self.v_scale,
+            "w_sa": None if self.w_sa is None else self.w_sa.tolist(),
+            "w_ua": None if self.w_ua is None else self.w_ua.tolist(),
+        }
+
+    @classmethod
+    def _from_params(cls, p: dict[str, Any]) -> LinearZPD:
+        est = cls(centres=p["centres"], width=p["width"], ridge=p["ridge"])
+        est.v_scale = float(p["v_scale"])
+        est.w_sa = np.asarray(p["w_sa"], float)
+        est.w_ua = np.asarray(p["w_ua"], float)
+        return est
+
+
+# -- parking: a discretised table over approach states -----------------------------------------
+
+
+class TableZPD(ZPDEstimator):
+    """rho_sa, rho_ua = the average return (minus parking time) of assisted and unassisted
+    trials whose approach ended in each cell of a grid over (x, y[, yaw]) (Section 5.2).
+
+    A cell with data in only one condition, or none, takes the gap of the nearest cell that has
+    both (grid distance), so that every approach state has an estimate."""
+
+    kind = "table"
+
+    def __init__(self, edges: list[np.ndarray] | list[list[float]], columns: tuple[int, ...] = (0, 1)):
+        super().__init__()
+        self.edges = [np.asarray(e, float) for e in edges]
+        self.columns = tuple(int(c) for c in columns)
+        if len(self.edges) != len(self.columns):
+            raise ValueError("one edge array per state column")
+        if any(len(e) < 2 or np.any(np.diff(e) <= 0) for e in self.edges):
+            raise ValueError("edges must be increasing with at least two values")
+        self.shape = tuple(len(e) - 1 for e in self.edges)
+        self.table_gap: np.ndarray | None = None
+        self.count_sa = np.zeros(self.shape, int)
+        self.count_ua = np.zeros(self.shape, int)
+
+    def cells(self, states: np.ndarray) -> tuple[np.ndarray, ...]:
+        s = _as_2d(states)
+        return tuple(
+            np.clip(np.searchsorted(e, s[:, c], side="right") - 1, 0, len(e) - 2)
+            for e, c in zip(self.edges, self.columns, strict=True)
+        )
+
+    def _mean_table(self, x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.ravel_multi_index(self.cells(x), self.shape)
+        n = np.bincount(idx, minlength=int(np.prod(self.shape)))
+        tot = np.bincount(idx, weights=r, minlength=int(np.prod(self.shape)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(n > 0, tot / np.maximum(n, 1), np.nan)
+        return mean.reshape(self.shape), n.reshape(self.shape)
+
+    def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
+        m_sa, self.count_sa = self._mean_table(xs, rs)
+        m_ua, self.count_ua = self._mean_table(xu, ru)
+        g = m_sa - m_ua
+        known = np.argwhere(np.isfinite(g))
+        if len(known) == 0:
+            raise ValueError("no cell has both assisted and unassisted trials")
+        filled = g.copy()
+        for cell in np.argwhere(~np.isfinite(g)):
+            k = known[np.argmin(((known - cell) ** 2).sum(1))]
+            filled[tuple(cell)] = g[tuple(k)]
+        self.table_gap = filled
+
+    def gap(self, states: np.ndarray) -> np.ndarray:
+        if self.table_gap is None:
+            raise RuntimeError("TableZPD is not fitted")
+        return self.table_gap[self.cells(states)]
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            "edges": [e.tolist() for e in self.edges],
+            "columns": list(self.columns),
+            "table_gap": None if self.table_gap is None else self.table_gap.tolist(),
+            "count_sa": self.count_sa.tolist(),
+            "count_ua": self.count_ua.tolist(),
+        }
+
+    @classmethod
+    def _from_params(cls, p: dict[str, Any]) -> TableZPD:
+        est = cls(p["edges"], tuple(p["columns"]))
+        est.table_gap = None if p["table_gap"] is None else np.asarray(p["table_gap"], float)
+        est.count_sa = np.asarray(p["count_sa"], int)
+        est.count_ua = np.asarray(p["count_ua"], int)
+        return est
+
+
+# -- generic: two small MLPs (Section 4: 3 layers, hidden 16) ----------------------------------
+
+
+def _mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    h = x
+    for i, (w, b) in enumerate(layers):
+        h = h @ w.T + b
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    return h[:, 0]
+
+
+class MLPZPD(ZPDEstimator):
+    """rho_sa and rho_ua are 3-layer MLPs (d -> 16 -> 16 -> 1, ReLU), fitted with torch on
+    standardised inputs and returns; inference is plain numpy (microseconds, no torch in a tick).
+    """
+
+    kind = "mlp"
+
+    def __init__(self, hidden: int = 16, epochs: int = 400, lr: float = 1e-2, seed: int = 0):
+        super().__init__()
+        self.hidden, self.epochs, self.lr, self.seed = hidden, epochs, lr, seed
+        self.x_mean: np.ndarray | None = None
+        self.x_std: np.ndarray | None = None
+        self.r_mean, self.r_std = 0.0, 1.0
+        self.rho_sa: list[tuple[np.ndarray, np.ndarray]] = []
+        self.rho_ua: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def _train_one(self, x: np.ndarray, r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        import torch
+
+        torch.set_num_threads(1)
+        torch.manual_seed(self.seed)
+        d, h = x.shape[1], self.hidden
+        net = torch.nn.Sequential(
+            torch.nn.Linear(d, h), torch.nn.ReLU(),
+            torch.nn.Linear(h, h), torch.nn.ReLU(),
+            torch.nn.Linear(h, 1),
+        )
+        opt = torch.optim.Adam(net.parameters(), lr=self.lr)
+        xt = torch.as_tensor((x - self.x_mean) / self.x_std, dtype=torch.float32)
+        rt = torch.as_tensor((r - self.r_mean) / self.r_std, dtype=torch.float32)[:, None]
+        for _ in range(self.epochs):
+            opt.zero_grad()
+            loss = torch.nn.functional.mse_loss(net(xt), rt)
+            loss.backward()
+            opt.step()
+        return [
+            (m.weight.detach().numpy().astype(float), m.bias.detach().numpy().astype(float))
+            for m in net if isinstance(m, torch.nn.Linear)
+        ]
+
+    def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
+        allx, allr = np.concatenate([xs, xu]), np.concatenate([rs, ru])
+        self.x_mean, self.x_std = allx.mean(0), allx.std(0) + 1e-8
+        self.r_mean, self.r_std = float(allr.mean()), float(allr.std() + 1e-8)
+        self.rho_sa = self._train_one(xs, rs)
+        self.rho_ua = self._train_one(xu, ru)
+
+    def rho(self, states: np.ndarray, assisted: bool) -> np.ndarray:
+        if not self.rho_sa or self.x_mean is None:
+            raise RuntimeError("MLPZPD is not fitted")
+        x = (_as_2d(states) - self.x_mean) / self.x_std
+        out = _mlp_forward(self.rho_sa if assisted else self.rho_ua, x)
+        return out * self.r_std + self.r_mean
+
+    def gap(self, states: np.ndarray) -> np.ndarray:
+        return self.rho(states, True) - self.rho(states, False)
+
+    def _params(self) -> dict[str, Any]:
+        def enc(layers: list[tuple[np.ndarray, np.ndarray]]) -> list[list[Any]]:
+            return [[w.tolist(), b.tolist()] for w, b in layers]
+
+        return {
+            "hidden": self.hidden, "epochs": self.epochs, "lr": self.lr, "seed": self.seed,
+            "x_mean": None if self.x_mean is None else self.x_mean.tolist(),
+            "x_std": None if self.x_std is None else self.x_std.tolist(),
+            "r_mean": self.r_mean, "r_std": self.r_std,
+            "rho_sa": enc(self.rho_sa), "rho_ua": enc(self.rho_ua),
+        }
+
+    @classmethod
+    def _from_params(cls, p: dict[str, Any]) -> MLPZPD:
+        est = cls(p["hidden"], p["epochs"], p["lr"], p["seed"])
+        est.x_mean = None if p["x_mean"] is None else np.asarray(p["x_mean"], float)
+        est.x_std = None if p["x_std"] is None else np.asarray(p["x_std"], float)
+        est.r_mean, est.r_std = float(p["r_mean"]), float(p["r_std"])
+
+        def dec(v: list[list[Any]]) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [(np.asarray(w, float), np.asarray(b, float)) for w, b in v]
+
+        est.rho_sa, est.rho_ua = dec(p["rho_sa"]), dec(p["rho_ua"])
+        return est
+
+
+# -- one way in and out ------------------------------------------------------------------------
+
+KINDS: dict[str, type[ZPDEstimator]] = {"linear": LinearZPD, "table": TableZPD, "mlp": MLPZPD}
+
+
+def from_dict(d: dict[str, Any]) -> ZPDEstimator:
+    """Rebuild any estimator from its `to_dict()`."""
+    kind = d.get("kind")
+    if kind not in KINDS:
+        raise ValueError(f"unknown phi_zpd estimator kind {kind!r}; known: {sorted(KINDS)}")
+    return KINDS[kind].from_dict(d)
+
+
+def default_path(task: str) -> Path:
+    return DATA_DIR / f"zpd_{task}.json"
+
+
+def load_default(task: str) -> ZPDEstimator:
+    """The estimator shipped in the repository for `task` (see server/assist/make_defaults.py)."""
+    p = default_path(task)
+    if not p.exists():
+        raise FileNotFoundError(f"no default phi_zpd estimator for task {task!r} at {p}")
+    return from_dict(json.loads(p.read_text())["estimator"])

@@ -1,0 +1,1 @@
+"""Benchmarks: `psnlab bench NAME` runs `server/bench/NAME.py:main(json_out)`."""

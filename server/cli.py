@@ -1,0 +1,210 @@
+"""The `psnlab` command. Every capability registers its subcommand here; implementations are
+imported lazily so that `psnlab --help` stays fast and a missing optional part fails alone."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="PSN Lab: human-subject studies of learning-aware shared autonomy.",
+                  no_args_is_help=True, add_completion=False)
+db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
+study_app = typer.Typer(help="Studies.", no_args_is_help=True)
+admin_app = typer.Typer(help="Experimenter accounts.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks: a table, and with --json one JSON line.",
+                        no_args_is_help=True)
+plot_app = typer.Typer(help="Figures of the worlds and estimators (PNG).", no_args_is_help=True)
+zpd_app = typer.Typer(help="Learnability (phi_zpd) estimators.", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+app.add_typer(study_app, name="study")
+app.add_typer(admin_app, name="admin")
+app.add_typer(bench_app, name="bench")
+app.add_typer(plot_app, name="plot")
+app.add_typer(zpd_app, name="zpd")
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object on the last line.")]
+
+
+def _call(module: str, func: str = "main", /, **kwargs: object) -> object:
+    return getattr(importlib.import_module(module), func)(**kwargs)
+
+
+# -- platform ----------------------------------------------------------------------------------
+
+
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Interface to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    demo: Annotated[bool, typer.Option(help="Create the demo study and an admin if none.")] = False,
+) -> None:
+    """Serve the platform (participant pages, admin dashboard, APIs)."""
+    _call("server.commands", "serve", host=host, port=port, demo=demo)
+
+
+@db_app.command("upgrade")
+def db_upgrade(revision: str = "head") -> None:
+    """Apply migrations up to REVISION (default: head)."""
+    _call("server.commands", "db_upgrade", revision=revision)
+
+
+@db_app.command("downgrade")
+def db_downgrade(revision: str = "base") -> None:
+    """Revert migrations down to REVISION (default: base)."""
+    _call("server.commands", "db_downgrade", revision=revision)
+
+
+@study_app.command("create")
+def study_create(
+    protocol: Annotated[Path, typer.Option(help="Protocol YAML file.")],
+    name: Annotated[str | None, typer.Option(help="Study name (default: the protocol's).")] = None,
+    links: Annotated[int, typer.Option(help="Participant links to generate.")] = 0,
+) -> None:
+    """Create a study from a protocol file (validated; nothing is written if it is invalid)."""
+    _call("server.commands", "study_create", protocol=protocol, name=name, links=links)
+
+
+@study_app.command("list")
+def study_list() -> None:
+    """List the studies."""
+    _call("server.commands", "study_list")
+
+
+@admin_app.command("create")
+def admin_create(
+    username: Annotated[str, typer.Option(help="Login name.")],
+    role: Annotated[str, typer.Option(help="admin | experimenter | analyst")] = "admin",
+    password: Annotated[str | None, typer.Option(help="Password (default: generated).")] = None,
+) -> None:
+    """Create an experimenter account; prints a generated password when none is given."""
+    _call("server.commands", "admin_create", username=username, role=role, password=password)
+
+
+# -- benchmarks --------------------------------------------------------------------------------
+
+
+@bench_app.command("sim")
+def bench_sim(json_out: JsonOpt = False) -> None:
+    """Simulation: ticks/s, snapshot/restore, batch rollouts, pybullet's racecar."""
+    _call("server.bench.sim", json_out=json_out)
+
+
+@bench_app.command("assist")
+def bench_assist(json_out: JsonOpt = False) -> None:
+    """Assistance: PSN decision time, NMPC solve time, ticks missed at real-time pace."""
+    _call("server.bench.assist", json_out=json_out)
+
+
+@bench_app.command("db")
+def bench_db(json_out: JsonOpt = False) -> None:
+    """Sample writer throughput on SQLite and PostgreSQL against the naive ORM way."""
+    _call("server.bench.db", json_out=json_out)
+
+
+@bench_app.command("e2e")
+def bench_e2e(json_out: JsonOpt = False) -> None:
+    """Input-to-pose latency in a real browser."""
+    _call("server.bench.e2e", json_out=json_out)
+
+
+@bench_app.command("load")
+def bench_load(
+    participants: Annotated[str, typer.Option(help="Comma-separated N values.")] = "1,2,4,8",
+    seconds: Annotated[float, typer.Option(help="Driving time per N.")] = 20.0,
+    json_out: JsonOpt = False,
+) -> None:
+    """N bot participants at once under PSN: tick rate, late ticks, CPU per participant."""
+    _call("server.bench.load", participants=participants, seconds=seconds, json_out=json_out)
+
+
+@bench_app.command("analysis")
+def bench_analysis(
+    samples: Annotated[int, typer.Option(help="Samples in the generated study.")] = 6_500_000,
+    json_out: JsonOpt = False,
+) -> None:
+    """Load, analyse and plot a generated study."""
+    _call("server.bench.analysis", samples=samples, json_out=json_out)
+
+
+@bench_app.command("lunar")
+def bench_lunar(json_out: JsonOpt = False) -> None:
+    """LunarLander students: environment steps per second."""
+    _call("server.bench.lunar", json_out=json_out)
+
+
+# -- figures, estimators, studies by simulation, analysis --------------------------------------
+
+
+@plot_app.command("track")
+def plot_track(out: Path = Path("track.png")) -> None:
+    """Top-down racing track with the expert trajectories coloured by speed."""
+    _call("server.sim.plot", "plot_track", out=out)
+
+
+@plot_app.command("parking")
+def plot_parking(out: Path = Path("parking.png")) -> None:
+    """Top-down parking street with the expert manoeuvres."""
+    _call("server.sim.plot", "plot_parking", out=out)
+
+
+@plot_app.command("zpd")
+def plot_zpd(
+    task: Annotated[str, typer.Option(help="racing | parking")],
+    out: Annotated[Path | None, typer.Option(help="PNG path.")] = None,
+) -> None:
+    """Heatmap of phi_zpd over the track or the parking approach grid."""
+    _call("server.assist.plot", "plot_zpd", task=task, out=out)
+
+
+@zpd_app.command("train")
+def zpd_train(
+    study: Annotated[int, typer.Option(help="Study id with calibration trials.")],
+    task: Annotated[str, typer.Option(help="racing | parking")],
+) -> None:
+    """Train a phi_zpd estimator from recorded trials and store it, versioned, in the database."""
+    _call("server.assist.train", "train_from_study", study_id=study, task=task)
+
+
+@app.command()
+def report(
+    study: Annotated[int, typer.Option(help="Study id.")],
+    out: Annotated[Path | None, typer.Option(help="Output folder.")] = None,
+) -> None:
+    """Write a self-contained HTML report and its tables as CSV."""
+    _call("analysis.report", "main", study_id=study, out=out)
+
+
+@app.command()
+def simulate(
+    protocol: Annotated[Path, typer.Option(help="Protocol YAML file.")],
+    participants: Annotated[int, typer.Option(help="Simulated participants.")] = 60,
+    workers: Annotated[int, typer.Option(help="Bots driving at once.")] = 2,
+    seed: int = 0,
+) -> None:
+    """Run a whole study with simulated, learning participants through the real server."""
+    _call("server.learners.simulate", protocol=protocol, participants=participants,
+          workers=workers, seed=seed)
+
+
+@app.command()
+def power(study: Annotated[int, typer.Option(help="Study id.")]) -> None:
+    """Participants per condition for 80 % power per learning metric (resampling, Welch)."""
+    _call("analysis.power", "main", study_id=study)
+
+
+@app.command()
+def lunar(
+    seeds: int = 10,
+    episodes: int = 300,
+    workers: int = 2,
+    out: Path = Path("results/lunar"),
+) -> None:
+    """The LunarLander simulated-student study (PSN, Bragg, Reddy, blended, none)."""
+    _call("server.learners.lunar.study", seeds=seeds, episodes=episodes, workers=workers, out=out)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,44 @@
+"""Settings in one place: environment variables `PSNLAB_*` and `DATABASE_URL`."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="PSNLAB_", extra="ignore")
+
+    database_url: str = Field(
+        default=f"sqlite:///{ROOT / 'data' / 'psnlab.sqlite'}",
+        validation_alias=AliasChoices("DATABASE_URL", "PSNLAB_DATABASE_URL"),
+        description="SQLAlchemy URL; the embedded default is a SQLite file under data/.",
+    )
+    host: str = "127.0.0.1"
+    port: int = 8000
+    public_url: str = Field(default="", description="Base URL printed in links (default: host:port).")
+    secure_cookies: bool = Field(default=False, description="Set behind HTTPS.")
+    tick_hz: float = 60.0
+    flush_interval_s: float = 0.5
+    watchdog_s: float = 0.25
+    sample_buffer_max: int = Field(
+        default=60 * 60 * 5, description="Samples held in memory while the database is away."
+    )
+    workers: int = Field(default=0, description="Trial worker processes (0: run in the app).")
+    log_json: bool = True
+    allow_bot_time_scale: bool = Field(
+        default=True, description="Bot sessions may run faster than real time."
+    )
+
+    def base_url(self) -> str:
+        return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,1 @@
+"""Experts: pure pursuit, PID, route planner, the racing expert and the parking NMPC."""

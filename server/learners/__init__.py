@@ -1,0 +1,1 @@
+"""Simulated learners: synthetic drivers (bots) and Double-DQN students for LunarLander."""

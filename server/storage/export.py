@@ -1,0 +1,441 @@
+"""The one export writer of a study: participants, trials with their metrics, samples,
+questionnaire answers and events, as CSV and/or Parquet.
+
+Long format (one row per participant / trial / sample / answer / event) plus one wide row per
+participant (`participants_wide`: the participant, each protocol trial's metrics as
+`<phase><k>_<metric>` and each answer as `q_<item_id>`). Samples and events are streamed in
+chunks of `chunk_rows` rows, so the memory of an export does not grow with the study: a
+10-million-sample study is written with the same peak memory as a small one.
+
+The column names and types defined here are the ones `analysis.load` reads (from a database or
+from an export folder), so an analysis of a folder and of the database agree.
+
+Folder layout: `manifest.json` (study row, counts, formats, columns) and `<table>.csv` /
+`<table>.parquet` for each of TABLES."""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import io
+import json
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from sqlalchemy import Connection, Engine, bindparam, text
+
+from server.storage.models import SAMPLE_COLUMNS
+
+TABLES = ("participants", "participants_wide", "trials", "samples", "answers", "events")
+FORMATS = ("csv", "parquet")
+EXPORT_VERSION = 1
+
+# Stored per-trial metrics (server/sim/metrics.py computes them at trial end), with their types.
+METRIC_TYPES: dict[str, str] = {
+    "lap_time_s": "float64",
+    "dtw": "float64",
+    "jerk": "float64",
+    "collisions": "Int64",
+    "parking_time_s": "float64",
+    "success": "boolean",
+    "completed": "boolean",
+}
+
+PARTICIPANT_TYPES: dict[str, str] = {
+    "participant_id": "int64", "study_id": "int64", "code": "string", "condition": "string",
+    "assignment_index": "Int64", "status": "string", "consent_at": "datetime",
+    "current_step": "Int64", "excluded": "boolean", "exclusion_reason": "string",
+    "is_bot": "boolean", "completion_code": "string", "last_seen_at": "datetime",
+    "created_at": "datetime", "finished_at": "datetime",
+}
+TRIAL_TYPES: dict[str, str] = {
+    "trial_id": "int64", "participant_id": "int64", "study_id": "int64", "task": "string",
+    "phase": "string", "phase_index": "Int64", "seq": "Int64", "attempt": "Int64",
+    "assistance": "string", "start_variant": "string", "status": "string",
+    "started_at": "datetime", "ended_at": "datetime", "excluded": "boolean",
+    "exclusion_reason": "string", "end_reason": "string", **METRIC_TYPES,
+}
+ANSWER_TYPES: dict[str, str] = {
+    "response_id": "int64", "participant_id": "int64", "item_id": "string",
+    "value_num": "float64", "value_text": "string", "answered_at": "datetime",
+}
+EVENT_TYPES: dict[str, str] = {
+    "event_id": "int64", "at": "datetime", "actor": "string", "action": "string",
+    "study_id": "Int64", "participant_id": "Int64", "trial_id": "Int64", "payload": "string",
+}
+SAMPLE_TYPES: dict[str, str] = {
+    c: ("int64" if c in ("trial_id", "tick") else "boolean" if c == "collision"
+        else "Int16" if c == "candidate" else "float64")
+    for c in SAMPLE_COLUMNS
+}
+
+_SQL_PARTICIPANTS = """
+SELECT p.id AS participant_id, p.study_id, p.code, p.condition, p.assignment_index, p.status,
+       p.consent_at, p.current_step, p.excluded, p.exclusion_reason, p.is_bot,
+       p.completion_code, p.last_seen_at, p.created_at, p.finished_at
+FROM participants p WHERE p.study_id = :sid ORDER BY p.id"""
+_SQL_TRIALS = """
+SELECT t.id AS trial_id, t.participant_id, t.study_id, t.task, t.phase, t.phase_index, t.seq,
+       t.attempt, t.assistance, t.start_variant, t.status, t.started_at, t.ended_at,
+       t.excluded, t.exclusion_reason, t.end_reason, t.metrics
+FROM trials t WHERE t.study_id = :sid ORDER BY t.participant_id, t.seq, t.attempt, t.id"""
+_SQL_ANSWERS = """
+SELECT q.id AS response_id, q.participant_id, q.item_id, q.value_num, q.value_text, q.answered_at
+FROM questionnaire_responses q JOIN participants p ON p.id = q.participant_id
+WHERE p.study_id = :sid ORDER BY q.participant_id, q.id"""
+_SQL_EVENTS = """
+SELECT e.id AS event_id, e.at, e.actor, e.action, e.study_id, e.participant_id, e.trial_id,
+       e.payload
+FROM events e WHERE e.study_id = :sid ORDER BY e.id"""
+_SAMPLE_SELECT = ", ".join(f"s.{c}" for c in SAMPLE_COLUMNS)
+
+
+def _json(value: Any) -> Any:
+    """JSON columns come back as dicts (PostgreSQL) or as text (SQLite)."""
+    if value is None or isinstance(value, dict | list):
+        return value
+    return json.loads(value)
+
+
+def coerce(df: pd.DataFrame, types: dict[str, str]) -> pd.DataFrame:
+    """Give `df` the documented column types (missing columns are added, all NA); datetimes
+    become timezone-aware UTC. Used for the database and for CSV / Parquet read back."""
+    out = pd.DataFrame(index=df.index)
+    for col, kind in types.items():
+        s = df[col] if col in df.columns else pd.Series(pd.NA, index=df.index, dtype="object")
+        if kind == "datetime":
+            out[col] = pd.to_datetime(s, utc=True, format="mixed") if len(s) else \
+                pd.Series(pd.NaT, index=df.index, dtype="datetime64[ns, UTC]")
+        elif kind == "boolean":
+            out[col] = _to_boolean(s)
+        elif kind in ("Int64", "Int16"):
+            out[col] = pd.to_numeric(s, errors="raise").astype(kind)
+        elif kind == "int64":
+            out[col] = pd.to_numeric(s, errors="raise").astype("int64")
+        elif kind == "float64":
+            out[col] = pd.to_numeric(s, errors="coerce").astype("float64")
+        else:
+            out[col] = s.astype("string")
+    extra = [c for c in df.columns if c not in types]
+    for col in extra:  # keep unknown columns (e.g. a metric a newer server stores) as they are
+        out[col] = df[col]
+    return out
+
+
+def _to_boolean(s: pd.Series) -> pd.Series:
+    if s.dtype == "boolean":
+        return s
+    mapping = {"true": True, "false": False, "1": True, "0": False, "1.0": True, "0.0": False}
+
+    def one(v: Any) -> Any:
+        if v is None or (isinstance(v, float) and np.isnan(v)) or v is pd.NA:
+            return pd.NA
+        if isinstance(v, str):
+            key = v.strip().lower()
+            if key == "":
+                return pd.NA
+            if key not in mapping:
+                raise ValueError(f"not a boolean: {v!r}")
+            return mapping[key]
+        return bool(v)
+
+    return pd.Series([one(v) for v in s], index=s.index, dtype="boolean")
+
+
+# -- frames (the study's small tables, read whole) ---------------------------------------------
+
+
+def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
+    row = conn.execute(text("SELECT id, name, task, protocol, protocol_hash, status, seed, "
+                            "created_at FROM studies WHERE id = :sid"), {"sid": study_id}).mappings().first()
+    if row is None:
+        raise LookupError(f"no study with id {study_id}")
+    study = dict(row)
+    study["protocol"] = _json(study["protocol"])
+    study["created_at"] = str(study["created_at"]) if study["created_at"] is not None else None
+    return study
+
+
+def participants_frame(conn: Connection, study_id: int) -> pd.DataFrame:
+    df = pd.read_sql(text(_SQL_PARTICIPANTS), conn, params={"sid": study_id})
+    return coerce(df, PARTICIPANT_TYPES)
+
+
+def trials_frame(conn: Connection, study_id: int) -> pd.DataFrame:
+    """One row per trial; the stored `metrics` JSON is expanded into typed columns."""
+    df = pd.read_sql(text(_SQL_TRIALS), conn, params={"sid": study_id})
+    metrics = pd.DataFrame([_json(m) or {} for m in df.pop("metrics")], index=df.index)
+    metrics = metrics.reindex(columns=[*METRIC_TYPES, *sorted(set(metrics) - set(METRIC_TYPES))])
+    return coerce(pd.concat([df, metrics], axis=1), TRIAL_TYPES)
+
+
+def answers_frame(conn: Connection, study_id: int) -> pd.DataFrame:
+    return coerce(pd.read_sql(text(_SQL_ANSWERS), conn, params={"sid": study_id}), ANSWER_TYPES)
+
+
+def _events_chunks(conn: Connection, study_id: int, chunk_rows: int) -> Iterator[pd.DataFrame]:
+    result = conn.execution_options(stream_results=True, max_row_buffer=chunk_rows).execute(
+        text(_SQL_EVENTS), {"sid": study_id})
+    cols = list(result.keys())
+    for part in result.partitions(chunk_rows):
+        df = pd.DataFrame.from_records(part, columns=cols)
+        df["payload"] = [None if v is None else json.dumps(_json(v), sort_keys=True)
+                         for v in df["payload"]]
+        yield coerce(df, EVENT_TYPES)
+
+
+def wide_frame(participants: pd.DataFrame, trials: pd.DataFrame,
+               answers: pd.DataFrame) -> pd.DataFrame:
+    """One row per participant: its columns, then per protocol trial (phase, k) the metrics of
+    its last attempt as `<phase><k+1>_<metric>`, then each answer as `q_<item_id>`."""
+    wide = participants.set_index("participant_id")
+    if len(trials):
+        last = trials.sort_values(["participant_id", "seq", "attempt"]).groupby(
+            ["participant_id", "seq"], as_index=False).tail(1)
+        metric_cols = [c for c in last.columns if c not in TRIAL_TYPES or c in METRIC_TYPES]
+        metric_cols = [c for c in metric_cols if last[c].notna().any()]
+        last = last.assign(slot=last["phase"].astype(str) + (last["phase_index"] + 1).astype(str))
+        order = last.drop_duplicates("slot").sort_values("seq")["slot"].tolist()
+        piv = last.pivot(index="participant_id", columns="slot", values=metric_cols)
+        piv = piv.reindex(columns=pd.MultiIndex.from_product([metric_cols, order]))
+        piv = piv.swaplevel(axis=1).reindex(columns=pd.MultiIndex.from_product([order, metric_cols]))
+        piv.columns = [f"{slot}_{m}" for slot, m in piv.columns]
+        wide = wide.join(piv)
+    if len(answers):
+        val = answers["value_num"].astype("object").where(answers["value_num"].notna(),
+                                                          answers["value_text"].astype("object"))
+        q = answers.assign(v=val).pivot(index="participant_id", columns="item_id", values="v")
+        for c in q.columns:  # an item is numeric when all its answers are, else text
+            num = pd.to_numeric(q[c], errors="coerce")
+            q[c] = num if num.notna().sum() == q[c].notna().sum() else q[c].astype("string")
+        q.columns = [f"q_{c}" for c in q.columns]
+        wide = wide.join(q)
+    return wide.reset_index()
+
+
+# -- samples (the volume: streamed) ------------------------------------------------------------
+
+
+def sample_chunks(
+    conn: Connection,
+    study_id: int,
+    *,
+    chunk_rows: int = 200_000,
+    columns: Sequence[str] | None = None,
+    trial_ids: Iterable[int] | None = None,
+    every: int = 1,
+) -> Iterator[pd.DataFrame]:
+    """Samples of a study as typed DataFrames of at most `chunk_rows` rows, in (trial_id, tick)
+    order. `columns` selects columns (trial_id and tick are always included), `trial_ids`
+    selects trials and `every=k` keeps ticks divisible by k (a uniform subsample)."""
+    cols = list(SAMPLE_COLUMNS) if columns is None else \
+        ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+    unknown = set(cols) - set(SAMPLE_COLUMNS)
+    if unknown:
+        raise ValueError(f"unknown sample columns {sorted(unknown)}; known: {SAMPLE_COLUMNS}")
+    if every < 1:
+        raise ValueError("every must be >= 1")
+    select = ", ".join(f"s.{c}" for c in cols)
+    where = ["s.trial_id IN (SELECT id FROM trials WHERE study_id = :sid)"]
+    params: dict[str, Any] = {"sid": study_id}
+    if trial_ids is not None:
+        ids = [int(i) for i in trial_ids]
+        if not ids:
+            return
+        where.append("s.trial_id IN :ids")
+        params["ids"] = ids
+    if every > 1:
+        where.append(f"s.tick % {int(every)} = 0")
+    stmt = text(f"SELECT {select} FROM samples s WHERE {' AND '.join(where)} "
+                "ORDER BY s.trial_id, s.tick")
+    if trial_ids is not None:
+        stmt = stmt.bindparams(bindparam("ids", expanding=True))
+    result = conn.execution_options(stream_results=True, max_row_buffer=chunk_rows).execute(
+        stmt, params)
+    types = {c: SAMPLE_TYPES[c] for c in cols}
+    for part in result.partitions(chunk_rows):
+        yield _typed_samples(part, cols, types)
+
+
+def _typed_samples(rows: Sequence[Any], cols: list[str], types: dict[str, str]) -> pd.DataFrame:
+    data: dict[str, Any] = {}
+    columns = list(zip(*rows, strict=True)) if rows else [()] * len(cols)
+    for c, values in zip(cols, columns, strict=True):
+        kind = types[c]
+        if kind == "int64":
+            data[c] = np.fromiter(values, dtype=np.int64, count=len(values))
+        elif kind == "float64":
+            data[c] = np.array(values, dtype=np.float64)  # None -> nan
+        elif kind == "boolean":
+            data[c] = pd.array(values, dtype="boolean")
+        else:
+            data[c] = pd.array(values, dtype=kind)
+    return pd.DataFrame(data)
+
+
+# -- writers -----------------------------------------------------------------------------------
+
+
+def _arrow_schema(types: dict[str, str], df: pd.DataFrame):  # noqa: ANN202 - pyarrow.Schema
+    import pyarrow as pa
+
+    kinds = {"int64": pa.int64(), "Int64": pa.int64(), "Int16": pa.int16(),
+             "float64": pa.float64(), "boolean": pa.bool_(), "string": pa.string(),
+             "datetime": pa.timestamp("us", tz="UTC")}
+    fields = []
+    for c in df.columns:
+        kind = types.get(c)
+        if kind is None:  # an extra metric: infer
+            fields.append(pa.field(c, pa.array(df[c].astype("object"), from_pandas=True).type))
+        else:
+            fields.append(pa.field(c, kinds[kind]))
+    return pa.schema(fields)
+
+
+class _TableWriter:
+    """Appends chunks of one table to CSV and/or Parquet files."""
+
+    def __init__(self, out_dir: Path, name: str, formats: Sequence[str],
+                 types: dict[str, str]) -> None:
+        self.out_dir, self.name, self.formats, self.types = out_dir, name, formats, types
+        self.rows = 0
+        self._csv: io.TextIOWrapper | None = None
+        self._pq = None
+        self._schema = None
+        self.paths: list[Path] = []
+
+    def write(self, df: pd.DataFrame) -> None:
+        if "csv" in self.formats:
+            if self._csv is None:
+                path = self.out_dir / f"{self.name}.csv"
+                self._csv = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115
+                self.paths.append(path)
+                df.iloc[:0].to_csv(self._csv, index=False)
+            df.to_csv(self._csv, index=False, header=False, quoting=csv.QUOTE_MINIMAL,
+                      date_format="%Y-%m-%dT%H:%M:%S.%f%z")
+        if "parquet" in self.formats:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            if self._pq is None:
+                self._schema = _arrow_schema(self.types, df)
+                path = self.out_dir / f"{self.name}.parquet"
+                self._pq = pq.ParquetWriter(path, self._schema, compression="zstd")
+                self.paths.append(path)
+            self._pq.write_table(pa.Table.from_pandas(df, schema=self._schema,
+                                                      preserve_index=False))
+        self.rows += len(df)
+
+    def close(self, empty: pd.DataFrame) -> None:
+        if self.rows == 0:
+            self.write(empty)  # header-only files, so that a reader finds every table
+        if self._csv is not None:
+            self._csv.close()
+        if self._pq is not None:
+            self._pq.close()
+
+
+@dataclass
+class ExportSummary:
+    out_dir: Path
+    counts: dict[str, int] = field(default_factory=dict)
+    paths: list[Path] = field(default_factory=list)
+
+
+def _engine(source: str | Engine) -> Engine:
+    if isinstance(source, Engine):
+        return source
+    from server.storage.db import engine_for
+
+    return engine_for(source)
+
+
+def export_study(
+    source: str | Engine,
+    study_id: int,
+    out_dir: str | Path,
+    *,
+    formats: Sequence[str] = FORMATS,
+    chunk_rows: int = 100_000,
+    tables: Sequence[str] = TABLES,
+) -> ExportSummary:
+    """Write the study's tables into `out_dir` (created) and a `manifest.json`."""
+    bad = set(formats) - set(FORMATS)
+    if bad or not formats:
+        raise ValueError(f"formats must be among {FORMATS}, got {list(formats)}")
+    bad = set(tables) - set(TABLES)
+    if bad:
+        raise ValueError(f"unknown tables {sorted(bad)}; known: {TABLES}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = ExportSummary(out)
+    engine = _engine(source)
+    with engine.connect() as conn:
+        study = read_study(conn, study_id)
+        participants = participants_frame(conn, study_id)
+        trials = trials_frame(conn, study_id)
+        answers = answers_frame(conn, study_id)
+        small = {"participants": (participants, PARTICIPANT_TYPES),
+                 "trials": (trials, TRIAL_TYPES), "answers": (answers, ANSWER_TYPES)}
+        if "participants_wide" in tables:
+            small["participants_wide"] = (wide_frame(participants, trials, answers),
+                                          PARTICIPANT_TYPES)
+        for name, (df, types) in small.items():
+            if name in tables:
+                w = _TableWriter(out, name, formats, types)
+                w.write(df)
+                w.close(df)
+                summary.counts[name], summary.paths = w.rows, summary.paths + w.paths
+        streamed = {
+            "samples": (lambda: sample_chunks(conn, study_id, chunk_rows=chunk_rows),
+                        SAMPLE_TYPES),
+            "events": (lambda: _events_chunks(conn, study_id, chunk_rows), EVENT_TYPES),
+        }
+        for name, (chunks, types) in streamed.items():
+            if name not in tables:
+                continue
+            w = _TableWriter(out, name, formats, types)
+            for chunk in chunks():
+                w.write(chunk)
+            w.close(coerce(pd.DataFrame(columns=list(types)), types))
+            summary.counts[name], summary.paths = w.rows, summary.paths + w.paths
+    manifest = {
+        "export_version": EXPORT_VERSION,
+        "exported_at": dt.datetime.now(dt.UTC).isoformat(),
+        "study": study,
+        "formats": list(formats),
+        "counts": summary.counts,
+        "metrics": list(METRIC_TYPES),
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
+    return summary
+
+
+def stream_csv(source: str | Engine, study_id: int, table: str,
+               chunk_rows: int = 50_000) -> Iterator[bytes]:
+    """One table of a study as CSV bytes, chunk by chunk (for an HTTP streaming response)."""
+    if table not in TABLES:
+        raise ValueError(f"unknown table {table!r}; known: {TABLES}")
+    engine = _engine(source)
+    with engine.connect() as conn:
+        read_study(conn, study_id)  # a clear LookupError for a missing study
+        if table == "samples":
+            chunks: Iterable[pd.DataFrame] = sample_chunks(conn, study_id, chunk_rows=chunk_rows)
+        elif table == "events":
+            chunks = _events_chunks(conn, study_id, chunk_rows)
+        else:
+            p, t, a = (participants_frame(conn, study_id), trials_frame(conn, study_id),
+                       answers_frame(conn, study_id))
+            chunks = [{"participants": p, "trials": t, "answers": a,
+                       "participants_wide": None}[table] if table != "participants_wide"
+                      else wide_frame(p, t, a)]
+        header = True
+        for df in chunks:
+            buf = io.StringIO()
+            df.to_csv(buf, index=False, header=header, date_format="%Y-%m-%dT%H:%M:%S.%f%z")
+            header = False
+            yield buf.getvalue().encode()

@@ -1,0 +1,210 @@
+"""The data model (SQLAlchemy 2.0 typed ORM). The schema is created only by the Alembic
+migrations in `migrations/`; a test fails when the two drift apart."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    SmallInteger,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+ROLES = ("admin", "experimenter", "analyst")
+PHASES = ("baseline", "practice", "evaluation", "evaluation_ood")
+ASSISTANCE = ("none", "blended", "psn")
+TRIAL_STATUSES = ("pending", "running", "completed", "interrupted", "excluded")
+PARTICIPANT_STATUSES = ("invited", "active", "completed", "withdrawn", "excluded")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dict[str, Any]: JSON, dt.datetime: DateTime(timezone=True)}
+
+
+class Study(Base):
+    __tablename__ = "studies"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    task: Mapped[str] = mapped_column(String(32))
+    protocol_yaml: Mapped[str] = mapped_column(Text, doc="The protocol file as given, frozen.")
+    protocol: Mapped[dict[str, Any]] = mapped_column(doc="The validated protocol, frozen.")
+    protocol_hash: Mapped[str] = mapped_column(String(64), doc="sha256 of protocol_yaml.")
+    status: Mapped[str] = mapped_column(String(16), default="open")  # open | closed
+    seed: Mapped[int] = mapped_column(BigInteger, doc="Seed of the condition assignment.")
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    participants: Mapped[list[Participant]] = relationship(back_populates="study")
+
+
+class Experimenter(Base):
+    __tablename__ = "experimenters"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(80), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(200))
+    role: Mapped[str] = mapped_column(String(16))  # admin | experimenter | analyst
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class AdminSession(Base):
+    """A logged-in experimenter's session; the cookie holds the token, the row its hash."""
+
+    __tablename__ = "admin_sessions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    csrf_token: Mapped[str] = mapped_column(String(64))
+    experimenter_id: Mapped[int] = mapped_column(ForeignKey("experimenters.id", ondelete="CASCADE"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column()
+    experimenter: Mapped[Experimenter] = relationship()
+
+
+class Participant(Base):
+    __tablename__ = "participants"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    code: Mapped[str] = mapped_column(String(64), unique=True, doc="Pseudonymous link code.")
+    condition: Mapped[str] = mapped_column(String(32))
+    assignment_index: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16), default="invited")
+    consent_at: Mapped[dt.datetime | None] = mapped_column()
+    current_step: Mapped[int] = mapped_column(Integer, default=0)
+    excluded: Mapped[bool] = mapped_column(Boolean, default=False)
+    exclusion_reason: Mapped[str | None] = mapped_column(Text)
+    is_bot: Mapped[bool] = mapped_column(Boolean, default=False)
+    completion_code: Mapped[str | None] = mapped_column(String(32))
+    last_seen_at: Mapped[dt.datetime | None] = mapped_column()
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column()
+    study: Mapped[Study] = relationship(back_populates="participants")
+    trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.id")
+
+
+class Trial(Base):
+    __tablename__ = "trials"
+    __table_args__ = (Index("ix_trials_participant_seq", "participant_id", "seq"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"))
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    task: Mapped[str] = mapped_column(String(32))
+    phase: Mapped[str] = mapped_column(String(20))
+    phase_index: Mapped[int] = mapped_column(Integer, doc="k of the phase's trials, from 0.")
+    seq: Mapped[int] = mapped_column(Integer, doc="Position in the protocol's trial list.")
+    attempt: Mapped[int] = mapped_column(Integer, default=1)
+    assistance: Mapped[str] = mapped_column(String(16))
+    start_variant: Mapped[str | None] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    started_at: Mapped[dt.datetime | None] = mapped_column()
+    ended_at: Mapped[dt.datetime | None] = mapped_column()
+    excluded: Mapped[bool] = mapped_column(Boolean, default=False)
+    exclusion_reason: Mapped[str | None] = mapped_column(Text)
+    end_reason: Mapped[str | None] = mapped_column(String(64))
+    metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    participant: Mapped[Participant] = relationship(back_populates="trials")
+
+
+class Sample(Base):
+    """One simulation tick. The volume of the database: written in batches (SampleWriter)."""
+
+    __tablename__ = "samples"
+    trial_id: Mapped[int] = mapped_column(
+        ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True
+    )
+    tick: Mapped[int] = mapped_column(Integer, primary_key=True)
+    t: Mapped[float] = mapped_column(Float)
+    x: Mapped[float] = mapped_column(Float)
+    y: Mapped[float] = mapped_column(Float)
+    z: Mapped[float] = mapped_column(Float)
+    yaw: Mapped[float] = mapped_column(Float)
+    pitch: Mapped[float] = mapped_column(Float)
+    roll: Mapped[float] = mapped_column(Float)
+    vx: Mapped[float] = mapped_column(Float)
+    vy: Mapped[float] = mapped_column(Float)
+    vz: Mapped[float] = mapped_column(Float)
+    yaw_rate: Mapped[float] = mapped_column(Float)
+    steer_raw: Mapped[float] = mapped_column(Float)
+    throttle_raw: Mapped[float] = mapped_column(Float)
+    brake_raw: Mapped[float] = mapped_column(Float)
+    steer: Mapped[float] = mapped_column(Float)
+    throttle: Mapped[float] = mapped_column(Float)
+    brake: Mapped[float] = mapped_column(Float)
+    alpha: Mapped[float] = mapped_column(Float)
+    phi_zpd: Mapped[float | None] = mapped_column(Float)
+    collision: Mapped[bool] = mapped_column(Boolean)
+    candidate: Mapped[int | None] = mapped_column(SmallInteger)
+    goal_x: Mapped[float | None] = mapped_column(Float)
+    goal_y: Mapped[float | None] = mapped_column(Float)
+
+
+SAMPLE_COLUMNS: tuple[str, ...] = tuple(c.name for c in Sample.__table__.columns)
+
+
+class Event(Base):
+    """The append-only audit log: every change of a participant's state and every intervention."""
+
+    __tablename__ = "events"
+    id: Mapped[int] = mapped_column(BigInteger().with_variant(Integer, "sqlite"), primary_key=True)
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    actor: Mapped[str] = mapped_column(String(120))
+    action: Mapped[str] = mapped_column(String(64), index=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id", ondelete="SET NULL"), index=True
+    )
+    trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id", ondelete="SET NULL"))
+    payload: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+
+
+class QuestionnaireResponse(Base):
+    __tablename__ = "questionnaire_responses"
+    __table_args__ = (UniqueConstraint("participant_id", "item_id"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    item_id: Mapped[str] = mapped_column(String(64))
+    value_num: Mapped[float | None] = mapped_column(Float)
+    value_text: Mapped[str | None] = mapped_column(Text)
+    answered_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class ZpdArtifact(Base):
+    """A trained phi_zpd estimator, versioned per task, with its training provenance."""
+
+    __tablename__ = "zpd_artifacts"
+    __table_args__ = (UniqueConstraint("task", "version"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    task: Mapped[str] = mapped_column(String(32))
+    kind: Mapped[str] = mapped_column(String(32))
+    version: Mapped[int] = mapped_column(Integer)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    blob: Mapped[bytes | None] = mapped_column(LargeBinary, doc="Weights, for torch models.")
+    provenance: Mapped[dict[str, Any]] = mapped_column(JSON)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -1,0 +1,164 @@
+"""The repository layer: the one place that reads and writes rows for the study engine, the
+admin API, the estimator training and the analysis. Functions take a Session and commit
+nothing themselves (the caller's `session_scope` does)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import secrets
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.storage.models import (
+    SAMPLE_COLUMNS,
+    Event,
+    Experimenter,
+    Participant,
+    Sample,
+    Study,
+    Trial,
+    ZpdArtifact,
+    utcnow,
+)
+from server.study.assignment import condition_for
+from server.study.protocol import Protocol, protocol_hash
+
+
+def new_code() -> str:
+    """A participant link code: 192 bits from the OS's CSPRNG, URL-safe (32 characters)."""
+    return secrets.token_urlsafe(24)
+
+
+def log_event(
+    session: Session,
+    actor: str,
+    action: str,
+    *,
+    study_id: int | None = None,
+    participant_id: int | None = None,
+    trial_id: int | None = None,
+    payload: dict[str, Any] | None = None,
+) -> Event:
+    ev = Event(actor=actor, action=action, study_id=study_id, participant_id=participant_id,
+               trial_id=trial_id, payload=payload, at=utcnow())
+    session.add(ev)
+    return ev
+
+
+def create_study(
+    session: Session, protocol: Protocol, protocol_yaml: str, name: str | None = None,
+    seed: int | None = None, actor: str = "system",
+) -> Study:
+    study = Study(
+        name=name or protocol.name,
+        task=protocol.task,
+        protocol_yaml=protocol_yaml,
+        protocol=protocol.model_dump(mode="json"),
+        protocol_hash=protocol_hash(protocol_yaml),
+        status="open",
+        seed=secrets.randbits(31) if seed is None else seed,
+    )
+    session.add(study)
+    session.flush()
+    log_event(session, actor, "study.created", study_id=study.id,
+              payload={"name": study.name, "protocol_hash": study.protocol_hash,
+                       "seed": study.seed})
+    return study
+
+
+def study_protocol(study: Study) -> Protocol:
+    return Protocol.model_validate(study.protocol)
+
+
+def create_participants(
+    session: Session, study: Study, n: int, *, is_bot: bool = False, actor: str = "system"
+) -> list[Participant]:
+    """Add n participants with fresh codes; conditions follow the study's permuted blocks."""
+    protocol = study_protocol(study)
+    start = session.scalar(
+        select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
+            Participant.study_id == study.id)
+    ) + 1
+    out = []
+    for i in range(start, start + n):
+        cond = condition_for(protocol.conditions, i, study.seed, protocol.assignment.blocks_of)
+        p = Participant(study_id=study.id, code=new_code(), condition=cond, assignment_index=i,
+                        is_bot=is_bot, status="invited", current_step=0)
+        session.add(p)
+        out.append(p)
+    session.flush()
+    for p in out:
+        log_event(session, actor, "participant.created", study_id=study.id, participant_id=p.id,
+                  payload={"condition": p.condition, "assignment_index": p.assignment_index,
+                           "is_bot": is_bot})
+    return out
+
+
+def participant_by_code(session: Session, code: str) -> Participant | None:
+    if not code or len(code) > 64:
+        return None
+    return session.scalar(select(Participant).where(Participant.code == code))
+
+
+def create_experimenter(session: Session, username: str, password_hash: str, role: str
+                        ) -> Experimenter:
+    e = Experimenter(username=username, password_hash=password_hash, role=role)
+    session.add(e)
+    session.flush()
+    log_event(session, "system", "experimenter.created", payload={"username": username,
+                                                                 "role": role})
+    return e
+
+
+def calibration_trials(session: Session, study_id: int, task: str) -> list[Trial]:
+    """Completed, non-excluded trials of a study for a task, with assistance mode and metrics."""
+    return list(session.scalars(
+        select(Trial).join(Participant).where(
+            Trial.study_id == study_id, Trial.task == task, Trial.status == "completed",
+            Trial.excluded.is_(False), Participant.excluded.is_(False))
+        .order_by(Trial.id)))
+
+
+def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
+    """All samples of the given trials, ordered by trial and tick."""
+    if not trial_ids:
+        return pd.DataFrame(columns=list(SAMPLE_COLUMNS))
+    frames = []
+    conn = session.connection()
+    for i in range(0, len(trial_ids), 500):
+        stmt = (select(*Sample.__table__.columns)
+                .where(Sample.trial_id.in_(trial_ids[i:i + 500]))
+                .order_by(Sample.trial_id, Sample.tick))
+        frames.append(pd.read_sql(stmt, conn))
+    return pd.concat(frames, ignore_index=True)
+
+
+def save_zpd_artifact(
+    session: Session, task: str, kind: str, params: dict[str, Any], provenance: dict[str, Any],
+    blob: bytes | None = None, study_id: int | None = None,
+) -> int:
+    """Store a trained estimator as the next version for its task; returns the version."""
+    version = (session.scalar(select(func.max(ZpdArtifact.version))
+                              .where(ZpdArtifact.task == task)) or 0) + 1
+    session.add(ZpdArtifact(task=task, kind=kind, version=version, params=params, blob=blob,
+                            provenance={**provenance, "saved_at": utcnow().isoformat()},
+                            study_id=study_id))
+    session.flush()
+    log_event(session, "system", "zpd.saved", study_id=study_id,
+              payload={"task": task, "kind": kind, "version": version})
+    return version
+
+
+def load_zpd_artifact(session: Session, task: str, version: int | None = None
+                      ) -> ZpdArtifact | None:
+    stmt = select(ZpdArtifact).where(ZpdArtifact.task == task)
+    if version is not None:
+        stmt = stmt.where(ZpdArtifact.version == version)
+    return session.scalar(stmt.order_by(ZpdArtifact.version.desc()).limit(1))
+
+
+def touch(participant: Participant) -> None:
+    participant.last_seen_at = dt.datetime.now(dt.UTC)

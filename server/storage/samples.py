@@ -1,0 +1,161 @@
+"""The batched sample writer: one row per simulation tick, written off the tick thread.
+
+The tick thread only appends a tuple to a list (no I/O, no logging). A writer thread swaps the
+list out every `flush_interval` seconds and writes it in one transaction: SQLite `executemany`
+in WAL mode, PostgreSQL binary COPY. Rows that cannot be written (the database is away) are held
+and retried; `overflowed` tells the trial runner when more are held than the bound allows, so it
+can interrupt the trial cleanly instead of losing data silently. The primary key (trial_id, tick)
+makes a retried batch harmless: duplicates are ignored, never written twice."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from sqlalchemy import Engine
+from sqlalchemy.exc import IntegrityError
+
+from server.storage.models import SAMPLE_COLUMNS
+
+log = logging.getLogger(__name__)
+
+Row = tuple  # in SAMPLE_COLUMNS order
+
+_PG_TYPES = ["integer", "integer"] + ["float8"] * 19 + ["bool", "int2", "float8", "float8"]
+assert len(_PG_TYPES) == len(SAMPLE_COLUMNS)
+_COLS = ", ".join(SAMPLE_COLUMNS)
+_SQLITE_INSERT = (
+    f"INSERT OR IGNORE INTO samples ({_COLS}) VALUES ({', '.join('?' * len(SAMPLE_COLUMNS))})"
+)
+_PG_INSERT = (
+    f"INSERT INTO samples ({_COLS}) VALUES ({', '.join(['%s'] * len(SAMPLE_COLUMNS))}) "
+    "ON CONFLICT DO NOTHING"
+)
+
+
+def write_rows(engine: Engine, rows: Sequence[Row]) -> int:
+    """Write rows in one transaction by the fastest path of the engine's backend."""
+    if not rows:
+        return 0
+    raw = engine.raw_connection()
+    try:
+        conn = raw.driver_connection
+        if engine.dialect.name == "postgresql":
+            try:
+                with conn.cursor() as cur:
+                    with cur.copy(f"COPY samples ({_COLS}) FROM STDIN (FORMAT BINARY)") as copy:
+                        copy.set_types(_PG_TYPES)
+                        for row in rows:
+                            copy.write_row(row)
+                conn.commit()
+            except Exception as exc:  # a retried batch already (partly) written
+                conn.rollback()
+                if "duplicate key" not in str(exc) and not isinstance(exc, IntegrityError):
+                    raise
+                with conn.cursor() as cur:
+                    cur.executemany(_PG_INSERT, rows)
+                conn.commit()
+        else:
+            cur = conn.cursor()
+            cur.executemany(_SQLITE_INSERT, rows)
+            conn.commit()
+            cur.close()
+    except BaseException:
+        try:
+            raw.invalidate()
+        finally:
+            raise
+    else:
+        raw.close()
+    return len(rows)
+
+
+@dataclass
+class WriterStats:
+    written: int = 0
+    held: int = 0
+    batches: int = 0
+    failures: int = 0
+    last_error: str | None = None
+    overflowed: bool = False
+
+
+class SampleWriter:
+    """Buffers rows from the tick thread and writes them in batches from its own thread."""
+
+    def __init__(self, engine: Engine, flush_interval: float = 0.5, max_held: int = 18_000):
+        self.engine = engine
+        self.flush_interval = flush_interval
+        self.max_held = max_held
+        self._pending: list[Row] = []
+        self._held: list[Row] = []  # taken from _pending, not yet written
+        self._lock = threading.Lock()
+        self._io_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = False
+        self.stats = WriterStats()
+        self._thread = threading.Thread(target=self._run, name="sample-writer", daemon=True)
+        self._thread.start()
+
+    # -- tick thread ---------------------------------------------------------------------------
+    def add(self, row: Row) -> None:
+        with self._lock:  # uncontended: ~0.1 us; guards the swap in _write_once
+            self._pending.append(row)
+
+    @property
+    def overflowed(self) -> bool:
+        return self.stats.overflowed
+
+    # -- writer thread -------------------------------------------------------------------------
+    def _run(self) -> None:
+        backoff = self.flush_interval
+        while not self._stop:
+            self._wake.wait(backoff)
+            self._wake.clear()
+            ok = self._write_once()
+            backoff = self.flush_interval if ok else min(backoff * 2, 5.0)
+
+    def _write_once(self) -> bool:
+        with self._io_lock:
+            with self._lock:
+                pending, self._pending = self._pending, []
+            self._held.extend(pending)
+            if not self._held:
+                return True
+            try:
+                n = write_rows(self.engine, self._held)
+            except Exception as exc:  # the database is away: hold and retry
+                self.stats.failures += 1
+                self.stats.last_error = str(exc).strip().splitlines()[0][:300]
+                self.stats.held = len(self._held)
+                self.stats.overflowed = len(self._held) > self.max_held
+                if self.stats.failures == 1 or self.stats.failures % 20 == 0:
+                    log.warning("sample write failed; holding %d rows: %s", len(self._held),
+                                self.stats.last_error)
+                return False
+            self.stats.written += n
+            self.stats.batches += 1
+            self._held = []
+            self.stats.held = 0
+            self.stats.overflowed = False
+            return True
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Write everything added so far; True when nothing is left held."""
+        deadline = time.monotonic() + timeout
+        while True:
+            if self._write_once():
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.1)
+
+    def close(self, timeout: float = 10.0) -> bool:
+        ok = self.flush(timeout)
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        return ok

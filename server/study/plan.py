@@ -1,0 +1,51 @@
+"""A participant's way through a protocol: the steps of the page sequence and the trial list.
+
+Both are pure functions of the protocol (and, for shuffled calibration phases, of a seed), so the
+server can always tell a returning participant where they are from `current_step` alone."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.study.protocol import Protocol
+
+PRE_STEPS = ("consent", "instructions", "controls")
+POST_STEPS = ("questionnaire", "debrief")
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    seq: int  # position in the trial list
+    phase: str
+    phase_index: int  # k of the phase's trials, from 0
+    phase_trials: int
+    assistance: str  # none | blended | psn
+    start_variant: str
+
+
+def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialSpec]:
+    specs: list[TrialSpec] = []
+    rng = np.random.default_rng(seed)
+    for phase in protocol.phases:
+        if phase.mix:
+            modes = [m for m, k in phase.mix.items() for _ in range(k)]
+            modes = [modes[i] for i in rng.permutation(len(modes))]
+        else:
+            mode = condition if phase.assistance == "condition" else phase.assistance
+            modes = [mode] * phase.trials
+        for k, mode in enumerate(modes):
+            specs.append(TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start))
+    return specs
+
+
+def steps(protocol: Protocol) -> list[str]:
+    """Step names: consent, instructions, controls, trial:0 .. trial:n-1, questionnaire, debrief."""
+    post = POST_STEPS if protocol.questionnaire else POST_STEPS[1:]
+    return [*PRE_STEPS, *(f"trial:{i}" for i in range(protocol.n_trials())), *post]
+
+
+def step_name(protocol: Protocol, index: int) -> str:
+    names = steps(protocol)
+    return names[min(max(index, 0), len(names) - 1)]
