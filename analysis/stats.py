@@ -34,7 +34,8 @@ def _clean(x: Sequence[float] | np.ndarray | pd.Series, name: str) -> np.ndarray
     arr = np.asarray(x, dtype=float).ravel()
     arr = arr[np.isfinite(arr)]
     if arr.size < 2:
-        raise ValueError(f"welch_ttest: group {name} needs at least 2 finite values, has {arr.size}")
+        raise ValueError(
+            f"welch_ttest: group {name} needs at least 2 finite values, has {arr.size}")
     return arr
 
 
@@ -125,7 +126,8 @@ def pairwise_welch(
             row = dict(zip(keys, key, strict=True))
             row.update(a=a, b=b)
             try:
-                r = welch_ttest(cell.loc[cell[group] == a, value], cell.loc[cell[group] == b, value])
+                r = welch_ttest(cell.loc[cell[group] == a, value],
+                                cell.loc[cell[group] == b, value])
                 d = asdict(r)
                 d["ci_low"], d["ci_high"] = d.pop("ci95")
                 d.pop("se_diff")

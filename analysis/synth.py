@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import Engine, func, insert, select
 
+from analysis.world import racing_track
 from server.config import ROOT
 from server.storage.models import SAMPLE_COLUMNS, Base
 from server.storage.samples import write_rows
@@ -136,7 +137,7 @@ def write_study(engine: Engine, spec: SynthSpec | None = None) -> SynthResult:
         start = T0 + dt.timedelta(minutes=40 * i)
         level = {m: LEVEL[m] + rng.normal(0, LEVEL_SD[m] * spec.noise) for m in metrics}
         gain = {m: spec.gains[cond][m] + rng.normal(0, GAIN_SD[m] * spec.noise) for m in metrics}
-        gain_ood = {m: spec.gains_ood[cond][m] + rng.normal(0, GAIN_SD[m] * spec.noise)
+        gain_ood = {m: spec.gains_ood[cond].get(m, 0.0) + rng.normal(0, GAIN_SD[m] * spec.noise)
                     for m in metrics}
         excluded = spec.exclude_one_participant and i == len(order) - 1
         participants.append(dict(
@@ -146,7 +147,7 @@ def write_study(engine: Engine, spec: SynthSpec | None = None) -> SynthResult:
             else None, is_bot=True, completion_code=f"C{pid:05d}", last_seen_at=start,
             created_at=start, finished_at=start + dt.timedelta(minutes=35)))
         by_phase: dict[str, list[int]] = {}
-        for seq, (phase, k, variant) in enumerate(plan):
+        for seq, (phase, _k, _variant) in enumerate(plan):
             by_phase.setdefault(phase, []).append(seq)
         for seq, (phase, k, variant) in enumerate(plan):
             tid = tid0 + len(trials) + 1
@@ -224,41 +225,62 @@ def _trial_metrics(spec: SynthSpec, metrics: Sequence[str], phase: str, k: int, 
 # -- samples -----------------------------------------------------------------------------------
 
 
-def track_centreline(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A closed synthetic circuit (x, y) at arc parameter s in [0, 1): an oval with a tight
-    hairpin near s = 0.8 (where phi_zpd is high, as on the paper's Fig. 3)."""
+def track_centreline(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y, |curvature|) at arc fraction s in [0, 1) of the racing circuit: the simulation's
+    track when present (analysis.world), else a synthetic oval with a tight hairpin."""
+    track = racing_track()
+    if track is not None:
+        pos = s * track.n
+        i0 = np.floor(pos).astype(int) % track.n
+        i1, w = (i0 + 1) % track.n, pos - np.floor(pos)
+        c = track.centerline
+        x = c[i0, 0] * (1 - w) + c[i1, 0] * w
+        y = c[i0, 1] * (1 - w) + c[i1, 1] * w
+        return x, y, np.abs(track.curvature[i0])
     th = 2 * np.pi * s
     r = 150 + 40 * np.cos(2 * th) - 60 * np.exp(-((s - 0.8) ** 2) / 0.002)
-    return r * np.cos(th) * 1.3, r * np.sin(th)
+    return r * np.cos(th) * 1.3, r * np.sin(th), np.exp(-((s - 0.8) ** 2) / 0.004) / 50
+
+
+def _track_length() -> float:
+    track = racing_track()
+    return track.length if track is not None else TRACK_LENGTH_M
 
 
 def _racing_trial(n: int, hz: float, rng: np.random.Generator, skill: float) -> dict:
     t = np.arange(n) / hz
     speed = 25 + 8 * skill + 3 * np.sin(t / 7 + rng.uniform(0, 6))
-    s = (rng.uniform(0, 1) + np.cumsum(speed) / hz / TRACK_LENGTH_M) % 1.0
-    cx, cy = track_centreline(s)
+    s = (rng.uniform(0, 1) + np.cumsum(speed) / hz / _track_length()) % 1.0
+    cx, cy, curv = track_centreline(s)
     dx, dy = np.gradient(cx), np.gradient(cy)
     norm = np.hypot(dx, dy) + 1e-9
     offset = (2.5 - skill) * np.sin(t / 3 + rng.uniform(0, 6)) + rng.normal(0, 0.05, n)
     x, y = cx - dy / norm * offset, cy + dx / norm * offset
     yaw = np.arctan2(dy, dx)
-    hairpin = np.exp(-((s - 0.8) ** 2) / 0.004)
-    phi = np.clip(0.15 + 0.7 * hairpin * (1 - 0.3 * (speed - 25) / 8), 0, 1)
+    tight = np.clip(curv / 0.03, 0, 1)  # learnable where the turns are tight (Sec. 6.1)
+    phi = np.clip(0.1 + 0.75 * tight * (1 - 0.3 * (speed - 25) / 8) + 0.05 * offset / 3, 0, 1)
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 
 
 def _parking_trial(n: int, hz: float, rng: np.random.Generator, skill: float) -> dict:
+    """Approach along the lane to a stop point beside the spot (the end of the approach phase,
+    which varies), then reverse into the spot at the origin (heading +x)."""
     t = np.arange(n) / hz
     u = np.minimum(t / (t[-1] + 1e-9) * (1.2 + skill), 1.0)  # progress of the manoeuvre
-    x0, y0 = rng.uniform(-35, -20), rng.uniform(3.0, 5.0)
-    # approach along the lane to the stop point ahead of the spot, then reverse into it
-    ax, ay = x0 + (8 - x0) * np.minimum(u / 0.6, 1), np.full(n, y0)
-    back = np.clip((u - 0.6) / 0.4, 0, 1)
-    x = np.where(u < 0.6, ax, 8 - 8 * back)
-    y = np.where(u < 0.6, ay, y0 * (1 - back) + rng.normal(0, 0.3 * (1 - skill)) * back)
-    yaw = np.where(u < 0.6, 0.0, -0.6 * np.sin(np.pi * back))
-    speed = np.abs(np.gradient(x) * hz) + 0.1
-    phi = np.clip(np.exp(-((x - 6) ** 2 + (y - 3.5) ** 2) / 30), 0, 1)
+    x0, y0 = rng.uniform(-16, -9), rng.uniform(3.0, 4.5)
+    xe, ye = rng.uniform(3, 13), rng.uniform(2.2, 6.5)  # approach end state
+    a = np.clip(u / 0.55, 0, 1)
+    b = np.clip((u - 0.55) / 0.45, 0, 1)
+    sa = 0.5 - 0.5 * np.cos(np.pi * a)
+    sb = 0.5 - 0.5 * np.cos(np.pi * b)
+    x = np.where(u < 0.55, x0 + (xe - x0) * sa, xe * (1 - sb))
+    y = np.where(u < 0.55, y0 + (ye - y0) * sa, ye * (1 - sb) ** 2 * (3 - 2 * (1 - sb))
+                 + rng.normal(0, 0.15 * (1 - skill)) * np.sin(np.pi * sb))
+    yaw = np.arctan2(np.gradient(y), np.gradient(x) + 1e-9)
+    yaw = np.where(u < 0.55, yaw, yaw + np.pi)  # reversing: the car faces +x
+    speed = np.hypot(np.gradient(x), np.gradient(y)) * hz
+    # highest learnability directly in front of the target spot (Sec. 6.2, Fig. 4)
+    phi = np.clip(0.1 + 0.85 * np.exp(-((x - 7) ** 2 / 12 + (y - 3.0) ** 2 / 2)), 0, 1)
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 
 

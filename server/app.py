@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request, Response
 from fastapi.staticfiles import StaticFiles
 
 from server import __version__
-from server.api import health
+from server.api import health, participant
 from server.config import ROOT, get_settings
 from server.logs import setup_logging
+from server.storage import db
+from server.study import engine
+from server.study.live import Live
 
 log = logging.getLogger("psnlab")
 
@@ -22,10 +27,23 @@ SECURITY_HEADERS = {
 }
 
 
-def create_app() -> FastAPI:
+def create_app(with_view: bool = True) -> FastAPI:
+    """The app; `with_view=False` runs trials without viser (API-only tests, headless bots)."""
     settings = get_settings()
     setup_logging(settings.log_json)
-    app = FastAPI(title="PSN Lab", version=__version__,
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # A trial still "running" in the database was cut short by a crash or a stop.
+        with db.session_scope() as session:
+            n = engine.interrupt_running(session, reason="server_restart")
+        if n:
+            log.warning("marked %d trials interrupted after a restart", n)
+        app.state.live = Live(settings, with_view=with_view)
+        yield
+        app.state.live.shutdown()
+
+    app = FastAPI(title="PSN Lab", version=__version__, lifespan=lifespan,
                   description="Human-subject studies of learning-aware shared autonomy.")
 
     @app.middleware("http")
@@ -38,6 +56,11 @@ def create_app() -> FastAPI:
         return response
 
     app.include_router(health.router)
+    app.include_router(participant.router)
+
+    from server.stream.proxy import make_view_router
+
+    app.include_router(make_view_router(lambda token: app.state.live.port_of(token)))
     app.mount("/static", StaticFiles(directory=ROOT / "web" / "static"), name="static")
     log.info("app created", extra={"fields": {"database": settings.database_url.split("://")[0]}})
     return app

@@ -21,7 +21,7 @@ class Settings(BaseSettings):
     )
     host: str = "127.0.0.1"
     port: int = 8000
-    public_url: str = Field(default="", description="Base URL printed in links (default: host:port).")
+    public_url: str = Field(default="", description="Base URL of links (default: host:port)")
     secure_cookies: bool = Field(default=False, description="Set behind HTTPS.")
     tick_hz: float = 60.0
     flush_interval_s: float = 0.5

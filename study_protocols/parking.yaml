@@ -28,7 +28,7 @@ phases:
 trial: {time_limit_s: 180, countdown_s: 3, laps: 1, reconnect_grace_s: 20}
 assist:
   blended: {alpha: 0.8}
-  psn: {alpha: 0.8, w1: 0.5, w2: 0.5, beam: 8, horizon_s: 1.0, replan_s: 0.5}
+  psn: {alpha: 0.8, w1: 0.5, w2: 0.5, beam: 8, nmpc_every: 8}
 questionnaire:
   - {id: confidence, type: likert, prompt: "I feel confident parallel parking now.", scale: 7}
   - {id: learned, type: text, prompt: "What did you learn during the practice attempts?"}

@@ -28,7 +28,7 @@ phases:
 trial: {time_limit_s: 180, countdown_s: 3, laps: 1, reconnect_grace_s: 20}
 assist:
   blended: {alpha: 0.8}
-  psn: {alpha: 0.8, w1: 0.5, w2: 0.5, beam: 5, horizon_s: 1.0, replan_s: 0.5}
+  psn: {alpha: 0.8, w1: 0.5, w2: 0.5, beam: 5, horizon_s: 1.0, replan_s: 0.5, interval_m: 60}
 questionnaire:
   - {id: confidence, type: likert, prompt: "I feel confident driving this track.", scale: 7}
   - {id: assist_helpful, type: likert, prompt: "The practice laps helped me improve.", scale: 7}

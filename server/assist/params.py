@@ -31,7 +31,7 @@ class AssistParams(BaseModel):
         "hold", description="user's control over the horizon: hold the last input, or none"
     )
     lookahead_m: float = Field(8.0, gt=0, description="pure-pursuit base look-ahead")
-    lookahead_s: float = Field(0.35, ge=0, description="look-ahead added per m/s of speed")
+    lookahead_s: float = Field(0.6, ge=0, description="look-ahead added per m/s of speed")
     speed_scale: float = Field(1.0, gt=0, le=1.5, description="expert speed profile factor")
     # parking
     nmpc_every: int = Field(8, ge=1, description="frames between NMPC queries")

@@ -215,7 +215,8 @@ class TableZPD(ZPDEstimator):
 
     kind = "table"
 
-    def __init__(self, edges: list[np.ndarray] | list[list[float]], columns: tuple[int, ...] = (0, 1)):
+    def __init__(self, edges: list[np.ndarray] | list[list[float]],
+                 columns: tuple[int, ...] = (0, 1)) -> None:
         super().__init__()
         self.edges = [np.asarray(e, float) for e in edges]
         self.columns = tuple(int(c) for c in columns)

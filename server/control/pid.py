@@ -13,7 +13,7 @@ class PID:
 
     The integral is clamped (anti-windup) so a long braking zone does not leave it saturated."""
 
-    kp: float = 0.25
+    kp: float = 0.5
     ki: float = 0.05
     kd: float = 0.0
     i_limit: float = 4.0

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from server.sim.vehicle import DEFAULT_PARAMS, VX, X, Y, YAW, VehicleParams
+from server.sim.vehicle import DEFAULT_PARAMS, VX, YAW, VehicleParams, X, Y
 
 
 def steer_command(delta: np.ndarray, vx: np.ndarray, params: VehicleParams = DEFAULT_PARAMS

@@ -11,20 +11,25 @@ from collections.abc import Sequence
 import numpy as np
 
 from server.control.pid import PID, pedals
-from server.control.pure_pursuit import pure_pursuit_steer
+from server.control.pure_pursuit import pure_pursuit_delta, steer_command
 from server.control.route_planner import Route
-from server.sim.vehicle import DEFAULT_PARAMS, G, VX, VY, X, Y, VehicleParams
+from server.sim.vehicle import DEFAULT_PARAMS, VX, VY, YAW_RATE, G, VehicleParams, X, Y
 
 SEARCH_WINDOW = 40  # waypoints searched ahead of the last match each tick (1 m apart)
 BRAKE_PREVIEW = 120  # waypoints over which the braking envelope is taken
-BRAKE_G = 0.85  # deceleration the expert plans with, as a fraction of mu * g
+BRAKE_G = 0.7  # deceleration the expert plans with, as a fraction of mu * g
+GRIP = 0.9  # share of the friction circle the expert uses
+PEAK_SLIP_SHARE = 0.8  # of the slip angle at the tyre force peak
+YAW_DAMPING = 0.08  # s: road-wheel angle per unit yaw-rate error
+YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
+PEDAL_RATE = 3.0  # 1/s: fastest pedal change
 
 
 class RouteFollower:
     """Pure pursuit + PID along B routes. Call with states (B, 7); returns controls (B, 3)."""
 
     def __init__(self, routes: Sequence[Route], dt: float, lookahead_m: float = 8.0,
-                 lookahead_s: float = 0.35, speed_scale: float = 1.0,
+                 lookahead_s: float = 0.6, speed_scale: float = 1.0,
                  params: VehicleParams = DEFAULT_PARAMS) -> None:
         if not routes:
             raise ValueError("RouteFollower needs at least one route")
@@ -45,6 +50,7 @@ class RouteFollower:
         self._win = np.arange(SEARCH_WINDOW)
         self._prev = np.arange(BRAKE_PREVIEW)
         self._a_brake = BRAKE_G * params.mu * G
+        self._last = np.zeros((len(routes), 2))
 
     def progress(self) -> np.ndarray:
         """Index of the waypoint each car has reached."""
@@ -61,14 +67,56 @@ class RouteFollower:
         ld = self.lookahead_m + self.lookahead_s * v
         ti = np.minimum(self.idx + np.ceil(ld / self.spacing).astype(int), self.pts.shape[1] - 1)
         target = self.pts[rows, ti, :2]
-        steer = pure_pursuit_steer(s, target, self.params)
+        steer = self._steer(s, target, v)
         # braking envelope: the fastest speed now from which every later reference is reachable
         pj = np.minimum(self.idx[:, None] + self._prev, self.pts.shape[1] - 1)
         vj = self.pts[rows[:, None], pj, 2] * self.speed_scale
         dist = self._prev * self.spacing
         v_ref = np.sqrt(vj**2 + 2.0 * self._a_brake * dist).min(axis=1)
         throttle, brake = pedals(self.pid(v_ref - v, self.dt))
+        throttle, brake = self._grip_limits(s, v, throttle, brake)
+        # ease off the pedals: a sudden release shifts grip between the axles and spins the car
+        step = PEDAL_RATE * self.dt
+        throttle = np.clip(throttle, self._last[:, 0] - step, self._last[:, 0] + step)
+        brake = np.clip(brake, self._last[:, 1] - step, self._last[:, 1] + step)
+        self._last = np.stack([throttle, brake], axis=1)
         return np.stack([steer, throttle, brake], axis=1)
+
+    def _steer(self, s: np.ndarray, target: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pure pursuit, plus yaw-rate damping towards the pursuit arc's yaw rate v * kappa:
+        at racing speeds the tyres lag the geometric law and plain pure pursuit weaves."""
+        p = self.params
+        delta = pure_pursuit_delta(s, target, p)
+        kappa = np.tan(delta) / p.wheelbase
+        r_err = v * kappa - s[:, YAW_RATE]
+        # damp harder when the car rotates faster than the arc asks (oversteer)
+        over = np.sign(s[:, YAW_RATE]) * -r_err > 0
+        delta = delta + np.where(over, YAW_DAMPING_OVER, YAW_DAMPING) * r_err
+        # never ask the front tyres for more than their peak slip: past it (Pacejka C > 1) the
+        # force falls off and more lock only ploughs on
+        vxe = np.maximum(np.abs(s[:, VX]), 1.0)
+        flow = np.arctan((s[:, VY] + p.lf * s[:, YAW_RATE]) / vxe)
+        a_max = PEAK_SLIP_SHARE * np.tan(np.pi / (2.0 * p.pac_c)) / p.pac_b
+        delta = np.clip(delta, flow - a_max, flow + a_max)
+        return steer_command(delta, s[:, VX], p)
+
+    def _grip_limits(self, s: np.ndarray, v: np.ndarray, throttle: np.ndarray,
+                     brake: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keep the tyres inside their friction circle, as a driver feels for grip: the drive
+        force the rear can take beside its cornering load (traction control), and a brake
+        force that locks neither axle."""
+        p = self.params
+        fzf, fzr = p.mass * G * p.lr / p.wheelbase, p.mass * G * p.lf / p.wheelbase
+        lat = p.mass * np.abs(v * s[:, YAW_RATE])  # centripetal force now
+        fyr = lat * p.lf / p.wheelbase
+        fyf = lat * p.lr / p.wheelbase
+        fx_r = np.sqrt(np.maximum((GRIP * p.mu * fzr) ** 2 - fyr**2, 0.0))
+        fx_f = np.sqrt(np.maximum((GRIP * p.mu * fzf) ** 2 - fyf**2, 0.0))
+        drive = np.minimum(p.traction_force, p.power / np.maximum(v, 1.0))
+        throttle = np.minimum(throttle, fx_r / drive)
+        b_max = np.minimum(fx_f / (p.brake_force * p.brake_front_share),
+                           fx_r / (p.brake_force * (1.0 - p.brake_front_share)))
+        return throttle, np.minimum(brake, b_max)
 
     def target(self) -> np.ndarray:
         return self.pts[self._rows, self.idx, :2]

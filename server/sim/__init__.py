@@ -1,0 +1,40 @@
+"""Driving simulation: our vehicle dynamics in a pybullet world, racing and parking tasks."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def make_task(name: str, **options: Any) -> Any:
+    """`make_task("racing", track_csv=None, laps=1, time_limit=180)` or
+    `make_task("parking", ...)` (see ParkingTask)."""
+    if name == "racing":
+        from server.sim.racing import RacingTask
+
+        csv_path = options.pop("track_csv", None)
+        return RacingTask.from_csv(csv_path, **options) if csv_path else RacingTask(**options)
+    if name == "parking":
+        from server.sim.parking import ParkingTask
+
+        return ParkingTask(**options)
+    raise ValueError(f"unknown task {name!r}: expected 'racing' or 'parking'")
+
+
+def __getattr__(attr: str) -> Any:  # lazy: importing server.sim stays cheap
+    if attr in ("Simulation", "StepInfo", "Snapshot", "Rollout"):
+        from server.sim import simulation
+
+        return getattr(simulation, attr)
+    if attr in ("RacingTask",):
+        from server.sim.racing import RacingTask
+
+        return RacingTask
+    if attr in ("ParkingTask",):
+        from server.sim.parking import ParkingTask
+
+        return ParkingTask
+    if attr == "WorldGeometry":
+        from server.sim.geometry import WorldGeometry
+
+        return WorldGeometry
+    raise AttributeError(attr)

@@ -36,6 +36,22 @@ def _project_rows(P: np.ndarray, cl: np.ndarray, nl: np.ndarray, hint: np.ndarra
         d_out[i] = (P[i, 0] - cl[bi, 0]) * nl[bi, 0] + (P[i, 1] - cl[bi, 1]) * nl[bi, 1]
 
 
+@njit(cache=True)
+def project_point(x: float, y: float, cl: np.ndarray, nl: np.ndarray, hint: int,
+                  window: int) -> tuple[int, float]:
+    """Scalar `_project_rows` for the live simulation's tick (no array allocation)."""
+    n = cl.shape[0]
+    best, bi = 1e300, 0
+    lo, hi = (0, n) if window < 0 else (hint - window, hint + window + 1)
+    for j in range(lo, hi):
+        k = j % n
+        dx, dy = x - cl[k, 0], y - cl[k, 1]
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best, bi = d2, k
+    return bi, (x - cl[bi, 0]) * nl[bi, 0] + (y - cl[bi, 1]) * nl[bi, 1]
+
+
 @dataclass
 class Track:
     """A closed circuit sampled every `ds` metres (sample i is at arc length s[i] = i * ds)."""

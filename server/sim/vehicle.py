@@ -103,16 +103,25 @@ class VehicleParams:
 DEFAULT_PARAMS = VehicleParams()
 
 
+@njit(cache=True)
+def _clamp_rows(U: np.ndarray, out: np.ndarray) -> None:
+    for i in range(U.shape[0]):
+        for j in range(3):
+            v = U[i, j]
+            lo = -1.0 if j == 0 else 0.0
+            out[i, j] = 0.0 if v != v else min(max(v, lo), 1.0)  # v != v: NaN
+
+
 def clamp_control(u: np.ndarray) -> np.ndarray:
-    """Clamp a control (..., 3) into its box; NaN becomes 0. Raises on a wrong shape."""
+    """Clamp a control (..., 3) into its box (steer [-1, 1], throttle and brake [0, 1]); NaN
+    becomes 0. Raises on a wrong shape."""
     u = np.asarray(u, dtype=np.float64)
     if u.shape[-1:] != (3,):
         raise ValueError(f"control must have shape (..., 3) = steer, throttle, brake; got {u.shape}")
-    u = np.nan_to_num(u, nan=0.0, posinf=1.0, neginf=-1.0)
-    out = np.empty_like(u)
-    np.clip(u[..., 0], -1.0, 1.0, out=out[..., 0])
-    np.clip(u[..., 1:], 0.0, 1.0, out=out[..., 1:])
-    return out
+    flat = np.ascontiguousarray(u).reshape(-1, 3)
+    out = np.empty_like(flat)
+    _clamp_rows(flat, out)
+    return out.reshape(u.shape)
 
 
 def make_state(x: float = 0.0, y: float = 0.0, yaw: float = 0.0, vx: float = 0.0) -> np.ndarray:

@@ -151,7 +151,8 @@ def _to_boolean(s: pd.Series) -> pd.Series:
 
 def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
     row = conn.execute(text("SELECT id, name, task, protocol, protocol_hash, status, seed, "
-                            "created_at FROM studies WHERE id = :sid"), {"sid": study_id}).mappings().first()
+                            "created_at FROM studies WHERE id = :sid"),
+                       {"sid": study_id}).mappings().first()
     if row is None:
         raise LookupError(f"no study with id {study_id}")
     study = dict(row)
@@ -201,8 +202,8 @@ def wide_frame(participants: pd.DataFrame, trials: pd.DataFrame,
         last = last.assign(slot=last["phase"].astype(str) + (last["phase_index"] + 1).astype(str))
         order = last.drop_duplicates("slot").sort_values("seq")["slot"].tolist()
         piv = last.pivot(index="participant_id", columns="slot", values=metric_cols)
-        piv = piv.reindex(columns=pd.MultiIndex.from_product([metric_cols, order]))
-        piv = piv.swaplevel(axis=1).reindex(columns=pd.MultiIndex.from_product([order, metric_cols]))
+        piv = piv.swaplevel(axis=1).reindex(
+            columns=pd.MultiIndex.from_product([order, metric_cols]))
         piv.columns = [f"{slot}_{m}" for slot, m in piv.columns]
         wide = wide.join(piv)
     if len(answers):

@@ -60,10 +60,13 @@ def ribbon(points: object, width: float, z: float = 0.0) -> Mesh:
     return v, faces
 
 
-def wall(points: object, height: float, thickness: float) -> Mesh:
-    """A wall of `height` and `thickness` standing on a polyline (both sides and the top)."""
+def wall(points: object, height: float, thickness: float, shift: float = 0.0) -> Mesh:
+    """A wall of `height` and `thickness` standing on a polyline (both sides and the top),
+    its middle `shift` metres to the polyline's left (negative: right)."""
     p = as_polyline(points)
-    n = _normals(p, is_closed(p)) * (thickness / 2.0)
+    unit = _normals(p, is_closed(p))
+    n = unit * (thickness / 2.0)
+    p = p + unit * shift
     m = len(p)
     corners = [(p + n, 0.0), (p + n, height), (p - n, height), (p - n, 0.0)]
     v = np.empty((4 * m, 3), dtype=np.float32)

@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from server.assist.params import AssistParams
+
 Task = Literal["racing", "parking"]
 Mode = Literal["none", "blended", "psn"]
 PhaseName = Literal["baseline", "practice", "evaluation", "evaluation_ood", "calibration"]
@@ -51,25 +53,11 @@ class TrialSettings(_Strict):
     reconnect_grace_s: Annotated[float, Field(ge=0, le=600)] = 20.0
 
 
-class BlendedParams(_Strict):
-    alpha: Annotated[float, Field(ge=0, le=1)] = 0.8  # Sec. 6: alpha = 0.8 in both tasks
+class AssistSettings(_Strict):
+    """Per-mode parameters of the assistance policies (the paper's values are the defaults)."""
 
-
-class PsnParams(_Strict):
-    """Eq. 2 and Algorithm 1 with the paper's Section 6 values as defaults."""
-
-    alpha: Annotated[float, Field(ge=0, le=1)] = 0.8
-    w1: Annotated[float, Field(ge=0, le=1)] = 0.5
-    w2: Annotated[float, Field(ge=0, le=1)] = 0.5
-    beam: Annotated[int | None, Field(ge=1, le=32)] = None  # B: 5 racing, 8 parking
-    horizon_s: Annotated[float, Field(gt=0, le=10)] = 1.0
-    replan_s: Annotated[float, Field(gt=0, le=10)] = 0.5
-    estimator: str = "default"  # "default" ships in the repository; else an artifact version
-
-
-class AssistParams(_Strict):
-    blended: BlendedParams = BlendedParams()
-    psn: PsnParams = PsnParams()
+    blended: AssistParams = AssistParams()
+    psn: AssistParams = AssistParams()
 
 
 class Assignment(_Strict):
@@ -104,7 +92,7 @@ class Protocol(_Strict):
     texts: Texts
     phases: Annotated[list[Phase], Field(min_length=1)]
     trial: TrialSettings = TrialSettings()
-    assist: AssistParams = AssistParams()
+    assist: AssistSettings = AssistSettings()
     questionnaire: list[Item] = []
 
     @model_validator(mode="after")
@@ -136,7 +124,8 @@ def parse_protocol(text: str, source: str = "<protocol>") -> Protocol:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "?"
-        raise ProtocolError(f"{source}: {where}: not valid YAML ({exc.__class__.__name__})") from None
+        kind = exc.__class__.__name__
+        raise ProtocolError(f"{source}: {where}: not valid YAML ({kind})") from None
     if not isinstance(data, dict):
         raise ProtocolError(f"{source}: (top level): expected a mapping of protocol fields")
     try:

@@ -17,7 +17,6 @@ ground 83 % identical, max 5e-6; leg-contact flags always equal; rewards within 
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,7 +53,7 @@ def snapshot(env: gym.Env, reset_seed: int, obs: np.ndarray) -> LanderSnapshot:
         ground_contact=(bool(u.legs[0].ground_contact), bool(u.legs[1].ground_contact)),
         game_over=bool(u.game_over),
         prev_shaping=None if u.prev_shaping is None else float(u.prev_shaping),
-        rng_state=copy.deepcopy(u.np_random.bit_generator.state),
+        rng_state=u.np_random.bit_generator.state,  # a fresh dict on every read
         obs=np.array(obs, dtype=np.float32),
     )
 
@@ -91,7 +90,7 @@ class LanderModel:
         u.legs[0].ground_contact, u.legs[1].ground_contact = snap.ground_contact
         u.game_over = snap.game_over
         u.prev_shaping = snap.prev_shaping
-        u.np_random.bit_generator.state = copy.deepcopy(snap.rng_state)
+        u.np_random.bit_generator.state = snap.rng_state
         self._last = snap
 
     def step(self, snap: LanderSnapshot, action: int) -> tuple[LanderSnapshot, np.ndarray,

@@ -15,6 +15,10 @@ report):
   reward-optimal copilot's Q is Q*). As in their implementation, Q is shifted by its minimum over
   actions so that the tolerance test is meaningful for negative values: keep the pilot's action
   when Q'(s, a_pilot) >= (1 - REDDY_TOLERANCE) * max_a Q'(s, a), Q' = Q - min_a Q.
+Calibration against the cached expert (states of 20 random-policy episodes): dQ of a random
+action has median 1.3, 90th percentile 7.3, so threshold 1 / scale 10 bumps a random student on
+~23 % of steps and a near-expert (30 % random actions) on ~1 %; tolerance 0.5 keeps a random
+pilot's action on roughly half of the steps.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ METHODS = ("none", "blended", "bragg", "reddy", "psn")
 ALPHA = 0.1  # paper: "assistance level alpha = 0.1" (blended, and PSN's base alpha)
 BRAGG_THRESHOLD = 1.0  # dQ in return units below which the expert never bumps
 BRAGG_SCALE = 10.0  # dQ at which the bump becomes certain (probability = dQ / BRAGG_SCALE)
-REDDY_TOLERANCE = 0.2
+REDDY_TOLERANCE = 0.5  # keep the pilot if it gets half of the Q range above the worst action
 
 
 def epsilon_greedy_probs(q: np.ndarray, epsilon: float) -> np.ndarray:

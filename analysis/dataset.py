@@ -1,0 +1,263 @@
+"""`analysis.load(source)`: a study as typed pandas DataFrames, from a database URL or from an
+export folder written by `server/storage/export.py` (the same columns either way).
+
+Frames (excluded rows are kept, flagged):
+
+participants  one row per participant
+    participant_id int64, study_id int64, code string, condition category (the protocol's
+    order), assignment_index Int64, status string, consent_at / last_seen_at / created_at /
+    finished_at datetime64[UTC], current_step Int64, excluded boolean (the experimenter's flag),
+    exclusion_reason string, is_bot boolean, completion_code string.
+trials        one row per trial (attempts included), the stored metrics expanded
+    trial_id, participant_id, study_id int64; task string; phase category (baseline,
+    practice, evaluation, evaluation_ood, calibration); phase_index Int64 (k within the phase,
+    from 0); seq Int64 (position in the protocol); attempt Int64; assistance category (none,
+    blended, psn); start_variant, status, end_reason, exclusion_reason string; started_at,
+    ended_at datetime64[UTC]; excluded boolean. Metrics (server/sim/metrics.py, computed at
+    trial end): lap_time_s, dtw, jerk, parking_time_s float64; collisions Int64; success,
+    completed boolean. Added here: condition category (the participant's),
+    participant_excluded boolean, and `included` boolean = status completed, neither the trial
+    nor its participant excluded, and the last attempt at its protocol position.
+answers       one row per questionnaire answer
+    response_id, participant_id int64, item_id string, value_num float64, value_text string,
+    answered_at datetime64[UTC], plus condition and participant_excluded.
+events        the audit log of the study (event_id, at, actor, action, participant_id,
+    trial_id, payload as JSON text).
+samples       lazy: `data.samples` reads every sample (all columns, float64: ~200 bytes a row,
+    so ~1.3 GB for 6.5 M samples). For big studies use `data.load_samples(columns=...,
+    trial_ids=..., every=k)` (a subset, `every=k` keeps ticks divisible by k) or
+    `data.iter_samples(chunk_rows=...)` (chunks in (trial_id, tick) order).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import Engine, text
+
+from server.storage import export as ex
+from server.storage.models import ASSISTANCE, PHASES, SAMPLE_COLUMNS
+
+CONDITION_ORDER = ("none", "blended", "psn")  # the paper's bar order: self-practice, BSA, PSN
+PHASE_ORDER = (*PHASES, "calibration")
+
+
+class _Samples:
+    """Where the samples are; reads subsets or chunks on demand."""
+
+    def iter(self, chunk_rows: int, columns: Sequence[str] | None,
+             trial_ids: Iterable[int] | None, every: int) -> Iterator[pd.DataFrame]:
+        raise NotImplementedError
+
+    def count(self) -> int:
+        raise NotImplementedError
+
+
+class _DbSamples(_Samples):
+    def __init__(self, engine: Engine, study_id: int) -> None:
+        self.engine, self.study_id = engine, study_id
+
+    def iter(self, chunk_rows, columns, trial_ids, every):  # noqa: ANN001, ANN202
+        with self.engine.connect() as conn:
+            yield from ex.sample_chunks(conn, self.study_id, chunk_rows=chunk_rows,
+                                        columns=columns, trial_ids=trial_ids, every=every)
+
+    def count(self) -> int:
+        with self.engine.connect() as conn:
+            return int(conn.execute(text(
+                "SELECT COUNT(*) FROM samples WHERE trial_id IN "
+                "(SELECT id FROM trials WHERE study_id = :sid)"), {"sid": self.study_id}).scalar())
+
+
+class _FileSamples(_Samples):
+    def __init__(self, folder: Path) -> None:
+        self.parquet = folder / "samples.parquet"
+        self.csv = folder / "samples.csv"
+        if not self.parquet.exists() and not self.csv.exists():
+            raise FileNotFoundError(f"{folder}: no samples.parquet or samples.csv")
+
+    def iter(self, chunk_rows, columns, trial_ids, every):  # noqa: ANN001, ANN202
+        cols = list(SAMPLE_COLUMNS) if columns is None else \
+            ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+        unknown = set(cols) - set(SAMPLE_COLUMNS)
+        if unknown:
+            raise ValueError(f"unknown sample columns {sorted(unknown)}")
+        ids = None if trial_ids is None else {int(i) for i in trial_ids}
+        types = {c: ex.SAMPLE_TYPES[c] for c in cols}
+        if self.parquet.exists():
+            import pyarrow.parquet as pq
+
+            f = pq.ParquetFile(self.parquet)
+            raw = (b.to_pandas() for b in f.iter_batches(batch_size=chunk_rows, columns=cols))
+        else:
+            raw = pd.read_csv(self.csv, usecols=cols, chunksize=chunk_rows)
+        for df in raw:
+            if ids is not None:
+                df = df[df["trial_id"].isin(ids)]
+            if every > 1:
+                df = df[df["tick"] % every == 0]
+            if len(df):
+                yield ex.coerce(df.reset_index(drop=True)[cols], types)
+
+    def count(self) -> int:
+        if self.parquet.exists():
+            import pyarrow.parquet as pq
+
+            return int(pq.ParquetFile(self.parquet).metadata.num_rows)
+        return sum(len(c) for c in pd.read_csv(self.csv, usecols=["tick"], chunksize=500_000))
+
+
+@dataclass
+class StudyData:
+    """A loaded study. See the module docstring for the columns."""
+
+    study: dict[str, Any]
+    participants: pd.DataFrame
+    trials: pd.DataFrame
+    answers: pd.DataFrame
+    events: pd.DataFrame
+    source: str
+    _samples: _Samples = field(repr=False)
+
+    @property
+    def task(self) -> str:
+        return str(self.study.get("task"))
+
+    @property
+    def conditions(self) -> list[str]:
+        """Conditions present, in the paper's order (none, blended, psn)."""
+        present = set(self.participants["condition"].dropna().astype(str))
+        return [c for c in self.participants["condition"].cat.categories if c in present]
+
+    def iter_samples(self, chunk_rows: int = 200_000, columns: Sequence[str] | None = None,
+                     trial_ids: Iterable[int] | None = None, every: int = 1
+                     ) -> Iterator[pd.DataFrame]:
+        """Samples in chunks of at most `chunk_rows` rows, in (trial_id, tick) order."""
+        return self._samples.iter(chunk_rows, columns, trial_ids, every)
+
+    def load_samples(self, columns: Sequence[str] | None = None,
+                     trial_ids: Iterable[int] | None = None, every: int = 1) -> pd.DataFrame:
+        """A subset of the samples in memory (trial_id and tick are always included)."""
+        chunks = list(self.iter_samples(500_000, columns, trial_ids, every))
+        if not chunks:
+            cols = list(SAMPLE_COLUMNS) if columns is None else \
+                ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+            return ex.coerce(pd.DataFrame(columns=cols), {c: ex.SAMPLE_TYPES[c] for c in cols})
+        return pd.concat(chunks, ignore_index=True)
+
+    def n_samples(self) -> int:
+        return self._samples.count()
+
+    @cached_property
+    def samples(self) -> pd.DataFrame:
+        """Every sample of the study (read on first use; can be large, see load_samples)."""
+        return self.load_samples()
+
+    def included_trials(self) -> pd.DataFrame:
+        return self.trials[self.trials["included"]]
+
+    def included_participants(self) -> pd.DataFrame:
+        return self.participants[~self.participants["excluded"].fillna(False)]
+
+
+def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:
+    extra = sorted(set(s.dropna().astype(str)) - set(order))
+    return pd.Categorical(s.astype("object").where(s.notna(), None),
+                          categories=[*order, *extra], ordered=True)
+
+
+def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFrame,
+            answers: pd.DataFrame, events: pd.DataFrame, source: str,
+            samples: _Samples) -> StudyData:
+    proto_conditions = list((study.get("protocol") or {}).get("conditions") or [])
+    order = [c for c in CONDITION_ORDER if c in proto_conditions or not proto_conditions]
+    order += [c for c in proto_conditions if c not in order]
+    participants = participants.copy()
+    participants["condition"] = _categorical(participants["condition"], order)
+    participants["excluded"] = participants["excluded"].fillna(False)
+    info = participants.set_index("participant_id")[["condition", "excluded"]]
+    trials = trials.copy()
+    trials["phase"] = _categorical(trials["phase"], PHASE_ORDER)
+    trials["assistance"] = _categorical(trials["assistance"], ASSISTANCE)
+    trials["condition"] = _categorical(trials["participant_id"].map(info["condition"]), order)
+    trials["participant_excluded"] = trials["participant_id"].map(info["excluded"]).astype(
+        "boolean").fillna(False)
+    trials["excluded"] = trials["excluded"].fillna(False)
+    last = trials.groupby(["participant_id", "seq"])["attempt"].transform("max")
+    trials["included"] = ((trials["status"] == "completed").fillna(False)
+                          & ~trials["excluded"] & ~trials["participant_excluded"]
+                          & (trials["attempt"] == last).fillna(False)).astype(bool)
+    answers = answers.copy()
+    answers["condition"] = _categorical(answers["participant_id"].map(info["condition"]), order)
+    answers["participant_excluded"] = answers["participant_id"].map(info["excluded"]).astype(
+        "boolean").fillna(False)
+    return StudyData(study, participants.reset_index(drop=True), trials.reset_index(drop=True),
+                     answers.reset_index(drop=True), events.reset_index(drop=True), source,
+                     samples)
+
+
+def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
+    if isinstance(url, Engine):
+        engine = url
+    else:
+        from server.storage.db import engine_for
+
+        engine = engine_for(url)
+    with engine.connect() as conn:
+        if study_id is None:
+            ids = [r[0] for r in conn.execute(text("SELECT id FROM studies ORDER BY id"))]
+            if len(ids) != 1:
+                raise ValueError(f"the database holds {len(ids)} studies {ids}; pass study_id=")
+            study_id = ids[0]
+        study = ex.read_study(conn, study_id)
+        participants = ex.participants_frame(conn, study_id)
+        trials = ex.trials_frame(conn, study_id)
+        answers = ex.answers_frame(conn, study_id)
+        events = pd.concat(list(ex._events_chunks(conn, study_id, 100_000)) or
+                           [ex.coerce(pd.DataFrame(), ex.EVENT_TYPES)], ignore_index=True)
+    return _finish(study, participants, trials, answers, events,
+                   engine.url.render_as_string(hide_password=True), _DbSamples(engine, study_id))
+
+
+def _read_table(folder: Path, name: str, types: dict[str, str]) -> pd.DataFrame:
+    pq, csv = folder / f"{name}.parquet", folder / f"{name}.csv"
+    if pq.exists():
+        df = pd.read_parquet(pq)
+    elif csv.exists():
+        df = pd.read_csv(csv, dtype=str, keep_default_na=False, na_values=[""])
+    else:
+        raise FileNotFoundError(f"{folder}: no {name}.parquet or {name}.csv")
+    return ex.coerce(df, types)
+
+
+def _load_folder(folder: Path) -> StudyData:
+    manifest_path = folder / "manifest.json"
+    if not manifest_path.exists():
+        raise FileNotFoundError(f"{folder}: not an export folder (no manifest.json)")
+    manifest = json.loads(manifest_path.read_text())
+    return _finish(manifest["study"],
+                   _read_table(folder, "participants", ex.PARTICIPANT_TYPES),
+                   _read_table(folder, "trials", ex.TRIAL_TYPES),
+                   _read_table(folder, "answers", ex.ANSWER_TYPES),
+                   _read_table(folder, "events", ex.EVENT_TYPES),
+                   str(folder), _FileSamples(folder))
+
+
+def load(source: str | Path | Engine, study_id: int | None = None) -> StudyData:
+    """Load a study from a database URL / Engine (`study_id` needed when it holds several) or
+    from an export folder."""
+    if isinstance(source, Engine):
+        return _load_db(source, study_id)
+    s = str(source)
+    if "://" in s:
+        return _load_db(s, study_id)
+    folder = Path(s)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{s}: neither a database URL (dialect://...) nor a folder")
+    return _load_folder(folder)

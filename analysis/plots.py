@@ -1,0 +1,209 @@
+"""The paper's figures (Section 6, Figs. 3 and 4) with matplotlib (Agg): bars of mean +/- SE
+per condition with Welch significance markers, phi_zpd heatmaps over the track and over the
+parking approach states, trajectories per condition overlaid on the track, learning curves.
+
+Every function returns a matplotlib Figure and draws from tables / samples it is given, so a
+notebook can call them on its own selections."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from analysis.gains import EVALUATION_LABEL, METRICS, Results  # noqa: E402
+
+CONDITION_LABEL = {"none": "Self-practice", "blended": "Blended SA", "psn": "PSN"}
+CONDITION_COLOR = {"none": "#1f3b73", "blended": "#e69f00", "psn": "#009e73"}
+PHASE_COLOR = {"baseline": "#eeeeee", "practice": "#fff3d6", "evaluation": "#e3f1ea",
+               "evaluation_ood": "#dde8f6", "calibration": "#f2e6f7"}
+
+
+def _label(c: str) -> str:
+    return CONDITION_LABEL.get(c, c)
+
+
+def _color(c: str) -> str:
+    return CONDITION_COLOR.get(c, "#777777")
+
+
+def _bars(ax: plt.Axes, summ: pd.DataFrame, tests: pd.DataFrame, conditions: Sequence[str],
+          title: str, ylabel: str, use_holm: bool) -> None:
+    """Bars of mean +/- SE, with a bracket and stars over every significant pair (Welch)."""
+    s = summ.set_index("condition").reindex(conditions)
+    xs = np.arange(len(conditions))
+    ax.bar(xs, s["mean"], yerr=s["se"], capsize=4, color=[_color(c) for c in conditions],
+           edgecolor="black", linewidth=0.6)
+    ax.axhline(0, color="black", linewidth=0.6)
+    ax.set_xticks(xs, [_label(c) for c in conditions], fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.set_ylabel(ylabel, fontsize=8)
+    tops = (s["mean"] + s["se"].fillna(0)).to_numpy(dtype=float)
+    lows = (s["mean"] - s["se"].fillna(0)).to_numpy(dtype=float)
+    finite = np.isfinite(np.r_[tops, lows])
+    hi = float(np.nanmax(np.r_[tops, 0.0])) if finite.any() else 1.0
+    lo = float(np.nanmin(np.r_[lows, 0.0])) if finite.any() else 0.0
+    span = (hi - lo) or 1.0
+    level = hi + 0.06 * span
+    pcol = "p_holm" if use_holm else "p"
+    for _, r in tests.iterrows():
+        if not np.isfinite(r[pcol]) or r[pcol] >= 0.05:
+            continue
+        i, j = conditions.index(r["a"]), conditions.index(r["b"])
+        ax.plot([i, i, j, j], [level, level + 0.02 * span, level + 0.02 * span, level],
+                color="black", linewidth=0.8)
+        ax.text((i + j) / 2, level + 0.025 * span, r["stars"], ha="center", va="bottom",
+                fontsize=9)
+        level += 0.12 * span
+    ax.set_ylim(lo - 0.05 * span, max(level, hi + 0.1 * span))
+    ax.tick_params(axis="y", labelsize=8)
+
+
+def gain_bars(results: Results, conditions: Sequence[str], evaluation: str = "evaluation",
+              metrics: Sequence[str] | None = None, use_holm: bool = True,
+              with_safety: bool = True) -> Figure:
+    """Fig. 3 / 4 (bars): learning gain per metric (larger = stronger learning) and, last,
+    total practice collisions (lower = safer). Mean +/- SE; brackets mark Welch p < .05."""
+    gs = results.gain_summary[results.gain_summary["evaluation"] == evaluation]
+    metrics = list(metrics or [m for m in METRICS if m in set(gs["metric"])])
+    n = len(metrics) + int(with_safety)
+    fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 3.2), squeeze=False)
+    tests = results.tests
+    for ax, m in zip(axes[0], metrics, strict=False):
+        meta = METRICS[m]
+        direction = "lower" if meta.lower_is_better else "higher"
+        _bars(ax, gs[gs["metric"] == m], tests[(tests["evaluation"] == evaluation)
+                                               & (tests["metric"] == m)],
+              list(conditions), f"{meta.label} gain", f"gain ({meta.unit}; eval {direction})",
+              use_holm)
+    if with_safety:
+        _bars(axes[0][-1], results.safety_summary,
+              tests[tests["metric"] == "practice_collisions"], list(conditions),
+              "Practice collisions", "total collisions (lower = safer)", use_holm)
+    suffix = f" ({EVALUATION_LABEL[evaluation]} evaluation)" if evaluation != "evaluation" else ""
+    fig.suptitle(f"Learning gains and safety{suffix}: mean \u00b1 SE, Welch's t-test",
+                 fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _binned_mean(x: np.ndarray, y: np.ndarray, v: np.ndarray, bins: int,
+                 extent: tuple[float, float, float, float]) -> np.ndarray:
+    rng = [[extent[0], extent[1]], [extent[2], extent[3]]]
+    total, _, _ = np.histogram2d(x, y, bins=bins, range=rng, weights=v)
+    count, _, _ = np.histogram2d(x, y, bins=bins, range=rng)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan).T
+
+
+def _extent(x: np.ndarray, y: np.ndarray, pad: float = 0.05) -> tuple[float, float, float, float]:
+    x0, x1, y0, y1 = float(np.min(x)), float(np.max(x)), float(np.min(y)), float(np.max(y))
+    px, py = (x1 - x0) * pad or 1.0, (y1 - y0) * pad or 1.0
+    return x0 - px, x1 + px, y0 - py, y1 + py
+
+
+def phi_zpd_map(samples: pd.DataFrame, task: str, bins: int = 80,
+                outline: Sequence[np.ndarray] | None = None) -> Figure:
+    """Fig. 3 / 4 (left): mean logged phi_zpd per cell of the plane (racing: over the track;
+    parking: over the approach states near the spot), with speed as a second panel."""
+    s = samples.dropna(subset=["phi_zpd"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    if len(s) == 0:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no phi_zpd logged", ha="center", transform=ax.transAxes)
+        return fig
+    x, y = s["x"].to_numpy(float), s["y"].to_numpy(float)
+    ext = _extent(x, y)
+    phi = _binned_mean(x, y, s["phi_zpd"].to_numpy(float), bins, ext)
+    im = axes[0].imshow(phi, origin="lower", extent=ext, cmap="RdYlGn", vmin=0, vmax=1,
+                        aspect="equal", interpolation="nearest")
+    fig.colorbar(im, ax=axes[0], shrink=0.8, label="mean \u03c6_zpd")
+    where = "over the track" if task == "racing" else "over the approach states"
+    axes[0].set_title(f"\u03c6_zpd {where}", fontsize=10)
+    if {"vx", "vy"} <= set(s.columns):
+        speed = np.hypot(s["vx"].to_numpy(float), s["vy"].to_numpy(float))
+        # phi_zpd against speed: learnability depends on velocity as well as on place (Sec. 6.1)
+        hb = axes[1].hexbin(speed, s["phi_zpd"].to_numpy(float), gridsize=40, cmap="viridis",
+                            mincnt=1, bins="log")
+        fig.colorbar(hb, ax=axes[1], shrink=0.8, label="samples (log)")
+        axes[1].set_xlabel("speed (m/s)")
+        axes[1].set_ylabel("\u03c6_zpd")
+        axes[1].set_title("\u03c6_zpd against speed", fontsize=10)
+    else:
+        axes[1].axis("off")
+    for line in outline or ():
+        axes[0].plot(line[:, 0], line[:, 1], color="black", linewidth=0.6)
+    axes[0].set_xlabel("x (m)")
+    axes[0].set_ylabel("y (m)")
+    fig.tight_layout()
+    return fig
+
+
+def trajectories(samples: pd.DataFrame, trials: pd.DataFrame, conditions: Sequence[str],
+                 phase: str = "evaluation", max_per_condition: int = 12,
+                 outline: Sequence[np.ndarray] | None = None) -> Figure:
+    """Paths of `phase` trials per condition (one panel each) over the region every trial
+    drove (grey: where all the given samples are)."""
+    info = trials.set_index("trial_id")[["condition", "phase", "included"]]
+    fig, axes = plt.subplots(1, len(conditions), figsize=(4.2 * len(conditions), 4.0),
+                             squeeze=False, sharex=True, sharey=True)
+    if len(samples) == 0:
+        return fig
+    x, y = samples["x"].to_numpy(float), samples["y"].to_numpy(float)
+    ext = _extent(x, y)
+    density, _, _ = np.histogram2d(x, y, bins=120, range=[[ext[0], ext[1]], [ext[2], ext[3]]])
+    for ax, cond in zip(axes[0], conditions, strict=True):
+        ax.imshow(np.log1p(density.T), origin="lower", extent=ext, cmap="Greys", alpha=0.35,
+                  aspect="equal")
+        for line in outline or ():
+            ax.plot(line[:, 0], line[:, 1], color="black", linewidth=0.6)
+        ids = info[(info["condition"] == cond) & (info["phase"] == phase)
+                   & info["included"]].index[:max_per_condition]
+        for _tid, g in samples[samples["trial_id"].isin(ids)].groupby("trial_id"):
+            ax.plot(g["x"], g["y"], color=_color(cond), linewidth=0.7, alpha=0.6)
+        ax.set_title(f"{_label(cond)}: {phase} trials (n={len(ids)})", fontsize=10)
+        ax.set_xlabel("x (m)")
+    axes[0][0].set_ylabel("y (m)")
+    fig.tight_layout()
+    return fig
+
+
+def learning_curves(trials: pd.DataFrame, metrics: Sequence[str],
+                    conditions: Sequence[str]) -> Figure:
+    """Mean +/- SE of each metric per protocol trial (seq), one line per condition, phases
+    shaded: how performance moves from baseline through practice to evaluation."""
+    t = trials[trials["included"]]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.2), squeeze=False)
+    phases = t.groupby("seq", observed=True)["phase"].first().astype(str)
+    for ax, m in zip(axes[0], metrics, strict=True):
+        for seq, ph in phases.items():
+            ax.axvspan(seq - 0.5, seq + 0.5, color=PHASE_COLOR.get(ph, "#ffffff"), zorder=0)
+        for k, cond in enumerate(conditions):
+            g = t[t["condition"] == cond].groupby("seq")[m].agg(
+                lambda v: v.astype("float64").mean())
+            se = t[t["condition"] == cond].groupby("seq")[m].agg(
+                lambda v: v.astype("float64").std(ddof=1) / np.sqrt(v.notna().sum()))
+            off = (k - (len(conditions) - 1) / 2) * 0.08
+            ax.errorbar(g.index + off, g.to_numpy(float), yerr=se.to_numpy(float), marker="o",
+                        markersize=3.5, capsize=2, color=_color(cond), label=_label(cond),
+                        linewidth=1.2)
+        meta = METRICS.get(m)
+        ax.set_title(meta.label if meta else m, fontsize=10)
+        ax.set_xlabel("trial (protocol order)", fontsize=8)
+        if meta:
+            ax.set_ylabel(meta.unit, fontsize=8)
+        ax.set_xticks(list(phases.index), [str(int(i) + 1) for i in phases.index], fontsize=7)
+    axes[0][0].legend(fontsize=7, loc="best")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=PHASE_COLOR[p]) for p in
+               dict.fromkeys(phases) if p in PHASE_COLOR]
+    fig.legend(handles, list(dict.fromkeys(phases)), loc="upper right", fontsize=7, ncol=4,
+               frameon=False)
+    fig.suptitle("Learning curves: mean \u00b1 SE per trial", fontsize=10, x=0.2)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    return fig

@@ -1,0 +1,321 @@
+"""`psnlab report --study ID [--out DIR]`: a self-contained HTML report of a study (figures as
+base64 PNG, tables, a methods paragraph with n per condition, the exclusions and the tests used)
+and its tables as CSV, laid out like the paper's results section (Section 6)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+from analysis import plots
+from analysis.dataset import StudyData, load
+from analysis.gains import EVALUATION_LABEL, EVALUATIONS, METRICS, Results, analyse, metrics_for
+from analysis.world import outline
+
+FIGURE_SAMPLE_ROWS = 400_000  # samples read for the maps and paths (a uniform subsample)
+
+
+def figure_samples(data: StudyData, max_rows: int = FIGURE_SAMPLE_ROWS) -> pd.DataFrame:
+    """A uniform subsample (every k-th tick) of the study's positions, speed and phi_zpd:
+    enough for the heatmaps and trajectories, without reading every sample."""
+    n = data.n_samples()
+    every = max(1, math.ceil(n / max_rows))
+    return data.load_samples(columns=["x", "y", "vx", "vy", "phi_zpd"], every=every)
+
+
+def make_figures(data: StudyData, results: Results,
+                 samples: pd.DataFrame | None = None) -> dict[str, Figure]:
+    """The report's figures, by name."""
+    conds = data.conditions
+    task = data.task
+    samples = figure_samples(data) if samples is None else samples
+    lines = outline(task)
+    figs: dict[str, Figure] = {}
+    for ev in EVALUATIONS.get(task, ("evaluation",)):
+        figs[f"gains_{ev}"] = plots.gain_bars(results, conds, evaluation=ev,
+                                              metrics=metrics_for(task),
+                                              with_safety=ev == "evaluation")
+    figs["phi_zpd"] = plots.phi_zpd_map(samples, task, outline=lines)
+    figs["trajectories"] = plots.trajectories(samples, data.trials, conds, outline=lines)
+    metrics = [m for m in metrics_for(task) if m in data.trials.columns]
+    figs["learning_curves"] = plots.learning_curves(data.trials, metrics, conds)
+    return figs
+
+
+def _png(fig: Figure, path: Path | None = None) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    if path is not None:
+        path.write_bytes(buf.getvalue())
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _lower(label: str) -> str:
+    """Sentence case, keeping acronyms (DTW)."""
+    return label if label[1:2].isupper() else label[:1].lower() + label[1:]
+
+
+def _fmt_p(p: float) -> str:
+    if not np.isfinite(p):
+        return "n/a"
+    return "< .001" if p < 0.001 else f"= {p:.3f}".replace("0.", ".", 1)
+
+
+def _table(df: pd.DataFrame, floatfmt: str = "{:.3g}") -> str:
+    def cell(v: object) -> str:
+        if isinstance(v, float | np.floating):
+            return "" if not np.isfinite(v) else floatfmt.format(v)
+        return html.escape("" if v is None or v is pd.NA else str(v))
+
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
+    body = "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
+                   for row in df.itertuples(index=False))
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _n_per_condition(data: StudyData) -> dict[str, tuple[int, int]]:
+    p = data.participants
+    out = {}
+    for c in data.conditions:
+        sel = p[p["condition"] == c]
+        out[c] = (int((~sel["excluded"]).sum()), int(sel["excluded"].sum()))
+    return out
+
+
+def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
+    """The methods paragraph: design, n per condition, exclusions, metrics and tests."""
+    proto = data.study.get("protocol") or {}
+    phases = ", ".join(f"{ph.get('trials', 1)} {ph.get('name', '?').replace('_', ' ')}"
+                       for ph in proto.get("phases", []))
+    n = _n_per_condition(data)
+    total = sum(v[0] for v in n.values())
+    per = "; ".join(f"{plots._label(c)} n = {v[0]}" for c, v in n.items())
+    excl_p = data.participants[data.participants["excluded"]]
+    excl_t = data.trials[data.trials["excluded"] & ~data.trials["participant_excluded"]]
+    incomplete = data.trials[(data.trials["status"] != "completed")
+                             & ~data.trials["excluded"] & ~data.trials["participant_excluded"]]
+    reasons = ", ".join(sorted({str(r) for r in excl_p["exclusion_reason"].dropna()})) or "none"
+    direction = {True: "baseline \u2212 evaluation", False: "evaluation \u2212 baseline"}
+    metric_text = ", ".join(f"{_lower(METRICS[m].label)} ({direction[METRICS[m].lower_is_better]})"
+                            for m in metrics_for(data.task))
+    split = (" Parking gains are computed separately for the in-distribution and the "
+             "out-of-distribution evaluation trials." if data.task == "parking" else "")
+    correction = ("p-values are Holm-corrected within the three pairwise comparisons of each "
+                  "metric" if holm_correction else "p-values are uncorrected")
+    return (
+        f"<p><b>Design.</b> Each participant completed {phases} trials ({data.task}); practice "
+        f"trials were assisted according to the assigned condition, all other trials were "
+        f"unassisted. We analysed {total} participants ({per}). "
+        f"{len(excl_p)} participant(s) were excluded (reasons: {html.escape(reasons)}) and "
+        f"{len(excl_t)} further trial(s) were excluded; {len(incomplete)} trial(s) did not "
+        f"complete and were left out.</p>"
+        f"<p><b>Measures.</b> The learning gain of a participant on a metric is the mean over "
+        f"the baseline trials minus the mean over the evaluation trials, signed so that larger "
+        f"values indicate stronger learning: {metric_text}.{split} Safety is the total number "
+        f"of collisions during the practice trials (lower is safer). Per-trial metrics are "
+        f"those the server computed at the end of each trial.</p>"
+        f"<p><b>Statistics.</b> Conditions are compared pairwise with two-sided two-sample "
+        f"Welch's t-tests (unequal variances, Welch\u2013Satterthwaite degrees of freedom); we "
+        f"report the difference of means with its 95% confidence interval and Hedges' g "
+        f"(pooled SD, small-sample corrected); {correction}. Bars show mean \u00b1 standard "
+        f"error; * p &lt; .05, ** p &lt; .01, *** p &lt; .001.</p>")
+
+
+def results_sentences(data: StudyData, results: Results) -> str:
+    """One sentence per significant comparison, in the paper's style."""
+    out = []
+    t = results.tests
+    for _, r in t.iterrows():
+        p = r["p_holm"] if np.isfinite(r["p_holm"]) else r["p"]
+        if not np.isfinite(p) or p >= 0.05:
+            continue
+        what = ("practice collisions" if r["metric"] == "practice_collisions"
+                else f"{_lower(METRICS[r['metric']].label)} gain")
+        if r["evaluation"] == "evaluation_ood":
+            what += " (out-of-distribution)"
+        hi, lo = (r["a"], r["b"]) if r["mean_diff"] > 0 else (r["b"], r["a"])
+        word = "more" if r["metric"] == "practice_collisions" else "larger"
+        out.append(
+            f"{plots._label(hi)} had {word} {what} than {plots._label(lo)} "
+            f"({r['mean_a']:.3g} vs {r['mean_b']:.3g}; difference {r['mean_diff']:.3g}, 95% CI "
+            f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}], t({r['df']:.1f}) = {r['t']:.2f}, "
+            f"p {_fmt_p(p)}, g = {r['hedges_g']:.2f}).")
+    if not out:
+        return "<p>No pairwise difference reached p &lt; .05.</p>"
+    return "<ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in out) + "</ul>"
+
+
+def _summary_table(results: Results) -> pd.DataFrame:
+    g = results.gain_summary.copy()
+    g["quantity"] = [f"{METRICS[m].label} gain" + (" (OOD)" if e == "evaluation_ood" else "")
+                     for m, e in zip(g["metric"], g["evaluation"], strict=True)]
+    s = results.safety_summary.assign(quantity="Practice collisions")
+    both = pd.concat([g, s], ignore_index=True)
+    both["condition"] = both["condition"].map(plots._label)
+    both["mean \u00b1 SE"] = [f"{m:.3g} \u00b1 {e:.2g}" if np.isfinite(e) else f"{m:.3g}"
+                               for m, e in zip(both["mean"], both["se"], strict=True)]
+    wide = both.pivot_table(index="quantity", columns="condition", values="mean \u00b1 SE",
+                            aggfunc="first", sort=False)
+    return wide.reset_index()
+
+
+def _test_table(results: Results) -> pd.DataFrame:
+    t = results.tests.copy()
+    t["comparison"] = t["a"].map(plots._label) + " \u2212 " + t["b"].map(plots._label)
+    t["95% CI"] = [f"[{lo:.3g}, {hi:.3g}]" if np.isfinite(lo) else ""
+                   for lo, hi in zip(t["ci_low"], t["ci_high"], strict=True)]
+    t["evaluation"] = t["evaluation"].map(lambda e: EVALUATION_LABEL.get(e, e))
+    return t[["metric", "evaluation", "comparison", "n_a", "n_b", "mean_diff", "95% CI", "t",
+              "df", "p", "p_holm", "hedges_g", "stars"]]
+
+
+def _exclusions(data: StudyData) -> pd.DataFrame:
+    p = data.participants[data.participants["excluded"]]
+    rows = [{"what": "participant", "participant_id": int(r.participant_id), "trial_id": "",
+             "condition": plots._label(str(r.condition)), "reason": r.exclusion_reason}
+            for r in p.itertuples()]
+    t = data.trials[data.trials["excluded"] & ~data.trials["participant_excluded"]]
+    rows += [{"what": "trial", "participant_id": int(r.participant_id), "trial_id": int(r.trial_id),
+              "condition": plots._label(str(r.condition)), "reason": r.exclusion_reason}
+             for r in t.itertuples()]
+    return pd.DataFrame(rows, columns=["what", "participant_id", "trial_id", "condition",
+                                       "reason"])
+
+
+def _questionnaire(data: StudyData) -> pd.DataFrame:
+    a = data.answers[~data.answers["participant_excluded"] & data.answers["value_num"].notna()]
+    if a.empty:
+        return pd.DataFrame()
+    g = a.groupby(["item_id", "condition"], observed=True)["value_num"]
+    s = pd.DataFrame({"n": g.count(), "mean": g.mean(), "sd": g.std(ddof=1)}).reset_index()
+    s["condition"] = s["condition"].map(plots._label)
+    return s
+
+
+CSS = """
+body{font-family:Georgia,'Times New Roman',serif;max-width:1100px;margin:24px auto;color:#222;
+line-height:1.45;padding:0 16px}
+h1{font-size:24px;margin-bottom:2px}h2{font-size:19px;border-bottom:1px solid #ccc;
+padding-bottom:3px;margin-top:28px}h3{font-size:16px}
+.meta{color:#666;font-size:13px}figure{margin:14px 0}figure img{max-width:100%;
+border:1px solid #eee}figcaption{font-size:13px;color:#333}
+table{border-collapse:collapse;font-size:12px;font-family:Helvetica,Arial,sans-serif;
+margin:8px 0}th,td{border:1px solid #ddd;padding:3px 6px;text-align:right}
+th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
+"""
+
+
+@dataclass
+class ReportOutput:
+    html: Path
+    csv: list[Path] = field(default_factory=list)
+    figures: list[Path] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = True,
+                 samples: pd.DataFrame | None = None) -> ReportOutput:
+    """Write report.html, the tables as CSV and the figures as PNG into `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = analyse(data, holm_correction=holm_correction)
+    t1 = time.perf_counter()
+    figs = make_figures(data, results, samples)
+    t2 = time.perf_counter()
+    report = ReportOutput(out / "report.html")
+    tables = {"gains": results.gains, "safety": results.safety,
+              "gain_summary": results.gain_summary, "safety_summary": results.safety_summary,
+              "tests": results.tests, "exclusions": _exclusions(data),
+              "questionnaire": _questionnaire(data)}
+    for name, df in tables.items():
+        path = out / f"{name}.csv"
+        df.to_csv(path, index=False)
+        report.csv.append(path)
+    imgs = {}
+    for name, fig in figs.items():
+        path = out / f"{name}.png"
+        imgs[name] = _png(fig, path)
+        report.figures.append(path)
+        fig.clf()
+    study = data.study
+    task = data.task
+    title = "High Performance Racing" if task == "racing" else "Parallel Parking"
+    fig_no = 1
+
+    def figure(name: str, caption: str) -> str:
+        nonlocal fig_no
+        s = (f'<figure><img alt="{name}" src="data:image/png;base64,{imgs[name]}">'
+             f"<figcaption><b>Figure {fig_no}.</b> {caption}</figcaption></figure>")
+        fig_no += 1
+        return s
+
+    conds = ", ".join(plots._label(c) for c in data.conditions)
+    parts = [
+        f"<h1>{html.escape(str(study.get('name')))}: results</h1>",
+        f"<div class='meta'>Study {study.get('id')} \u00b7 task {task} \u00b7 protocol "
+        f"sha256 {str(study.get('protocol_hash', ''))[:12]}\u2026 \u00b7 conditions {conds} "
+        f"\u00b7 source {html.escape(data.source)}</div>",
+        "<h2>Methods</h2>", methods_paragraph(data, holm_correction),
+        f"<h2>{title}: results</h2>", results_sentences(data, results),
+    ]
+    lower = ", ".join(_lower(METRICS[m].label) for m in metrics_for(task))
+    parts.append(figure(
+        "gains_evaluation",
+        f"<b>{title} results.</b> Learning gains ({lower}; larger is stronger learning) and "
+        "safety (total collisions during practice; lower is safer) per condition. Bars report "
+        "mean \u00b1 standard error; brackets mark pairs that differ (two-sample Welch's "
+        "t-test" + (", Holm-corrected" if holm_correction else "") + ")."))
+    if "gains_evaluation_ood" in imgs:
+        parts.append(figure(
+            "gains_evaluation_ood",
+            "Learning gains on the out-of-distribution evaluation trials (starting angles not "
+            "seen during the baseline trials)."))
+    where = ("across the track" if task == "racing"
+             else "over the approach states near the target spot")
+    parts.append(figure(
+        "phi_zpd",
+        f"(Left) Mean logged \u03c6<sub>zpd</sub> {where}: green is higher predicted "
+        "learnability. (Right) \u03c6<sub>zpd</sub> against speed: learnability depends on "
+        "velocity as well as on place."))
+    parts.append(figure("trajectories",
+                        "Paths driven in the evaluation trials, per condition, over the region "
+                        "driven in the study (grey)."))
+    parts.append(figure("learning_curves",
+                        "Per-trial metrics (mean \u00b1 SE) in protocol order; shading marks "
+                        "the phases."))
+    parts += ["<h3>Per-condition summary (mean \u00b1 SE)</h3>", _table(_summary_table(results)),
+              "<h3>Pairwise Welch's t-tests (difference a \u2212 b)</h3>",
+              _table(_test_table(results)),
+              "<h3>Exclusions</h3>", _table(tables["exclusions"]) if len(tables["exclusions"])
+              else "<p>None.</p>"]
+    if len(tables["questionnaire"]):
+        parts += ["<h3>Questionnaire (numeric items)</h3>", _table(tables["questionnaire"])]
+    parts.append("<p class='meta'>Tables as CSV next to this file: "
+                 + ", ".join(p.name for p in report.csv) + ".</p>")
+    doc = ("<!doctype html><html><head><meta charset='utf-8'><title>"
+           f"{html.escape(str(study.get('name')))} \u2014 report</title><style>{CSS}</style>"
+           "</head><body>" + "\n".join(parts) + "</body></html>")
+    report.html.write_text(doc, encoding="utf-8")
+    report.seconds = {"analyse": t1 - t0, "figures": t2 - t1,
+                      "write": time.perf_counter() - t2}
+    return report
+
+
+def main(study_id: int, out: Path | None = None) -> Path:
+    """Report on study `study_id` of the configured database (server.config)."""
+    from server.config import get_settings
+
+    data = load(get_settings().database_url, study_id=study_id)
+    report = build_report(data, out or Path("reports") / f"study_{study_id}")
+    print(f"wrote {report.html} and {len(report.csv)} CSV tables")
+    return report.html

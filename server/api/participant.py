@@ -1,0 +1,240 @@
+"""The participant's API: the page at /p/{code}, its JSON state and steps, and the control
+WebSocket. A participant's code reaches only that participant; an unknown code gets a 404."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from pydantic import BaseModel, Field
+
+from server.config import ROOT
+from server.storage import db, repo
+from server.storage.models import Participant
+from server.study import engine
+from server.study.live import Live
+
+log = logging.getLogger(__name__)
+router = APIRouter(tags=["participant"])
+PAGE = ROOT / "web" / "participant" / "index.html"
+NOT_FOUND = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>Link not found
+</title><link rel="stylesheet" href="/static/css/site.css"></head><body><main class="card">
+<h1>This link is not valid</h1><p>Please check the link you were given, or contact the
+researcher who sent it.</p></main></body></html>"""
+
+MAX_MESSAGE = 1024  # bytes of one control message
+MAX_RATE = 240  # control messages per second per connection; the rest are dropped
+STATUS_HZ = 20
+
+
+def _live(request: Request | WebSocket) -> Live:
+    return request.app.state.live
+
+
+def _lookup(session: Any, code: str) -> Participant:
+    p = repo.participant_by_code(session, code)
+    if p is None or p.status == "withdrawn":
+        raise HTTPException(404, "unknown participant link")
+    return p
+
+
+def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
+    live = _live(request)
+    ctx = engine.context(session, p)
+    s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+    running = s.runner is not None and s.runner.alive
+    out = engine.view(session, ctx, live=running)
+    out["view_url"] = f"/view/{s.view_token}/" if live.with_view else None
+    out["paused_by_experimenter"] = s.paused_by_experimenter
+    out["excluded"] = p.excluded
+    return out
+
+
+@router.get("/p/{code}", response_class=HTMLResponse, include_in_schema=False)
+def participant_page(code: str) -> Any:
+    with db.session_scope() as session:
+        if repo.participant_by_code(session, code) is None:
+            return HTMLResponse(NOT_FOUND, status_code=404)
+    return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
+
+
+@router.get("/api/p/{code}")
+def get_state(code: str, request: Request) -> dict[str, Any]:
+    """Where the participant is, and what the page shows."""
+    with db.session_scope() as session:
+        p = _lookup(session, code)
+        repo.touch(p)
+        return _view(request, session, p)
+
+
+class StepBody(BaseModel):
+    payload: dict[str, Any] = Field(default_factory=dict)
+
+
+@router.post("/api/p/{code}/steps/{step}")
+def complete_step(code: str, step: str, body: StepBody, request: Request) -> Any:
+    """Complete the current step (consent, instructions, controls, questionnaire)."""
+    with db.session_scope() as session:
+        p = _lookup(session, code)
+        ctx = engine.context(session, p)
+        try:
+            engine.complete_step(session, ctx, step, body.payload)
+        except engine.StepConflict:
+            return JSONResponse({"detail": f"the current step is {ctx.step}",
+                                 "state": _view(request, session, p)}, status_code=409)
+        except engine.BadAnswer as exc:
+            raise HTTPException(422, str(exc)) from None
+        session.flush()
+        out = _view(request, session, p)
+    _live(request).broadcast({"type": "participant", "participant_id": p.id,
+                              "step": out["step"], "status": out["status"]})
+    return out
+
+
+class TrialBody(BaseModel):
+    time_scale: float = Field(1.0, ge=1.0, le=50.0, description="bots only: faster than real")
+
+
+@router.post("/api/p/{code}/trial")
+def start_trial(code: str, request: Request, body: TrialBody | None = None) -> dict[str, Any]:
+    """Start (or, after an interruption, restart) the current trial."""
+    live = _live(request)
+    with db.session_scope() as session:
+        p = _lookup(session, code)
+        ctx = engine.context(session, p)
+        if ctx.trial_spec() is None:
+            raise HTTPException(409, f"the current step is {ctx.step}, not a trial")
+        if p.excluded:
+            raise HTTPException(409, "this participation has been ended by the experimenter")
+        s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+        scale = body.time_scale if body else 1.0
+        if scale != 1.0 and not (p.is_bot and live.settings.allow_bot_time_scale):
+            raise HTTPException(403, "only bot sessions may change the time scale")
+        s.time_scale = scale
+        pid = p.id
+    live.start_trial(pid)
+    with db.session_scope() as session:
+        return _view(request, session, session.get(Participant, pid))
+
+
+def parse_control(raw: str | bytes) -> dict[str, Any]:
+    """Validate one control message; raise ValueError with a reason people can read."""
+    if len(raw) > MAX_MESSAGE:
+        raise ValueError(f"message over {MAX_MESSAGE} bytes")
+    try:
+        msg = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise ValueError("not JSON") from None
+    if not isinstance(msg, dict):
+        raise ValueError("a message is a JSON object")
+    kind = msg.get("type", "control")
+    if kind == "ping":
+        return {"type": "ping", "id": msg.get("id") if isinstance(msg.get("id"), int) else None}
+    if kind != "control":
+        raise ValueError(f"unknown message type {str(kind)[:20]!r}")
+    seq = msg.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**53:
+        raise ValueError("seq must be a non-negative integer")
+    out: dict[str, Any] = {"type": "control", "seq": seq}
+    for key, lo, hi in (("steer", -1.0, 1.0), ("throttle", 0.0, 1.0), ("brake", 0.0, 1.0)):
+        v = msg.get(key, 0.0)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ValueError(f"{key} must be a finite number")
+        out[key] = min(max(float(v), lo), hi)  # clamp to the control's range
+    return out
+
+
+@router.websocket("/ws/p/{code}")
+async def control_socket(websocket: WebSocket, code: str) -> None:
+    """Controls in ({seq, t, steer, throttle, brake} at 60 Hz); status and events out."""
+    live = _live(websocket)
+    with db.session_scope() as session:
+        p = repo.participant_by_code(session, code)
+        if p is None:
+            await websocket.close(code=4404, reason="unknown participant link")
+            return
+        ctx = engine.context(session, p)
+        s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+    await websocket.accept()
+    loop = asyncio.get_running_loop()
+    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)
+
+    def notify(message: dict[str, Any]) -> None:  # called from any thread
+        def put() -> None:
+            if not outbox.full():
+                outbox.put_nowait(message)
+        loop.call_soon_threadsafe(put)
+
+    connection = live.connect(s, notify)
+    sender = asyncio.create_task(_send_loop(websocket, s, outbox))
+    window, count, dropped, rejected = time.monotonic(), 0, 0, 0
+    try:
+        while True:
+            raw = await websocket.receive()
+            if raw["type"] == "websocket.disconnect":
+                break
+            data = raw.get("text") if raw.get("text") is not None else raw.get("bytes") or b""
+            now = time.monotonic()
+            if now - window >= 1.0:
+                if dropped:
+                    notify({"type": "error", "message": f"too many messages: {dropped} dropped"})
+                window, count, dropped = now, 0, 0
+            count += 1
+            if count > MAX_RATE:
+                dropped += 1
+                continue
+            try:
+                msg = parse_control(data)
+            except ValueError as exc:
+                rejected += 1
+                if rejected <= 20 or rejected % 1000 == 0:
+                    notify({"type": "error", "message": f"control rejected: {exc}"})
+                continue
+            if msg["type"] == "ping":
+                notify({"type": "pong", "id": msg["id"], "server_time": time.time()})
+                continue
+            r = s.runner
+            if r is not None and s.connection == connection:
+                r.set_control(msg["seq"], msg["steer"], msg["throttle"], msg["brake"])
+    except WebSocketDisconnect:
+        pass
+    finally:
+        sender.cancel()
+        live.disconnect(s, connection)
+
+
+async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]]) -> None:
+    period = 1.0 / STATUS_HZ
+    try:
+        while True:
+            try:
+                msg = await asyncio.wait_for(outbox.get(), timeout=period)
+                await ws.send_json(msg)
+                if msg["type"] == "taken_over":
+                    await ws.close(code=4409, reason="taken over by another tab")
+                    return
+                continue
+            except TimeoutError:
+                pass
+            r = s.runner
+            if r is not None and r.alive:
+                st = r.status
+                await ws.send_json({
+                    "type": "status", "phase": "paused" if r.paused else st.phase,
+                    "countdown": round(st.countdown, 2), "t": round(st.t, 3),
+                    "speed": round(st.speed, 2), "collisions": st.collisions,
+                    "seq": st.seq, "tick": st.tick, "watchdog": st.watchdog,
+                    "alpha": round(st.alpha, 3),
+                    "outcome": {k: v for k, v in st.outcome.items()
+                                if isinstance(v, int | float | bool | str | None)},
+                })
+    except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
+        return
+    except Exception:
+        log.exception("status sender failed")

@@ -1,0 +1,285 @@
+"""One Double-DQN student learning LunarLander under one kind of assistance (Section 5; for PSN,
+Algorithm 1: shared-control execution, evaluation rollouts, UpdateZPD, UpdatePolicy).
+
+Speed: a student runs `n_envs` episodes at once, so one batched forward pass serves them all;
+acting uses numpy views of the networks' weights (no torch call per step), and the Double-DQN
+update runs once per `train_every` environment steps.
+
+Per checkpoint (every `eval_every` finished training episodes) the student is evaluated greedily
+with and without assistance; PSN refits phi_zpd (the platform's two-model MLP, `MLPZPD`) on those
+rollouts, each visited state labelled with the return that followed it (Section 3.2)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from torch import nn
+
+from server.assist.psn_discrete import DiscretePSNParams, psn_discrete_action
+from server.assist.zpd import MLPZPD
+from server.learners.lunar import methods
+from server.learners.lunar.ddqn import DDQN, ENV_ID, N_ACTIONS, DDQNConfig
+from server.learners.lunar.lander_model import LanderModel, snapshot
+
+QFn = Callable[[np.ndarray], np.ndarray]
+PAD_HALF_WIDTH = 0.2  # the helipad spans x in [-0.2, 0.2] in observation units
+
+
+@dataclass(frozen=True)
+class StudentConfig:
+    episodes: int = 300  # Section 5: 300 training episodes
+    n_envs: int = 4
+    eval_every: int = 30  # Section 5: assisted and unassisted rollouts every 30 episodes
+    eval_episodes: int = 5  # of each kind per checkpoint
+    final_eval_episodes: int = 20  # of each kind at the end
+    max_episode_steps: int = 1000  # LunarLander-v3's own limit
+    heatmap_at: int = 90  # the paper's phi heatmap: after 90 episodes (t = 3)
+    alpha: float = methods.ALPHA
+    bragg_threshold: float = methods.BRAGG_THRESHOLD
+    bragg_scale: float = methods.BRAGG_SCALE
+    reddy_tolerance: float = methods.REDDY_TOLERANCE
+    psn: DiscretePSNParams = DiscretePSNParams()  # B = 3, T = 3, w1 = w2 = 0.5, alpha = 0.1
+    zpd_hidden: int = 16  # Section 5: "a small 3-layer MLP, with hidden layer size 16"
+    zpd_epochs: int = 400
+    ddqn: DDQNConfig = DDQNConfig()
+
+
+def numpy_q(net: nn.Sequential) -> QFn:
+    """Q(s, .) of a torch MLP through numpy views of its weights (they follow its updates)."""
+    layers = [(m.weight.detach().numpy(), m.bias.detach().numpy())
+              for m in net if isinstance(m, nn.Linear)]
+
+    def q(obs: np.ndarray) -> np.ndarray:
+        h = np.asarray(obs, np.float32)
+        for i, (w, b) in enumerate(layers):
+            h = h @ w.T + b
+            if i < len(layers) - 1:
+                h = np.maximum(h, 0.0)
+        return h
+
+    return q
+
+
+@dataclass
+class Episode:
+    seed: int
+    ret: float
+    steps: int
+    crashed: bool
+    landed: bool
+    overrides: int  # steps on which the executed action differed from the student's proposal
+    states: np.ndarray  # (steps, 8) the states acted in
+    rewards: np.ndarray  # (steps,)
+
+
+@dataclass
+class _Slot:
+    """One environment running one episode at a time, with PSN's planning copy beside it."""
+
+    env: gym.Env
+    model: LanderModel | None
+    seed: int = -1
+    obs: np.ndarray = field(default_factory=lambda: np.zeros(8, np.float32))
+    states: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    overrides: int = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed, self.overrides = seed, 0
+        self.obs = self.env.reset(seed=seed)[0]
+        self.states, self.rewards = [], []
+
+
+def _outcome(env: gym.Env, obs: np.ndarray, terminated: bool) -> tuple[bool, bool]:
+    """(crashed, landed): a crash is the body touching ground or leaving the screen; a landing
+    is coming to rest on the pad (|x| <= 0.2) without a crash."""
+    u = env.unwrapped
+    crashed = bool(terminated and (u.game_over or abs(float(obs[0])) >= 1.0))
+    landed = bool(terminated and not crashed and not u.lander.awake
+                  and abs(float(obs[0])) <= PAD_HALF_WIDTH)
+    return crashed, landed
+
+
+class Student:
+    """A Double-DQN student and the assistance it learns under."""
+
+    def __init__(self, method: str, seed: int, expert: nn.Sequential,
+                 cfg: StudentConfig = StudentConfig()) -> None:
+        if method not in methods.METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {', '.join(methods.METHODS)}")
+        if cfg.episodes < 1 or cfg.n_envs < 1 or cfg.eval_every < 1:
+            raise ValueError("episodes, n_envs and eval_every must be at least 1")
+        self.method, self.seed, self.cfg = method, seed, cfg
+        self.agent = DDQN(cfg.ddqn, seed=seed)
+        self.rng = np.random.default_rng(seed + 7919)
+        self.q_student = numpy_q(self.agent.q)
+        self.q_expert = numpy_q(expert)
+        self.phi: Callable[[np.ndarray], np.ndarray] = lambda s: np.zeros(len(s))
+        self.phi_fitted: MLPZPD | None = None
+        psn = method == "psn"
+        self.slots = [self._slot(psn) for _ in range(cfg.n_envs)]
+        self.eval_slots = [self._slot(psn) for _ in range(max(cfg.eval_episodes,
+                                                              cfg.final_eval_episodes))]
+
+    def _slot(self, psn: bool) -> _Slot:
+        env = gym.make(ENV_ID, max_episode_steps=self.cfg.max_episode_steps)
+        return _Slot(env, LanderModel() if psn else None)
+
+    # -- the assistance: student proposal -> executed action --------------------------------
+
+    def choose(self, slots: list[_Slot], epsilon: float, assisted: bool) -> np.ndarray:
+        obs = np.stack([s.obs for s in slots])
+        q_s = self.q_student(obs)
+        explore = self.rng.random(len(slots)) < epsilon
+        proposal = np.where(explore, self.rng.integers(0, N_ACTIONS, len(slots)),
+                            q_s.argmax(axis=1))
+        m = self.method if assisted else "none"
+        if m == "none":
+            return proposal
+        q_e = self.q_expert(obs)
+        c = self.cfg
+        out = np.empty(len(slots), np.int64)
+        for i, slot in enumerate(slots):
+            if m == "blended":  # Eq. 1, sampled from the mixture
+                out[i] = methods.blended_action(q_e[i], q_s[i], epsilon, self.rng, c.alpha)
+            elif m == "bragg":
+                out[i] = methods.bragg_action(q_e[i], int(proposal[i]), self.rng,
+                                              c.bragg_threshold, c.bragg_scale)
+            elif m == "reddy":
+                out[i] = methods.reddy_action(q_e[i], int(proposal[i]), c.reddy_tolerance)
+            else:  # psn: Algorithm 1, lines 13-18, through the platform's discrete beam search
+                assert slot.model is not None
+                dec = psn_discrete_action(
+                    snapshot(slot.env, slot.seed, slot.obs), slot.obs, slot.model.step,
+                    lambda o: self.q_student(o[None])[0], lambda o: self.q_expert(o[None])[0],
+                    self.phi, self.rng, c.psn,
+                )
+                out[i] = dec.action
+            slot.overrides += int(out[i] != proposal[i])
+        return out
+
+    # -- episodes on a set of environments -------------------------------------------------
+
+    def run(self, slots: list[_Slot], seeds: Iterator[int], n_episodes: int, assisted: bool,
+            learn: bool, on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
+        """Run `n_episodes` episodes on `slots` (as many at once as there are slots), acting
+        with the student's epsilon (learning) or greedily (evaluation)."""
+        done_eps: list[Episode] = []
+        active = []
+        for slot in slots[:n_episodes]:
+            slot.reset(next(seeds))
+            active.append(slot)
+        started = len(active)
+        while active:
+            eps = self.agent.epsilon() if learn else 0.0
+            actions = self.choose(active, eps, assisted)
+            obs = np.stack([s.obs for s in active])
+            nxt = np.empty_like(obs)
+            rew, term = np.empty(len(active), np.float32), np.zeros(len(active), np.float32)
+            finished = []
+            for i, slot in enumerate(active):
+                o, r, te, tr, _ = slot.env.step(int(actions[i]))
+                slot.states.append(slot.obs)
+                slot.rewards.append(float(r))
+                nxt[i], rew[i], term[i] = o, r, te
+                slot.obs = o
+                if te or tr:
+                    finished.append((slot, o, bool(te)))
+            if learn:
+                self.agent.observe(obs, actions, rew, nxt, term)
+            for slot, o, te in finished:
+                crashed, landed = _outcome(slot.env, o, te)
+                ep = Episode(slot.seed, float(np.sum(slot.rewards)), len(slot.rewards), crashed,
+                             landed, slot.overrides, np.asarray(slot.states, np.float32),
+                             np.asarray(slot.rewards, np.float32))
+                done_eps.append(ep)
+                if on_episode:
+                    on_episode(ep)
+                if started < n_episodes:
+                    slot.reset(next(seeds))
+                    started += 1
+                else:
+                    active.remove(slot)
+        return done_eps
+
+    def evaluate(self, n: int, seed_base: int) -> tuple[list[Episode], list[Episode]]:
+        """Greedy rollouts with and without assistance (the same reset seeds for both)."""
+        un = self.run(self.eval_slots, iter(range(seed_base, seed_base + n)), n, False, False)
+        if self.method == "none":
+            return un, un  # no assistance exists: its assisted rollouts are the unassisted ones
+        sa = self.run(self.eval_slots, iter(range(seed_base, seed_base + n)), n, True, False)
+        return sa, un
+
+    def update_zpd(self, sa: list[Episode], ua: list[Episode]) -> MLPZPD:
+        """UpdateZPD (Algorithm 1): rho_sa, rho_ua fitted to returns-to-go of visited states."""
+        def data(eps: list[Episode]) -> tuple[np.ndarray, np.ndarray]:
+            states = np.concatenate([e.states for e in eps])
+            rtg = np.concatenate([np.cumsum(e.rewards[::-1])[::-1] for e in eps])
+            return states, rtg
+
+        xs, rs = data(sa)
+        xu, ru = data(ua)
+        est = MLPZPD(hidden=self.cfg.zpd_hidden, epochs=self.cfg.zpd_epochs, seed=self.seed)
+        est.fit(xs, rs, xu, ru)
+        return est
+
+    # -- the whole learning run ------------------------------------------------------------
+
+    def learn(self, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+        c, t0 = self.cfg, time.time()
+        train: list[Episode] = []
+        curve: list[dict[str, Any]] = []
+        heatmap: dict[str, Any] | None = None
+        seed_base = 1_000_000 * (self.seed + 1)
+
+        def checkpoint(n_done: int) -> None:
+            nonlocal heatmap
+            sa, ua = self.evaluate(c.eval_episodes, seed_base + 500_000 + n_done * 100)
+            curve.append({"episode": n_done,
+                          "unassisted_return": float(np.mean([e.ret for e in ua])),
+                          "assisted_return": float(np.mean([e.ret for e in sa]))})
+            if self.method == "psn":
+                est = self.update_zpd(sa, ua)
+                self.phi, self.phi_fitted = est, est
+                if heatmap is None and n_done >= c.heatmap_at:
+                    states = np.concatenate([e.states for e in sa + ua])
+                    heatmap = {"episode": n_done, "xy": states[:, :2], "phi": est(states)}
+
+        def on_episode(ep: Episode) -> None:
+            train.append(ep)
+            if progress:
+                progress(1)
+            if len(train) % c.eval_every == 0 and len(train) < c.episodes:
+                checkpoint(len(train))
+
+        self.run(self.slots, iter(range(seed_base, seed_base + c.episodes)), c.episodes,
+                 assisted=True, learn=True, on_episode=on_episode)
+        steps = sum(e.steps for e in train)
+        sa, ua = self.evaluate(c.final_eval_episodes, seed_base + 900_000)
+        curve.append({"episode": c.episodes,
+                      "unassisted_return": float(np.mean([e.ret for e in ua])),
+                      "assisted_return": float(np.mean([e.ret for e in sa]))})
+        summary = {
+            "method": self.method, "seed": self.seed, "episodes": c.episodes,
+            "unassisted_return": float(np.mean([e.ret for e in ua])),
+            "landing_rate": float(np.mean([e.landed for e in ua])),
+            "assisted_return": float(np.mean([e.ret for e in sa])),
+            "assisted_landing_rate": float(np.mean([e.landed for e in sa])),
+            "crashes": int(sum(e.crashed for e in train)),
+            "training_return": float(np.mean([e.ret for e in train])),
+            "override_rate": (float(sum(e.overrides for e in train) / steps)
+                              if self.method in ("bragg", "reddy") else float("nan")),
+            "env_steps": int(steps), "wall_s": time.time() - t0,
+        }
+        return {"summary": summary, "curve": curve, "heatmap": heatmap}
+
+    def close(self) -> None:
+        for s in self.slots + self.eval_slots:
+            s.env.close()
+            if s.model:
+                s.model.close()

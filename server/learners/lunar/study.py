@@ -1,0 +1,135 @@
+"""The LunarLander simulated-student study (Section 5): `psnlab lunar --seeds --episodes
+--workers --out`.
+
+Every (method, seed) pair is one student; students run in `workers` processes (torch 1 thread
+each). Results are appended to `OUT/results.csv` (one row per student), `OUT/curves.csv`
+(checkpoint evaluations) and `OUT/phi_heatmap_seed*.npz` (PSN's phi after 90 episodes) as each
+student finishes, so an interrupted run keeps what it finished; a rerun with the same episodes
+skips the students already in `results.csv` (add seeds by rerunning with a larger --seeds).
+Figures: `OUT/lunar_results.png` (the paper's bars, standard error over seeds),
+`OUT/lunar_phi_heatmap.png`, `OUT/lunar_curves.png`."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import threading
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from server.learners.lunar.methods import METHODS
+from server.learners.lunar.student import StudentConfig
+
+EXPERT_PATH = Path(__file__).resolve().parent / "data" / "expert.pt"
+TRAIN_EXPERT = ("python -m server.learners.lunar.ddqn --seed 1 --minutes 30 "
+                "--out server/learners/lunar/data/expert.pt")
+
+
+def run_student(method: str, seed: int, cfg: StudentConfig, expert_path: Path = EXPERT_PATH,
+                progress: Any = None) -> dict[str, Any]:
+    """Train one student; `progress` (a queue) receives 1 per finished training episode."""
+    import torch
+
+    from server.learners.lunar.ddqn import load_q
+    from server.learners.lunar.student import Student
+
+    torch.set_num_threads(1)
+    student = Student(method, seed, load_q(expert_path), cfg)
+    try:
+        return student.learn(progress.put if progress is not None else None)
+    finally:
+        student.close()
+
+
+def _append_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    df = pd.DataFrame(rows)
+    df.to_csv(path, mode="a", header=not path.exists(), index=False)
+
+
+def _save(out: Path, res: dict[str, Any]) -> None:
+    s = res["summary"]
+    _append_csv(out / "results.csv", [s])
+    _append_csv(out / "curves.csv", [{"method": s["method"], "seed": s["seed"],
+                                      "episodes": s["episodes"], **c} for c in res["curve"]])
+    if res["heatmap"] is not None:
+        h = res["heatmap"]
+        np.savez_compressed(out / f"phi_heatmap_seed{s['seed']}_ep{s['episodes']}.npz",
+                            xy=h["xy"], phi=h["phi"], episode=h["episode"])
+
+
+def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
+         out: Path = Path("results/lunar"), methods: tuple[str, ...] = METHODS,
+         config: StudentConfig | None = None, quiet: bool = False) -> pd.DataFrame:
+    """Run the study and write its CSV files and figures under `out`; returns results.csv."""
+    if seeds < 1 or episodes < 1 or workers < 1:
+        raise ValueError("--seeds, --episodes and --workers must be at least 1")
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
+    if not EXPERT_PATH.exists():
+        raise FileNotFoundError(f"no cached expert at {EXPERT_PATH}; train it: {TRAIN_EXPERT}")
+    cfg = replace(config or StudentConfig(), episodes=episodes)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    done: set[tuple[str, int]] = set()
+    if (out / "results.csv").exists():
+        prev = pd.read_csv(out / "results.csv")
+        done = {(m, int(s)) for m, s, e in zip(prev.method, prev.seed, prev.episodes,
+                                                strict=True) if e == episodes}
+    jobs = [(m, s) for s in range(seeds) for m in methods if (m, s) not in done]
+
+    import typer  # the progress bar of the CLI
+
+    total = len(jobs) * episodes
+    if workers == 1 or len(jobs) <= 1:
+        with typer.progressbar(length=total, label="students", hidden=quiet) as bar:
+            for m, s in jobs:
+                _save(out, run_student(m, s, cfg, progress=_Bar(bar)))
+    else:
+        ctx = mp.get_context("spawn")  # a clean torch in every worker
+        with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            q = manager.Queue()
+            futures = {pool.submit(run_student, m, s, cfg, EXPERT_PATH, q): (m, s)
+                       for m, s in jobs}
+            with typer.progressbar(length=total, label="students", hidden=quiet) as bar:
+                stop = threading.Event()
+                pump = threading.Thread(target=_pump, args=(q, bar, stop), daemon=True)
+                pump.start()
+                try:
+                    for fut in as_completed(futures):
+                        _save(out, fut.result())
+                finally:
+                    stop.set()
+                    pump.join()
+    from server.learners.lunar import plots
+
+    results = pd.read_csv(out / "results.csv")
+    results = results[results.episodes == episodes]
+    plots.plot_all(out, episodes)
+    if not quiet:
+        print(plots.summary_table(results).to_string())
+        print(f"\nwrote {out}/results.csv, curves.csv and lunar_*.png")
+    return results
+
+
+class _Bar:
+    def __init__(self, bar: Any) -> None:
+        self.bar = bar
+
+    def put(self, n: int) -> None:
+        self.bar.update(n)
+
+
+def _pump(q: Any, bar: Any, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            bar.update(q.get(timeout=0.2))
+        except queue.Empty:
+            continue
+        except (EOFError, OSError):
+            return

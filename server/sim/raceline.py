@@ -1,0 +1,92 @@
+"""Racing lines and friction-limited velocity profiles.
+
+Minimum-curvature line: lateral offsets a_i (positive left) of the centreline c_i along its left
+normal n_i, p_i = c_i + a_i n_i, minimising the summed squared second difference
+sum_i |p_{i+1} - 2 p_i + p_{i-1}|^2 (proportional to curvature^2 at a fixed spacing) subject to
+-w_right_i + margin <= a_i <= w_left_i - margin: a bounded linear least-squares problem.
+
+Velocity profile on a line with curvature kappa_i and spacing ds_i, grip a_max = grip * mu * g:
+    v_corner_i = sqrt(a_max / |kappa_i|)                      (capped at v_cap)
+    forward pass  v_{i+1}^2 <= v_i^2 + 2 ds_i a_acc(v_i) sqrt(1 - (v_i^2 kappa_i / a_max)^2)
+    backward pass v_i^2     <= v_{i+1}^2 + 2 ds_i a_brk sqrt(1 - (v_{i+1}^2 kappa_{i+1} / a_max)^2)
+with a_acc(v) = (min(F_trac, P / v) - drag(v)) / m and a_brk = min(F_brake / m, a_max): the
+friction circle shared between cornering and accelerating or braking. The loop is closed by
+running the passes over the lap twice."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+from scipy.optimize import lsq_linear
+
+from server.sim.track import Track
+from server.sim.vehicle import G, VehicleParams
+
+
+def min_curvature_offsets(track: Track, margin: float) -> np.ndarray:
+    """Offsets (N,) of the minimum-curvature line within `margin` of the edges."""
+    n = track.n
+    nl = track.normal_left
+    c = track.centerline
+    rows, cols, vals = [], [], []
+    for i in range(n):  # second difference of p, component-wise: rows 2i (x) and 2i+1 (y)
+        for k, w in ((i - 1, 1.0), (i, -2.0), (i + 1, 1.0)):
+            j = k % n
+            for comp in (0, 1):
+                rows.append(2 * i + comp)
+                cols.append(j)
+                vals.append(w * nl[j, comp])
+    M = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * n, n))
+    d2c = (np.roll(c, -1, axis=0) - 2 * c + np.roll(c, 1, axis=0)).reshape(-1)
+    lo = -track.w_right + margin
+    hi = track.w_left - margin
+    if np.any(lo >= hi):
+        raise ValueError("margin leaves no room on the track")
+    res = lsq_linear(M, -d2c, bounds=(lo, hi), method="trf", lsmr_tol="auto", max_iter=2000)
+    return np.clip(res.x, lo, hi)
+
+
+def line_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Curvature (N,) and forward spacing ds (N,) of a closed polyline."""
+    nxt, prv = np.roll(xy, -1, axis=0), np.roll(xy, 1, axis=0)
+    ds = np.linalg.norm(nxt - xy, axis=1)
+    h_f = np.arctan2(*(nxt - xy).T[::-1])
+    h_b = np.arctan2(*(xy - prv).T[::-1])
+    dpsi = np.angle(np.exp(1j * (h_f - h_b)))
+    return dpsi / (0.5 * (ds + np.roll(ds, 1))), ds
+
+
+def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
+                  v_cap: float | None = None) -> np.ndarray:
+    """Friction-limited speed (N,) along the closed line `xy` (see module doc)."""
+    p = params
+    kappa, ds = line_curvature(xy)
+    kappa = np.convolve(np.r_[kappa[-2:], kappa, kappa[:2]], np.ones(5) / 5, mode="valid")
+    a_max = grip * p.mu * G
+    v_cap = v_cap if v_cap is not None else 0.95 * p.top_speed()
+    v = np.minimum(np.sqrt(a_max / np.maximum(np.abs(kappa), 1e-6)), v_cap)
+    n = len(v)
+
+    def a_acc(vi: float) -> float:
+        drive = min(p.traction_force, p.power / max(vi, 1.0), p.mu * p.mass * G * p.lf
+                    / p.wheelbase)
+        return (drive - 0.5 * p.rho * p.cda * vi * vi - p.c_rr * p.mass * G) / p.mass
+
+    a_brk = min(p.brake_force / p.mass, a_max)
+    for _ in range(2):
+        for i in range(n):
+            j = (i + 1) % n
+            lat = min((v[i] ** 2 * abs(kappa[i]) / a_max) ** 2, 1.0)
+            v[j] = min(v[j], np.sqrt(v[i] ** 2 + 2 * ds[i] * max(a_acc(v[i]), 0.0)
+                                     * np.sqrt(1.0 - lat)))
+        for i in range(n - 1, -1, -1):
+            j = (i + 1) % n
+            lat = min((v[j] ** 2 * abs(kappa[j]) / a_max) ** 2, 1.0)
+            v[i] = min(v[i], np.sqrt(v[j] ** 2 + 2 * ds[i] * a_brk * np.sqrt(1.0 - lat)))
+    return v
+
+
+def lap_time(xy: np.ndarray, v: np.ndarray) -> float:
+    """Time [s] to drive the closed line at speeds v (trapezoidal in 1/v)."""
+    _, ds = line_curvature(xy)
+    return float(np.sum(ds * 0.5 * (1.0 / v + 1.0 / np.roll(v, -1))))

@@ -1,0 +1,171 @@
+"""The pybullet world (DIRECT mode): ground, barriers, curbs, parked cars and the ego car's body.
+
+pybullet owns the world, not the vehicle: each tick the ego body is placed at the vehicle model's
+pose and pybullet answers with contacts (penetration depth and normal) and ray casts. Barriers are
+boxes, one per polyline segment, grouped 16 to a compound body (`createCollisionShapeArray`
+silently keeps only 16 children). Contacts come from `getClosestPoints` between the ego body and
+the few obstacle bodies whose bounding box is near the car: `performCollisionDetection` visits
+every body (~0.1 us each, 0.3 ms for a 3 km walled circuit), which would cap the tick rate. The
+ego body has mass > 0 (two static bodies produce no contact points) and
+`deterministicOverlappingPairs=1` makes contact order reproducible."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from server.sim.geometry import Barrier, Box, WorldGeometry
+
+SEGMENT_OVERLAP = 0.15  # each barrier box extends this far past its segment ends [m]
+EGO_LIFT = 0.05  # the ego body floats this far above the ground [m]
+MAX_CHILDREN = 16  # createCollisionShapeArray keeps no more
+CONTACT_SLOP = 0.05  # closer than this counts as touching (hysteresis against flicker) [m]
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact of the ego body: unit normal (x, y) pointing out of the obstacle towards the
+    car, penetration depth [m] (>= 0), and the obstacle's body id."""
+
+    normal: tuple[float, float]
+    depth: float  # penetration [m]; negative: a gap smaller than CONTACT_SLOP
+    body: int
+
+
+class World:
+    """A pybullet DIRECT client holding one task's static world and the ego body."""
+
+    def __init__(self, geometry: WorldGeometry) -> None:
+        self.geometry = geometry
+        self.cid = p.connect(p.DIRECT)
+        c = self.cid
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+        self.ground = p.createMultiBody(0, plane, physicsClientId=c)
+        self.obstacles: set[int] = set()
+        self._aabbs: list[tuple[float, float, float, float]] = []
+        self._bodies: list[int] = []
+        for barrier in geometry.barriers:
+            self._add_barrier(barrier)
+        for box in geometry.boxes:
+            self._add_boxes([(box.x, box.y, box.yaw,
+                              [box.length / 2, box.width / 2, box.height / 2])])
+        self.aabbs = np.array(self._aabbs).reshape(-1, 4)
+        self.bodies = np.array(self._bodies, dtype=np.int64)
+        self.reach = float(np.hypot(geometry.car_length, geometry.car_width) / 2 + CONTACT_SLOP)
+        half = [geometry.car_length / 2, geometry.car_width / 2, geometry.car_height / 2]
+        ego_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        self.ego_half_height = half[2]
+        self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=[0, 0, 50],
+                                     physicsClientId=c)
+        p.setCollisionFilterPair(self.ego, self.ground, -1, -1, 0, physicsClientId=c)
+
+    # -- construction -------------------------------------------------------------------------
+
+    def _add_boxes(self, boxes: list[tuple[float, float, float, list[float]]]) -> None:
+        """One static body holding up to MAX_CHILDREN boxes (cx, cy, yaw, half extents)."""
+        for k in range(0, len(boxes), MAX_CHILDREN):
+            chunk = boxes[k:k + MAX_CHILDREN]
+            shape = p.createCollisionShapeArray(
+                [p.GEOM_BOX] * len(chunk), halfExtents=[b[3] for b in chunk],
+                collisionFramePositions=[[b[0], b[1], b[3][2]] for b in chunk],
+                collisionFrameOrientations=[p.getQuaternionFromEuler([0, 0, b[2]])
+                                            for b in chunk],
+                physicsClientId=self.cid)
+            body = p.createMultiBody(0, shape, physicsClientId=self.cid)
+            self.obstacles.add(body)
+            corners = []
+            for cx, cy, yaw, half in chunk:
+                c, s = np.cos(yaw), np.sin(yaw)
+                for lx, ly in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+                    corners.append((cx + lx * half[0] * c - ly * half[1] * s,
+                                    cy + lx * half[0] * s + ly * half[1] * c))
+            arr = np.array(corners)
+            self._aabbs.append((*arr.min(axis=0), *arr.max(axis=0)))
+            self._bodies.append(body)
+
+    def _add_barrier(self, b: Barrier) -> None:
+        pts = np.asarray(b.points, float)
+        nxt = np.roll(pts, -1, axis=0) if b.closed else pts[1:]
+        cur = pts if b.closed else pts[:-1]
+        boxes = []
+        for a, e in zip(cur, nxt, strict=True):
+            d = e - a
+            seg = float(np.hypot(*d))
+            if seg < 1e-6:
+                continue
+            yaw = float(np.arctan2(d[1], d[0]))
+            nx, ny = -d[1] / seg * b.outward, d[0] / seg * b.outward  # away from the road
+            mid = (a + e) / 2 + np.array([nx, ny]) * b.thickness / 2
+            boxes.append((float(mid[0]), float(mid[1]), yaw,
+                          [seg / 2 + SEGMENT_OVERLAP, b.thickness / 2, b.height / 2]))
+        self._add_boxes(boxes)
+
+    # -- queries ------------------------------------------------------------------------------
+
+    def place_ego(self, x: float, y: float, yaw: float) -> None:
+        p.resetBasePositionAndOrientation(
+            self.ego, [x, y, self.ego_half_height + EGO_LIFT],
+            [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], physicsClientId=self.cid)
+
+    def near_bodies(self, x: float, y: float) -> np.ndarray:
+        """Obstacle bodies whose bounding box is within reach of a car centred at (x, y)."""
+        a, r = self.aabbs, self.reach
+        m = (a[:, 0] - r <= x) & (x <= a[:, 2] + r) & (a[:, 1] - r <= y) & (y <= a[:, 3] + r)
+        return self.bodies[m]
+
+    def contacts(self, x: float, y: float, yaw: float) -> list[Contact]:
+        """Contacts (penetrations, and gaps below CONTACT_SLOP) of the ego body at (x, y, yaw)."""
+        near = self.near_bodies(x, y)
+        if len(near) == 0:
+            return []
+        self.place_ego(x, y, yaw)
+        out = []
+        for body in near.tolist():
+            for cp in p.getClosestPoints(self.ego, body, CONTACT_SLOP, physicsClientId=self.cid):
+                n = cp[7]  # contact normal on B, pointing from B (obstacle) to A (ego)
+                norm = float(np.hypot(n[0], n[1]))
+                if norm > 1e-9:
+                    out.append(Contact((n[0] / norm, n[1] / norm), -float(cp[8]), body))
+        return out
+
+    def ray(self, a: tuple[float, float], b: tuple[float, float], z: float = 0.5
+            ) -> tuple[float, tuple[float, float], tuple[float, float]] | None:
+        """First obstacle hit by the segment a -> b at height z: (fraction, point, normal)."""
+        hit = p.rayTest([a[0], a[1], z], [b[0], b[1], z], physicsClientId=self.cid)[0]
+        if hit[0] < 0 or hit[0] not in self.obstacles:
+            return None
+        return float(hit[2]), (hit[3][0], hit[3][1]), (hit[4][0], hit[4][1])
+
+    def ray_batch(self, origins: np.ndarray, ends: np.ndarray, z: float = 0.5) -> np.ndarray:
+        """Hit fractions (N,) of rays origins -> ends (N, 2) (1.0 where nothing is hit)."""
+        frm = np.column_stack((origins, np.full(len(origins), z))).tolist()
+        to = np.column_stack((ends, np.full(len(ends), z))).tolist()
+        hits = p.rayTestBatch(frm, to, physicsClientId=self.cid)
+        return np.array([h[2] if h[0] in self.obstacles else 1.0 for h in hits])
+
+    def save_state(self) -> int:
+        return p.saveState(physicsClientId=self.cid)
+
+    def restore_state(self, state_id: int) -> None:
+        p.restoreState(stateId=state_id, physicsClientId=self.cid)
+
+    def remove_state(self, state_id: int) -> None:
+        p.removeState(stateUniqueId=state_id, physicsClientId=self.cid)
+
+    def close(self) -> None:
+        if self.cid >= 0:
+            try:
+                p.disconnect(physicsClientId=self.cid)
+            finally:
+                self.cid = -1
+
+    def __del__(self) -> None:  # a participant's sim may be dropped without close()
+        try:
+            if p.isConnected(self.cid):
+                p.disconnect(physicsClientId=self.cid)
+        except Exception:  # interpreter shutdown
+            pass

@@ -1,0 +1,184 @@
+"""viser through the app's single origin: its page and its WebSocket under `/view/{token}/`.
+
+viser's client derives its WebSocket URL from the page's own address: `location.href` without
+the query, `http` -> `ws`, and one trailing slash dropped. So a page served at
+`/view/{token}/` connects to `ws(s)://<our origin>/view/{token}` with the subprotocol
+`viser-v<version>`, which we forward, unchanged, to `ws://127.0.0.1:<port>/`. The page itself
+is served with `inject.js` added at the top of its <head> (keys, focus and pose hooks; see that
+file).
+
+The token -> port lookup is the caller's (the trial runner registry): `port_of(token)` returns
+the port of that participant's viser server, or None for an unknown or finished view. It is
+asked again on every connection, so a view reconnecting after its runner restarted reaches
+the new server.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gzip
+import inspect
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import httpx
+import websockets
+from fastapi import APIRouter, Request, WebSocket
+from fastapi.responses import PlainTextResponse, RedirectResponse, Response
+from starlette.websockets import WebSocketDisconnect
+from websockets.asyncio.client import connect as ws_connect
+
+from server.stream.viser_host import LOOPBACK
+
+PortLookup = Callable[[str], int | None] | Callable[[str], Awaitable[int | None]]
+
+INJECT_JS = (Path(__file__).parent / "inject.js").read_text(encoding="utf-8")
+# The participant sees the 3D view only: no viser panel, no viser notifications (e.g. its
+# "software WebGL" warning, meant for a viser user, not for our participant).
+INJECT_CSS = ".mantine-Notifications-root, .mantine-Paper-root { display: none !important; }"
+# Headers we never pass upstream: viser needs none of the participant's credentials.
+_DROP_REQUEST_HEADERS = {"host", "cookie", "authorization", "accept-encoding", "connection",
+                         "upgrade", "content-length"}
+_MAX_WS_MESSAGE = 50 * 1024 * 1024  # viser's own limit
+
+
+def inject(index_html: str) -> str:
+    """viser's page with our script first in <head>, so it runs before viser's own."""
+    tag = f"<style>{INJECT_CSS}</style><script>{INJECT_JS}</script>"
+    head = index_html.find("<head>")
+    if head < 0:
+        raise ValueError("viser's page has no <head>: a viser version we do not know")
+    at = head + len("<head>")
+    return index_html[:at] + tag + index_html[at:]
+
+
+class _PageCache:
+    """The injected page, fetched once: every viser 1.1.1 server serves the same build."""
+
+    def __init__(self) -> None:
+        self._lock = asyncio.Lock()
+        self.plain: bytes | None = None
+        self.gzipped: bytes | None = None
+
+    async def get(self, client: httpx.AsyncClient, port: int) -> tuple[bytes, bytes]:
+        async with self._lock:
+            if self.plain is None or self.gzipped is None:
+                r = await client.get(f"http://{LOOPBACK}:{port}/",
+                                     headers={"accept-encoding": "identity"})
+                r.raise_for_status()
+                self.plain = inject(r.text).encode("utf-8")
+                self.gzipped = gzip.compress(self.plain, compresslevel=6)
+            return self.plain, self.gzipped
+
+
+def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
+    """An APIRouter serving viser's page at `{prefix}/{token}/` and bridging its WebSocket at
+    `{prefix}/{token}` to the viser server on 127.0.0.1:`port_of(token)`."""
+    router = APIRouter()
+    cache = _PageCache()
+
+    async def lookup(token: str) -> int | None:
+        port = port_of(token)
+        if inspect.isawaitable(port):
+            port = await port
+        return port
+
+    def not_found() -> PlainTextResponse:
+        return PlainTextResponse("No such view.", status_code=404)
+
+    @router.get(prefix + "/{token}", include_in_schema=False)
+    async def view_root(token: str, request: Request) -> Response:
+        # Relative addresses and viser's WebSocket URL both need the trailing slash.
+        if await lookup(token) is None:
+            return not_found()
+        query = f"?{request.url.query}" if request.url.query else ""
+        return RedirectResponse(f"{prefix}/{token}/{query}", status_code=307)
+
+    @router.get(prefix + "/{token}/{path:path}", include_in_schema=False)
+    async def view_http(token: str, path: str, request: Request) -> Response:
+        port = await lookup(token)
+        if port is None:
+            return not_found()
+        async with httpx.AsyncClient(timeout=10.0) as client:
+            if path in ("", "index.html"):
+                plain, gz = await cache.get(client, port)
+                wants_gzip = "gzip" in request.headers.get("accept-encoding", "")
+                return Response(
+                    gz if wants_gzip else plain,
+                    media_type="text/html; charset=utf-8",
+                    headers={"cache-control": "no-store",
+                             **({"content-encoding": "gzip"} if wants_gzip else {}),
+                             "vary": "accept-encoding"},
+                )
+            headers = {k: v for k, v in request.headers.items()
+                       if k.lower() not in _DROP_REQUEST_HEADERS}
+            upstream = await client.get(f"http://{LOOPBACK}:{port}/{path}",
+                                        params=request.query_params, headers=headers)
+            # httpx has already decoded the body; send it as-is with its media type.
+            return Response(upstream.content, status_code=upstream.status_code,
+                            media_type=upstream.headers.get("content-type"))
+
+    async def view_ws(websocket: WebSocket, token: str) -> None:
+        port = await lookup(token)
+        if port is None:
+            await websocket.close(code=1008)  # before accept(): the handshake gets a 403
+            return
+        offered = list(websocket.scope.get("subprotocols") or [])
+        try:
+            upstream = await ws_connect(
+                f"ws://{LOOPBACK}:{port}/", subprotocols=offered or None,
+                max_size=_MAX_WS_MESSAGE, compression=None, open_timeout=5.0,
+                ping_interval=None,
+            )
+        except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
+            await websocket.close(code=1011)
+            return
+        await websocket.accept(subprotocol=upstream.subprotocol)
+        await _bridge(websocket, upstream)
+
+    router.add_api_websocket_route(prefix + "/{token}", view_ws)
+    router.add_api_websocket_route(prefix + "/{token}/", view_ws)
+    return router
+
+
+async def _bridge(downstream: WebSocket, upstream: websockets.asyncio.client.ClientConnection
+                  ) -> None:
+    """Copy messages both ways until either side closes; then close the other with its code."""
+    close_code, close_reason = 1000, ""
+
+    async def to_upstream() -> None:
+        while True:
+            message = await downstream.receive()
+            if message["type"] == "websocket.disconnect":
+                raise WebSocketDisconnect(message.get("code", 1000))
+            data = message.get("bytes")
+            await upstream.send(data if data is not None else message.get("text", ""))
+
+    async def to_downstream() -> None:
+        nonlocal close_code, close_reason
+        try:
+            async for data in upstream:
+                if isinstance(data, bytes):
+                    await downstream.send_bytes(data)
+                else:
+                    await downstream.send_text(data)
+        except websockets.exceptions.ConnectionClosed:
+            pass
+        if upstream.close_code is not None:
+            close_code, close_reason = upstream.close_code, upstream.close_reason or ""
+
+    tasks = [asyncio.create_task(to_upstream()), asyncio.create_task(to_downstream())]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        await upstream.close()
+        with contextlib.suppress(Exception):
+            # 1005/1006 are reserved (never sent on the wire): report them as a going-away.
+            code = close_code if close_code not in (1005, 1006) else 1001
+            await downstream.close(code=code, reason=close_reason[:120])

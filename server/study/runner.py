@@ -1,0 +1,266 @@
+"""The trial runner: one simulation ticking at a fixed rate for one participant.
+
+One tick is the heart of the system: read the latest control, let the assistance policy turn it
+into the applied control, step the simulation, publish the pose, buffer the sample. Everything
+slow (database writes, solver work, metrics) happens off this path: the sample goes to the
+SampleWriter's list, the scene update is a few property assignments, and the end of the trial is
+handed to a callback on another thread."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from server.sim import vehicle
+from server.sim.vehicle import STEER, VX, VY, YAW, YAW_RATE, X, Y
+
+log = logging.getLogger(__name__)
+
+LATE_S = 0.005  # a tick that starts more than 5 ms behind schedule is late
+
+
+class Scene(Protocol):
+    def update(self, state: np.ndarray, goal: Any = None, *, seq: int | None = None,
+               tick: int | None = None, dt: float = 1 / 60) -> None: ...
+
+
+class SampleSink(Protocol):
+    def add(self, row: tuple) -> None: ...
+
+    @property
+    def overflowed(self) -> bool: ...
+
+
+@dataclass
+class Control:
+    """The participant's latest raw control, as it came over the control WebSocket."""
+
+    seq: int = -1
+    steer: float = 0.0
+    throttle: float = 0.0
+    brake: float = 0.0
+    received: float = 0.0  # time.monotonic() of arrival
+
+
+@dataclass
+class TrialResult:
+    trial_id: int
+    status: str  # completed | interrupted
+    end_reason: str  # finished | time_limit | aborted | disconnected | storage | error
+    ticks: int
+    sim_time_s: float
+    outcome: dict[str, Any]
+    arrays: dict[str, np.ndarray]  # the trial's samples, for the metrics
+    late_ticks: int
+    max_lateness_ms: float
+
+
+@dataclass
+class RunnerConfig:
+    trial_id: int
+    time_limit_s: float = 180.0
+    countdown_s: float = 3.0
+    tick_hz: float = 60.0
+    watchdog_s: float = 0.25
+    time_scale: float = 1.0  # > 1 only for bot sessions
+    show_goal: bool = False
+    reset_options: dict[str, Any] | None = None  # the task's start variant
+    reconnect_grace_s: float = 20.0
+
+
+@dataclass
+class LiveStatus:
+    """What the HUD and the live monitor show; replaced (never mutated) each tick."""
+
+    tick: int = 0
+    t: float = 0.0
+    phase: str = "countdown"  # countdown | driving | paused | ended
+    countdown: float = 0.0
+    speed: float = 0.0
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    collisions: int = 0
+    raw: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    applied: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    alpha: float = 0.0
+    phi_zpd: float | None = None
+    goal: tuple[float, float] | None = None
+    seq: int = -1
+    outcome: dict[str, Any] = field(default_factory=dict)
+    watchdog: bool = False
+
+
+class TrialRunner:
+    """Ticks `sim` under `policy` in its own thread until the trial ends."""
+
+    def __init__(self, sim: Any, policy: Any, cfg: RunnerConfig, sink: SampleSink,
+                 on_end: Callable[[TrialResult], None], scene: Scene | None = None) -> None:
+        self.sim, self.policy, self.cfg, self.sink, self.scene = sim, policy, cfg, sink, scene
+        self.on_end = on_end
+        self.control = Control(received=time.monotonic())
+        self.status = LiveStatus(countdown=cfg.countdown_s)
+        self._paused = threading.Event()
+        self._stop_reason: str | None = None
+        self._thread = threading.Thread(target=self._run, name=f"trial-{cfg.trial_id}",
+                                        daemon=True)
+        self.late_ticks = 0
+        self.max_lateness = 0.0
+        self.watchdog_trips = 0
+        n = int(cfg.time_limit_s * cfg.tick_hz) + 2
+        self._rec = np.zeros((n, 12), dtype=np.float64)  # t, x, y, yaw, vx, vy, steer..brake
+        self._n = 0
+
+    # -- commands from other threads -------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
+        """Replace the latest control (values already validated and clamped by the API)."""
+        self.control = Control(seq, steer, throttle, brake, time.monotonic())
+
+    def pause(self) -> None:
+        self._paused.set()
+
+    def resume(self) -> None:
+        self._paused.clear()
+
+    @property
+    def paused(self) -> bool:
+        return self._paused.is_set()
+
+    def stop(self, reason: str) -> None:
+        """End the trial early (aborted, disconnected, ...); the trial counts as interrupted."""
+        self._stop_reason = self._stop_reason or reason
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # -- the tick loop ----------------------------------------------------------------------
+    def _raw_control(self, now: float) -> tuple[np.ndarray, bool]:
+        c = self.control
+        if now - c.received > self.cfg.watchdog_s:
+            # Watchdog: no input for 250 ms -> release throttle and brake, keep steering.
+            return np.array([c.steer, 0.0, 1.0]), True
+        return np.array([c.steer, c.throttle, c.brake]), False
+
+    def _run(self) -> None:
+        cfg = self.cfg
+        period = 1.0 / (cfg.tick_hz * cfg.time_scale)
+        dt = 1.0 / cfg.tick_hz
+        info = self.sim.reset(seed=cfg.trial_id, options=cfg.reset_options)
+        self.policy.reset(self.sim)
+        end_reason, status = "error", "interrupted"
+        try:
+            self._countdown(info.state, period)
+            next_t = time.monotonic()
+            while True:
+                if self._stop_reason:
+                    end_reason = self._stop_reason
+                    break
+                if self._paused.is_set():
+                    self._publish_status(info, None, np.zeros(3), "paused", False)
+                    time.sleep(0.05)
+                    next_t = time.monotonic()
+                    continue
+                now = time.monotonic()
+                if now < next_t:
+                    time.sleep(next_t - now)
+                    now = time.monotonic()
+                lateness = now - next_t
+                if lateness > LATE_S:
+                    self.late_ticks += 1
+                    self.max_lateness = max(self.max_lateness, lateness)
+                if lateness > 10 * period:  # far behind (e.g. suspended): do not burst
+                    next_t = now
+                next_t += period
+
+                raw, tripped = self._raw_control(now)
+                self.watchdog_trips += tripped
+                seq = self.control.seq
+                decision = self.policy.act(self.sim, raw)
+                info = self.sim.step(decision.applied)
+                self._record(info, raw, decision)
+                if self.scene is not None:
+                    self.scene.update(info.state, decision.goal if cfg.show_goal else None,
+                                      seq=seq, tick=info.tick, dt=dt)
+                self._publish_status(info, decision, raw, "driving", tripped, seq)
+                if info.done:
+                    end_reason, status = "finished", "completed"
+                    break
+                if info.t >= cfg.time_limit_s:
+                    end_reason, status = "time_limit", "completed"
+                    break
+                if self.sink.overflowed:
+                    end_reason = "storage"
+                    break
+        except Exception:
+            log.exception("trial %s failed", cfg.trial_id)
+        finally:
+            close = getattr(self.policy, "close", None)
+            if close:
+                close()
+        self.status = LiveStatus(**{**self.status.__dict__, "phase": "ended"})
+        self.on_end(self._result(info, status, end_reason))
+
+    def _countdown(self, state: np.ndarray, period: float) -> None:
+        end = time.monotonic() + self.cfg.countdown_s / self.cfg.time_scale
+        while (left := end - time.monotonic()) > 0 and not self._stop_reason:
+            self.status = LiveStatus(phase="countdown", countdown=left * self.cfg.time_scale,
+                                     x=float(state[X]), y=float(state[Y]), yaw=float(state[YAW]))
+            if self.scene is not None:
+                self.scene.update(state, None, seq=self.control.seq, tick=0)
+            time.sleep(min(period * 4, left))
+
+    def _record(self, info: Any, raw: np.ndarray, d: Any) -> None:
+        s = info.state
+        paper = vehicle.paper_state(s)  # x, y, z, yaw, pitch, roll, vx, vy, vz, yaw_rate
+        a = d.applied
+        goal = d.goal
+        phi = d.phi_zpd
+        self.sink.add((
+            self.cfg.trial_id, int(info.tick), float(info.t),
+            *(float(v) for v in paper),
+            float(raw[0]), float(raw[1]), float(raw[2]), float(a[0]), float(a[1]), float(a[2]),
+            float(d.alpha), None if phi is None else float(phi), bool(info.collision),
+            None if d.candidate is None else int(d.candidate),
+            None if goal is None else float(goal[0]), None if goal is None else float(goal[1]),
+        ))
+        if self._n < len(self._rec):
+            self._rec[self._n] = (info.t, s[X], s[Y], s[YAW], s[VX], s[VY], s[YAW_RATE],
+                                  s[STEER], a[0], a[1], a[2], float(info.collision))
+            self._n += 1
+
+    def _publish_status(self, info: Any, d: Any, raw: np.ndarray, phase: str, tripped: bool,
+                        seq: int = -1) -> None:
+        s = info.state
+        self.status = LiveStatus(
+            tick=int(info.tick), t=float(info.t), phase=phase,
+            speed=float(math.hypot(s[VX], s[VY])), x=float(s[X]), y=float(s[Y]),
+            yaw=float(s[YAW]), collisions=int(info.collisions),
+            raw=(float(raw[0]), float(raw[1]), float(raw[2])),
+            applied=tuple(float(v) for v in d.applied) if d else (0.0, 0.0, 0.0),
+            alpha=float(d.alpha) if d else 0.0,
+            phi_zpd=None if d is None or d.phi_zpd is None else float(d.phi_zpd),
+            goal=None if d is None or d.goal is None else (float(d.goal[0]), float(d.goal[1])),
+            seq=seq, outcome=dict(info.outcome), watchdog=tripped)
+
+    def _result(self, info: Any, status: str, end_reason: str) -> TrialResult:
+        r = self._rec[: self._n]
+        names = ("t", "x", "y", "yaw", "vx", "vy", "yaw_rate", "steer_state", "steer",
+                 "throttle", "brake", "collision")
+        arrays = {k: r[:, i].copy() for i, k in enumerate(names)}
+        return TrialResult(self.cfg.trial_id, status, end_reason, int(info.tick), float(info.t),
+                           dict(info.outcome), arrays, self.late_ticks,
+                           self.max_lateness * 1000.0)

@@ -1,0 +1,168 @@
+"""The equations of Sections 3-4: Eq. 1 blending, adaptive alpha, Eq. 2 scoring and selection,
+the phi_zpd estimators' normalisation, and the discrete PSN beam search."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from server.assist.blending import blend_continuous, mixture_probs
+from server.assist.params import AssistParams
+from server.assist.psn_core import adaptive_alpha, normalise_rewards, score_j, select_beam
+from server.assist.psn_discrete import DiscretePSNParams, psn_discrete_action, softmax
+from server.assist.zpd import MLPZPD, LinearZPD, TableZPD, from_dict
+
+
+def test_adaptive_alpha_is_alpha_times_one_minus_phi() -> None:
+    phi = np.array([0.0, 0.25, 0.5, 1.0])
+    np.testing.assert_allclose(adaptive_alpha(0.8, phi), 0.8 * (1 - phi))
+    assert adaptive_alpha(0.8, 1.0) == 0.0
+    assert adaptive_alpha(0.8, 0.0) == pytest.approx(0.8)
+
+
+def test_blending_endpoints_and_midpoint() -> None:
+    user, expert = np.array([-1.0, 0.2, 0.0]), np.array([0.5, 0.9, 0.3])
+    np.testing.assert_allclose(blend_continuous(user, expert, 0.0), user)
+    np.testing.assert_allclose(blend_continuous(user, expert, 1.0), expert)
+    np.testing.assert_allclose(blend_continuous(user, expert, 0.8), 0.8 * expert + 0.2 * user)
+    p = mixture_probs(np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), 0.25)
+    np.testing.assert_allclose(p, [0.25, 0, 0.75])
+
+
+def test_psn_picks_highest_j_in_a_constructed_beam() -> None:
+    phi = np.array([[0.9, 0.9, 0.9], [0.1, 0.1, 0.1], [0.5, 0.6, 0.7]])
+    reward = np.array([0.0, 1.0, 0.5])
+    # J = 0.5 * mean phi + 0.5 * R: 0.45, 0.55, 0.55 -> the first of the tie, candidate 1
+    np.testing.assert_allclose(score_j(phi, reward, 0.5, 0.5), [0.45, 0.55, 0.55])
+    assert select_beam(phi, reward, 0.5, 0.5) == 1
+    assert select_beam(phi, reward, 1.0, 0.0) == 0  # learnability only
+    assert select_beam(phi, reward, 0.0, 1.0) == 1  # reward only
+
+
+def test_reward_normalisation() -> None:
+    np.testing.assert_allclose(normalise_rewards(np.array([2.0, 4.0, 3.0])), [0, 1, 0.5])
+    np.testing.assert_allclose(normalise_rewards(np.array([1.0, 1.0])), [0, 0])
+    np.testing.assert_allclose(normalise_rewards(np.array([1.0, 2.0]), "ratio"), [0.5, 1])
+    with pytest.raises(ValueError):
+        normalise_rewards(np.array([1.0]), "bogus")
+
+
+def _racing_like_data(rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """States along a line x in [0, 200]; assistance helps only for x in [100, 200]."""
+    n = 600
+    s = np.zeros((n, 7))
+    s[:, 0] = rng.uniform(0, 200, n)
+    s[:, 1] = rng.normal(0, 2, n)
+    s[:, 3] = rng.uniform(10, 40, n)
+    helps = (s[:, 0] > 100).astype(float)
+    base = -s[:, 3] * 0.1
+    sa, ua = s[: n // 2], s[n // 2:]
+    r_sa = base[: n // 2] + 5.0 * helps[: n // 2] + rng.normal(0, 0.1, n // 2)
+    r_ua = base[n // 2:] + rng.normal(0, 0.1, n - n // 2)
+    return sa, r_sa, ua, r_ua
+
+
+@pytest.mark.parametrize("kind", ["linear", "table", "mlp"])
+def test_phi_in_unit_interval_and_lowest_where_returns_are_equal(kind: str) -> None:
+    rng = np.random.default_rng(0)
+    sa, r_sa, ua, r_ua = _racing_like_data(rng)
+    est = {
+        "linear": lambda: LinearZPD(n_centres=20),
+        "table": lambda: TableZPD([np.linspace(0, 200, 11), np.linspace(-10, 10, 3)], (0, 1)),
+        "mlp": lambda: MLPZPD(epochs=300),
+    }[kind]()
+    est.fit(sa, r_sa, ua, r_ua)
+    probe = np.zeros((400, 7))
+    probe[:, 0] = np.linspace(-300, 500, 400)  # far outside the data too
+    probe[:, 3] = 25.0
+    phi = est(probe)
+    assert phi.shape == (400,)
+    assert np.all((phi >= 0) & (phi <= 1))
+    equal, helps = probe[(probe[:, 0] > 10) & (probe[:, 0] < 80)], probe[(probe[:, 0] > 120)
+                                                                          & (probe[:, 0] < 190)]
+    # where assisted and unassisted returns agree, phi is (near) the lowest value it takes
+    assert est(equal).mean() < 0.15
+    assert est(helps).mean() > 0.6
+    # storage round trip: through JSON, same outputs
+    again = from_dict(json.loads(json.dumps(est.to_dict())))
+    np.testing.assert_allclose(again(probe), phi, atol=1e-9)
+
+
+def test_equal_returns_give_exactly_zero_in_the_table() -> None:
+    est = TableZPD([np.array([0.0, 1.0, 2.0])], (0,))
+    s = np.array([[0.5], [1.5]])
+    est.fit(s, np.array([-10.0, -5.0]), s, np.array([-10.0, -9.0]))
+    np.testing.assert_allclose(est(s), [0.0, 1.0])
+
+
+def test_estimators_reject_bad_input() -> None:
+    with pytest.raises(ValueError):
+        LinearZPD().fit(np.zeros((3, 7)), np.zeros(2), np.zeros((3, 7)), np.zeros(3))
+    with pytest.raises(ValueError):
+        MLPZPD().fit(np.zeros((0, 4)), np.zeros(0), np.zeros((3, 4)), np.zeros(3))
+    with pytest.raises(ValueError):
+        from_dict({"kind": "nope"})
+    with pytest.raises(RuntimeError):
+        LinearZPD()(np.zeros((1, 7)))
+
+
+def test_params_defaults_are_the_papers_and_typos_are_errors() -> None:
+    p = AssistParams()
+    assert (p.alpha, p.w1, p.w2) == (0.8, 0.5, 0.5)
+    assert p.beam_for("racing") == 5 and p.beam_for("parking") == 8
+    assert p.nmpc_every == 8
+    with pytest.raises(ValueError):
+        AssistParams(alpah=0.5)
+    with pytest.raises(ValueError):
+        AssistParams(alpha=1.5)
+
+
+# -- discrete PSN --------------------------------------------------------------------------
+
+
+def _chain() -> tuple:
+    """A 1-D chain: action 0 moves left, 1 right; learnable states are on the left."""
+
+    def step_fn(snap: float, a: int) -> tuple[float, np.ndarray, float, bool]:
+        x = snap + (-1.0 if a == 0 else 1.0)
+        return x, np.array([x]), 0.0, False
+
+    def phi(obs: np.ndarray) -> np.ndarray:
+        return np.clip(-obs[:, 0] / 3.0, 0.0, 1.0)
+
+    return step_fn, phi
+
+
+def test_discrete_psn_scores_its_beam_and_returns_the_best_first_action() -> None:
+    step_fn, phi = _chain()
+    q_student = lambda o: np.array([0.0, 0.0])  # noqa: E731 - indifferent student
+    q_expert = lambda o: np.array([0.0, 3.0])  # noqa: E731 - expert prefers right
+    params = DiscretePSNParams(alpha=0.5, beam=3, horizon=3, w1=1.0, w2=0.0)
+    lefts = 0
+    for seed in range(200):
+        d = psn_discrete_action(0.0, np.array([0.0]), step_fn, q_student, q_expert, phi,
+                                np.random.default_rng(seed), params)
+        assert d.action == d.first_actions[int(np.argmax(d.scores))]
+        assert d.alpha == pytest.approx(0.5)  # phi(0) = 0
+        assert d.scores.shape == (3,)
+        lefts += d.action == 0
+    # the mixture alone moves left with p = 0.5 * 0.5 + 0.5 * softmax([0, 3])[0] ~ 0.27
+    p_left = 0.5 * 0.5 + 0.5 * softmax(np.array([0.0, 3.0]))[0]
+    assert p_left < 0.3
+    assert lefts / 200 > 0.5  # PSN nudges towards the learnable side
+
+
+def test_discrete_psn_handles_episode_end_and_bad_params() -> None:
+    def step_fn(snap: int, a: int) -> tuple[int, np.ndarray, float, bool]:
+        return snap + 1, np.array([float(snap + 1)]), 1.0, True  # ends at once
+
+    d = psn_discrete_action(0, np.array([0.0]), step_fn, lambda o: np.zeros(2),
+                            lambda o: np.zeros(2), lambda o: np.zeros(len(o)),
+                            np.random.default_rng(0))
+    assert d.action in (0, 1)
+    with pytest.raises(ValueError):
+        psn_discrete_action(0, np.array([0.0]), step_fn, lambda o: np.zeros(2),
+                            lambda o: np.zeros(2), lambda o: np.zeros(len(o)),
+                            np.random.default_rng(0), DiscretePSNParams(beam=0))

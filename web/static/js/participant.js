@@ -1,0 +1,256 @@
+// The participant page: asks the server where the participant is and shows that step. The
+// server owns the participant's place; this page only says which step it completes.
+(function () {
+  "use strict";
+  const code = location.pathname.split("/").filter(Boolean).pop();
+  const api = `/api/p/${code}`;
+  const $ = (id) => document.getElementById(id);
+  let state = null, ws = null, wsTimer = null, seq = 0, sendTimer = null, view = null;
+  let driving = false, lastStatus = null, reconnects = 0;
+  window.psn = { sent: [], get state() { return state; }, get status() { return lastStatus; } };
+
+  async function call(path, body) {
+    const r = await fetch(api + path, body === undefined ? {} : {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    const data = await r.json().catch(() => ({}));
+    if (r.status === 409 && data.state) return data.state;   // another tab moved on: follow it
+    if (!r.ok) throw new Error(typeof data.detail === "string" ? data.detail : `error ${r.status}`);
+    return data;
+  }
+
+  function show(id) {
+    document.querySelectorAll("main > section, #loading").forEach((s) => { s.hidden = true; });
+    $(id).hidden = false;
+    const h = $(id).querySelector("h1");
+    if (h) { h.tabIndex = -1; h.focus({ preventScroll: true }); }
+  }
+
+  function fmtTime(s) {
+    if (s === null || s === undefined || !Number.isFinite(s)) return "–";
+    const m = Math.floor(s / 60), r = s - 60 * m;
+    return `${m}:${r.toFixed(1).padStart(4, "0")}`;
+  }
+
+  function feedbackText(last) {
+    if (!last) return "";
+    const m = last.metrics || {};
+    const parts = [];
+    if (state.task === "racing") {
+      parts.push(m.lap_time_s ? `Lap time ${fmtTime(m.lap_time_s)}` :
+                 "The lap was not completed in time");
+    } else {
+      parts.push(m.success ? `Parked in ${fmtTime(m.parking_time_s)}` : "Not parked in time");
+    }
+    parts.push(`${m.collisions || 0} collision${m.collisions === 1 ? "" : "s"}`);
+    return `Last trial: ${parts.join(" · ")}`;
+  }
+
+  function render(s) {
+    state = s;
+    $("study-name").textContent = s.study;
+    $("progress").textContent = `Step ${Math.min(s.step_index + 1, s.n_steps)} of ${s.n_steps}`;
+    if (s.excluded) { showMessage("Your participation has been ended by the researcher. Thank you."); return; }
+    const step = s.step.startsWith("trial:") ? "trial" : s.step;
+    if (step === "consent") { $("consent-text").textContent = s.text; }
+    if (step === "instructions") { $("instructions-text").textContent = s.text; }
+    if (step === "controls") { $("controls-text").textContent = s.text; startControlsCheck(); }
+    if (step === "trial") renderTrial(s);
+    if (step === "questionnaire") renderQuestionnaire(s);
+    if (step === "debrief") { $("debrief-text").textContent = s.text;
+      $("completion-code").textContent = s.completion_code || ""; }
+    if (step !== "trial" || !s.trial.running) { stopDriving(); show(`step-${step}`); }
+  }
+
+  function showMessage(text) {
+    stopDriving(); show("step-debrief"); $("h-debrief").textContent = "Study ended";
+    $("debrief-text").textContent = text; $("completion-code").parentElement.hidden = true;
+  }
+
+  // -- consent, instructions ------------------------------------------------------------------
+  $("consent-agree").addEventListener("change", (e) => { $("consent-next").disabled = !e.target.checked; });
+  $("consent-next").addEventListener("click", async () =>
+    render(await call("/steps/consent", { payload: { agree: true } })));
+  $("instructions-next").addEventListener("click", async () =>
+    render(await call("/steps/instructions", { payload: {} })));
+
+  // -- controls check ---------------------------------------------------------------------------
+  let checkTimer = null, device = "keyboard";
+  function startControlsCheck() {
+    if (checkTimer) return;
+    const seen = { left: false, right: false, throttle: false, brake: false };
+    checkTimer = setInterval(() => {
+      const c = PsnInput.read();
+      device = c.device;
+      $("device-name").textContent = c.device;
+      $("calibration").hidden = !PsnInput.hasPad();
+      $("m-steer-l").value = Math.max(c.steer, 0); $("m-steer-r").value = Math.max(-c.steer, 0);
+      $("m-throttle").value = c.throttle; $("m-brake").value = c.brake;
+      if (c.steer > 0.5) seen.left = true;
+      if (c.steer < -0.5) seen.right = true;
+      if (c.throttle > 0.5) seen.throttle = true;
+      if (c.brake > 0.5) seen.brake = true;
+      for (const k of Object.keys(seen)) $(`c-${k}`).classList.toggle("done", seen[k]);
+      $("controls-next").disabled = !Object.values(seen).every(Boolean);
+      $("axes").textContent = PsnInput.rawAxes().join("  ");
+    }, 1000 / 30);
+  }
+  $("calibrate").addEventListener("click", () => PsnInput.startCalibration());
+  $("calibrate-done").addEventListener("click", () => PsnInput.finishCalibration());
+  $("controls-next").addEventListener("click", async () => {
+    clearInterval(checkTimer); checkTimer = null;
+    render(await call("/steps/controls", { payload: { device } }));
+  });
+
+  // -- trials -------------------------------------------------------------------------------------
+  function renderTrial(s) {
+    const t = s.trial;
+    const phase = { baseline: "Baseline", practice: "Practice", evaluation: "Evaluation",
+                    evaluation_ood: "Evaluation", calibration: "Calibration" }[t.phase] || t.phase;
+    $("h-trial").textContent = `Trial ${t.k} of ${t.n} — ${phase} ${t.phase_k} of ${t.phase_n}`;
+    $("trial-text").textContent = state.task === "racing"
+      ? `Drive one lap as fast as you can (at most ${Math.round(t.time_limit_s / 60)} minutes).`
+      : "Park in the marked spot as quickly as you can without touching anything.";
+    const fb = feedbackText(s.last_trial);
+    $("feedback").hidden = !fb; $("feedback").textContent = fb;
+    $("trial-note").hidden = !t.interrupted_before;
+    $("trial-note").textContent = "The last attempt at this trial was interrupted; it starts again.";
+    $("hud-trial").textContent = `Trial ${t.k} of ${t.n} · ${phase}`;
+    $("hud-assist").hidden = !t.assistance || t.assistance === "none";
+    $("hud-sector-row").hidden = state.task !== "racing";
+    if (t.running) startDriving();
+  }
+
+  $("trial-start").addEventListener("click", async () => {
+    $("trial-start").disabled = true;
+    try { render(await call("/trial", {})); } finally { $("trial-start").disabled = false; }
+  });
+
+  function startDriving() {
+    if (driving) return;
+    driving = true;
+    $("drive").hidden = false;
+    document.querySelector("main").hidden = true;
+    if (!view && state.view_url) {
+      view = PsnView.mount($("view"), state.view_url, {});
+      window.psn.view = view;
+    }
+    if (view) view.setLive(true);
+    window.focus();
+    sendTimer = setInterval(sendControl, 1000 / 60);
+  }
+
+  function stopDriving() {
+    if (!driving) return;
+    driving = false;
+    clearInterval(sendTimer);
+    if (view) view.setLive(false);
+    $("drive").hidden = true;
+    document.querySelector("main").hidden = false;
+  }
+
+  function sendControl() {
+    if (!ws || ws.readyState !== WebSocket.OPEN) return;
+    const c = PsnInput.read();
+    const msg = { type: "control", seq: seq++, t: performance.timeOrigin + performance.now(),
+                  steer: c.steer, throttle: c.throttle, brake: c.brake };
+    ws.send(JSON.stringify(msg));
+    const sent = window.psn.sent;
+    sent.push([msg.seq, msg.t, c.steer, c.throttle, c.brake]);
+    if (sent.length > 4000) sent.splice(0, 1000);
+  }
+
+  function onStatus(m) {
+    lastStatus = m;
+    const cd = $("countdown");
+    if (m.phase === "countdown") cd.textContent = Math.ceil(m.countdown);
+    else if (m.phase === "paused") cd.textContent = "Paused";
+    else cd.textContent = m.t < 1 ? "Go!" : "";
+    $("hud-speed").textContent = Math.round(m.speed * 3.6);
+    $("hud-time").textContent = fmtTime(m.t);
+    $("hud-collisions").textContent = m.collisions;
+    const o = m.outcome || {};
+    if (o.sector !== undefined) $("hud-sector").textContent = `${o.sector + 1} of ${o.sectors || "?"}`;
+  }
+
+  function banner(text, ms) {
+    const b = $("banner"); b.textContent = text; b.hidden = false;
+    if (ms) setTimeout(() => { b.hidden = true; }, ms);
+  }
+
+  // -- questionnaire ------------------------------------------------------------------------------
+  function renderQuestionnaire(s) {
+    const fb = feedbackText(s.last_trial);
+    $("last-feedback").hidden = !fb; $("last-feedback").textContent = fb;
+    const form = $("questionnaire");
+    if (form.dataset.built) return;
+    form.dataset.built = "1";
+    for (const item of s.items) {
+      const fs = document.createElement("fieldset");
+      const lg = document.createElement("legend");
+      lg.textContent = item.prompt + (item.required ? "" : " (optional)");
+      lg.id = `q-${item.id}-label`;
+      fs.appendChild(lg);
+      if (item.type === "likert") {
+        const row = document.createElement("div"); row.className = "likert";
+        row.setAttribute("role", "radiogroup"); row.setAttribute("aria-labelledby", lg.id);
+        const lo = document.createElement("span"); lo.className = "end"; lo.textContent = item.labels[0];
+        row.appendChild(lo);
+        for (let v = 1; v <= item.scale; v++) {
+          const l = document.createElement("label");
+          const r = document.createElement("input");
+          r.type = "radio"; r.name = item.id; r.value = v;
+          l.appendChild(r); l.appendChild(document.createTextNode(v)); row.appendChild(l);
+        }
+        const hi = document.createElement("span"); hi.className = "end"; hi.textContent = item.labels[1];
+        row.appendChild(hi);
+        fs.appendChild(row);
+      } else {
+        const ta = document.createElement("textarea"); ta.name = item.id; ta.maxLength = 5000;
+        ta.setAttribute("aria-labelledby", lg.id);
+        fs.appendChild(ta);
+      }
+      form.appendChild(fs);
+    }
+  }
+
+  $("q-submit").addEventListener("click", async () => {
+    const answers = {};
+    for (const item of state.items) {
+      const el = $("questionnaire").elements[item.id];
+      if (item.type === "likert") { const v = [...document.getElementsByName(item.id)].find((r) => r.checked);
+        if (v) answers[item.id] = Number(v.value); }
+      else if (el && el.value.trim()) answers[item.id] = el.value.trim();
+    }
+    try { $("q-error").hidden = true; render(await call("/steps/questionnaire", { payload: { answers } })); }
+    catch (e) { $("q-error").textContent = e.message; $("q-error").hidden = false; }
+  });
+
+  // -- the control WebSocket ------------------------------------------------------------------------
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss" : "ws";
+    ws = new WebSocket(`${proto}://${location.host}/ws/p/${code}`);
+    ws.onopen = () => { reconnects = 0; $("banner").hidden = true; };
+    ws.onmessage = async (ev) => {
+      const m = JSON.parse(ev.data);
+      if (m.type === "status") onStatus(m);
+      else if (m.type === "trial_end") { stopDriving(); render(await call("")); }
+      else if (m.type === "taken_over") { ws.onclose = null; showMessage(m.message +
+        " Close this one and continue there."); }
+      else if (m.type === "paused") banner(m.message);
+      else if (m.type === "resumed") $("banner").hidden = true;
+      else if (m.type === "error") console.warn(m.message);
+    };
+    ws.onclose = (ev) => {
+      if (ev.code === 4404) { showMessage("This link is not valid."); return; }
+      if (driving) banner("Connection lost — reconnecting…");
+      clearTimeout(wsTimer);
+      wsTimer = setTimeout(connect, Math.min(250 * 2 ** reconnects++, 3000));
+    };
+  }
+
+  async function boot() {
+    try { render(await call("")); } catch (e) { showMessage(e.message); return; }
+    connect();
+  }
+  boot();
+})();

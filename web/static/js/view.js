@@ -1,0 +1,93 @@
+// The live 3D view (viser, proxied through our origin at /view/{token}/) inside our page.
+//
+//   const view = PsnView.mount(document.getElementById("view"), "/view/TOKEN/", {
+//     onPose: (pose) => {...},      // every tagged pose: {x, y, yaw, seq, tick, serverT, receivedAt}
+//     onStatus: (s) => {...},       // {connected: bool, reloads: n}
+//   });
+//   view.latestPose();  view.setLive(true);  view.reload();  view.destroy();
+//
+// Our page keeps the keyboard: the iframe can never take focus or pointer input (tabindex -1,
+// pointer-events none), and the script the proxy injects into viser's page stops every key
+// event there and re-dispatches it on this document. viser reconnects by itself (the injected
+// script makes it believe it has focus); if it still does not come back, or the page never
+// connected, or (while `live`) no pose arrives for `stallMs`, the iframe is reloaded.
+// `receivedAt` is performance.timeOrigin + performance.now() in the view's document, on the
+// same clock as `PsnView.now()` here: input-to-pose latency = pose.receivedAt - time the
+// control with seq `pose.seq` was sent.
+(function () {
+  "use strict";
+
+  function now() { return performance.timeOrigin + performance.now(); }
+
+  function mount(container, src, options) {
+    var opts = Object.assign({ reconnectMs: 3000, loadTimeoutMs: 10000, stallMs: 2000 }, options || {});
+    var iframe = document.createElement("iframe");
+    iframe.className = "psn-view";
+    iframe.title = "3D view";
+    iframe.setAttribute("tabindex", "-1");
+    iframe.setAttribute("aria-hidden", "true");
+    iframe.setAttribute("allow", "");
+    iframe.style.cssText = "border:0;width:100%;height:100%;display:block;pointer-events:none;";
+    var state = { latest: null, connected: false, live: false, reloads: 0, loadedAt: now(),
+                  lostAt: null, destroyed: false, history: [] };
+
+    function status() {
+      if (opts.onStatus) opts.onStatus({ connected: state.connected, reloads: state.reloads });
+    }
+    iframe.addEventListener("psn-pose", function (ev) {
+      state.latest = ev.detail;
+      if (opts.onPose) opts.onPose(ev.detail);
+    });
+    iframe.addEventListener("psn-view-status", function (ev) {
+      state.connected = !!ev.detail.connected;
+      state.lostAt = state.connected ? null : now();
+      status();
+    });
+    // Our page keeps focus even if something hands it to the view.
+    iframe.addEventListener("focus", function () { iframe.blur(); window.focus(); });
+
+    function reload() {
+      if (state.destroyed) return;
+      state.reloads += 1;
+      state.connected = false;
+      state.latest = null;
+      state.loadedAt = now();
+      state.lostAt = null;
+      iframe.src = src;  // a fresh page: a fresh socket and a full scene replay
+      status();
+    }
+
+    var timer = setInterval(function () {
+      if (state.destroyed || document.hidden) return;
+      var t = now();
+      var neverConnected = !state.connected && state.lostAt === null &&
+        t - state.loadedAt > opts.loadTimeoutMs;
+      var lost = !state.connected && state.lostAt !== null && t - state.lostAt > opts.reconnectMs;
+      var stalled = state.live && state.connected &&
+        t - (state.latest ? state.latest.receivedAt : state.loadedAt) > opts.stallMs;
+      if (neverConnected || lost || stalled) reload();
+    }, 500);
+
+    iframe.src = src;
+    container.appendChild(iframe);
+
+    return {
+      iframe: iframe,
+      latestPose: function () { return state.latest; },
+      isConnected: function () { return state.connected; },
+      reloads: function () { return state.reloads; },
+      setLive: function (live) {
+        state.live = !!live;
+        if (state.live && state.latest === null) state.loadedAt = now();
+      },
+      reload: reload,
+      destroy: function () {
+        state.destroyed = true;
+        clearInterval(timer);
+        iframe.remove();
+      },
+    };
+  }
+
+  window.PsnView = { mount: mount, now: now };
+})();
