@@ -9,20 +9,28 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from analysis.gains import EVALUATION_LABEL, METRICS, Results  # noqa: E402
+from analysis.gains import EVALUATION_LABEL, METRICS, Results
 
 CONDITION_LABEL = {"none": "Self-practice", "blended": "Blended SA", "psn": "PSN"}
 CONDITION_COLOR = {"none": "#1f3b73", "blended": "#e69f00", "psn": "#009e73"}
 PHASE_COLOR = {"baseline": "#eeeeee", "practice": "#fff3d6", "evaluation": "#e3f1ea",
                "evaluation_ood": "#dde8f6", "calibration": "#f2e6f7"}
+
+
+def _subplots(nrows: int, ncols: int, figsize: tuple[float, float],
+              **kw: object) -> tuple[Figure, np.ndarray]:
+    """A figure on the Agg canvas, not registered with pyplot: nothing is shown or kept alive
+    behind the caller's back (a notebook displays the returned Figure itself)."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=False, **kw)
 
 
 def _label(c: str) -> str:
@@ -33,7 +41,7 @@ def _color(c: str) -> str:
     return CONDITION_COLOR.get(c, "#777777")
 
 
-def _bars(ax: plt.Axes, summ: pd.DataFrame, tests: pd.DataFrame, conditions: Sequence[str],
+def _bars(ax: Axes, summ: pd.DataFrame, tests: pd.DataFrame, conditions: Sequence[str],
           title: str, ylabel: str, use_holm: bool) -> None:
     """Bars of mean +/- SE, with a bracket and stars over every significant pair (Welch)."""
     s = summ.set_index("condition").reindex(conditions)
@@ -41,7 +49,8 @@ def _bars(ax: plt.Axes, summ: pd.DataFrame, tests: pd.DataFrame, conditions: Seq
     ax.bar(xs, s["mean"], yerr=s["se"], capsize=4, color=[_color(c) for c in conditions],
            edgecolor="black", linewidth=0.6)
     ax.axhline(0, color="black", linewidth=0.6)
-    ax.set_xticks(xs, [_label(c) for c in conditions], fontsize=8)
+    ax.set_xticks(xs, [_label(c).replace(" ", "\n").replace("-", "-\n") for c in conditions],
+                  fontsize=8)
     ax.set_title(title, fontsize=10)
     ax.set_ylabel(ylabel, fontsize=8)
     tops = (s["mean"] + s["se"].fillna(0)).to_numpy(dtype=float)
@@ -73,7 +82,7 @@ def gain_bars(results: Results, conditions: Sequence[str], evaluation: str = "ev
     gs = results.gain_summary[results.gain_summary["evaluation"] == evaluation]
     metrics = list(metrics or [m for m in METRICS if m in set(gs["metric"])])
     n = len(metrics) + int(with_safety)
-    fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 3.2), squeeze=False)
+    fig, axes = _subplots(1, n, (2.6 * n, 3.2))
     tests = results.tests
     for ax, m in zip(axes[0], metrics, strict=False):
         meta = METRICS[m]
@@ -108,18 +117,28 @@ def _extent(x: np.ndarray, y: np.ndarray, pad: float = 0.05) -> tuple[float, flo
     return x0 - px, x1 + px, y0 - py, y1 + py
 
 
+PARKING_REGION = (-10.0, 16.0, -1.0, 8.0)  # x0, x1, y0, y1: the parking zone beside the gap
+
+
 def phi_zpd_map(samples: pd.DataFrame, task: str, bins: int = 80,
-                outline: Sequence[np.ndarray] | None = None) -> Figure:
+                outline: Sequence[np.ndarray] | None = None,
+                region: tuple[float, float, float, float] | None = None) -> Figure:
     """Fig. 3 / 4 (left): mean logged phi_zpd per cell of the plane (racing: over the track;
-    parking: over the approach states near the spot), with speed as a second panel."""
+    parking: over the approach states near the spot, `region` PARKING_REGION by default),
+    with phi_zpd against speed as a second panel."""
     s = samples.dropna(subset=["phi_zpd"])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    if region is None and task == "parking":
+        region = PARKING_REGION
+    if region is not None:
+        s = s[s["x"].between(region[0], region[1]) & s["y"].between(region[2], region[3])]
+    fig, axes = _subplots(1, 2, (11, 4.2))
+    axes = axes[0]
     if len(s) == 0:
         for ax in axes:
             ax.text(0.5, 0.5, "no phi_zpd logged", ha="center", transform=ax.transAxes)
         return fig
     x, y = s["x"].to_numpy(float), s["y"].to_numpy(float)
-    ext = _extent(x, y)
+    ext = region or _extent(x, y)
     phi = _binned_mean(x, y, s["phi_zpd"].to_numpy(float), bins, ext)
     im = axes[0].imshow(phi, origin="lower", extent=ext, cmap="RdYlGn", vmin=0, vmax=1,
                         aspect="equal", interpolation="nearest")
@@ -139,6 +158,8 @@ def phi_zpd_map(samples: pd.DataFrame, task: str, bins: int = 80,
         axes[1].axis("off")
     for line in outline or ():
         axes[0].plot(line[:, 0], line[:, 1], color="black", linewidth=0.6)
+    axes[0].set_xlim(ext[0], ext[1])
+    axes[0].set_ylim(ext[2], ext[3])
     axes[0].set_xlabel("x (m)")
     axes[0].set_ylabel("y (m)")
     fig.tight_layout()
@@ -151,12 +172,16 @@ def trajectories(samples: pd.DataFrame, trials: pd.DataFrame, conditions: Sequen
     """Paths of `phase` trials per condition (one panel each) over the region every trial
     drove (grey: where all the given samples are)."""
     info = trials.set_index("trial_id")[["condition", "phase", "included"]]
-    fig, axes = plt.subplots(1, len(conditions), figsize=(4.2 * len(conditions), 4.0),
-                             squeeze=False, sharex=True, sharey=True)
+    x, y = samples["x"].to_numpy(float), samples["y"].to_numpy(float)
+    ext = _extent(x, y) if len(samples) else (0.0, 1.0, 0.0, 1.0)
+    k = len(conditions)
+    if (ext[1] - ext[0]) > 4 * (ext[3] - ext[2]):  # a long street: one panel per row
+        fig, axes = _subplots(k, 1, (11.0, 0.8 + 1.1 * k), sharex=True, sharey=True)
+        axes = axes.reshape(1, k)
+    else:
+        fig, axes = _subplots(1, k, (4.2 * k, 4.0), sharex=True, sharey=True)
     if len(samples) == 0:
         return fig
-    x, y = samples["x"].to_numpy(float), samples["y"].to_numpy(float)
-    ext = _extent(x, y)
     density, _, _ = np.histogram2d(x, y, bins=120, range=[[ext[0], ext[1]], [ext[2], ext[3]]])
     for ax, cond in zip(axes[0], conditions, strict=True):
         ax.imshow(np.log1p(density.T), origin="lower", extent=ext, cmap="Greys", alpha=0.35,
@@ -168,8 +193,10 @@ def trajectories(samples: pd.DataFrame, trials: pd.DataFrame, conditions: Sequen
         for _tid, g in samples[samples["trial_id"].isin(ids)].groupby("trial_id"):
             ax.plot(g["x"], g["y"], color=_color(cond), linewidth=0.7, alpha=0.6)
         ax.set_title(f"{_label(cond)}: {phase} trials (n={len(ids)})", fontsize=10)
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
         ax.set_xlabel("x (m)")
-    axes[0][0].set_ylabel("y (m)")
+        ax.set_ylabel("y (m)")
     fig.tight_layout()
     return fig
 
@@ -179,7 +206,7 @@ def learning_curves(trials: pd.DataFrame, metrics: Sequence[str],
     """Mean +/- SE of each metric per protocol trial (seq), one line per condition, phases
     shaded: how performance moves from baseline through practice to evaluation."""
     t = trials[trials["included"]]
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.2), squeeze=False)
+    fig, axes = _subplots(1, len(metrics), (3.6 * len(metrics), 3.2))
     phases = t.groupby("seq", observed=True)["phase"].first().astype(str)
     for ax, m in zip(axes[0], metrics, strict=True):
         for seq, ph in phases.items():
@@ -200,7 +227,7 @@ def learning_curves(trials: pd.DataFrame, metrics: Sequence[str],
             ax.set_ylabel(meta.unit, fontsize=8)
         ax.set_xticks(list(phases.index), [str(int(i) + 1) for i in phases.index], fontsize=7)
     axes[0][0].legend(fontsize=7, loc="best")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=PHASE_COLOR[p]) for p in
+    handles = [Rectangle((0, 0), 1, 1, color=PHASE_COLOR[p]) for p in
                dict.fromkeys(phases) if p in PHASE_COLOR]
     fig.legend(handles, list(dict.fromkeys(phases)), loc="upper right", fontsize=7, ncol=4,
                frameon=False)

@@ -263,24 +263,27 @@ def _racing_trial(n: int, hz: float, rng: np.random.Generator, skill: float) -> 
 
 
 def _parking_trial(n: int, hz: float, rng: np.random.Generator, skill: float) -> dict:
-    """Approach along the lane to a stop point beside the spot (the end of the approach phase,
-    which varies), then reverse into the spot at the origin (heading +x)."""
+    """Approach along the right lane to a stop point beside the gap (the end of the approach
+    phase, which varies), then reverse into the spot. The layout is server/sim/parking.py's:
+    approach from x = -45 m on the lane at y = 4.15 m, spot centre (0, 1.2) heading +x."""
     t = np.arange(n) / hz
     u = np.minimum(t / (t[-1] + 1e-9) * (1.2 + skill), 1.0)  # progress of the manoeuvre
-    x0, y0 = rng.uniform(-16, -9), rng.uniform(3.0, 4.5)
-    xe, ye = rng.uniform(3, 13), rng.uniform(2.2, 6.5)  # approach end state
+    x0, y0 = -45.0 + rng.uniform(-1, 1), 4.15 + rng.uniform(-0.3, 0.3)
+    xe, ye = rng.uniform(2, 12), rng.uniform(3.2, 4.8)  # approach end state
     a = np.clip(u / 0.55, 0, 1)
     b = np.clip((u - 0.55) / 0.45, 0, 1)
     sa = 0.5 - 0.5 * np.cos(np.pi * a)
     sb = 0.5 - 0.5 * np.cos(np.pi * b)
+    spot_y = 1.2
     x = np.where(u < 0.55, x0 + (xe - x0) * sa, xe * (1 - sb))
-    y = np.where(u < 0.55, y0 + (ye - y0) * sa, ye * (1 - sb) ** 2 * (3 - 2 * (1 - sb))
+    y = np.where(u < 0.55, y0 + (ye - y0) * sa,
+                 spot_y + (ye - spot_y) * (1 - sb) ** 2 * (3 - 2 * (1 - sb))
                  + rng.normal(0, 0.15 * (1 - skill)) * np.sin(np.pi * sb))
     yaw = np.arctan2(np.gradient(y), np.gradient(x) + 1e-9)
     yaw = np.where(u < 0.55, yaw, yaw + np.pi)  # reversing: the car faces +x
     speed = np.hypot(np.gradient(x), np.gradient(y)) * hz
     # highest learnability directly in front of the target spot (Sec. 6.2, Fig. 4)
-    phi = np.clip(0.1 + 0.85 * np.exp(-((x - 7) ** 2 / 12 + (y - 3.0) ** 2 / 2)), 0, 1)
+    phi = np.clip(0.1 + 0.85 * np.exp(-((x - 5) ** 2 / 10 + (y - 3.6) ** 2 / 0.8)), 0, 1)
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 
 
@@ -340,3 +343,16 @@ def _write_samples(engine: Engine, spec: SynthSpec, trials: list[dict], order: l
 def samples_per_trial_for(total: int, participants: int, trials_per_participant: int) -> int:
     """Ticks per trial so that the study has about `total` samples."""
     return max(1, math.ceil(total / (participants * trials_per_participant)))
+
+
+def make_database(url: str, *specs: SynthSpec) -> list[SynthResult]:
+    """Migrate the database at `url` (server.storage.db.upgrade) and write one generated study
+    per spec into it."""
+    from server.storage.db import make_engine, upgrade
+
+    upgrade(url)
+    engine = make_engine(url)
+    try:
+        return [write_study(engine, s) for s in (specs or (SynthSpec(),))]
+    finally:
+        engine.dispose()

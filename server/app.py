@@ -7,6 +7,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request, Response
+from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from server import __version__
@@ -61,6 +62,10 @@ def create_app(with_view: bool = True) -> FastAPI:
     from server.stream.proxy import make_view_router
 
     app.include_router(make_view_router(lambda token: app.state.live.port_of(token)))
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> FileResponse:
+        return FileResponse(ROOT / "web" / "static" / "favicon.svg", media_type="image/svg+xml")
+
     app.mount("/static", StaticFiles(directory=ROOT / "web" / "static"), name="static")
     log.info("app created", extra={"fields": {"database": settings.database_url.split("://")[0]}})
     return app

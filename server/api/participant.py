@@ -18,7 +18,7 @@ from server.config import ROOT
 from server.storage import db, repo
 from server.storage.models import Participant
 from server.study import engine
-from server.study.live import Live
+from server.study.live import Live, TrialStartError
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["participant"])
@@ -48,8 +48,10 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
-    running = s.runner is not None and s.runner.alive
+    running = s.runner is not None and s.runner.alive and not s.ending
     out = engine.view(session, ctx, live=running)
+    if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
+        live.warm(s)
     out["view_url"] = f"/view/{s.view_token}/" if live.with_view else None
     out["paused_by_experimenter"] = s.paused_by_experimenter
     out["excluded"] = p.excluded
@@ -118,7 +120,11 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
             raise HTTPException(403, "only bot sessions may change the time scale")
         s.time_scale = scale
         pid = p.id
-    live.start_trial(pid)
+    try:
+        live.start_trial(pid)
+    except TrialStartError as exc:
+        raise HTTPException(503, f"The trial could not start: {exc}. Please tell the "
+                            "researcher.") from None
     with db.session_scope() as session:
         return _view(request, session, session.get(Participant, pid))
 
@@ -226,7 +232,7 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             if r is not None and r.alive:
                 st = r.status
                 await ws.send_json({
-                    "type": "status", "phase": "paused" if r.paused else st.phase,
+                    "type": "status", "trial_id": r.cfg.trial_id, "phase": "paused" if r.paused else st.phase,
                     "countdown": round(st.countdown, 2), "t": round(st.t, 3),
                     "speed": round(st.speed, 2), "collisions": st.collisions,
                     "seq": st.seq, "tick": st.tick, "watchdog": st.watchdog,

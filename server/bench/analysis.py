@@ -19,8 +19,6 @@ TRIALS = 10  # the parking protocol: 2 baseline, 4 practice, 2 evaluation, 2 out
 
 
 def main(samples: int = 6_500_000, json_out: bool = False, keep: Path | None = None) -> dict:
-    import matplotlib.pyplot as plt
-
     import analysis
     from analysis.gains import analyse
     from analysis.report import figure_samples, make_figures
@@ -52,7 +50,6 @@ def main(samples: int = 6_500_000, json_out: bool = False, keep: Path | None = N
         figs = make_figures(data, results, fig_samples)
         for fig in figs.values():  # rendering is part of the cost
             fig.canvas.draw()
-        plt.close("all")
         t_figures = time.perf_counter() - t0
         size_mb = path.stat().st_size / 1e6
     total = t_load + t_analyse + t_figures

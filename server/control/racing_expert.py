@@ -13,7 +13,7 @@ import numpy as np
 from server.control.pid import PID, pedals
 from server.control.pure_pursuit import pure_pursuit_delta, steer_command
 from server.control.route_planner import Route
-from server.sim.vehicle import DEFAULT_PARAMS, VX, VY, YAW_RATE, G, VehicleParams, X, Y
+from server.sim.vehicle import DEFAULT_PARAMS, V_GEAR, VX, VY, YAW_RATE, G, VehicleParams, X, Y
 
 SEARCH_WINDOW = 40  # waypoints searched ahead of the last match each tick (1 m apart)
 BRAKE_PREVIEW = 120  # waypoints over which the braking envelope is taken
@@ -23,6 +23,9 @@ PEAK_SLIP_SHARE = 0.8  # of the slip angle at the tyre force peak
 YAW_DAMPING = 0.08  # s: road-wheel angle per unit yaw-rate error
 YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
 PEDAL_RATE = 3.0  # 1/s: fastest pedal change
+GRIP_LIMITS = True
+LATERAL_GAIN = 0.01  # rad of road-wheel angle per m off the route
+MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
 
 
 class RouteFollower:
@@ -51,6 +54,7 @@ class RouteFollower:
         self._prev = np.arange(BRAKE_PREVIEW)
         self._a_brake = BRAKE_G * params.mu * G
         self._last = np.zeros((len(routes), 2))
+        self.lateral = np.zeros(len(routes))
 
     def progress(self) -> np.ndarray:
         """Index of the waypoint each car has reached."""
@@ -64,17 +68,27 @@ class RouteFollower:
         d2 = ((cand - s[:, None, :2]) ** 2).sum(-1)
         self.idx = win[rows, np.argmin(d2, axis=1)]
         v = np.hypot(s[:, VX], s[:, VY])
-        ld = self.lookahead_m + self.lookahead_s * v
+        ld = np.maximum(self.lookahead_m, self.lookahead_s * v)
         ti = np.minimum(self.idx + np.ceil(ld / self.spacing).astype(int), self.pts.shape[1] - 1)
         target = self.pts[rows, ti, :2]
+        # signed offset from the route (positive left), for the lateral-error feedback
+        nxt = self.pts[rows, np.minimum(self.idx + 1, self.pts.shape[1] - 1), :2]
+        here = self.pts[rows, self.idx, :2]
+        tang = nxt - here
+        tang /= np.maximum(np.hypot(tang[:, 0], tang[:, 1]), 1e-9)[:, None]
+        rel = s[:, :2] - here
+        self.lateral = tang[:, 0] * rel[:, 1] - tang[:, 1] * rel[:, 0]
         steer = self._steer(s, target, v)
         # braking envelope: the fastest speed now from which every later reference is reachable
         pj = np.minimum(self.idx[:, None] + self._prev, self.pts.shape[1] - 1)
         vj = self.pts[rows[:, None], pj, 2] * self.speed_scale
         dist = self._prev * self.spacing
-        v_ref = np.sqrt(vj**2 + 2.0 * self._a_brake * dist).min(axis=1)
+        v_ref = np.maximum(np.sqrt(vj**2 + 2.0 * self._a_brake * dist).min(axis=1), MIN_SPEED)
         throttle, brake = pedals(self.pid(v_ref - v, self.dt))
-        throttle, brake = self._grip_limits(s, v, throttle, brake)
+        # near standstill the brake pedal means reverse (server/sim/vehicle.py): never use it
+        brake = np.where(s[:, VX] < 2.0 * V_GEAR + 0.5, 0.0, brake)
+        if GRIP_LIMITS:
+            throttle, brake = self._grip_limits(s, v, throttle, brake)
         # ease off the pedals: a sudden release shifts grip between the axles and spins the car
         step = PEDAL_RATE * self.dt
         throttle = np.clip(throttle, self._last[:, 0] - step, self._last[:, 0] + step)
@@ -92,6 +106,8 @@ class RouteFollower:
         # damp harder when the car rotates faster than the arc asks (oversteer)
         over = np.sign(s[:, YAW_RATE]) * -r_err > 0
         delta = delta + np.where(over, YAW_DAMPING_OVER, YAW_DAMPING) * r_err
+        # pure pursuit is kinematic: at racing speeds the tyres' slip makes it run wide
+        delta = delta - LATERAL_GAIN * self.lateral
         # never ask the front tyres for more than their peak slip: past it (Pacejka C > 1) the
         # force falls off and more lock only ploughs on
         vxe = np.maximum(np.abs(s[:, VX]), 1.0)

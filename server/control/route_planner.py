@@ -9,6 +9,7 @@ expert's speed, which the PID follows."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -42,15 +43,17 @@ def resample(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
 
 def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
                start_index: int | None = None, beyond_m: float = 120.0,
-               join_m: float = 25.0, spacing: float = 1.0) -> Route:
+               join_m: float = 25.0, spacing: float = 1.0, closed: bool | None = None
+               ) -> Route:
     """Waypoints from `car_xy` along `line` (N, >= 3: x, y, speed) to `line[goal_index]`.
 
-    A closed line (a lap) wraps around; an open one stops at its end."""
+    A closed line (a lap) wraps around; an open one stops at its end. `closed` = None guesses
+    from the gap between the line's ends."""
     line = np.asarray(line, dtype=float)
     if line.ndim != 2 or line.shape[1] < 3 or len(line) < 2:
         raise ValueError("line must be (N, >= 3): x, y, speed")
     n = len(line)
-    closed = is_closed(line)
+    closed = is_closed(line) if closed is None else closed
     i0 = nearest_index(line, car_xy) if start_index is None else int(start_index)
     gi = int(goal_index)
     if closed:
@@ -72,3 +75,16 @@ def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
     out, s2 = resample(pts, spacing)
     length = float(s2[ahead])
     return Route(out, int(round(length / spacing)), length, spacing)
+
+
+def clamp_to_corridor(line: np.ndarray, track: Any, margin: float) -> np.ndarray:
+    """The line (N, >= 2) with every point pulled back inside the track edges less `margin`,
+    as a road-graph planner keeps its waypoints on the lanes. `track` is a `server.sim.track.
+    Track` (centreline, normals, widths, `project`)."""
+    out = np.asarray(line, dtype=float).copy()
+    idx, d = track.project(out[:, :2])
+    lo = -track.w_right[idx] + margin
+    hi = track.w_left[idx] - margin
+    dc = np.clip(d, lo, hi)
+    out[:, :2] += (dc - d)[:, None] * track.normal_left[idx]
+    return out

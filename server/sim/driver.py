@@ -26,6 +26,7 @@ class PathFollower:
     preview: float = 0.35  # [s]
     k_speed: float = 0.8  # [1/s] acceleration per m/s of speed error, in g
     window: int = 60
+    k_yaw: float = 0.08  # [rad per rad/s] yaw-rate damping gain
 
     def __post_init__(self) -> None:
         self.path = np.asarray(self.path, float)
@@ -72,6 +73,9 @@ class PathFollower:
         dist = np.maximum(np.hypot(dx, dy), 1e-3)
         delta = np.arctan(2.0 * p.wheelbase * np.sin(alpha) / dist)
         delta = np.where(reverse, -delta, delta)
+        # yaw-rate damping: countersteer when the car rotates faster than the path asks for
+        kap = 2.0 * np.sin(alpha) / dist
+        delta = delta - self.k_yaw * (S[:, 5] - S[:, VX] * kap) * np.where(reverse, 0.0, 1.0)
         lock = p.delta_max / (1.0 + (np.abs(S[:, VX]) / p.v_steer) ** 2)
         steer = np.clip(delta / lock, -1.0, 1.0)
         pv = idx + np.round(self.preview * np.maximum(v, 1.0) / self.ds).astype(int)
@@ -80,7 +84,9 @@ class PathFollower:
         signed_v = S[:, VX]
         err = np.where(reverse, signed_v - v_ref, v_ref - signed_v)  # > 0: speed up
         a = self.k_speed * err
-        fwd_pedal = np.clip(a, 0.0, 1.0)
+        # no more throttle than the rear tyres can take beside the cornering force
+        lat = np.abs(S[:, VX] * S[:, 5]) / (p.mu * 9.81)
+        fwd_pedal = np.clip(a, 0.0, 1.0) * np.clip(1.5 * (1.0 - lat * lat), 0.0, 1.0)
         brk_pedal = np.clip(-a, 0.0, 1.0)
         throttle = np.where(reverse, brk_pedal, fwd_pedal)
         brake = np.where(reverse, fwd_pedal, brk_pedal)  # brake drives in reverse

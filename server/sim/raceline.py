@@ -9,41 +9,43 @@ Velocity profile on a line with curvature kappa_i and spacing ds_i, grip a_max =
     v_corner_i = sqrt(a_max / |kappa_i|)                      (capped at v_cap)
     forward pass  v_{i+1}^2 <= v_i^2 + 2 ds_i a_acc(v_i) sqrt(1 - (v_i^2 kappa_i / a_max)^2)
     backward pass v_i^2     <= v_{i+1}^2 + 2 ds_i a_brk sqrt(1 - (v_{i+1}^2 kappa_{i+1} / a_max)^2)
-with a_acc(v) = (min(F_trac, P / v) - drag(v)) / m and a_brk = min(F_brake / m, a_max): the
+with a_acc(v) = (min(F_trac, P / v) - drag(v)) / m and a_brk = brake_share min(F_brake / m,
+a_max) (a margin: braking loads the front and lightens the rear axle): the
 friction circle shared between cornering and accelerating or braking. The loop is closed by
 running the passes over the lap twice."""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy import sparse
-from scipy.optimize import lsq_linear
 
 from server.sim.track import Track
 from server.sim.vehicle import G, VehicleParams
 
 
 def min_curvature_offsets(track: Track, margin: float) -> np.ndarray:
-    """Offsets (N,) of the minimum-curvature line within `margin` of the edges."""
+    """Offsets (N,) of the minimum-curvature line within `margin` of the edges: a sparse convex
+    QP (pentadiagonal Hessian) solved with IPOPT through casadi."""
+    import casadi as ca
+
     n = track.n
     nl = track.normal_left
     c = track.centerline
-    rows, cols, vals = [], [], []
-    for i in range(n):  # second difference of p, component-wise: rows 2i (x) and 2i+1 (y)
-        for k, w in ((i - 1, 1.0), (i, -2.0), (i + 1, 1.0)):
-            j = k % n
-            for comp in (0, 1):
-                rows.append(2 * i + comp)
-                cols.append(j)
-                vals.append(w * nl[j, comp])
-    M = sparse.csr_matrix((vals, (rows, cols)), shape=(2 * n, n))
-    d2c = (np.roll(c, -1, axis=0) - 2 * c + np.roll(c, 1, axis=0)).reshape(-1)
+    a = ca.SX.sym("a", n)
+    px = ca.DM(c[:, 0]) + a * ca.DM(nl[:, 0])
+    py = ca.DM(c[:, 1]) + a * ca.DM(nl[:, 1])
+    idx_n, idx_p = np.roll(np.arange(n), -1), np.roll(np.arange(n), 1)
+    d2x = px[idx_n.tolist()] - 2 * px + px[idx_p.tolist()]
+    d2y = py[idx_n.tolist()] - 2 * py + py[idx_p.tolist()]
+    obj = ca.sumsqr(d2x) + ca.sumsqr(d2y)
     lo = -track.w_right + margin
     hi = track.w_left - margin
     if np.any(lo >= hi):
         raise ValueError("margin leaves no room on the track")
-    res = lsq_linear(M, -d2c, bounds=(lo, hi), method="trf", lsmr_tol="auto", max_iter=2000)
-    return np.clip(res.x, lo, hi)
+    solver = ca.nlpsol("mincurv", "ipopt", {"x": a, "f": obj},
+                       {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
+                        "ipopt.hessian_constant": "yes", "ipopt.jac_c_constant": "yes"})
+    res = solver(x0=np.zeros(n), lbx=lo, ubx=hi)
+    return np.clip(np.asarray(res["x"]).reshape(-1), lo, hi)
 
 
 def line_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +59,7 @@ def line_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
-                  v_cap: float | None = None) -> np.ndarray:
+                  v_cap: float | None = None, brake_share: float = 0.8) -> np.ndarray:
     """Friction-limited speed (N,) along the closed line `xy` (see module doc)."""
     p = params
     kappa, ds = line_curvature(xy)
@@ -72,7 +74,7 @@ def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
                     / p.wheelbase)
         return (drive - 0.5 * p.rho * p.cda * vi * vi - p.c_rr * p.mass * G) / p.mass
 
-    a_brk = min(p.brake_force / p.mass, a_max)
+    a_brk = min(p.brake_force / p.mass, a_max) * brake_share
     for _ in range(2):
         for i in range(n):
             j = (i + 1) % n

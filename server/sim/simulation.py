@@ -103,6 +103,9 @@ class Simulation:
         self.dt = float(dt)
         self.params = task.params
         self.world = World(task.geometry())
+        self._pv = vehicle._param_cache(self.params)
+        self._u = np.zeros((1, 3))
+        self._s = np.zeros((1, 7))
         self._seed = seed
         self.rng = np.random.default_rng(seed)
         self.reset(seed)
@@ -128,18 +131,29 @@ class Simulation:
 
     def step(self, control: np.ndarray) -> StepInfo:
         """Advance one tick. After the task is done the state is frozen and `done` stays True."""
-        u = vehicle.clamp_control(np.asarray(control, dtype=np.float64).reshape(3))
+        if self.done:
+            return self._last
+        u = np.asarray(control, dtype=np.float64)
+        if u.shape != (3,):
+            raise ValueError(f"control must be (steer, throttle, brake), got shape {u.shape}")
+        self._u[0] = u
+        vehicle._clamp_rows(self._u, self._u)
         s0 = self.state
-        s1 = vehicle.step(s0, u, self.params, self.dt)
-        s1, touching = self._resolve(s0, s1)
-        onset = touching and not self.in_contact
+        self._s[0] = s0
+        vehicle.step_rows(self._s, self._u, self._pv, self.dt, self._s)  # one vehicle.step
+        s1 = self._s[0].copy()
+        s1, penetrating, near = self._resolve(s0, s1)
+        # an onset needs a real penetration; contact persists while within CONTACT_SLOP
+        touching = penetrating or (self.in_contact and near)
+        onset = penetrating and not self.in_contact
         self.collisions += int(onset)
         self.in_contact = touching
         self.tick += 1
+        s1.flags.writeable = False  # shared with StepInfo; the sim never edits it in place
         self.state = s1
         outcome, done = self.task.update(self.progress, s0, s1, self.tick, self.dt)
         self.done = self.done or done
-        self._last = StepInfo(s1.copy(), self.tick, self.tick * self.dt, onset, touching,
+        self._last = StepInfo(s1, self.tick, self.tick * self.dt, onset, touching,
                               self.collisions, self.done, outcome)
         return self._last
 
@@ -147,8 +161,9 @@ class Simulation:
     def last(self) -> StepInfo:
         return self._last
 
-    def _resolve(self, s0: np.ndarray, s1: np.ndarray) -> tuple[np.ndarray, bool]:
-        s1 = s1.copy()
+    def _resolve(self, s0: np.ndarray, s1: np.ndarray) -> tuple[np.ndarray, bool, bool]:
+        """Sweep and push out; returns the new state, whether the body penetrated an obstacle,
+        and whether one is within CONTACT_SLOP."""
         # sweep: if the centre's path crosses an obstacle face, stop the centre before it
         hit = self.world.ray((s0[X], s0[Y]), (s1[X], s1[Y]))
         swept = hit is not None
@@ -158,11 +173,13 @@ class Simulation:
             s1[Y] = s0[Y] + frac * (s1[Y] - s0[Y])
         contacts = self.world.contacts(s1[X], s1[Y], s1[YAW])
         if not contacts and not swept:
-            return s1, False
+            return s1, False, False
+        penetrated = swept
         for _ in range(4):  # push out; a corner in two walls needs more than one pass
             deepest = max(contacts, key=lambda c: c.depth) if contacts else None
             if deepest is None or deepest.depth <= 0.0:
                 break
+            penetrated = True
             nx, ny = deepest.normal
             s1[X] += nx * (deepest.depth + PUSH_MARGIN)
             s1[Y] += ny * (deepest.depth + PUSH_MARGIN)
@@ -170,7 +187,7 @@ class Simulation:
             contacts = self.world.contacts(s1[X], s1[Y], s1[YAW])
         if swept and hit is not None:
             self._bounce(s1, hit[2][0], hit[2][1])
-        return s1, True
+        return s1, penetrated, True
 
     @staticmethod
     def _bounce(s: np.ndarray, nx: float, ny: float) -> None:

@@ -17,17 +17,21 @@ Reverse (keyboard-friendly, like most driving games; stateless, so snapshots sta
         brake brakes;
     moving backward (vx < -V_GEAR) or stopped with brake > throttle: brake drives in reverse
         (force `reverse_force`, tapering to 0 at `reverse_top_speed`), throttle brakes.
-So "arrow down" brakes, then reverses once the car is (almost) stopped.
+So "arrow down" brakes, then reverses once the car is stopped (braking never overshoots
+through zero speed, so the car does stop first).
 
 Equations (explicit Euler with `substeps` per control tick), delta = steering angle:
     delta_cmd = steer * delta_max / (1 + (|vx| / v_steer)^2)      speed-sensitive ratio
     d(delta)/dt = clip((delta_cmd - delta) / dt, -delta_rate, delta_rate)
     slip angles  a_f = delta - atan((vy + lf r) / |vx|_eps),  a_r = -atan((vy - lr r) / |vx|_eps)
-    loads        Fz_f = m g lr / L,  Fz_r = m g lf / L
+    loads        Fz_f = m g lr / L - dFz,  Fz_r = m g lf / L + dFz,  dFz = (drive - F_res) h_cg / L
     longitudinal Fx_r = drive - brake_r (rear-wheel drive), Fx_f = -brake_f, each |Fx| <= mu Fz
-        drive = throttle * min(F_trac, P_max / max(vx, 1))
+        drive = throttle * min(F_trac, P_max / max(vx, 1)), limited to tc * mu Fz_r (traction
+        control, so that full throttle does not spin the car; lifting or braking mid-corner can)
     friction circle  D_i = sqrt((mu Fz_i)^2 - Fx_i^2)
-    Pacejka (simple) Fy_i = D_i sin(C atan(B a_i))        (falls off past the peak: spins)
+    Pacejka (simple) Fy_i = D_i sin(C atan(B_i a_i))      (falls off past the peak: spins)
+    (rear tyres wider: mu_rear > mu, B_rear > B, so the car understeers at the limit unless it
+    is braked or lifted mid-corner)
     vx' = (Fx_r + Fx_f cos(delta) - Fy_f sin(delta) - F_drag - F_roll) / m + vy r
     vy' = (Fy_r + Fx_f sin(delta) + Fy_f cos(delta)) / m - vx r
     r'  = (lf (Fy_f cos(delta) + Fx_f sin(delta)) - lr Fy_r) / Iz
@@ -51,7 +55,7 @@ STATE_DIM = 7
 STATE_NAMES = ("x", "y", "yaw", "vx", "vy", "yaw_rate", "steer")
 CONTROL_NAMES = ("steer", "throttle", "brake")
 G = 9.81
-V_GEAR = 0.3  # |vx| below which the car counts as stopped for the reverse convention [m/s]
+V_GEAR = 0.05  # |vx| at or below which the car counts as stopped (reverse convention) [m/s]
 
 
 @dataclass(frozen=True)
@@ -65,13 +69,15 @@ class VehicleParams:
     iz: float = 2100.0  # yaw inertia [kg m^2]
     lf: float = 1.2  # CoG to front axle [m]
     lr: float = 1.4  # CoG to rear axle [m]
-    mu: float = 1.3  # tyre-road friction (sticky road tyres)
-    pac_b: float = 10.0  # Pacejka stiffness factor
-    pac_c: float = 1.6  # Pacejka shape factor (> 1: force falls off past the peak slip)
+    mu: float = 1.3  # tyre-road friction (sticky road tyres), front
+    mu_rear: float = 1.5  # rear (wider tyres)
+    pac_b: float = 10.0  # Pacejka stiffness factor, front
+    pac_b_rear: float = 12.0  # rear: stiffer (wider rear tyres): a stable, understeering car
+    pac_c: float = 1.3  # Pacejka shape factor (> 1: force falls ~11 % past the peak slip)
     power: float = 300e3  # peak engine power [W]
     traction_force: float = 12e3  # max drive force at low speed [N]
     brake_force: float = 18e3  # max total brake force [N] (about 1.25 g)
-    brake_front_share: float = 0.6
+    brake_front_share: float = 0.7
     reverse_force: float = 4.5e3  # drive force in reverse [N]
     reverse_top_speed: float = 5.0  # [m/s]
     cda: float = 0.75  # drag area Cd * A [m^2]
@@ -83,6 +89,8 @@ class VehicleParams:
     v_kin_lo: float = 3.0  # below: purely kinematic [m/s]
     v_kin_hi: float = 6.0  # above: purely dynamic [m/s]
     substeps: int = 2  # integration steps per control tick
+    h_cg: float = 0.40  # centre-of-gravity height, for longitudinal load transfer [m]
+    traction_control: float = 0.9  # drive force <= this share of the rear axle's grip
 
     @property
     def wheelbase(self) -> float:
@@ -151,7 +159,7 @@ def paper_state(state: np.ndarray) -> np.ndarray:
 _PARAM_FIELDS = ("mass", "iz", "lf", "lr", "mu", "pac_b", "pac_c", "power", "traction_force",
                  "brake_force", "brake_front_share", "reverse_force", "reverse_top_speed", "cda",
                  "rho", "c_rr", "delta_max", "delta_rate", "v_steer", "v_kin_lo", "v_kin_hi",
-                 "substeps")
+                 "substeps", "h_cg", "traction_control", "pac_b_rear", "mu_rear")
 
 
 def param_vector(params: VehicleParams) -> np.ndarray:
@@ -166,12 +174,14 @@ def step_rows(S: np.ndarray, U: np.ndarray, P: np.ndarray, dt: float, out: np.nd
     Compiled (numba) because a numpy expression per force costs ~1 us each and a tick needs ~60 of
     them; the equations are those of the module docstring, in the same order."""
     m, iz, lf, lr, mu, pb, pc, pw, ftr, fbr, fshare, frev, vrev, cda, rho, crr, dmax, drate, \
-        vsteer, vlo, vhi, nsub = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], P[9], \
-        P[10], P[11], P[12], P[13], P[14], P[15], P[16], P[17], P[18], P[19], P[20], int(P[21])
+        vsteer, vlo, vhi, nsub, hcg, tc = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], \
+        P[9], P[10], P[11], P[12], P[13], P[14], P[15], P[16], P[17], P[18], P[19], P[20], \
+        int(P[21]), P[22], P[23]
+    pbr, mur = P[24], P[25]
     h = dt / nsub
     L = lf + lr
-    mu_f = mu * m * G * lr / L
-    mu_r = mu * m * G * lf / L
+    fzf0 = m * G * lr / L
+    fzr0 = m * G * lf / L
     for i in range(S.shape[0]):
         x, y, psi, vx, vy, r, delta = S[i, 0], S[i, 1], S[i, 2], S[i, 3], S[i, 4], S[i, 5], S[i, 6]
         steer, throttle, brake = U[i, 0], U[i, 1], U[i, 2]
@@ -190,13 +200,18 @@ def step_rows(S: np.ndarray, U: np.ndarray, P: np.ndarray, dt: float, out: np.nd
             fb = pedal_brake * fbr + crr * m * G + 0.5 * rho * cda * vx * vx
             # resistive forces oppose motion but never reverse it within a substep
             fb = -np.sign(vx) * min(fb, m * avx / h)
+            # longitudinal load transfer from the demanded acceleration
+            dfz = (drive + fb) * hcg / L
+            mu_f = mu * max(fzf0 - dfz, 0.1 * fzf0)
+            mu_r = mur * max(fzr0 + dfz, 0.1 * fzr0)
+            drive = min(max(drive, -tc * mu_r), tc * mu_r)  # traction control
             fxr = min(max(drive + fb * (1.0 - fshare), -mu_r), mu_r)
             fxf = min(max(fb * fshare, -mu_f), mu_f)
             vxe = max(avx, 1.0)
             af = delta - np.arctan((vy + lf * r) / vxe)
             ar = -np.arctan((vy - lr * r) / vxe)
             fyf = np.sqrt(max(mu_f * mu_f - fxf * fxf, 0.0)) * np.sin(pc * np.arctan(pb * af))
-            fyr = np.sqrt(max(mu_r * mu_r - fxr * fxr, 0.0)) * np.sin(pc * np.arctan(pb * ar))
+            fyr = np.sqrt(max(mu_r * mu_r - fxr * fxr, 0.0)) * np.sin(pc * np.arctan(pbr * ar))
             cd, sd = np.cos(delta), np.sin(delta)
             vx_new = vx + h * ((fxr + fxf * cd - fyf * sd) / m + vy * r)
             vy_dyn = vy + h * ((fyr + fxf * sd + fyf * cd) / m - vx * r)

@@ -22,6 +22,7 @@ SEGMENT_OVERLAP = 0.15  # each barrier box extends this far past its segment end
 EGO_LIFT = 0.05  # the ego body floats this far above the ground [m]
 MAX_CHILDREN = 16  # createCollisionShapeArray keeps no more
 CONTACT_SLOP = 0.05  # closer than this counts as touching (hysteresis against flicker) [m]
+GRID_CELL = 10.0  # broad-phase cell size [m]
 
 
 @dataclass(frozen=True)
@@ -53,9 +54,16 @@ class World:
         for box in geometry.boxes:
             self._add_boxes([(box.x, box.y, box.yaw,
                               [box.length / 2, box.width / 2, box.height / 2])])
-        self.aabbs = np.array(self._aabbs).reshape(-1, 4)
-        self.bodies = np.array(self._bodies, dtype=np.int64)
         self.reach = float(np.hypot(geometry.car_length, geometry.car_width) / 2 + CONTACT_SLOP)
+        # uniform grid: cell -> obstacle bodies whose box, grown by the car's reach, touches it
+        grid: dict[tuple[int, int], list[int]] = {}
+        for (x0, y0, x1, y1), body in zip(self._aabbs, self._bodies, strict=True):
+            for i in range(int(np.floor((x0 - self.reach) / GRID_CELL)),
+                           int(np.floor((x1 + self.reach) / GRID_CELL)) + 1):
+                for j in range(int(np.floor((y0 - self.reach) / GRID_CELL)),
+                               int(np.floor((y1 + self.reach) / GRID_CELL)) + 1):
+                    grid.setdefault((i, j), []).append(body)
+        self._grid = {k: tuple(v) for k, v in grid.items()}
         half = [geometry.car_length / 2, geometry.car_width / 2, geometry.car_height / 2]
         ego_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         self.ego_half_height = half[2]
@@ -111,20 +119,18 @@ class World:
             self.ego, [x, y, self.ego_half_height + EGO_LIFT],
             [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], physicsClientId=self.cid)
 
-    def near_bodies(self, x: float, y: float) -> np.ndarray:
+    def near_bodies(self, x: float, y: float) -> tuple[int, ...]:
         """Obstacle bodies whose bounding box is within reach of a car centred at (x, y)."""
-        a, r = self.aabbs, self.reach
-        m = (a[:, 0] - r <= x) & (x <= a[:, 2] + r) & (a[:, 1] - r <= y) & (y <= a[:, 3] + r)
-        return self.bodies[m]
+        return self._grid.get((int(x // GRID_CELL), int(y // GRID_CELL)), ())
 
     def contacts(self, x: float, y: float, yaw: float) -> list[Contact]:
         """Contacts (penetrations, and gaps below CONTACT_SLOP) of the ego body at (x, y, yaw)."""
         near = self.near_bodies(x, y)
-        if len(near) == 0:
+        if not near:
             return []
         self.place_ego(x, y, yaw)
         out = []
-        for body in near.tolist():
+        for body in near:
             for cp in p.getClosestPoints(self.ego, body, CONTACT_SLOP, physicsClientId=self.cid):
                 n = cp[7]  # contact normal on B, pointing from B (obstacle) to A (ego)
                 norm = float(np.hypot(n[0], n[1]))

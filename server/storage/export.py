@@ -15,7 +15,6 @@ Folder layout: `manifest.json` (study row, counts, formats, columns) and `<table
 
 from __future__ import annotations
 
-import csv
 import datetime as dt
 import io
 import json
@@ -26,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Connection, Engine, bindparam, text
+from sqlalchemy import Connection, Engine, text
 
 from server.storage.models import SAMPLE_COLUMNS
 
@@ -232,7 +231,11 @@ def sample_chunks(
 ) -> Iterator[pd.DataFrame]:
     """Samples of a study as typed DataFrames of at most `chunk_rows` rows, in (trial_id, tick)
     order. `columns` selects columns (trial_id and tick are always included), `trial_ids`
-    selects trials and `every=k` keeps ticks divisible by k (a uniform subsample)."""
+    selects trials and `every=k` keeps ticks divisible by k (a uniform subsample).
+
+    Read through the driver's own cursor (a server-side cursor on PostgreSQL) in small
+    batches that are turned into numpy columns at once: Python row objects cost ~40x the
+    numbers they hold, so only FETCH_ROWS of them exist at any time."""
     cols = list(SAMPLE_COLUMNS) if columns is None else \
         ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
     unknown = set(cols) - set(SAMPLE_COLUMNS)
@@ -240,41 +243,73 @@ def sample_chunks(
         raise ValueError(f"unknown sample columns {sorted(unknown)}; known: {SAMPLE_COLUMNS}")
     if every < 1:
         raise ValueError("every must be >= 1")
-    select = ", ".join(f"s.{c}" for c in cols)
-    where = ["s.trial_id IN (SELECT id FROM trials WHERE study_id = :sid)"]
-    params: dict[str, Any] = {"sid": study_id}
+    if chunk_rows < 1:
+        raise ValueError("chunk_rows must be >= 1")
+    # Every value put into the SQL is an int, so the statement is safe to render literally.
+    where = [f"s.trial_id IN (SELECT id FROM trials WHERE study_id = {int(study_id)})"]
     if trial_ids is not None:
-        ids = [int(i) for i in trial_ids]
+        ids = sorted({int(i) for i in trial_ids})
         if not ids:
             return
-        where.append("s.trial_id IN :ids")
-        params["ids"] = ids
+        where.append(f"s.trial_id IN ({', '.join(map(str, ids))})")
     if every > 1:
         where.append(f"s.tick % {int(every)} = 0")
-    stmt = text(f"SELECT {select} FROM samples s WHERE {' AND '.join(where)} "
-                "ORDER BY s.trial_id, s.tick")
-    if trial_ids is not None:
-        stmt = stmt.bindparams(bindparam("ids", expanding=True))
-    result = conn.execution_options(stream_results=True, max_row_buffer=chunk_rows).execute(
-        stmt, params)
-    types = {c: SAMPLE_TYPES[c] for c in cols}
-    for part in result.partitions(chunk_rows):
-        yield _typed_samples(part, cols, types)
+    sql = (f"SELECT {', '.join(f's.{c}' for c in cols)} FROM samples s "
+           f"WHERE {' AND '.join(where)} ORDER BY s.trial_id, s.tick")
+    types = [SAMPLE_TYPES[c] for c in cols]
+    parts: list[list[np.ndarray]] = []
+    held = 0
+    for rows in _driver_rows(conn, sql, min(FETCH_ROWS, chunk_rows)):
+        parts.append(_columns(rows, types))
+        held += len(rows)
+        if held >= chunk_rows:
+            yield _frame(parts, cols, types)
+            parts, held = [], 0
+    if parts:
+        yield _frame(parts, cols, types)
 
 
-def _typed_samples(rows: Sequence[Any], cols: list[str], types: dict[str, str]) -> pd.DataFrame:
-    data: dict[str, Any] = {}
-    columns = list(zip(*rows, strict=True)) if rows else [()] * len(cols)
-    for c, values in zip(cols, columns, strict=True):
-        kind = types[c]
+FETCH_ROWS = 5_000
+
+
+def _driver_rows(conn: Connection, sql: str, batch: int) -> Iterator[list[tuple]]:
+    dbapi = conn.connection.driver_connection
+    if conn.dialect.name == "postgresql":  # a named cursor streams from the server
+        cur = dbapi.cursor(name=f"psnlab_export_{id(conn)}")
+    else:
+        cur = dbapi.cursor()
+    try:
+        cur.execute(sql)
+        while rows := cur.fetchmany(batch):
+            yield rows
+    finally:
+        cur.close()
+
+
+def _columns(rows: list[tuple], types: list[str]) -> list[np.ndarray]:
+    arr = np.array(rows, dtype=object)
+    out = []
+    for j, kind in enumerate(types):
+        col = arr[:, j]
         if kind == "int64":
-            data[c] = np.fromiter(values, dtype=np.int64, count=len(values))
-        elif kind == "float64":
-            data[c] = np.array(values, dtype=np.float64)  # None -> nan
+            out.append(col.astype(np.int64))
         elif kind == "boolean":
-            data[c] = pd.array(values, dtype="boolean")
+            out.append(col.astype(bool))
+        else:  # float64, Int16: None -> nan (Int16 gets its NA back in _frame)
+            out.append(col.astype(np.float64))
+    return out
+
+
+def _frame(parts: list[list[np.ndarray]], cols: list[str], types: list[str]) -> pd.DataFrame:
+    data: dict[str, Any] = {}
+    for j, (c, kind) in enumerate(zip(cols, types, strict=True)):
+        col = np.concatenate([p[j] for p in parts])
+        if kind == "boolean":
+            data[c] = pd.arrays.BooleanArray(col, np.zeros(len(col), dtype=bool))
+        elif kind == "Int16":
+            data[c] = pd.Series(col).astype(kind).array
         else:
-            data[c] = pd.array(values, dtype=kind)
+            data[c] = col
     return pd.DataFrame(data)
 
 
@@ -298,46 +333,47 @@ def _arrow_schema(types: dict[str, str], df: pd.DataFrame):  # noqa: ANN202 - py
 
 
 class _TableWriter:
-    """Appends chunks of one table to CSV and/or Parquet files."""
+    """Appends chunks of one table to CSV and/or Parquet files (both written by pyarrow from
+    the same Arrow table, so the two formats hold the same values)."""
 
     def __init__(self, out_dir: Path, name: str, formats: Sequence[str],
                  types: dict[str, str]) -> None:
         self.out_dir, self.name, self.formats, self.types = out_dir, name, formats, types
         self.rows = 0
-        self._csv: io.TextIOWrapper | None = None
-        self._pq = None
+        self._writers: list[Any] = []
         self._schema = None
         self.paths: list[Path] = []
 
-    def write(self, df: pd.DataFrame) -> None:
-        if "csv" in self.formats:
-            if self._csv is None:
-                path = self.out_dir / f"{self.name}.csv"
-                self._csv = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115
-                self.paths.append(path)
-                df.iloc[:0].to_csv(self._csv, index=False)
-            df.to_csv(self._csv, index=False, header=False, quoting=csv.QUOTE_MINIMAL,
-                      date_format="%Y-%m-%dT%H:%M:%S.%f%z")
-        if "parquet" in self.formats:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
+    def _open(self, df: pd.DataFrame) -> None:
+        import pyarrow.csv as pacsv
+        import pyarrow.parquet as pq
 
-            if self._pq is None:
-                self._schema = _arrow_schema(self.types, df)
-                path = self.out_dir / f"{self.name}.parquet"
-                self._pq = pq.ParquetWriter(path, self._schema, compression="zstd")
-                self.paths.append(path)
-            self._pq.write_table(pa.Table.from_pandas(df, schema=self._schema,
-                                                      preserve_index=False))
+        self._schema = _arrow_schema(self.types, df)
+        if "csv" in self.formats:
+            path = self.out_dir / f"{self.name}.csv"
+            opts = pacsv.WriteOptions(quoting_style="needed")
+            self._writers.append(pacsv.CSVWriter(path, self._schema, write_options=opts))
+            self.paths.append(path)
+        if "parquet" in self.formats:
+            path = self.out_dir / f"{self.name}.parquet"
+            self._writers.append(pq.ParquetWriter(path, self._schema, compression="zstd"))
+            self.paths.append(path)
+
+    def write(self, df: pd.DataFrame) -> None:
+        import pyarrow as pa
+
+        if self._schema is None:
+            self._open(df)
+        table = pa.Table.from_pandas(df, schema=self._schema, preserve_index=False)
+        for w in self._writers:
+            w.write_table(table)
         self.rows += len(df)
 
     def close(self, empty: pd.DataFrame) -> None:
-        if self.rows == 0:
-            self.write(empty)  # header-only files, so that a reader finds every table
-        if self._csv is not None:
-            self._csv.close()
-        if self._pq is not None:
-            self._pq.close()
+        if self._schema is None:
+            self._open(empty)  # header-only files, so that a reader finds every table
+        for w in self._writers:
+            w.close()
 
 
 @dataclass
@@ -418,25 +454,32 @@ def export_study(
 
 def stream_csv(source: str | Engine, study_id: int, table: str,
                chunk_rows: int = 50_000) -> Iterator[bytes]:
-    """One table of a study as CSV bytes, chunk by chunk (for an HTTP streaming response)."""
+    """One table of a study as CSV bytes (the same bytes as export_study's file), chunk by
+    chunk, for an HTTP streaming response."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; known: {TABLES}")
     engine = _engine(source)
     with engine.connect() as conn:
         read_study(conn, study_id)  # a clear LookupError for a missing study
+        types = {"samples": SAMPLE_TYPES, "events": EVENT_TYPES, "trials": TRIAL_TYPES,
+                 "answers": ANSWER_TYPES}.get(table, PARTICIPANT_TYPES)
         if table == "samples":
             chunks: Iterable[pd.DataFrame] = sample_chunks(conn, study_id, chunk_rows=chunk_rows)
         elif table == "events":
             chunks = _events_chunks(conn, study_id, chunk_rows)
         else:
-            p, t, a = (participants_frame(conn, study_id), trials_frame(conn, study_id),
-                       answers_frame(conn, study_id))
-            chunks = [{"participants": p, "trials": t, "answers": a,
-                       "participants_wide": None}[table] if table != "participants_wide"
-                      else wide_frame(p, t, a)]
-        header = True
+            p, t = participants_frame(conn, study_id), trials_frame(conn, study_id)
+            a = answers_frame(conn, study_id)
+            chunks = [{"participants": p, "trials": t, "answers": a}.get(table)
+                      if table != "participants_wide" else wide_frame(p, t, a)]
+        schema = None
         for df in chunks:
-            buf = io.StringIO()
-            df.to_csv(buf, index=False, header=header, date_format="%Y-%m-%dT%H:%M:%S.%f%z")
-            header = False
-            yield buf.getvalue().encode()
+            first = schema is None
+            schema = schema or _arrow_schema(types, df)
+            buf = io.BytesIO()
+            pacsv.write_csv(pa.Table.from_pandas(df, schema=schema, preserve_index=False), buf,
+                            pacsv.WriteOptions(include_header=first, quoting_style="needed"))
+            yield buf.getvalue()

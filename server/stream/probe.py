@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 
 import msgspec.msgpack
 import viser
@@ -32,6 +33,7 @@ class ProbeClient:
         self.bytes = 0
         self.subprotocol: str | None = None
         self.close_code: int | None = None
+        self.closed = False  # the server side ended the connection
         self._connected = threading.Event()
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -54,14 +56,46 @@ class ProbeClient:
             reader = asyncio.create_task(self._read(ws))
             await self._stop.wait()
             reader.cancel()
-            self.close_code = ws.close_code
 
     async def _read(self, ws) -> None:  # noqa: ANN001
         async for data in ws:
             self.frames += 1
             self.bytes += len(data)
+        self.closed = True
+        self.close_code = ws.close_code
 
     def close(self) -> None:
         if self._loop is not None and self._stop is not None:
             self._loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(5.0)
+
+
+class LiveApp:
+    """A FastAPI app served by uvicorn on 127.0.0.1 and a free port, in a background thread
+    (the benchmark and the tests reach the proxy the way a browser does)."""
+
+    def __init__(self, app: object) -> None:
+        import uvicorn
+
+        config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
+                                ws="websockets-sansio", lifespan="off")
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + 10.0
+        while not self._server.started:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        self.port: int = self._server.servers[0].sockets[0].getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def stop(self) -> None:
+        self._server.should_exit = True
+        self._thread.join(10.0)
+
+    def __enter__(self) -> LiveApp:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -155,7 +155,8 @@ class ParticipantScene:
         self._add_mesh("/world/barrier_tops", meshes.merge(tops), BARRIER_TOP)
 
         self._build_boxes()
-        self._build_start_line()
+        if g.road_closed:  # a circuit's start/finish line; a parking street has none to show
+            self._build_start_line()
         if g.target is not None:  # the parking spot: painted outline on the road
             c = g.target.corners()
             outline = np.vstack((c, c[:1]))

@@ -97,7 +97,9 @@ def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any
     spec = ctx.trial_spec()
     if spec is not None:
         attempts = _trials(session, ctx, spec.seq)
+        running = [t for t in attempts if t.status == "running"]
         out["trial"] = {
+            "id": running[-1].id if live and running else None,
             "seq": spec.seq, "k": spec.seq + 1, "n": len(ctx.plan), "phase": spec.phase,
             "phase_k": spec.phase_index + 1, "phase_n": spec.phase_trials,
             "attempt": len(attempts) + (0 if live else 1),

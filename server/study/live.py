@@ -24,6 +24,10 @@ log = logging.getLogger(__name__)
 Notify = Callable[[dict[str, Any]], None]
 
 
+class TrialStartError(RuntimeError):
+    """A trial could not start; nothing was recorded."""
+
+
 @dataclass
 class LiveSession:
     participant_id: int
@@ -40,7 +44,10 @@ class LiveSession:
     disconnected_at: float | None = None
     paused_by_experimenter: bool = False
     time_scale: float = 1.0
+    warming: bool = False
+    ending: bool = False  # a trial has ended and is being recorded
     lock: threading.Lock = field(default_factory=threading.Lock)
+    start_lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class Live:
@@ -90,6 +97,14 @@ class Live:
                 s.scene = ParticipantScene(s.host.server, s.sim.task.geometry())
                 s.scene.place(s.sim.state)
 
+    def warm(self, s: LiveSession) -> None:
+        """Build the simulation and the view in the background before the first trial, so that
+        pressing Start does not wait for pybullet and viser to come up."""
+        if s.sim is None and not s.warming:
+            s.warming = True
+            threading.Thread(target=self.ensure_view, args=(s,), daemon=True,
+                             name=f"warm-{s.participant_id}").start()
+
     def broadcast(self, message: dict[str, Any]) -> None:
         for fn in list(self.listeners):
             try:
@@ -101,21 +116,34 @@ class Live:
     def start_trial(self, participant_id: int) -> int:
         """Create the next attempt of the participant's current trial and start its runner."""
         s = self.sessions[participant_id]
+        with s.start_lock:  # two tabs or a double click start one trial, not two
+            return self._start_trial(s, participant_id)
+
+    def _start_trial(self, s: LiveSession, participant_id: int) -> int:
+        if s.ending:
+            raise TrialStartError("the last trial is still being saved; try again")
         if s.runner is not None and s.runner.alive:
             return s.trial_id  # already running (double click, second tab)
         self.ensure_view(s)
         with db.session_scope(self.url) as session:
-            p = session.get(Participant, participant_id)
-            ctx = engine.context(session, p)
-            spec = ctx.trial_spec()
-            trial = engine.start_trial(session, ctx)
-            trial_id = trial.id
-            proto = ctx.protocol
-        mode = spec.assistance
+            ctx = engine.context(session, session.get(Participant, participant_id))
+            spec, proto = ctx.trial_spec(), ctx.protocol
+        if spec is None:
+            raise engine.StepConflict(ctx.step)
         from server.assist.policy import make_policy
 
-        params = getattr(proto.assist, mode, None) if mode != "none" else None
-        policy = make_policy(mode, s.task, params.model_dump() if params else None)
+        # Build everything that can fail before the trial's row exists.
+        params = getattr(proto.assist, spec.assistance, None)
+        try:
+            policy = make_policy(spec.assistance, s.task,
+                                 params.model_dump() if params is not None else None)
+        except Exception as exc:
+            log.exception("assistance %s could not start", spec.assistance)
+            raise TrialStartError(f"the assistance could not start ({exc.__class__.__name__})"
+                                  ) from exc
+        with db.session_scope(self.url) as session:
+            ctx = engine.context(session, session.get(Participant, participant_id))
+            trial_id = engine.start_trial(session, ctx).id
         options = None if spec.start_variant == "default" else {"start": spec.start_variant}
         cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
                            countdown_s=proto.trial.countdown_s, tick_hz=self.settings.tick_hz,
@@ -132,6 +160,7 @@ class Live:
 
     def _on_end(self, s: LiveSession, result: TrialResult) -> None:
         """Runs on the runner's thread once the trial has ended."""
+        s.ending = True  # no new trial until this one is recorded
         flushed = self.writer.flush(timeout=5.0)
         from server.study.metrics import trial_metrics
 
@@ -156,6 +185,9 @@ class Live:
         log.info("trial ended", extra={"fields": {
             "trial_id": result.trial_id, "status": status, "reason": result.end_reason,
             "ticks": result.ticks, "late_ticks": result.late_ticks, "recorded": won}})
+        if s.trial_id == result.trial_id:
+            s.runner = None  # the trial is over for every reader from here on
+        s.ending = False
         msg = {"type": "trial_end", "trial_id": result.trial_id, "status": status,
                "end_reason": result.end_reason, "metrics": metrics}
         if s.notify:

@@ -85,13 +85,13 @@ def test_psn_beams_sample_from_the_adaptive_mixture(alpha: float, phi: float,
 
 
 def test_psn_prefers_the_beam_through_learnable_states() -> None:
-    """With rewards tied out of the score (w2 = 0), J is the mean phi of the beam's states, so
+    """With the reward left out of the score (w2 = 0), J is the mean phi of the beam's states, so
     PSN picks the first action of a beam that reaches the high-phi states (moving left, which
     in this state only action 1 does)."""
     cfg = StudentConfig(episodes=1, n_envs=1, eval_episodes=1, final_eval_episodes=1,
                         psn=DiscretePSNParams(alpha=0.0, w1=1.0, w2=0.0, beam=3, horizon=3))
     s = Student("psn", 0, q_network(), cfg)
-    s.q_student = lambda o: np.zeros((len(o), 4))  # uniform beams: left, right, main, none
+    s.q_student = lambda o: np.zeros((len(o), 4))  # uniform beams over the 4 actions
     s.q_expert = lambda o: np.zeros((len(o), 4))
     s.slots[0].reset(7)
     vx0 = float(s.slots[0].obs[2])

@@ -5,8 +5,9 @@
   const code = location.pathname.split("/").filter(Boolean).pop();
   const api = `/api/p/${code}`;
   const $ = (id) => document.getElementById(id);
-  let state = null, ws = null, wsTimer = null, seq = 0, sendTimer = null, view = null;
-  let driving = false, lastStatus = null, reconnects = 0;
+  let state = null, view = null, driving = false, lastStatus = null, current = null;
+  const worker = new Worker("/static/js/control-worker.js");
+  PsnInput.attach(worker);
   window.psn = { sent: [], get state() { return state; }, get status() { return lastStatus; } };
 
   async function call(path, body) {
@@ -74,30 +75,29 @@
     render(await call("/steps/instructions", { payload: {} })));
 
   // -- controls check ---------------------------------------------------------------------------
-  let checkTimer = null, device = "keyboard";
-  function startControlsCheck() {
-    if (checkTimer) return;
-    const seen = { left: false, right: false, throttle: false, brake: false };
-    checkTimer = setInterval(() => {
-      const c = PsnInput.read();
-      device = c.device;
-      $("device-name").textContent = c.device;
-      $("calibration").hidden = !PsnInput.hasPad();
-      $("m-steer-l").value = Math.max(c.steer, 0); $("m-steer-r").value = Math.max(-c.steer, 0);
-      $("m-throttle").value = c.throttle; $("m-brake").value = c.brake;
-      if (c.steer > 0.5) seen.left = true;
-      if (c.steer < -0.5) seen.right = true;
-      if (c.throttle > 0.5) seen.throttle = true;
-      if (c.brake > 0.5) seen.brake = true;
-      for (const k of Object.keys(seen)) $(`c-${k}`).classList.toggle("done", seen[k]);
-      $("controls-next").disabled = !Object.values(seen).every(Boolean);
-      $("axes").textContent = PsnInput.rawAxes().join("  ");
-    }, 1000 / 30);
+  let checking = false, device = "keyboard";
+  const seen = { left: false, right: false, throttle: false, brake: false };
+  function startControlsCheck() { checking = true; }
+  function onControl(c) {  // every control the worker computed (preview or sent)
+    current = c;
+    if (!checking) return;
+    device = c.device;
+    $("device-name").textContent = c.device;
+    $("calibration").hidden = !PsnInput.hasPad();
+    $("m-steer-l").value = Math.max(c.steer, 0); $("m-steer-r").value = Math.max(-c.steer, 0);
+    $("m-throttle").value = c.throttle; $("m-brake").value = c.brake;
+    if (c.steer > 0.5) seen.left = true;
+    if (c.steer < -0.5) seen.right = true;
+    if (c.throttle > 0.5) seen.throttle = true;
+    if (c.brake > 0.5) seen.brake = true;
+    for (const k of Object.keys(seen)) $(`c-${k}`).classList.toggle("done", seen[k]);
+    $("controls-next").disabled = !Object.values(seen).every(Boolean);
+    $("axes").textContent = PsnInput.rawAxes().join("  ");
   }
   $("calibrate").addEventListener("click", () => PsnInput.startCalibration());
   $("calibrate-done").addEventListener("click", () => PsnInput.finishCalibration());
   $("controls-next").addEventListener("click", async () => {
-    clearInterval(checkTimer); checkTimer = null;
+    checking = false;
     render(await call("/steps/controls", { payload: { device } }));
   });
 
@@ -122,7 +122,10 @@
 
   $("trial-start").addEventListener("click", async () => {
     $("trial-start").disabled = true;
-    try { render(await call("/trial", {})); } finally { $("trial-start").disabled = false; }
+    $("trial-note").textContent = "Starting…"; $("trial-note").hidden = false;
+    try { render(await call("/trial", {})); }
+    catch (e) { $("trial-note").textContent = e.message; $("trial-note").hidden = false; }
+    finally { $("trial-start").disabled = false; }
   });
 
   function startDriving() {
@@ -136,27 +139,16 @@
     }
     if (view) view.setLive(true);
     window.focus();
-    sendTimer = setInterval(sendControl, 1000 / 60);
+    worker.postMessage({ type: "drive", on: true });
   }
 
   function stopDriving() {
     if (!driving) return;
     driving = false;
-    clearInterval(sendTimer);
+    worker.postMessage({ type: "drive", on: false });
     if (view) view.setLive(false);
     $("drive").hidden = true;
     document.querySelector("main").hidden = false;
-  }
-
-  function sendControl() {
-    if (!ws || ws.readyState !== WebSocket.OPEN) return;
-    const c = PsnInput.read();
-    const msg = { type: "control", seq: seq++, t: performance.timeOrigin + performance.now(),
-                  steer: c.steer, throttle: c.throttle, brake: c.brake };
-    ws.send(JSON.stringify(msg));
-    const sent = window.psn.sent;
-    sent.push([msg.seq, msg.t, c.steer, c.throttle, c.brake]);
-    if (sent.length > 4000) sent.splice(0, 1000);
   }
 
   function onStatus(m) {
@@ -225,27 +217,36 @@
     catch (e) { $("q-error").textContent = e.message; $("q-error").hidden = false; }
   });
 
-  // -- the control WebSocket ------------------------------------------------------------------------
+  // -- the control WebSocket (owned by the worker) ---------------------------------------------
+  async function onSocketMessage(m) {
+    if (m.type === "status") {
+      if (state.trial && m.trial_id === state.trial.id) onStatus(m);
+      else if (driving) render(await call(""));  // another trial is live: catch up
+    }
+    else if (m.type === "trial_end") render(await call(""));  // the server says what is next
+    else if (m.type === "taken_over") showMessage(`${m.message} Close this one and continue there.`);
+    else if (m.type === "paused") banner(m.message);
+    else if (m.type === "resumed") $("banner").hidden = true;
+    else if (m.type === "error") console.warn(m.message);
+  }
+  worker.onmessage = (e) => {
+    const m = e.data;
+    if (m.type === "sent") {
+      onControl(m.c);
+      const sent = window.psn.sent;
+      sent.push([m.seq, m.t, m.c.steer, m.c.throttle, m.c.brake]);
+      if (sent.length > 4000) sent.splice(0, 1000);
+    } else if (m.type === "preview") onControl(m.c);
+    else if (m.type === "message") onSocketMessage(JSON.parse(m.data));
+    else if (m.type === "open") $("banner").hidden = true;
+    else if (m.type === "close") {
+      if (m.code === 4404) showMessage("This link is not valid.");
+      else if (driving && m.code !== 4409) banner("Connection lost — reconnecting…");
+    }
+  };
   function connect() {
     const proto = location.protocol === "https:" ? "wss" : "ws";
-    ws = new WebSocket(`${proto}://${location.host}/ws/p/${code}`);
-    ws.onopen = () => { reconnects = 0; $("banner").hidden = true; };
-    ws.onmessage = async (ev) => {
-      const m = JSON.parse(ev.data);
-      if (m.type === "status") onStatus(m);
-      else if (m.type === "trial_end") { stopDriving(); render(await call("")); }
-      else if (m.type === "taken_over") { ws.onclose = null; showMessage(m.message +
-        " Close this one and continue there."); }
-      else if (m.type === "paused") banner(m.message);
-      else if (m.type === "resumed") $("banner").hidden = true;
-      else if (m.type === "error") console.warn(m.message);
-    };
-    ws.onclose = (ev) => {
-      if (ev.code === 4404) { showMessage("This link is not valid."); return; }
-      if (driving) banner("Connection lost — reconnecting…");
-      clearTimeout(wsTimer);
-      wsTimer = setTimeout(connect, Math.min(250 * 2 ** reconnects++, 3000));
-    };
+    worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}` });
   }
 
   async function boot() {

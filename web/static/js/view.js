@@ -20,7 +20,7 @@
   function now() { return performance.timeOrigin + performance.now(); }
 
   function mount(container, src, options) {
-    var opts = Object.assign({ reconnectMs: 3000, loadTimeoutMs: 10000, stallMs: 2000 }, options || {});
+    var opts = Object.assign({ reconnectMs: 8000, loadTimeoutMs: 15000, stallMs: 2000 }, options || {});
     var iframe = document.createElement("iframe");
     iframe.className = "psn-view";
     iframe.title = "3D view";
@@ -60,11 +60,14 @@
     var timer = setInterval(function () {
       if (state.destroyed || document.hidden) return;
       var t = now();
+      // Back off: a slow machine must not be caught reloading a page it cannot load in time.
+      var backoff = Math.pow(2, Math.min(state.reloads, 3));
       var neverConnected = !state.connected && state.lostAt === null &&
-        t - state.loadedAt > opts.loadTimeoutMs;
-      var lost = !state.connected && state.lostAt !== null && t - state.lostAt > opts.reconnectMs;
+        t - state.loadedAt > opts.loadTimeoutMs * backoff;
+      var lost = !state.connected && state.lostAt !== null &&
+        t - state.lostAt > opts.reconnectMs * backoff;
       var stalled = state.live && state.connected &&
-        t - (state.latest ? state.latest.receivedAt : state.loadedAt) > opts.stallMs;
+        t - (state.latest ? state.latest.receivedAt : state.loadedAt) > opts.stallMs * backoff;
       if (neverConnected || lost || stalled) reload();
     }, 500);
 

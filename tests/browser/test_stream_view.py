@@ -1,0 +1,266 @@
+"""The streamed 3D view in Debian's chromium: our test page embeds the proxied viser view of a
+racing scene whose car is driven by the real simulation, as the participant page will.
+
+Screenshots go to tests/artifacts/ (look at them)."""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+from PIL import Image
+from playwright.sync_api import BrowserContext, Page, sync_playwright
+
+from server.control.pure_pursuit import pure_pursuit_steer
+from server.sim import Simulation, make_task
+from server.stream.probe import LiveApp
+from server.stream.proxy import make_view_router
+from server.stream.scene import ParticipantScene
+from server.stream.viser_host import ViserHost
+
+pytestmark = pytest.mark.browser
+
+WEB = Path(__file__).resolve().parents[2] / "web"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+CAMERA_KEYS = ["ArrowUp", "ArrowLeft", "ArrowDown", "ArrowRight", "KeyW", "KeyA", "KeyS", "KeyD",
+               "KeyQ", "KeyE"]
+
+
+class Driver:
+    """One participant's live loop, reduced to what the view needs: a real simulation stepped
+    at 60 Hz, steered along the centreline by pure pursuit at a gentle throttle, each tick
+    published to the scene with its seq and a nudge target 25 m ahead."""
+
+    def __init__(self) -> None:
+        self.task = make_task("racing")
+        self.geometry = self.task.geometry()
+        self.host = ViserHost()
+        self.scene = ParticipantScene(self.host.server, self.geometry)
+        self.ports = {"tok": self.host.port}
+        self.lock = threading.Lock()
+        self.paused = threading.Event()  # set: the car stands still and nothing is sent
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sim = Simulation(self.task, seed=0)
+        info = sim.reset()
+        with self.lock:
+            self.scene.place(info.state)
+        track = self.task.track
+        seq, next_t = 0, time.perf_counter()
+        while not self._stop.is_set():
+            next_t += 1 / 60
+            time.sleep(max(0.0, next_t - time.perf_counter()))
+            if self.paused.is_set():
+                continue
+            seq += 1
+            i, _ = track.project(info.state[:2])
+            ahead = track.centerline[(int(i) + 8) % track.n]
+            goal = track.centerline[(int(i) + 13) % track.n]
+            steer = float(np.clip(pure_pursuit_steer(info.state, ahead), -1.0, 1.0))
+            info = sim.step(np.array([steer, 0.35, 0.0]))
+            with self.lock:
+                self.scene.update(info.state, goal=goal, seq=seq, tick=info.tick)
+
+    def restart_viser(self) -> None:
+        """The runner's viser server goes away and comes back on another port."""
+        with self.lock:
+            self.host.stop()
+            self.host = ViserHost()
+            self.scene = ParticipantScene(self.host.server, self.geometry)
+            self.ports["tok"] = self.host.port
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.host.stop()
+
+
+@pytest.fixture(scope="module")
+def stack() -> Iterator[tuple[Driver, LiveApp]]:
+    driver = Driver()
+    app = FastAPI()
+    app.include_router(make_view_router(lambda token: driver.ports.get(token)))
+    app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
+
+    @app.get("/view-test")
+    def view_test() -> FileResponse:
+        return FileResponse(WEB / "participant" / "view-test.html")
+
+    with LiveApp(app) as live:
+        yield driver, live
+    driver.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[BrowserContext]:
+    with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            profile, executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 960, "height": 540},
+        )
+        yield context
+        context.close()
+
+
+def _open_view(browser: BrowserContext, live: LiveApp) -> Page:
+    page = browser.new_page()
+    page.goto(f"{live.url}/view-test?token=tok")
+    page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
+    return page
+
+
+def _still_frames(page: Page, path: Path) -> np.ndarray:
+    """A screenshot once the view stopped changing (the driver is paused)."""
+    previous = None
+    for _ in range(20):
+        page.screenshot(path=str(path))
+        now = np.asarray(Image.open(path).convert("RGB"), dtype=np.int16)
+        if previous is not None and np.array_equal(now, previous):
+            return now
+        previous = now
+        time.sleep(0.3)
+    raise AssertionError("the view never came to rest")
+
+
+def _changed_pixels(a: np.ndarray, b: np.ndarray) -> float:
+    return float((np.abs(a - b).max(axis=2) > 8).mean())
+
+
+def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+                                     artifacts: Path) -> None:
+    driver, live = stack
+    page = _open_view(browser, live)
+    try:
+        first = page.evaluate("window.psnView.latestPose()")
+        time.sleep(1.5)
+        page.screenshot(path=str(artifacts / "stream_view_racing.png"))
+        later = page.evaluate("window.psnView.latestPose()")
+        assert later["seq"] > first["seq"]  # tagged poses keep arriving
+        assert later["x"] != first["x"]  # ... of a car that moves
+        assert later["receivedAt"] > first["receivedAt"]
+        # The WebGL canvas drew a scene: sky, grass, road and car colours, not one flat fill.
+        pixels = np.asarray(Image.open(artifacts / "stream_view_racing.png").convert("RGB"),
+                            dtype=np.float64)
+        assert pixels.std() > 20.0
+        quantised = {tuple(p) for p in (pixels[::8, ::8].reshape(-1, 3) // 32).astype(int)}
+        assert len(quantised) > 12
+        sky, road = pixels[20:60, 400:560], pixels[470:530, 380:580]
+        assert sky[..., 2].mean() > sky[..., 0].mean() + 30  # blue above
+        assert abs(road[..., 0].mean() - road[..., 2].mean()) < 25  # grey asphalt below
+    finally:
+        page.close()
+
+
+def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+                                 artifacts: Path) -> None:
+    """With the car standing still, holding every viser camera key in our page (after a click
+    on the view) leaves the rendered view exactly as it was, and our page gets every key."""
+    driver, live = stack
+    page = _open_view(browser, live)
+    driver.paused.set()
+    try:
+        page.mouse.click(480, 270)  # a click on the view must not hand it the keyboard
+        before = _still_frames(page, artifacts / "stream_keys_before.png")
+        for key in CAMERA_KEYS:
+            page.keyboard.down(key)
+            time.sleep(0.2)
+            page.keyboard.up(key)
+        after = _still_frames(page, artifacts / "stream_keys_after.png")
+        # Below our HUD (whose text lists the keys): not one pixel moved.
+        assert _changed_pixels(before[100:], after[100:]) == 0.0
+        received = page.evaluate("window.psnKeys.down")
+        assert [k for k in received if k in CAMERA_KEYS] == CAMERA_KEYS  # our page got them
+        assert page.evaluate("document.activeElement.tagName") != "IFRAME"
+    finally:
+        driver.paused.clear()
+        page.close()
+
+
+def test_same_keys_do_move_a_bare_viser_page(stack: tuple[Driver, LiveApp],
+                                             browser: BrowserContext, artifacts: Path) -> None:
+    """The control for the test above: viser's own page, focused, moves its camera on W."""
+    driver, _live = stack
+    page = browser.new_page()
+    driver.paused.set()
+    try:
+        page.goto(f"http://127.0.0.1:{driver.host.port}/")
+        page.wait_for_timeout(3000)
+        page.mouse.click(480, 270)
+        before = _still_frames(page, artifacts / "stream_bare_before.png")
+        page.keyboard.down("KeyW")
+        time.sleep(0.8)
+        page.keyboard.up("KeyW")
+        after = _still_frames(page, artifacts / "stream_bare_after.png")
+        assert _changed_pixels(before, after) > 0.05
+    finally:
+        driver.paused.clear()
+        page.close()
+
+
+def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
+                                              browser: BrowserContext, artifacts: Path) -> None:
+    """The runner's viser server is replaced (new port): the unfocused view reconnects through
+    the proxy by itself, or at worst our page reloads it; either way new poses flow."""
+    driver, live = stack
+    page = _open_view(browser, live)
+    log: list[str] = []
+    page.on("console", lambda m: log.append(m.text[:160]))
+    try:
+        reloads_before = page.evaluate("window.psnView.reloads()")
+        driver.restart_viser()
+        restarted = time.perf_counter() - driver.scene._t0  # noqa: SLF001 -- new scene's clock
+        page.wait_for_function(
+            f"() => {{ const p = window.psnView.latestPose();"
+            f" return p !== null && p.serverT < {restarted + 30.0}; }}", timeout=30_000)
+        n = page.evaluate("window.psnPoses.length")
+        page.wait_for_function(f"window.psnPoses.length > {n + 30}", timeout=30_000)
+        connects = page.evaluate(
+            "document.querySelector('iframe').contentWindow.__psnView.connects")
+        reloads = page.evaluate("window.psnView.reloads()")
+        # Came back on its own (a second connection of the same page), without a reload.
+        assert (connects, reloads) == (2, reloads_before), log
+        page.screenshot(path=str(artifacts / "stream_view_reconnected.png"))
+    finally:
+        page.close()
+
+
+def test_parking_scene_renders(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+                               artifacts: Path) -> None:
+    """The parking street: parked cars, the spot outline and the nudge target on it."""
+    driver, live = stack
+    task = make_task("parking")
+    host = ViserHost()
+    try:
+        geometry = task.geometry()
+        scene = ParticipantScene(host.server, geometry)
+        sim = Simulation(task, seed=0)
+        scene.place(sim.reset().state)
+        driver.ports["park"] = host.port
+        page = browser.new_page()
+        page.goto(f"{live.url}/view-test?token=park")
+        page.wait_for_function("window.psnView && window.psnView.isConnected()", timeout=60_000)
+        spot = geometry.target
+        for k in range(60):
+            info = sim.step(np.array([0.0, 0.3, 0.0]))
+            scene.update(info.state, goal=(spot.x, spot.y), seq=k, tick=info.tick)
+            time.sleep(1 / 60)
+        page.wait_for_function("(window.psnView.latestPose() || {}).seq === 59", timeout=30_000)
+        frame = _still_frames(page, artifacts / "stream_view_parking.png")
+        assert frame.std() > 20.0
+        page.close()
+    finally:
+        driver.ports.pop("park", None)
+        host.stop()

@@ -1,0 +1,62 @@
+// The control loop, in a Web Worker so that its 60 Hz cadence never waits for the page's main
+// thread (which also runs the 3D view). The page posts key and gamepad states as they change;
+// this worker turns them into {steer, throttle, brake}, owns the control WebSocket, and sends
+// {type: "control", seq, t, steer, throttle, brake} every tick while driving.
+"use strict";
+const HZ = 60;
+const STEER_RATE = 2.5;   // keyboard: full lock in 0.4 s
+const CENTER_RATE = 4.0;  // keyboard: back to centre in 0.25 s
+let keys = { left: false, right: false, up: false, down: false };
+let pad = null, padAt = 0, keyAt = 0;
+let steer = 0, last = performance.now(), seq = 0;
+let ws = null, url = null, driving = false, reconnects = 0, closedByPage = false;
+
+function now() { return performance.timeOrigin + performance.now(); }
+
+function control() {
+  const t = performance.now(), dt = Math.min((t - last) / 1000, 0.1);
+  last = t;
+  if (pad && padAt > keyAt) {
+    return { steer: pad.steer, throttle: pad.throttle, brake: pad.brake, device: pad.device };
+  }
+  const target = (keys.left ? 1 : 0) - (keys.right ? 1 : 0);
+  // counter-steering uses both rates, as a real wheel is released and turned at once
+  const rate = target !== 0 && steer * target < 0 ? STEER_RATE + CENTER_RATE : STEER_RATE;
+  if (target !== 0) steer += Math.sign(target - steer) * Math.min(rate * dt, Math.abs(target - steer));
+  else steer -= Math.sign(steer) * Math.min(CENTER_RATE * dt, Math.abs(steer));
+  return { steer, throttle: keys.up ? 1 : 0, brake: keys.down ? 1 : 0, device: "keyboard" };
+}
+
+function open() {
+  ws = new WebSocket(url);
+  ws.onopen = () => { reconnects = 0; postMessage({ type: "open" }); };
+  ws.onmessage = (ev) => postMessage({ type: "message", data: ev.data });
+  ws.onclose = (ev) => {
+    postMessage({ type: "close", code: ev.code });
+    if (closedByPage || ev.code === 4404 || ev.code === 4409) return;
+    setTimeout(open, Math.min(250 * 2 ** reconnects++, 3000));
+  };
+}
+
+let tick = 0;
+setInterval(() => {
+  const c = control();
+  if (driving && ws && ws.readyState === WebSocket.OPEN) {
+    const msg = { type: "control", seq: seq++, t: now(), steer: c.steer, throttle: c.throttle,
+                  brake: c.brake };
+    ws.send(JSON.stringify(msg));
+    postMessage({ type: "sent", seq: msg.seq, t: msg.t, c });
+  } else if (++tick % 2 === 0) {
+    postMessage({ type: "preview", c });  // the controls check's live readout
+  }
+}, 1000 / HZ);
+
+onmessage = (e) => {
+  const m = e.data;
+  if (m.type === "connect") { url = m.url; closedByPage = false; open(); }
+  else if (m.type === "keys") { keys = m.keys; keyAt = m.at; }
+  else if (m.type === "pad") { pad = m.pad; padAt = m.at; }
+  else if (m.type === "drive") { driving = !!m.on; }
+  else if (m.type === "send" && ws && ws.readyState === WebSocket.OPEN) { ws.send(m.data); }
+  else if (m.type === "close" && ws) { closedByPage = true; ws.close(); }
+};
