@@ -136,6 +136,7 @@ def phi_zpd_map(samples: pd.DataFrame, task: str, bins: int = 80,
     if len(s) == 0:
         for ax in axes:
             ax.text(0.5, 0.5, "no phi_zpd logged", ha="center", transform=ax.transAxes)
+            ax.set_axis_off()
         return fig
     x, y = s["x"].to_numpy(float), s["y"].to_numpy(float)
     ext = region or _extent(x, y)

@@ -315,7 +315,10 @@ def main(study_id: int, out: Path | None = None) -> Path:
     """Report on study `study_id` of the configured database (server.config)."""
     from server.config import get_settings
 
-    data = load(get_settings().database_url, study_id=study_id)
+    try:
+        data = load(get_settings().database_url, study_id=study_id)
+    except LookupError as exc:  # one clear line, not a traceback
+        raise SystemExit(f"psnlab report: {exc}") from None
     report = build_report(data, out or Path("reports") / f"study_{study_id}")
     print(f"wrote {report.html} and {len(report.csv)} CSV tables")
     return report.html

@@ -39,6 +39,19 @@ def _clean(x: Sequence[float] | np.ndarray | pd.Series, name: str) -> np.ndarray
     return arr
 
 
+def welch_t_df_p(mean_a: np.ndarray | float, var_a: np.ndarray | float, n_a: np.ndarray | int,
+                 mean_b: np.ndarray | float, var_b: np.ndarray | float, n_b: np.ndarray | int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Welch's t, Welch-Satterthwaite df and two-sided p from group summaries (vectorised; the
+    one implementation of the formula, used by welch_ttest and by the power resampling)."""
+    qa, qb = np.asarray(var_a, float) / n_a, np.asarray(var_b, float) / n_b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (np.asarray(mean_a, float) - np.asarray(mean_b, float)) / np.sqrt(qa + qb)
+        df = (qa + qb) ** 2 / (qa**2 / (np.asarray(n_a) - 1) + qb**2 / (np.asarray(n_b) - 1))
+    p = 2.0 * stats.t.sf(np.abs(t), df)
+    return t, df, p
+
+
 def welch_ttest(a: Sequence[float] | np.ndarray | pd.Series,
                 b: Sequence[float] | np.ndarray | pd.Series) -> WelchResult:
     """Welch's unequal-variance t-test; NaN/inf values are dropped first.
@@ -58,9 +71,7 @@ def welch_ttest(a: Sequence[float] | np.ndarray | pd.Series,
     if se == 0.0:
         nan = float("nan")
         return WelchResult(nan, nan, nan, diff, (diff, diff), nan, na, nb, ma, mb, 0.0)
-    t = diff / se
-    df = (qa + qb) ** 2 / (qa**2 / (na - 1) + qb**2 / (nb - 1))
-    p = float(2.0 * stats.t.sf(abs(t), df))
+    t, df, p = (float(v) for v in welch_t_df_p(ma, va, na, mb, vb, nb))
     half = float(stats.t.ppf(0.975, df)) * se
     m = na + nb - 2
     s_pooled = math.sqrt(((na - 1) * va + (nb - 1) * vb) / m)

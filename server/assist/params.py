@@ -30,9 +30,10 @@ class AssistParams(BaseModel):
     user_model: Literal["hold", "zero"] = Field(
         "hold", description="user's control over the horizon: hold the last input, or none"
     )
-    lookahead_m: float = Field(8.0, gt=0, description="pure-pursuit base look-ahead")
-    lookahead_s: float = Field(0.6, ge=0, description="look-ahead added per m/s of speed")
-    speed_scale: float = Field(1.0, gt=0, le=1.5, description="expert speed profile factor")
+    lookahead_m: float = Field(7.0, gt=0, description="pure-pursuit shortest look-ahead")
+    lookahead_s: float = Field(0.45, ge=0, description="look-ahead time (x speed)")
+    speed_scale: float = Field(0.95, gt=0, le=1.5, description="share of the expert laps' speed")
+    corridor_m: float = Field(1.5, ge=0, description="waypoints kept this far inside the edges")
     # parking
     nmpc_every: int = Field(8, ge=1, description="frames between NMPC queries")
     nmpc_horizon: int = Field(40, ge=5, description="NMPC steps N")

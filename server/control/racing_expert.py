@@ -7,12 +7,13 @@ candidates of a PSN beam rollout."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from server.control.pid import PID, pedals
 from server.control.pure_pursuit import pure_pursuit_delta, steer_command
-from server.control.route_planner import Route
+from server.control.route_planner import Route, clamp_to_corridor, nearest_index, plan_route
 from server.sim.vehicle import DEFAULT_PARAMS, V_GEAR, VX, VY, YAW_RATE, G, VehicleParams, X, Y
 
 SEARCH_WINDOW = 40  # waypoints searched ahead of the last match each tick (1 m apart)
@@ -24,16 +25,27 @@ YAW_DAMPING = 0.08  # s: road-wheel angle per unit yaw-rate error
 YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
 PEDAL_RATE = 3.0  # 1/s: fastest pedal change
 GRIP_LIMITS = True
-LATERAL_GAIN = 0.01  # rad of road-wheel angle per m off the route
+LATERAL_GAIN = 0.02  # rad of road-wheel angle per m off the route
 MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
 
 
 class RouteFollower:
     """Pure pursuit + PID along B routes. Call with states (B, 7); returns controls (B, 3)."""
 
-    def __init__(self, routes: Sequence[Route], dt: float, lookahead_m: float = 8.0,
-                 lookahead_s: float = 0.6, speed_scale: float = 1.0,
+    def __init__(self, routes: Sequence[Route], dt: float, lookahead_m: float = 7.0,
+                 lookahead_s: float = 0.45, speed_scale: float = 1.0,
                  params: VehicleParams = DEFAULT_PARAMS) -> None:
+        self.dt, self.params = dt, params
+        self.lookahead_m, self.lookahead_s, self.speed_scale = lookahead_m, lookahead_s, speed_scale
+        self.pid = PID()
+        self._win = np.arange(SEARCH_WINDOW)
+        self._prev = np.arange(BRAKE_PREVIEW)
+        self._a_brake = BRAKE_G * params.mu * G
+        self.set_routes(routes)
+
+    def set_routes(self, routes: Sequence[Route], keep_state: bool = False) -> None:
+        """Follow new routes (a replan); with `keep_state` the PID and pedal memory carry on
+        (broadcast from a single car to a batch when needed)."""
         if not routes:
             raise ValueError("RouteFollower needs at least one route")
         m = max(len(r.points) for r in routes)
@@ -44,17 +56,30 @@ class RouteFollower:
             self.pts[b, :n] = r.points
             self.pts[b, n:] = r.points[-1]  # hold the end: the car stops there
         self.spacing = routes[0].spacing
-        self.idx = np.zeros(len(routes), dtype=int)
-        self.dt, self.params = dt, params
-        self.lookahead_m, self.lookahead_s, self.speed_scale = lookahead_m, lookahead_s, speed_scale
-        self.pid = PID()
-        self.pid.reset(len(routes))
-        self._rows = np.arange(len(routes))
-        self._win = np.arange(SEARCH_WINDOW)
-        self._prev = np.arange(BRAKE_PREVIEW)
-        self._a_brake = BRAKE_G * params.mu * G
-        self._last = np.zeros((len(routes), 2))
-        self.lateral = np.zeros(len(routes))
+        nb = len(routes)
+        self.idx = np.zeros(nb, dtype=int)
+        self._rows = np.arange(nb)
+        self.lateral = np.zeros(nb)
+        if keep_state and hasattr(self, "_last"):
+            self._last = np.broadcast_to(self._last[:1] if len(self._last) != nb else self._last,
+                                         (nb, 2)).copy()
+            integ = self.pid.integral
+            self.pid.integral = np.broadcast_to(integ[:1] if len(integ) != nb else integ,
+                                                (nb,)).copy()
+            self.pid.prev = None
+        else:
+            self._last = np.zeros((nb, 2))
+            self.pid.reset(nb)
+
+    def clone_for(self, routes: Sequence[Route]) -> RouteFollower:
+        """A follower of `routes` that starts from this one's controller memory (for rollouts
+        that continue the live car)."""
+        f = RouteFollower.__new__(RouteFollower)
+        f.__dict__.update({k: v for k, v in self.__dict__.items() if k != "pid"})
+        f.pid = PID(self.pid.kp, self.pid.ki, self.pid.kd, self.pid.i_limit,
+                    self.pid.integral.copy(), None)
+        f.set_routes(routes, keep_state=True)
+        return f
 
     def progress(self) -> np.ndarray:
         """Index of the waypoint each car has reached."""
@@ -140,3 +165,67 @@ class RouteFollower:
 
 def positions(states: np.ndarray) -> np.ndarray:
     return np.atleast_2d(states)[:, [X, Y]]
+
+
+def prepared_lines(task: Any, corridor_m: float) -> list[np.ndarray]:
+    """The task's expert laps as (N, 3) x, y, speed lines, kept `corridor_m` inside the track
+    edges (some recorded laps brush the edge; the expert should not)."""
+    key = (id(task), corridor_m)
+    if key not in _LINES:
+        lines = []
+        for e in task.expert_trajectories:
+            e = np.asarray(e, float)
+            xyv = e[:, [1, 2, 3]] if e.shape[1] >= 8 else e[:, :3]  # (t, x, y, speed, ...)
+            lines.append(clamp_to_corridor(xyv, task.track, corridor_m))
+        _LINES[key] = lines
+    return _LINES[key]
+
+
+_LINES: dict[tuple[int, float], list[np.ndarray]] = {}
+
+
+class RacingExpert:
+    """Blended's expert (Section 5.1): follows one expert lap (the fastest recorded one unless
+    `line` is given) with PID speed and pure-pursuit steering; the route is replanned from the
+    car's position every `replan_s`, so it rejoins the line after the user's excursions."""
+
+    def __init__(self, params: Any, line: int | None = None) -> None:
+        self.params, self.line_index = params, line
+        self.follower: RouteFollower | None = None
+        self._ticks = 0
+
+    def reset(self, sim: Any) -> None:
+        task = sim.task
+        self.lines = prepared_lines(task, self.params.corridor_m)
+        if self.line_index is None:
+            times = [float(np.asarray(e)[-1, 0]) for e in task.expert_trajectories]
+            self.line_index = int(np.argmin(times))
+        self.line = self.lines[self.line_index]
+        self.replan_ticks = max(int(round(self.params.replan_s / sim.dt)), 1)
+        self.follower = RouteFollower([self._route(sim.state)], sim.dt, self.params.lookahead_m,
+                                      self.params.lookahead_s, self.params.speed_scale,
+                                      sim.params)
+        self._ticks = 0
+
+    def _route(self, state: np.ndarray) -> Route:
+        i0 = nearest_index(self.line, state[:2])
+        return plan_route(state[:2], self.line, (i0 + len(self.line) // 6) % len(self.line), i0,
+                          beyond_m=200.0, closed=True)
+
+    def control(self, sim: Any) -> np.ndarray:
+        if self.follower is None:
+            self.reset(sim)
+        assert self.follower is not None
+        self._ticks += 1
+        if self._ticks % self.replan_ticks == 0:
+            self.follower.set_routes([self._route(sim.state)], keep_state=True)
+        return self.follower(np.asarray(sim.state)[None, :])[0]
+
+    def goal(self) -> tuple[float, float] | None:
+        if self.follower is None:
+            return None
+        t = self.follower.target()[0]
+        return float(t[0]), float(t[1])
+
+    def close(self) -> None:
+        self.follower = None

@@ -143,7 +143,8 @@ class Simulation:
         vehicle.step_rows(self._s, self._u, self._pv, self.dt, self._s)  # one vehicle.step
         s1 = self._s[0].copy()
         s1, penetrating, near = self._resolve(s0, s1)
-        # an onset needs a real penetration; contact persists while within CONTACT_SLOP
+        # an onset needs a real penetration; the contact lasts until the car is CONTACT_SLOP
+        # clear of every obstacle, so a bounce against the same wall is not a new collision
         touching = penetrating or (self.in_contact and near)
         onset = penetrating and not self.in_contact
         self.collisions += int(onset)

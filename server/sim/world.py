@@ -21,8 +21,10 @@ from server.sim.geometry import Barrier, Box, WorldGeometry
 SEGMENT_OVERLAP = 0.15  # each barrier box extends this far past its segment ends [m]
 EGO_LIFT = 0.05  # the ego body floats this far above the ground [m]
 MAX_CHILDREN = 16  # createCollisionShapeArray keeps no more
-CONTACT_SLOP = 0.05  # closer than this counts as touching (hysteresis against flicker) [m]
+CONTACT_SLOP = 0.3  # a contact lasts until the car is this far clear (no bounce flicker) [m]
 GRID_CELL = 10.0  # broad-phase cell size [m]
+COLLISION_HEIGHT = 4.0  # every obstacle collides as this tall: the world is planar, and a low
+# curb must push the car sideways, never report a (shallower) vertical penetration
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,9 @@ class World:
                                int(np.floor((y1 + self.reach) / GRID_CELL)) + 1):
                     grid.setdefault((i, j), []).append(body)
         self._grid = {k: tuple(v) for k, v in grid.items()}
-        half = [geometry.car_length / 2, geometry.car_width / 2, geometry.car_height / 2]
+        # the ego body is as tall as the obstacles, so that a vertical overlap is always deeper
+        # than any horizontal one and contact normals stay horizontal
+        half = [geometry.car_length / 2, geometry.car_width / 2, COLLISION_HEIGHT / 2]
         ego_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         self.ego_half_height = half[2]
         self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=[0, 0, 50],
@@ -76,7 +80,8 @@ class World:
     def _add_boxes(self, boxes: list[tuple[float, float, float, list[float]]]) -> None:
         """One static body holding up to MAX_CHILDREN boxes (cx, cy, yaw, half extents)."""
         for k in range(0, len(boxes), MAX_CHILDREN):
-            chunk = boxes[k:k + MAX_CHILDREN]
+            chunk = [(b[0], b[1], b[2], [b[3][0], b[3][1], COLLISION_HEIGHT / 2])
+                     for b in boxes[k:k + MAX_CHILDREN]]
             shape = p.createCollisionShapeArray(
                 [p.GEOM_BOX] * len(chunk), halfExtents=[b[3] for b in chunk],
                 collisionFramePositions=[[b[0], b[1], b[3][2]] for b in chunk],

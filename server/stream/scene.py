@@ -6,7 +6,8 @@ tick sends, inside one short `atomic()` block and so in one message batch, the w
 transform, the car's heading relative to the camera, the front wheels' steer angle (only when it
 changed visibly), the nudge target (only when it moved) and two hidden nodes: `/psn_pose`
 (x, y, yaw of the car in world coordinates) and `/psn_tag` (seq, tick, t: the control message
-that produced this pose). The browser reads both from the same batch as the pose it draws, so
+that produced this pose, the tick, and the server's wall-clock time of publication in epoch
+seconds). The browser reads both from the same batch as the pose it draws, so
 `web/static/js/view.js` can time input-to-pose latency without a second channel.
 """
 
@@ -85,7 +86,6 @@ class ParticipantScene:
         self.car_size = (length, width)
         self._last_goal: tuple[float, float] | None = None
         self._last_steer = 0.0
-        self._t0 = time.perf_counter()
         p = self.camera.params
         # Every client's camera stays put in the chase frame; set before any client connects.
         server.initial_camera.position = p.camera_position()
@@ -276,7 +276,7 @@ class ParticipantScene:
         steer = float(state[STEER]) if len(state) > STEER else 0.0
         cam_yaw = self.camera.update(yaw, dt)
         world_position, world_wxyz = ChaseCamera.world_transform(x, y, cam_yaw)
-        t = time.perf_counter() - self._t0
+        t = time.time()  # wall clock: the browser's receipt time is on the same (epoch) clock
         with self.server.atomic():
             self.world.position = world_position
             self.world.wxyz = world_wxyz

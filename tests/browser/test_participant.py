@@ -112,3 +112,39 @@ def test_unknown_link_gets_a_plain_404(browser: Browser, live_server: LiveServer
     assert resp is not None and resp.status == 404
     expect(page.get_by_role("heading")).to_have_text("This link is not valid")
     shot(page, artifacts, "404")
+
+
+def test_reload_in_the_middle_of_a_trial_resumes(browser: Browser, live_server: LiveServer,
+                                                 artifacts: Path) -> None:
+    """A reload pauses the trial while nobody drives; the page comes back to the same trial,
+    which resumes where it was: nothing completed is lost or repeated."""
+    code = live_server.create_study(PROTOCOL, 1)[0]
+    live_server.start()
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{live_server.base}/p/{code}")
+    consent_to_controls(page, artifacts)
+    page.locator("#trial-start").click()
+    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    page.keyboard.down("ArrowUp")
+    page.wait_for_function("window.psn.status && window.psn.status.t > 2", timeout=20000)
+    t_before = page.evaluate("window.psn.status.t")
+    page.reload()
+    expect(page.locator("#drive")).to_be_visible(timeout=20000)  # back in the same trial
+    page.wait_for_function("window.psn.status && window.psn.status.phase === 'driving'",
+                           timeout=20000)
+    t_after = page.evaluate("window.psn.status.t")
+    assert t_after >= t_before - 0.5  # resumed, not restarted
+    shot(page, artifacts, "8-after-reload")
+    page.keyboard.down("ArrowUp")
+    drive_until_trial_ends(page)
+    expect(page.locator("#h-trial")).to_contain_text("Trial 2 of 2", timeout=15000)
+
+    eng = sa.create_engine(live_server.db_url)
+    with eng.connect() as c:
+        trials = c.execute(sa.text("select id, status, seq from trials order by id")).all()
+        assert [(t.status, t.seq) for t in trials] == [("completed", 0)]
+        ticks = c.execute(sa.text("select tick from samples where trial_id=:i order by tick"),
+                          {"i": trials[0].id}).scalars().all()
+        assert ticks == list(range(1, 361))  # every tick once, none lost, none twice
+        actions = c.execute(sa.text("select action from events order by id")).scalars().all()
+        assert actions.count("trial.started") == 1 and "trial.completed" in actions

@@ -5,7 +5,6 @@ Screenshots go to tests/artifacts/ (look at them)."""
 
 from __future__ import annotations
 
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -17,7 +16,7 @@ from fastapi import FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from PIL import Image
-from playwright.sync_api import BrowserContext, Page, sync_playwright
+from playwright.sync_api import Browser, BrowserContext, Page
 
 from server.control.pure_pursuit import pure_pursuit_steer
 from server.sim import Simulation, make_task
@@ -29,9 +28,6 @@ from server.stream.viser_host import ViserHost
 pytestmark = pytest.mark.browser
 
 WEB = Path(__file__).resolve().parents[2] / "web"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
 CAMERA_KEYS = ["ArrowUp", "ArrowLeft", "ArrowDown", "ArrowRight", "KeyW", "KeyA", "KeyS", "KeyD",
                "KeyQ", "KeyE"]
 
@@ -105,18 +101,15 @@ def stack() -> Iterator[tuple[Driver, LiveApp]]:
 
 
 @pytest.fixture(scope="module")
-def browser() -> Iterator[BrowserContext]:
-    with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            profile, executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 960, "height": 540},
-        )
-        yield context
-        context.close()
+def context(browser: Browser) -> Iterator[BrowserContext]:
+    """A fresh context of the session's chromium (tests/browser/conftest.py)."""
+    ctx = browser.new_context(viewport={"width": 960, "height": 540})
+    yield ctx
+    ctx.close()
 
 
-def _open_view(browser: BrowserContext, live: LiveApp) -> Page:
-    page = browser.new_page()
+def _open_view(context: BrowserContext, live: LiveApp) -> Page:
+    page = context.new_page()
     page.goto(f"{live.url}/view-test?token=tok")
     page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
     return page
@@ -139,10 +132,10 @@ def _changed_pixels(a: np.ndarray, b: np.ndarray) -> float:
     return float((np.abs(a - b).max(axis=2) > 8).mean())
 
 
-def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], context: BrowserContext,
                                      artifacts: Path) -> None:
     driver, live = stack
-    page = _open_view(browser, live)
+    page = _open_view(context, live)
     try:
         first = page.evaluate("window.psnView.latestPose()")
         time.sleep(1.5)
@@ -164,12 +157,12 @@ def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], browser: Bro
         page.close()
 
 
-def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], context: BrowserContext,
                                  artifacts: Path) -> None:
     """With the car standing still, holding every viser camera key in our page (after a click
     on the view) leaves the rendered view exactly as it was, and our page gets every key."""
     driver, live = stack
-    page = _open_view(browser, live)
+    page = _open_view(context, live)
     driver.paused.set()
     try:
         page.mouse.click(480, 270)  # a click on the view must not hand it the keyboard
@@ -190,10 +183,10 @@ def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], browser: Browser
 
 
 def test_same_keys_do_move_a_bare_viser_page(stack: tuple[Driver, LiveApp],
-                                             browser: BrowserContext, artifacts: Path) -> None:
+                                             context: BrowserContext, artifacts: Path) -> None:
     """The control for the test above: viser's own page, focused, moves its camera on W."""
     driver, _live = stack
-    page = browser.new_page()
+    page = context.new_page()
     driver.paused.set()
     try:
         page.goto(f"http://127.0.0.1:{driver.host.port}/")
@@ -211,20 +204,20 @@ def test_same_keys_do_move_a_bare_viser_page(stack: tuple[Driver, LiveApp],
 
 
 def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
-                                              browser: BrowserContext, artifacts: Path) -> None:
+                                              context: BrowserContext, artifacts: Path) -> None:
     """The runner's viser server is replaced (new port): the unfocused view reconnects through
     the proxy by itself, or at worst our page reloads it; either way new poses flow."""
     driver, live = stack
-    page = _open_view(browser, live)
+    page = _open_view(context, live)
     log: list[str] = []
     page.on("console", lambda m: log.append(m.text[:160]))
     try:
         reloads_before = page.evaluate("window.psnView.reloads()")
         driver.restart_viser()
-        restarted = time.perf_counter() - driver.scene._t0  # noqa: SLF001 -- new scene's clock
-        page.wait_for_function(
+        restarted = time.time()
+        page.wait_for_function(  # a pose published by the new server
             f"() => {{ const p = window.psnView.latestPose();"
-            f" return p !== null && p.serverT < {restarted + 30.0}; }}", timeout=30_000)
+            f" return p !== null && p.serverT > {restarted}; }}", timeout=30_000)
         n = page.evaluate("window.psnPoses.length")
         page.wait_for_function(f"window.psnPoses.length > {n + 30}", timeout=30_000)
         connects = page.evaluate(
@@ -237,7 +230,7 @@ def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
         page.close()
 
 
-def test_parking_scene_renders(stack: tuple[Driver, LiveApp], browser: BrowserContext,
+def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserContext,
                                artifacts: Path) -> None:
     """The parking street: parked cars, the spot outline and the nudge target on it."""
     driver, live = stack
@@ -249,7 +242,7 @@ def test_parking_scene_renders(stack: tuple[Driver, LiveApp], browser: BrowserCo
         sim = Simulation(task, seed=0)
         scene.place(sim.reset().state)
         driver.ports["park"] = host.port
-        page = browser.new_page()
+        page = context.new_page()
         page.goto(f"{live.url}/view-test?token=park")
         page.wait_for_function("window.psnView && window.psnView.isConnected()", timeout=60_000)
         spot = geometry.target

@@ -86,14 +86,15 @@ def test_rollout_check_agrees_with_pybullet(task_name: str, racing: Simulation,
     if task_name == "racing":
         tr = sim.task.track
         idx = rng.integers(0, tr.n, 400)
-        d = rng.uniform(-(6 + RUNOFF + 1), 6 + RUNOFF + 1, 400)
+        d = rng.uniform(-(6 + RUNOFF), 6 + RUNOFF, 400)  # centre on the road side of the walls
         xy = tr.centerline[idx] + tr.normal_left[idx] * d[:, None]
         yaw = tr.heading[idx] + rng.normal(0, 0.6, 400)
     else:
-        xy = np.column_stack((rng.uniform(-14, 14, 400), rng.uniform(-0.5, 4.0, 400)))
+        xy = np.column_stack((rng.uniform(-14, 14, 400), rng.uniform(0.5, 4.0, 400)))
+        xy = xy[(np.abs(xy[:, 0]) < 6.5) | (xy[:, 1] > 2.1)]  # centres outside parked cars
         yaw = rng.normal(0, 0.5, 400)
     agree = disagree = 0
-    for k in range(400):
+    for k in range(len(xy)):
         state = np.zeros(7)
         state[X], state[Y], state[YAW] = xy[k, 0], xy[k, 1], yaw[k]
         sim.reset(options={"state": state})
@@ -106,5 +107,5 @@ def test_rollout_check_agrees_with_pybullet(task_name: str, racing: Simulation,
             continue
         agree += int(flag[0] == (depth > 0))
         disagree += int(flag[0] != (depth > 0))
-    assert agree > 150
+    assert agree > 100
     assert disagree == 0

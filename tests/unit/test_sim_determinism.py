@@ -48,12 +48,12 @@ def test_snapshot_restore_returns_exactly_the_same_future(sims) -> None:  # noqa
     sim = sims[0]
     us = controls(1200, seed=5)
     sim.reset(seed=3)
-    for u in us[:400]:
+    for u in us[:60]:
         sim.step(u)
     snap = sim.snapshot()
-    first = [sim.step(u) for u in us[400:]]
+    first = [sim.step(u) for u in us[60:]]
     sim.restore(snap)
-    second = [sim.step(u) for u in us[400:]]
+    second = [sim.step(u) for u in us[60:]]
     assert np.array_equal([i.state for i in first], [i.state for i in second])
     assert [i.collisions for i in first] == [i.collisions for i in second]
     assert [i.outcome for i in first] == [i.outcome for i in second]

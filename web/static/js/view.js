@@ -11,9 +11,11 @@
 // event there and re-dispatches it on this document. viser reconnects by itself (the injected
 // script makes it believe it has focus); if it still does not come back, or the page never
 // connected, or (while `live`) no pose arrives for `stallMs`, the iframe is reloaded.
-// `receivedAt` is performance.timeOrigin + performance.now() in the view's document, on the
-// same clock as `PsnView.now()` here: input-to-pose latency = pose.receivedAt - time the
-// control with seq `pose.seq` was sent.
+// `receivedAt` is performance.timeOrigin + performance.now() (epoch ms) in the view's document,
+// on the same clock as `PsnView.now()` here; `serverT` is the server's time.time() (epoch s)
+// when it published the pose; `seq` the newest control the server had applied. Input-to-pose
+// latency = receivedAt of the first pose with seq >= s, minus PsnView.now() when control s was
+// sent. The pose is drawn on the view's next animation frame after receipt (<= 1 frame later).
 (function () {
   "use strict";
 

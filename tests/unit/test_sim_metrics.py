@@ -1,0 +1,46 @@
+"""Trial metrics: collisions as onsets, DTW, jerk, lap time, clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.sim import metrics
+
+
+def test_collisions_count_rising_edges() -> None:
+    assert metrics.collisions([0, 1, 1, 1, 0, 0, 1, 0, 1]) == 3
+    assert metrics.collisions([1, 1, 0]) == 1
+    assert metrics.collisions([]) == 0
+
+
+def test_dtw_is_zero_for_the_same_line_at_any_sampling_and_grows_with_offset() -> None:
+    s = np.linspace(0, 500, 2000)
+    x, y = s, 20 * np.sin(s / 50)
+    expert = np.column_stack((x[::7], y[::7]))  # same line, sampled differently
+    d_same, _ = metrics.dtw_to_experts(x, y, [expert])
+    d_off, _ = metrics.dtw_to_experts(x, y + 1.0, [expert])
+    d_far, k = metrics.dtw_to_experts(x, y + 3.0, [expert + [0, 5.0], expert])
+    assert d_same < 0.5
+    assert d_off == pytest.approx(np.sqrt(len(metrics.resample_path(x, y))) * 1.0, rel=0.1)
+    assert k == 1 and d_far > d_off
+
+
+def test_control_jerk_definition() -> None:
+    t = np.arange(0, 10, 1 / 60)
+    zero = np.zeros_like(t)
+    assert metrics.control_jerk(t, zero, zero + 0.5, zero) == pytest.approx(0.0, abs=1e-9)
+    ramp = np.clip(t / 10, 0, 1)
+    assert metrics.control_jerk(t, ramp, zero, zero) < 1e-6
+    w = 2 * np.pi  # sin(w t): |d2u/dt2| averages 2 w^2 / pi
+    j = metrics.control_jerk(t, 0.5 * np.sin(w * t), zero, zero)
+    assert j == pytest.approx(0.5 * 2 * w * w / np.pi, rel=0.1)
+    with pytest.raises(ValueError, match="differ in length"):
+        metrics.control_jerk(t, zero[:-1], zero, zero)
+
+
+def test_bad_samples_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="NaN"):
+        metrics.lap_time([0, 1], [0, np.nan], [0, 0])
+    with pytest.raises(ValueError, match="no expert"):
+        metrics.dtw_to_experts([0, 1], [0, 1], [])
