@@ -37,7 +37,8 @@ class AssistParams(BaseModel):
     # parking
     nmpc_every: int = Field(8, ge=1, description="frames between NMPC queries")
     nmpc_horizon: int = Field(40, ge=5, description="NMPC steps N")
-    nmpc_dt: float = Field(0.1, gt=0, description="NMPC step length, s")
+    nmpc_dt: float = Field(0.25, gt=0, description="NMPC step length, s")
+    nmpc_sync: bool = Field(False, description="solve inline (deterministic offline runs)")
     # estimator: "default" (shipped in server/assist/data) or a stored artifact version; the
     # study layer resolves a version and passes the artifact's `to_dict()` as `zpd`.
     estimator: str = "default"

@@ -28,6 +28,7 @@ from server.control.racing_expert import RouteFollower, prepared_lines
 from server.control.route_planner import Route, plan_route
 from server.sim.vehicle import clamp_control
 
+ROLLOUT_HOLD = 3  # ticks a rollout holds the expert's control
 MIN_GOAL_AHEAD = 0.35  # a goal closer than this share of an interval moves to the next one
 
 
@@ -87,7 +88,8 @@ class RacingPSN(AssistancePolicy):
             order = (i0 + np.arange(len(ln))) % len(ln)
             past = np.nonzero(fwd[order] >= ahead)[0]
             gi = int(order[past[0]]) if len(past) else (i0 - 1) % len(ln)
-            routes.append(plan_route(state[:2], ln, gi, i0, beyond_m=150.0, closed=True))
+            routes.append(plan_route(state[:2], ln, gi, i0, beyond_m=150.0, closed=True,
+                                     uniform=True))
         return routes, s_next % length
 
     def search(self, sim: Any, alpha_p: float, user: np.ndarray) -> int:
@@ -100,10 +102,16 @@ class RacingPSN(AssistancePolicy):
                      RouteFollower(routes, self.dt, self.params.lookahead_m,
                                    self.params.lookahead_s, self.params.speed_scale,
                                    self.vehicle))
+        rollout_f.dt = self.dt * ROLLOUT_HOLD
         u_user = user if self.params.user_model == "hold" else np.zeros(3)
 
+        held: list[np.ndarray] = []
+
         def controller(states: np.ndarray, k: int) -> np.ndarray:
-            return blend_continuous(u_user[None, :], rollout_f(states, k), alpha_p)
+            # the expert is re-evaluated every ROLLOUT_HOLD ticks (20 Hz) inside a rollout
+            if k % ROLLOUT_HOLD == 0:
+                held[:] = [blend_continuous(u_user[None, :], rollout_f(states, k), alpha_p)]
+            return held[0]
 
         ro = sim.rollout(controller, self.horizon, len(routes))
         lengths = np.array([r.length_to_goal for r in routes])

@@ -13,7 +13,13 @@ import numpy as np
 
 from server.control.pid import PID, pedals
 from server.control.pure_pursuit import pure_pursuit_delta, steer_command
-from server.control.route_planner import Route, clamp_to_corridor, nearest_index, plan_route
+from server.control.route_planner import (
+    Route,
+    clamp_to_corridor,
+    nearest_index,
+    plan_route,
+    resample,
+)
 from server.sim.vehicle import DEFAULT_PARAMS, V_GEAR, VX, VY, YAW_RATE, G, VehicleParams, X, Y
 
 SEARCH_WINDOW = 40  # waypoints searched ahead of the last match each tick (1 m apart)
@@ -26,6 +32,7 @@ YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
 PEDAL_RATE = 3.0  # 1/s: fastest pedal change
 GRIP_LIMITS = True
 LATERAL_GAIN = 0.02  # rad of road-wheel angle per m off the route
+LINE_SPACING = 1.0  # m between the prepared lines' points (= route waypoint spacing)
 MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
 
 
@@ -169,14 +176,16 @@ def positions(states: np.ndarray) -> np.ndarray:
 
 def prepared_lines(task: Any, corridor_m: float) -> list[np.ndarray]:
     """The task's expert laps as (N, 3) x, y, speed lines, kept `corridor_m` inside the track
-    edges (some recorded laps brush the edge; the expert should not)."""
+    edges (some recorded laps brush the edge; the expert should not) and resampled every
+    LINE_SPACING m."""
     key = (id(task), corridor_m)
     if key not in _LINES:
         lines = []
         for e in task.expert_trajectories:
             e = np.asarray(e, float)
             xyv = e[:, [1, 2, 3]] if e.shape[1] >= 8 else e[:, :3]  # (t, x, y, speed, ...)
-            lines.append(clamp_to_corridor(xyv, task.track, corridor_m))
+            line = clamp_to_corridor(xyv, task.track, corridor_m)
+            lines.append(resample(line, LINE_SPACING)[0])
         _LINES[key] = lines
     return _LINES[key]
 
@@ -210,7 +219,7 @@ class RacingExpert:
     def _route(self, state: np.ndarray) -> Route:
         i0 = nearest_index(self.line, state[:2])
         return plan_route(state[:2], self.line, (i0 + len(self.line) // 6) % len(self.line), i0,
-                          beyond_m=200.0, closed=True)
+                          beyond_m=200.0, closed=True, uniform=True)
 
     def control(self, sim: Any) -> np.ndarray:
         if self.follower is None:

@@ -43,12 +43,13 @@ def resample(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
 
 def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
                start_index: int | None = None, beyond_m: float = 120.0,
-               join_m: float = 25.0, spacing: float = 1.0, closed: bool | None = None
-               ) -> Route:
+               join_m: float = 25.0, spacing: float = 1.0, closed: bool | None = None,
+               uniform: bool = False) -> Route:
     """Waypoints from `car_xy` along `line` (N, >= 3: x, y, speed) to `line[goal_index]`.
 
     A closed line (a lap) wraps around; an open one stops at its end. `closed` = None guesses
-    from the gap between the line's ends."""
+    from the gap between the line's ends. `uniform`: the line is already resampled every
+    `spacing` m (`resample`), so the route is a slice of it (fast enough for every decision)."""
     line = np.asarray(line, dtype=float)
     if line.ndim != 2 or line.shape[1] < 3 or len(line) < 2:
         raise ValueError("line must be (N, >= 3): x, y, speed")
@@ -58,8 +59,8 @@ def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
     gi = int(goal_index)
     if closed:
         ahead = (gi - i0) % n
-        seg = np.hypot(*np.diff(line[:, :2], axis=0).T)
-        extra = int(np.ceil(beyond_m / max(np.median(seg), 1e-3)))
+        step = spacing if uniform else np.median(np.hypot(*np.diff(line[:, :2], axis=0).T))
+        extra = int(np.ceil(beyond_m / max(step, 1e-3)))
         idx = (i0 + np.arange(ahead + extra + 1)) % n
     else:
         if gi < i0:
@@ -69,9 +70,13 @@ def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
     pts = line[idx, :3].copy()
     # fade the car's offset from the line out over join_m: a smooth joining curve
     offset = np.asarray(car_xy, float)[:2] - pts[0, :2]
-    _, s = resample(pts, spacing)
+    seg = np.hypot(*np.diff(pts[:, :2], axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
     w = 0.5 * (1.0 + np.cos(np.pi * np.clip(s / join_m, 0.0, 1.0)))
     pts[:, :2] += w[:, None] * offset
+    if uniform:  # already `spacing` apart: the fade moves points by far less than that
+        seg2 = np.hypot(*np.diff(pts[: ahead + 1, :2], axis=0).T)
+        return Route(pts, ahead, float(seg2.sum()), spacing)
     out, s2 = resample(pts, spacing)
     length = float(s2[ahead])
     return Route(out, int(round(length / spacing)), length, spacing)

@@ -1,0 +1,596 @@
+"""The experimenter's JSON API under /api/admin: studies, links, participants, interventions,
+audit log, exports and accounts. Every route needs a staff session (server/api/auth.py); every
+state-changing route needs the session's CSRF token and the experimenter or admin role; each
+intervention carries a reason and is written to the audit log (`repo.log_event`).
+
+Concurrency: interventions change rows with conditional UPDATEs (`... WHERE excluded = false`,
+`... WHERE NOT EXISTS practice trial`), and a trial ends only through `engine.finish_trial`,
+which lets one end win; the audit entry says which did."""
+
+from __future__ import annotations
+
+import csv
+import io
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, File, Form, HTTPException, Query, Request, UploadFile
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from pydantic import BaseModel, Field
+from sqlalchemy import and_, delete, exists, func, select, update
+from starlette.background import BackgroundTask
+
+from server.api.auth import AdminOnly, Reader, Runner, Staff
+from server.config import get_settings
+from server.security import hash_password, new_password
+from server.storage import db, repo
+from server.storage.models import (
+    ROLES,
+    Event,
+    Experimenter,
+    Participant,
+    QuestionnaireResponse,
+    Sample,
+    Study,
+    Trial,
+)
+from server.study import engine
+from server.study.live import Live
+from server.study.plan import steps
+from server.study.protocol import ProtocolError, parse_protocol
+
+router = APIRouter(prefix="/api/admin", tags=["admin"])
+
+MAX_PROTOCOL_BYTES = 256 * 1024
+MAX_LINKS = 500
+SUMMARY_METRICS = ("lap_time_s", "dtw", "collisions", "parking_time_s", "success", "jerk")
+
+
+def _live(request: Request) -> Live:
+    return request.app.state.live
+
+
+class Reason(BaseModel):
+    reason: str = Field(..., min_length=1, max_length=500,
+                        description="Why: written to the audit log.")
+
+
+def _reason(body: Reason) -> str:
+    r = body.reason.strip()
+    if not r:
+        raise HTTPException(422, "give a reason")
+    return r
+
+
+def _study(session: Any, study_id: int) -> Study:
+    st = session.get(Study, study_id)
+    if st is None:
+        raise HTTPException(404, f"no study {study_id}")
+    return st
+
+
+def _participant(session: Any, pid: int) -> Participant:
+    p = session.get(Participant, pid)
+    if p is None:
+        raise HTTPException(404, f"no participant {pid}")
+    return p
+
+
+def link(code: str) -> str:
+    return f"{get_settings().base_url()}/p/{code}"
+
+
+# -- studies -----------------------------------------------------------------------------------
+
+def study_summary(session: Any, st: Study) -> dict[str, Any]:
+    counts = dict(session.execute(
+        select(Participant.status, func.count()).where(Participant.study_id == st.id)
+        .group_by(Participant.status)).all())
+    return {"id": st.id, "name": st.name, "task": st.task, "status": st.status,
+            "created_at": st.created_at.isoformat(), "protocol_hash": st.protocol_hash,
+            "conditions": st.protocol.get("conditions", []),
+            "participants": sum(counts.values()), "by_status": counts}
+
+
+@router.get("/studies")
+def list_studies(staff: Reader) -> list[dict[str, Any]]:
+    with db.session_scope() as s:
+        return [study_summary(s, st) for st in s.scalars(select(Study).order_by(Study.id.desc()))]
+
+
+def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str | None
+                             ) -> int:
+    """Validate and store an uploaded protocol; ProtocolError names field and problem."""
+    if len(data) > MAX_PROTOCOL_BYTES:
+        raise ProtocolError(f"{filename}: the file is over {MAX_PROTOCOL_BYTES // 1024} KB")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ProtocolError(f"{filename}: not a UTF-8 text file") from None
+    model = parse_protocol(text, filename or "<upload>")
+    with db.session_scope() as s:
+        st = repo.create_study(s, model, text, name=(name or "").strip()[:200] or None,
+                               actor=staff.actor)
+        return st.id
+
+
+@router.post("/studies", status_code=201)
+async def create_study(
+    staff: Runner, protocol: Annotated[UploadFile, File(description="protocol YAML")],
+    name: Annotated[str | None, Form(max_length=200)] = None,
+) -> JSONResponse:
+    """Create a study from a protocol file; 422 with the validation errors if it is invalid."""
+    data = await protocol.read(MAX_PROTOCOL_BYTES + 1)
+    try:
+        sid = create_study_from_upload(staff, protocol.filename or "protocol.yaml", data, name)
+    except ProtocolError as exc:
+        return JSONResponse({"detail": "invalid protocol", "errors": str(exc).splitlines()},
+                            status_code=422)
+    return JSONResponse({"id": sid}, status_code=201)
+
+
+@router.get("/studies/{study_id}")
+def get_study(study_id: int, staff: Reader) -> dict[str, Any]:
+    with db.session_scope() as s:
+        st = _study(s, study_id)
+        return {**study_summary(s, st), "protocol": st.protocol, "protocol_yaml": st.protocol_yaml,
+                "seed": st.seed}
+
+
+class StatusBody(BaseModel):
+    status: str = Field(..., pattern="^(open|closed)$")
+    reason: str = Field("", max_length=500)
+
+
+@router.post("/studies/{study_id}/status")
+def set_study_status(study_id: int, body: StatusBody, staff: Runner) -> dict[str, Any]:
+    """Open or close recruitment (a closed study's unused links stop working)."""
+    with db.session_scope() as s:
+        st = _study(s, study_id)
+        before = st.status
+        st.status = body.status
+        repo.log_event(s, staff.actor, f"study.{'opened' if body.status == 'open' else 'closed'}",
+                       study_id=st.id, payload={"from": before, "reason": body.reason.strip()})
+        return study_summary(s, st)
+
+
+class LinksBody(BaseModel):
+    n: int = Field(..., ge=1, le=MAX_LINKS)
+
+
+@router.post("/studies/{study_id}/links")
+def create_links(study_id: int, body: LinksBody, staff: Runner) -> list[dict[str, Any]]:
+    """Generate `n` single-use participant links; conditions follow the permuted blocks."""
+    with db.session_scope() as s:
+        st = _study(s, study_id)
+        if st.status != "open":
+            raise HTTPException(409, "recruitment is closed: open the study first")
+        parts = repo.create_participants(s, st, body.n, actor=staff.actor)
+        return [{"id": p.id, "code": p.code, "condition": p.condition, "link": link(p.code)}
+                for p in parts]
+
+
+@router.get("/studies/{study_id}/links.csv")
+def links_csv(study_id: int, staff: Runner,
+              unused: Annotated[bool, Query(description="only links not used yet")] = False
+              ) -> StreamingResponse:
+    with db.session_scope() as s:
+        _study(s, study_id)
+        stmt = select(Participant).where(Participant.study_id == study_id)
+        if unused:
+            stmt = stmt.where(Participant.status == "invited")
+        rows = [(p.id, p.code, p.condition, p.status, link(p.code))
+                for p in s.scalars(stmt.order_by(Participant.id))]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(("participant_id", "code", "condition", "status", "link"))
+    w.writerows(rows)
+    return StreamingResponse(iter([buf.getvalue()]), media_type="text/csv", headers={
+        "Content-Disposition": f'attachment; filename="study{study_id}_links.csv"',
+        "Cache-Control": "no-store"})
+
+
+# -- participants ------------------------------------------------------------------------------
+
+def _trial_summary(t: Trial) -> dict[str, Any]:
+    m = t.metrics or {}
+    return {"id": t.id, "seq": t.seq, "phase": t.phase, "phase_index": t.phase_index,
+            "attempt": t.attempt, "assistance": t.assistance, "status": t.status,
+            "end_reason": t.end_reason, "excluded": t.excluded,
+            "exclusion_reason": t.exclusion_reason,
+            "started_at": t.started_at.isoformat() if t.started_at else None,
+            "ended_at": t.ended_at.isoformat() if t.ended_at else None,
+            "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m}}
+
+
+def participant_rows(session: Any, live: Live, study_id: int,
+                     only: list[int] | None = None) -> list[dict[str, Any]]:
+    """The participant table's rows: one query for the participants, one for their trials."""
+    st = _study(session, study_id)
+    names = steps(repo.study_protocol(st))
+    stmt = select(Participant).where(Participant.study_id == study_id)
+    tstmt = select(Trial).where(Trial.study_id == study_id)
+    if only is not None:
+        stmt, tstmt = stmt.where(Participant.id.in_(only)), tstmt.where(
+            Trial.participant_id.in_(only))
+    trials: dict[int, list[Trial]] = {}
+    for t in session.scalars(tstmt.order_by(Trial.id)):
+        trials.setdefault(t.participant_id, []).append(t)
+    out = []
+    for p in session.scalars(stmt.order_by(Participant.id)):
+        ls = live.sessions.get(p.id)
+        r = ls.runner if ls else None
+        running = r is not None and r.alive
+        out.append({
+            "id": p.id, "code": p.code, "condition": p.condition, "status": p.status,
+            "excluded": p.excluded, "exclusion_reason": p.exclusion_reason, "is_bot": p.is_bot,
+            "step_index": p.current_step,
+            "step": names[min(p.current_step, len(names) - 1)], "n_steps": len(names),
+            "last_seen_at": p.last_seen_at.isoformat() if p.last_seen_at else None,
+            "trials": [_trial_summary(t) for t in trials.get(p.id, [])],
+            "live": {"running": running, "paused": bool(running and r.paused),
+                     "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
+                     "trial_id": ls.trial_id if running else None},
+        })
+    return out
+
+
+@router.get("/studies/{study_id}/participants")
+def list_participants(study_id: int, request: Request, staff: Reader) -> list[dict[str, Any]]:
+    with db.session_scope() as s:
+        return participant_rows(s, _live(request), study_id)
+
+
+@router.get("/participants/{pid}")
+def get_participant(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
+    live = _live(request)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        row = participant_rows(s, live, p.study_id, only=[pid])[0]
+        st = s.get(Study, p.study_id)
+        ls = live.sessions.get(pid)
+        row["study"] = {"id": st.id, "name": st.name, "task": st.task,
+                        "conditions": st.protocol.get("conditions", [])}
+        row["steps"] = steps(repo.study_protocol(st))
+        row["view_url"] = f"/view/{ls.view_token}/" if ls and ls.host is not None else None
+        row["can_change_condition"] = not _started_practice(s, pid)
+        return row
+
+
+@router.get("/participants/{pid}/live")
+def live_status(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
+    """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose)."""
+    ls = _live(request).sessions.get(pid)
+    r = ls.runner if ls else None
+    if r is None or not r.alive:
+        return {"running": False}
+    st = r.status
+    return {"running": True, "trial_id": r.cfg.trial_id,
+            "phase": "paused" if r.paused else st.phase, "tick": st.tick, "t": st.t,
+            "speed": st.speed, "x": st.x, "y": st.y, "yaw": st.yaw, "collisions": st.collisions,
+            "raw": list(st.raw), "applied": list(st.applied), "alpha": st.alpha,
+            "phi_zpd": st.phi_zpd, "goal": list(st.goal) if st.goal else None,
+            "watchdog": st.watchdog,
+            "view_url": f"/view/{ls.view_token}/" if ls.host is not None else None}
+
+
+def _notify(request: Request, pid: int) -> None:
+    _live(request).broadcast({"type": "participant", "participant_id": pid})
+
+
+def _running_trial_id(session: Any, pid: int) -> int | None:
+    return session.scalar(select(Trial.id).where(Trial.participant_id == pid,
+                                                 Trial.status == "running")
+                          .order_by(Trial.id.desc()).limit(1))
+
+
+@router.post("/participants/{pid}/pause")
+def pause(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+    """Pause the participant's running trial (the participant sees why it stopped)."""
+    reason = _reason(body)
+    live = _live(request)
+    ok = live.pause(pid)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        tid = _running_trial_id(s, pid)
+        if not ok:
+            raise HTTPException(409, "no trial of this participant is running")
+        repo.log_event(s, staff.actor, "intervention.pause", study_id=p.study_id,
+                       participant_id=pid, trial_id=tid, payload={"reason": reason})
+    _notify(request, pid)
+    return {"ok": True, "trial_id": tid}
+
+
+@router.post("/participants/{pid}/resume")
+def resume(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+    reason = _reason(body)
+    ok = _live(request).resume(pid)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        tid = _running_trial_id(s, pid)
+        if not ok:
+            raise HTTPException(409, "no trial of this participant is running")
+        repo.log_event(s, staff.actor, "intervention.resume", study_id=p.study_id,
+                       participant_id=pid, trial_id=tid, payload={"reason": reason})
+    _notify(request, pid)
+    return {"ok": True, "trial_id": tid}
+
+
+def _abort(live: Live, pid: int, staff: Staff, reason: str, action: str) -> dict[str, Any]:
+    """Interrupt the running trial (the participant's next attempt is a redo). If the trial
+    ends by itself at the same moment, one end wins and the audit entry says which."""
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        study_id, tid = p.study_id, _running_trial_id(s, pid)
+    if tid is None:
+        return {"aborted": False, "trial_id": None, "outcome": "no trial running"}
+    stopped = live.abort(pid, reason="aborted")  # the runner's end goes through finish_trial
+    with db.session_scope() as s:
+        if not stopped:  # no live runner (e.g. a stale row): end the row here, once
+            engine.finish_trial(s, tid, "interrupted", "aborted", {}, actor_name=staff.actor)
+        t = s.get(Trial, tid)
+        s.refresh(t)
+        won = t.status == "interrupted" and t.end_reason == "aborted"
+        outcome = "aborted" if won else f"the trial had already ended ({t.status}, " \
+                                        f"{t.end_reason})"
+        repo.log_event(s, staff.actor, action, study_id=study_id, participant_id=pid,
+                       trial_id=tid, payload={"reason": reason, "won": won, "outcome": outcome,
+                                              "trial_status": t.status})
+    return {"aborted": won, "trial_id": tid, "outcome": outcome}
+
+
+@router.post("/participants/{pid}/abort")
+def abort(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+    """Abort the running trial: it is marked interrupted and the participant redoes it."""
+    out = _abort(_live(request), pid, staff, _reason(body), "intervention.abort")
+    _notify(request, pid)
+    if out["trial_id"] is None:
+        raise HTTPException(409, "no trial of this participant is running")
+    return out
+
+
+@router.post("/participants/{pid}/exclude")
+def exclude_participant(pid: int, body: Reason, request: Request, staff: Runner
+                        ) -> dict[str, Any]:
+    """Exclude a participant from the analysis; a running trial is stopped."""
+    reason = _reason(body)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        res = s.execute(update(Participant).where(Participant.id == pid,
+                                                  Participant.excluded.is_(False))
+                        .values(excluded=True, exclusion_reason=reason, status="excluded"))
+        if res.rowcount != 1:
+            raise HTTPException(409, "this participant is excluded already")
+        repo.log_event(s, staff.actor, "intervention.exclude_participant", study_id=p.study_id,
+                       participant_id=pid, payload={"reason": reason})
+    _abort(_live(request), pid, staff, reason, "intervention.abort")
+    _notify(request, pid)
+    return {"ok": True}
+
+
+@router.post("/trials/{trial_id}/exclude")
+def exclude_trial(trial_id: int, body: Reason, request: Request, staff: Runner
+                  ) -> dict[str, Any]:
+    reason = _reason(body)
+    with db.session_scope() as s:
+        t = s.get(Trial, trial_id)
+        if t is None:
+            raise HTTPException(404, f"no trial {trial_id}")
+        res = s.execute(update(Trial).where(Trial.id == trial_id, Trial.excluded.is_(False))
+                        .values(excluded=True, exclusion_reason=reason))
+        if res.rowcount != 1:
+            raise HTTPException(409, "this trial is excluded already")
+        repo.log_event(s, staff.actor, "intervention.exclude_trial", study_id=t.study_id,
+                       participant_id=t.participant_id, trial_id=t.id,
+                       payload={"reason": reason})
+        pid = t.participant_id
+    _notify(request, pid)
+    return {"ok": True}
+
+
+def _started_practice(session: Any, pid: int) -> bool:
+    return session.scalar(select(exists().where(Trial.participant_id == pid,
+                                                Trial.phase != "baseline"))) or False
+
+
+class ConditionBody(Reason):
+    condition: str = Field(..., min_length=1, max_length=32)
+
+
+@router.post("/participants/{pid}/condition")
+def change_condition(pid: int, body: ConditionBody, request: Request, staff: Runner
+                     ) -> dict[str, Any]:
+    """Change the condition; refused once a practice (non-baseline) trial has started."""
+    reason = _reason(body)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        conditions = repo.study_protocol(s.get(Study, p.study_id)).conditions
+        if body.condition not in conditions:
+            raise HTTPException(422, f"condition must be one of {', '.join(conditions)}")
+        before = p.condition
+        # One statement: a practice trial starting at the same moment makes this refuse.
+        res = s.execute(update(Participant).where(
+            Participant.id == pid,
+            ~exists().where(and_(Trial.participant_id == pid, Trial.phase != "baseline")))
+            .values(condition=body.condition))
+        if res.rowcount != 1:
+            raise HTTPException(409, "practice has started: the condition can no longer change")
+        repo.log_event(s, staff.actor, "intervention.change_condition", study_id=p.study_id,
+                       participant_id=pid, payload={"reason": reason, "from": before,
+                                                    "to": body.condition})
+    _notify(request, pid)
+    return {"ok": True, "condition": body.condition}
+
+
+class DeleteBody(Reason):
+    confirm: str = Field(..., description="the participant's code, typed to confirm")
+
+
+@router.post("/participants/{pid}/delete")
+def delete_participant(pid: int, body: DeleteBody, request: Request, staff: Runner
+                       ) -> dict[str, Any]:
+    """Delete one participant's data on request (trials, samples, answers); the audit log
+    keeps that it happened, by whom and why (its entries lose the participant's id link)."""
+    reason = _reason(body)
+    live = _live(request)
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        if body.confirm.strip() != p.code:
+            raise HTTPException(422, "type the participant's code to confirm")
+    _abort(live, pid, staff, reason, "intervention.abort")
+    with db.session_scope() as s:
+        p = _participant(s, pid)
+        study_id = p.study_id
+        tids = list(s.scalars(select(Trial.id).where(Trial.participant_id == pid)))
+        counts = {"trials": len(tids), "samples": s.scalar(
+            select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))) or 0}
+        # Explicit deletes (not only ON DELETE CASCADE): the same on every database.
+        if tids:
+            s.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
+        s.execute(delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid))
+        s.execute(update(Event).where(Event.participant_id == pid).values(participant_id=None,
+                                                                            trial_id=None))
+        s.execute(delete(Trial).where(Trial.participant_id == pid))
+        s.execute(delete(Participant).where(Participant.id == pid))
+        repo.log_event(s, staff.actor, "participant.deleted", study_id=study_id,
+                       payload={"participant_id": pid, "reason": reason, **counts})
+    live.broadcast({"type": "deleted", "participant_id": pid, "study_id": study_id})
+    return {"ok": True, **counts}
+
+
+# -- audit log ---------------------------------------------------------------------------------
+
+def query_events(session: Any, *, study_id: int | None = None, participant_id: int | None = None,
+                 trial_id: int | None = None, action: str | None = None, actor: str | None = None,
+                 before: int | None = None, limit: int = 200) -> list[dict[str, Any]]:
+    stmt = select(Event)
+    if study_id is not None:
+        stmt = stmt.where(Event.study_id == study_id)
+    if participant_id is not None:
+        stmt = stmt.where(Event.participant_id == participant_id)
+    if trial_id is not None:
+        stmt = stmt.where(Event.trial_id == trial_id)
+    if action:
+        stmt = stmt.where(Event.action.startswith(action, autoescape=True))
+    if actor:
+        stmt = stmt.where(Event.actor.contains(actor, autoescape=True))
+    if before is not None:
+        stmt = stmt.where(Event.id < before)
+    rows = session.scalars(stmt.order_by(Event.id.desc()).limit(limit))
+    return [{"id": e.id, "at": e.at.isoformat(), "actor": e.actor, "action": e.action,
+             "study_id": e.study_id, "participant_id": e.participant_id, "trial_id": e.trial_id,
+             "payload": e.payload} for e in rows]
+
+
+@router.get("/events")
+def list_events(
+    staff: Reader, study_id: int | None = None, participant_id: int | None = None,
+    trial_id: int | None = None, action: Annotated[str | None, Query(max_length=64)] = None,
+    actor: Annotated[str | None, Query(max_length=120)] = None, before: int | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+) -> list[dict[str, Any]]:
+    """The audit log, newest first; `action` is a prefix (e.g. `intervention.`), `actor` a
+    substring; page with `before` = the last id seen."""
+    with db.session_scope() as s:
+        return query_events(s, study_id=study_id, participant_id=participant_id,
+                            trial_id=trial_id, action=action, actor=actor, before=before,
+                            limit=limit)
+
+
+# -- export ------------------------------------------------------------------------------------
+
+def _log_export(staff: Staff, study_id: int, what: str) -> None:
+    with db.session_scope() as s:
+        _study(s, study_id)
+        repo.log_event(s, staff.actor, "study.exported", study_id=study_id,
+                       payload={"what": what})
+
+
+@router.get("/studies/{study_id}/export/{table}.csv")
+def export_table_csv(study_id: int, table: str, staff: Reader) -> StreamingResponse:
+    """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
+    streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`)."""
+    from server.storage import export
+
+    if table not in export.TABLES:
+        raise HTTPException(404, f"unknown table {table!r}; known: {', '.join(export.TABLES)}")
+    _log_export(staff, study_id, f"{table}.csv")
+    return StreamingResponse(
+        export.stream_csv(db.get_engine(), study_id, table), media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="study{study_id}_{table}.csv"',
+                 "Cache-Control": "no-store"})
+
+
+@router.get("/studies/{study_id}/export.zip")
+def export_zip(study_id: int, staff: Reader,
+               format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",  # noqa: A002
+               ) -> FileResponse:
+    """Every table of the study and manifest.json in one zip, written by
+    `server.storage.export.export_study` (chunked: memory does not grow with the samples)."""
+    from server.storage import export
+
+    _log_export(staff, study_id, f"zip:{format}")
+    tmp = Path(tempfile.mkdtemp(prefix="psnlab-export-"))
+    try:
+        summary = export.export_study(db.get_engine(), study_id, tmp / "study",
+                                      formats=(format,))
+        zpath = tmp / f"study{study_id}_{format}.zip"
+        with zipfile.ZipFile(zpath, "w", zipfile.ZIP_DEFLATED if format == "csv"
+                             else zipfile.ZIP_STORED) as z:
+            for path in sorted(summary.out_dir.iterdir()):
+                z.write(path, path.name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return FileResponse(zpath, media_type="application/zip", filename=zpath.name,
+                        background=BackgroundTask(shutil.rmtree, tmp, True))
+
+
+# -- accounts (admin only) ---------------------------------------------------------------------
+
+@router.get("/accounts")
+def list_accounts(staff: AdminOnly) -> list[dict[str, Any]]:
+    with db.session_scope() as s:
+        return [{"id": e.id, "username": e.username, "role": e.role, "active": e.active,
+                 "created_at": e.created_at.isoformat()}
+                for e in s.scalars(select(Experimenter).order_by(Experimenter.id))]
+
+
+class AccountBody(BaseModel):
+    username: str = Field(..., min_length=2, max_length=80, pattern=r"^[A-Za-z0-9_.@-]+$")
+    role: str = Field(..., pattern="^(" + "|".join(ROLES) + ")$")
+
+
+@router.post("/accounts", status_code=201)
+def create_account(body: AccountBody, staff: AdminOnly) -> dict[str, Any]:
+    """A new account with a one-time password (shown once; its owner must change it)."""
+    pw = new_password()
+    with db.session_scope() as s:
+        if s.scalar(select(Experimenter.id).where(Experimenter.username == body.username)):
+            raise HTTPException(409, f"an account named {body.username!r} exists already")
+        e = repo.create_experimenter(s, body.username, hash_password(pw), body.role)
+        repo.log_event(s, staff.actor, "account.created",
+                       payload={"username": body.username, "role": body.role})
+        return {"id": e.id, "username": e.username, "role": e.role, "one_time_password": pw}
+
+
+class ActiveBody(BaseModel):
+    active: bool
+
+
+@router.post("/accounts/{account_id}/active")
+def set_account_active(account_id: int, body: ActiveBody, staff: AdminOnly) -> dict[str, Any]:
+    with db.session_scope() as s:
+        e = s.get(Experimenter, account_id)
+        if e is None:
+            raise HTTPException(404, f"no account {account_id}")
+        if e.id == staff.id and not body.active:
+            raise HTTPException(409, "you cannot deactivate your own account")
+        e.active = body.active
+        repo.log_event(s, staff.actor, "account." + ("activated" if body.active
+                                                     else "deactivated"),
+                       payload={"username": e.username})
+        return {"id": e.id, "active": e.active}

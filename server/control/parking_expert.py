@@ -1,0 +1,207 @@
+"""The parking expert (Section 5.2): pure pursuit towards a start-of-parking goal state during
+the approach, then the NMPC (server/control/parking_nmpc.py) for the parking manoeuvre.
+
+The NMPC is queried every `nmpc_every` frames from a worker thread beside the tick (IPOPT
+releases the GIL while it solves), warm-started from its previous plan; each tick follows the
+latest plan, so a solve that outlasts a tick never delays one. `synchronous=True` solves inline
+instead, for deterministic offline evaluation."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from server.control.parking_nmpc import Box, ParkingNMPC, ParkingScene, Plan
+from server.control.pid import pedals
+from server.control.pure_pursuit import pure_pursuit_steer, steer_command
+from server.sim.vehicle import STEER, VX, YAW, X, Y
+
+APPROACH_SPEED = 5.0  # m/s
+APPROACH_DECEL = 1.2  # m/s^2: the approach stops at its goal with this deceleration
+APPROACH_LOOKAHEAD = 6.0  # m
+SPEED_GAIN = 0.8  # pedal per m/s of speed error
+PLAN_LEAD = 0.1  # s: follow the plan this far ahead (steering and pedal lag)
+DEFAULT_CANDIDATE = 2  # beside the front parked car, 3.5 m from the curb: the textbook start
+OBSTACLE_RANGE = 16.0  # parked cars whose centre is this close to the spot enter the NMPC
+
+
+def scene_of(task: Any) -> ParkingScene:
+    """The NMPC's view of the street: the spot, the nearby parked cars, the curb at y = 0."""
+    sp = task.spot
+    boxes = tuple(Box(b.x, b.y, b.yaw, b.length, b.width) for b in task.geometry().boxes
+                  if b.kind == "parked_car" and np.hypot(b.x - sp.x, b.y - sp.y) < OBSTACLE_RANGE)
+    curbs = [b for b in task.geometry().boxes if b.kind == "curb" and b.y < sp.y]
+    curb_y = max(b.y + b.width / 2 for b in curbs) if curbs else 0.0
+    return ParkingScene((sp.x, sp.y, sp.yaw), boxes, (0.0, 1.0), curb_y)
+
+
+class NMPCWorker:
+    """Runs NMPC solves in one background thread; `submit` never waits."""
+
+    def __init__(self, nmpc: ParkingNMPC) -> None:
+        self.nmpc = nmpc
+        self.plan: Plan | None = None
+        self.solve_ms: list[float] = []
+        self._req: tuple[np.ndarray, float, float] | None = None
+        self._busy = False
+        self._stop = False
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name="nmpc", daemon=True)
+        self._thread.start()
+
+    def submit(self, x0: np.ndarray, delta0: float, t0: float) -> bool:
+        """Queue a solve unless one is running (then the request is dropped: the tick goes on
+        with the latest plan)."""
+        with self._cv:
+            if self._busy or self._stop:
+                return False
+            self._req = (x0.copy(), float(delta0), float(t0))
+            self._busy = True
+            self._cv.notify()
+            return True
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._req is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                req, self._req = self._req, None
+            assert req is not None
+            plan = self.nmpc.solve(*req)
+            self.solve_ms.append(plan.solve_ms)
+            if plan.ok:
+                self.plan = plan  # a reference swap: the tick thread reads it without a lock
+            with self._cv:
+                self._busy = False
+
+    def wait_idle(self, timeout: float = 5.0) -> None:
+        """For tests and benchmarks: wait until no solve is running."""
+        end = threading.Event()
+        for _ in range(int(timeout / 0.005)):
+            with self._cv:
+                if not self._busy:
+                    return
+            end.wait(0.005)
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)
+
+
+class ParkingExpert:
+    """Approach to `goal` (a start-of-parking state), then NMPC to the spot."""
+
+    def __init__(self, params: Any, goal: np.ndarray | None = None,
+                 synchronous: bool | None = None) -> None:
+        self.params = params
+        self.goal_state = None if goal is None else np.asarray(goal, float)
+        self.synchronous = bool(getattr(params, "nmpc_sync", False)) if synchronous is None \
+            else synchronous
+        self.nmpc: ParkingNMPC | None = None
+        self.worker: NMPCWorker | None = None
+        self.plan: Plan | None = None
+        self.phase = "approach"
+        self._tick = 0
+        self._spot: tuple[float, float] | None = None
+
+    def reset(self, sim: Any) -> None:
+        task = sim.task
+        if self.goal_state is None:
+            self.goal_state = np.asarray(task.parking_start_candidates[DEFAULT_CANDIDATE], float)
+        if self.nmpc is None:
+            self.nmpc = ParkingNMPC(scene_of(task), self.params.nmpc_horizon,
+                                    self.params.nmpc_dt, sim.params)
+        self.nmpc.reset()
+        if not self.synchronous and self.worker is None:
+            self.worker = NMPCWorker(self.nmpc)
+        if self.worker is not None:
+            self.worker.wait_idle()
+            self.worker.plan = None
+        self.plan = None
+        self.phase = "approach"
+        self._tick = 0
+        self.vehicle = sim.params
+        self._spot = (float(task.spot.x), float(task.spot.y))
+
+    def set_goal(self, goal: np.ndarray) -> None:
+        self.goal_state = np.asarray(goal, float)
+
+    # -- approach: pure pursuit towards the goal state, stopping there -----------------------
+
+    def _approach(self, s: np.ndarray) -> np.ndarray:
+        g = self.goal_state
+        assert g is not None
+        c, sn = np.cos(g[YAW]), np.sin(g[YAW])
+        along = (s[X] - g[X]) * c + (s[Y] - g[Y]) * sn  # < 0 before the goal
+        # pursue a point on the goal's heading line, ahead of the car's projection on it
+        a = min(along + APPROACH_LOOKAHEAD, 0.0)
+        target = np.array([g[X] + a * c, g[Y] + a * sn])
+        if -along < 1.0:  # at the goal: aim straight along its heading
+            target = np.array([s[X] + APPROACH_LOOKAHEAD * c, s[Y] + APPROACH_LOOKAHEAD * sn])
+        steer = float(pure_pursuit_steer(s, target, self.vehicle))
+        dist = max(-along, 0.0)
+        v_ref = min(APPROACH_SPEED, np.sqrt(2.0 * APPROACH_DECEL * dist))
+        throttle, brake = pedals(SPEED_GAIN * (v_ref - s[VX]))
+        if s[VX] < 0.6:  # never let the brake pedal engage reverse during the approach
+            brake = 0.0
+        return np.array([steer, float(throttle), float(brake)])
+
+    # -- parking: follow the latest NMPC plan --------------------------------------------------
+
+    def _query(self, s: np.ndarray, t: float) -> None:
+        x0 = np.array([s[X], s[Y], s[YAW], s[VX]])
+        assert self.nmpc is not None
+        if self.synchronous:
+            plan = self.nmpc.solve(x0, float(s[STEER]), t)
+            if plan.ok:
+                self.plan = plan
+        elif self.worker is not None:
+            self.worker.submit(x0, float(s[STEER]), t)
+            self.plan = self.worker.plan
+
+    def _follow(self, s: np.ndarray, t: float) -> np.ndarray:
+        plan = self.plan if self.synchronous or self.worker is None else self.worker.plan
+        if plan is None:  # no plan yet: stand still (no pedal: the brake would mean reverse)
+            return np.array([0.0, 0.0, 0.0 if abs(s[VX]) < 0.6 else 1.0])
+        delta, v_ref = plan.at(t + PLAN_LEAD)
+        steer = float(steer_command(np.array(delta), np.array(s[VX]), self.vehicle))
+        throttle, brake = pedals(SPEED_GAIN * 2.0 * (v_ref - s[VX]))
+        return np.array([steer, float(throttle), float(brake)])
+
+    def control(self, sim: Any) -> np.ndarray:
+        s = np.asarray(sim.state, float)
+        t = float(sim.t)
+        if self.nmpc is None:
+            self.reset(sim)
+        if self.phase == "approach" and sim.last.outcome.get("phase") == "parking":
+            self.phase = "parking"
+            self._tick = 0
+        if self.phase == "approach":
+            return self._approach(s)
+        if self._tick % self.params.nmpc_every == 0:
+            self._query(s, t)
+        self._tick += 1
+        return self._follow(s, t)
+
+    def goal(self) -> tuple[float, float] | None:
+        """The approach goal, then the spot."""
+        if self.phase == "parking":
+            return self._spot
+        if self.goal_state is None:
+            return None
+        return float(self.goal_state[X]), float(self.goal_state[Y])
+
+    @property
+    def solve_ms(self) -> list[float]:
+        return self.worker.solve_ms if self.worker is not None else []
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
