@@ -142,13 +142,17 @@ def results_sentences(data: StudyData, results: Results) -> str:
                 else f"{_lower(METRICS[r['metric']].label)} gain")
         if r["evaluation"] == "evaluation_ood":
             what += " (out-of-distribution)"
-        hi, lo = (r["a"], r["b"]) if r["mean_diff"] > 0 else (r["b"], r["a"])
+        # say it from the larger group's side: its mean first, a positive difference
+        k = 1.0 if r["mean_diff"] > 0 else -1.0
+        hi, lo = (r["a"], r["b"]) if k > 0 else (r["b"], r["a"])
+        m_hi, m_lo = (r["mean_a"], r["mean_b"]) if k > 0 else (r["mean_b"], r["mean_a"])
+        c_lo, c_hi = sorted((k * r["ci_low"], k * r["ci_high"]))
         word = "more" if r["metric"] == "practice_collisions" else "larger"
         out.append(
             f"{plots._label(hi)} had {word} {what} than {plots._label(lo)} "
-            f"({r['mean_a']:.3g} vs {r['mean_b']:.3g}; difference {r['mean_diff']:.3g}, 95% CI "
-            f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}], t({r['df']:.1f}) = {r['t']:.2f}, "
-            f"p {_fmt_p(p)}, g = {r['hedges_g']:.2f}).")
+            f"({m_hi:.3g} vs {m_lo:.3g}; difference {k * r['mean_diff']:.3g}, 95% CI "
+            f"[{c_lo:.3g}, {c_hi:.3g}], t({r['df']:.1f}) = {k * r['t']:.2f}, "
+            f"p {_fmt_p(p)}, g = {k * r['hedges_g']:.2f}).")
     if not out:
         return "<p>No pairwise difference reached p &lt; .05.</p>"
     return "<ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in out) + "</ul>"

@@ -58,6 +58,13 @@ def create_app(with_view: bool = True) -> FastAPI:
 
     app.include_router(health.router)
     app.include_router(participant.router)
+    from server.api import admin, admin_live, admin_pages, auth
+
+    app.include_router(auth.router)
+    app.include_router(admin.router)
+    app.include_router(admin_live.router)
+    app.include_router(admin_pages.router)
+    app.include_router(admin_live.make_replay_view_router(app))
 
     from server.stream.proxy import make_view_router
 

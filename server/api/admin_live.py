@@ -113,6 +113,8 @@ class ReplaySession:
     host: Any  # ViserHost
     replay: Any  # server.stream.replay.Replay
     expert_index: int | None
+    t0: float  # the first and last sample's trial time
+    t1: float
     used: float = field(default_factory=time.monotonic)
 
 
@@ -180,7 +182,9 @@ class Replays:
         except BaseException:
             host.stop()
             raise
-        r = ReplaySession(secrets.token_urlsafe(24), trial_id, host, replay, expert)
+        t = samples["t"].to_numpy(float)
+        r = ReplaySession(secrets.token_urlsafe(24), trial_id, host, replay, expert,
+                          float(t[0]), float(t[-1]))
         with self._lock:
             self._by_token[r.token] = r
         return r
@@ -222,9 +226,8 @@ def replays_of(request: Request) -> Replays:
 
 def _state(r: ReplaySession) -> dict[str, Any]:
     rp = r.replay
-    t0 = float(rp._t[0])  # noqa: SLF001 - the replay's first sample time
     return {"token": r.token, "trial_id": r.trial_id, "url": f"/admin/replay-view/{r.token}/",
-            "t": rp.t - t0, "duration": rp.duration, "playing": rp.playing, "speed": rp.speed,
+            "t": rp.t - r.t0, "duration": rp.duration, "playing": rp.playing, "speed": rp.speed,
             "expert_index": r.expert_index}
 
 
@@ -257,15 +260,15 @@ def replay_command(token: str, body: ReplayCommand, request: Request, staff: Rea
     r = reg.get(token)
     rp = r.replay
     if body.action == "play":
-        if rp.t >= rp._t[-1]:  # noqa: SLF001 - at the end: play from the start
-            rp.seek(float(rp._t[0]))  # noqa: SLF001
+        if rp.t >= r.t1:  # at the end: play from the start
+            rp.seek(r.t0)
         rp.play()
     elif body.action == "pause":
         rp.pause()
     elif body.action == "seek":
         if body.value is None:
             raise HTTPException(422, "seek needs a value (seconds)")
-        rp.seek(float(rp._t[0]) + body.value)  # noqa: SLF001
+        rp.seek(r.t0 + body.value)
     elif body.action == "speed":
         try:
             rp.set_speed(body.value or 0.0)

@@ -216,9 +216,9 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
 
 
 async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]]) -> None:
-    period = 1.0 / STATUS_HZ
     try:
         while True:
+            period = 1.0 / (STATUS_HZ * s.time_scale)  # 20 Hz of simulated time (bots: faster)
             try:
                 msg = await asyncio.wait_for(outbox.get(), timeout=period)
                 await ws.send_json(msg)
@@ -235,6 +235,7 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
                     "type": "status", "trial_id": r.cfg.trial_id, "phase": "paused" if r.paused else st.phase,
                     "countdown": round(st.countdown, 2), "t": round(st.t, 3),
                     "speed": round(st.speed, 2), "collisions": st.collisions,
+                    "x": round(st.x, 3), "y": round(st.y, 3), "yaw": round(st.yaw, 4),
                     "seq": st.seq, "tick": st.tick, "watchdog": st.watchdog,
                     "alpha": round(st.alpha, 3),
                     "outcome": {k: v for k, v in st.outcome.items()

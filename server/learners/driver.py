@@ -21,7 +21,7 @@ an expert speed v_E(i) (means over the 5 laps, smoothed). The driver's own line 
 blend of the centreline and the expert line, segment j = 50 m of track:
     d_ref(i) = w_j * d_E(i),             w_j in [0, 1]  (line skill of segment j)
 Steering (pure pursuit on the driver's line, with a preview distance that grows with speed):
-    L = max(L_min, T_p * v)                 lookahead point P on the line, L ahead of the car
+    L = max(L_min, T_p * v), L_min = 12 m   lookahead point P on the line, L ahead of the car
     eta = bearing of P from the rear axle in the car's frame
     delta = g * atan(2 * wheelbase * sin(eta) / L)      g: steering-gain calibration (1 = exact)
     u_steer* = delta / lock(v),  lock(v) = delta_max / (1 + (v / v_steer)^2)   (the car's ratio)
@@ -31,7 +31,10 @@ Target speed (the chosen pace c_j of the segment, previewing the slowest expert 
 Motor noise: an Ornstein-Uhlenbeck process n (time constant 0.3 s, stationary SD sigma) is added
 to the steering command, and a tenth of it to the pedals. Limited steering rate: the command
 moves at most `steer_rate` (command units per second) towards u_steer* + n.
-Reaction: the driver acts on the perceived state of `delay` seconds ago (FIFO of statuses).
+Reaction: the driver acts on the perceived state of `delay` seconds ago (FIFO of statuses),
+which it partly anticipates (as people do, an internal forward model): the delayed pose is carried
+forward PREDICT * delay seconds with its speed and the yaw rate seen between the last two delayed
+percepts.
 Recovery: stuck (below 1 m/s for 1.5 s after the start) it holds the brake (which reverses) with
 the wheel turned away from its target for 1.5 s, then drives on, as players do.
 
@@ -88,6 +91,7 @@ from server.sim.vehicle import DEFAULT_PARAMS, VehicleParams
 
 SEGMENT_M = 50.0  # racing skill is held per 50 m of track
 NOISE_TAU = 0.3  # [s] motor-noise correlation time
+PREDICT = 0.8  # share of its own reaction delay a driver compensates by anticipation
 RECOVER_SPEED, RECOVER_AFTER, RECOVER_FOR = 1.0, 1.5, 1.5  # stuck: below 1 m/s for 1.5 s
 
 # Population ranges of novice traits (uniform draws).
@@ -140,11 +144,25 @@ class _Perception:
         self.delay = delay
         self.q: deque[dict[str, Any]] = deque()
         self.current: dict[str, Any] | None = None
+        self.previous: dict[str, Any] | None = None
+
+    def predicted(self, k_pred: float) -> tuple[float, float, float, float]:
+        """(x, y, yaw, speed) of the delayed percept carried forward k_pred * delay seconds
+        with its speed and the yaw rate seen between the last two delayed percepts."""
+        c, p = self.current, self.previous
+        x, y, yaw, v = float(c["x"]), float(c["y"]), float(c["yaw"]), float(c["speed"])
+        r = 0.0
+        if p is not None and c["t"] > p["t"]:
+            dpsi = (yaw - float(p["yaw"]) + math.pi) % (2 * math.pi) - math.pi
+            r = dpsi / (c["t"] - p["t"])
+        h = k_pred * self.delay
+        mid = yaw + 0.5 * r * h
+        return x + v * h * math.cos(mid), y + v * h * math.sin(mid), yaw + r * h, v
 
     def push(self, status: dict[str, Any]) -> None:
         self.q.append(status)
         while self.q and self.q[0]["t"] <= status["t"] - self.delay:
-            self.current = self.q.popleft()
+            self.previous, self.current = self.current, self.q.popleft()
         if self.current is None:  # nothing old enough yet (trial start): use the first
             self.current = self.q[0]
 
@@ -173,7 +191,7 @@ class RacingSkill:
     preview_t: float
     steer_rate: float
     k_v: float = 0.5
-    lookahead_min: float = 8.0
+    lookahead_min: float = 12.0
     practice_s: float = 0.0  # P: own-control time so far
 
     def copy(self) -> RacingSkill:
@@ -320,8 +338,8 @@ class RacingDriver:
         """The target command from the delayed percept: preview steering and the pace."""
         st = self.perception.current
         s, ref, tr, p = self.skill, self.ref, self.task.track, self.p
-        x, y, yaw, v = float(st["x"]), float(st["y"]), float(st["yaw"]), float(st["speed"])
-        idx = int(st["idx"])
+        x, y, yaw, v = self.perception.predicted(PREDICT)
+        idx = self._index(x, y)
         j = ref.segment(idx)
         look = max(s.lookahead_min, s.lookahead_t * v)
         ia = (idx + int(round(look / ref.ds))) % ref.n

@@ -8,19 +8,15 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, sync_playwright
 
-from tests.support.live_server import LiveServer
+from server.bench.harness import CHROMIUM_ARGS, LiveServer, launch_chromium
 
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
+__all__ = ["CHROMIUM_ARGS"]
 
 
 @pytest.fixture(scope="session")
 def browser() -> Iterator[Browser]:
     with sync_playwright() as pw:
-        # Playwright gives every launch a fresh, empty profile (its own --user-data-dir).
-        b = pw.chromium.launch(executable_path="/usr/bin/chromium", headless=True,
-                               args=CHROMIUM_ARGS)
+        b = launch_chromium(pw)
         yield b
         b.close()
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, expect
 
-from tests.support.live_server import LiveServer
+from server.bench.harness import LiveServer
 
 PROTOCOL = "tests/data/short_racing.yaml"
 

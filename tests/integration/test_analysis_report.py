@@ -47,7 +47,10 @@ def test_report_is_self_contained_with_methods_and_tables(racing, tmp_path) -> N
     # the reported sentence for the PSN vs blended DTW gain matches the table
     row = tests[(tests.metric == "dtw") & (tests.a == "blended") & (tests.b == "psn")].iloc[0]
     assert row.p_holm < 0.05
-    assert f"t({row.df:.1f}) = {row.t:.2f}" in doc
+    assert row.mean_diff < 0  # PSN's gain is the larger: the sentence says it from its side
+    assert f"PSN had larger DTW to expert gain than Blended SA ({row.mean_b:.3g} vs " \
+        f"{row.mean_a:.3g}; difference {-row.mean_diff:.3g}" in doc
+    assert f"t({row.df:.1f}) = {-row.t:.2f}" in doc
 
 
 def test_bars_mark_significant_pairs_only(racing) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from tests.support.live_server import LiveServer
+from server.bench.harness import LiveServer
 from tests.support.scripted import Scripted
 
 PROTOCOL = "tests/data/short_racing.yaml"

@@ -8,6 +8,7 @@
   const UP = ["ArrowUp", "KeyW"], DOWN = ["ArrowDown", "KeyS"];
   const ALL = new Set([...LEFT, ...RIGHT, ...UP, ...DOWN]);
   const down = new Set();
+  const keyLog = [];
   let worker = null, calib = JSON.parse(localStorage.getItem("psn-calibration") || "null");
   let calibrating = null;
 
@@ -21,7 +22,11 @@
     if (!ALL.has(e.code)) return;
     if (e.target && /^(INPUT|TEXTAREA|SELECT)$/.test(e.target.tagName)) return;
     e.preventDefault();
-    if (!down.has(e.code)) { down.add(e.code); postKeys(); }
+    if (!down.has(e.code)) {
+      down.add(e.code); postKeys();
+      keyLog.push([e.code, performance.timeOrigin + e.timeStamp]);  // event time, for benchmarks
+      if (keyLog.length > 2000) keyLog.splice(0, 500);
+    }
   });
   addEventListener("keyup", (e) => { if (down.delete(e.code)) postKeys(); });
   addEventListener("blur", () => { down.clear(); postKeys(); });
@@ -82,6 +87,7 @@
   }
 
   window.PsnInput = {
+    keyLog,
     attach(w) { worker = w; postKeys(); },
     hasPad: () => !!gamepad(),
     startCalibration() { calibrating = {}; },

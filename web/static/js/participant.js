@@ -8,7 +8,7 @@
   let state = null, view = null, driving = false, lastStatus = null, current = null;
   const worker = new Worker("/static/js/control-worker.js");
   PsnInput.attach(worker);
-  window.psn = { sent: [], get state() { return state; }, get status() { return lastStatus; } };
+  window.psn = { sent: [], poses: [], get state() { return state; }, get status() { return lastStatus; } };
 
   async function call(path, body) {
     const r = await fetch(api + path, body === undefined ? {} : {
@@ -134,7 +134,10 @@
     $("drive").hidden = false;
     document.querySelector("main").hidden = true;
     if (!view && state.view_url) {
-      view = PsnView.mount($("view"), state.view_url, {});
+      view = PsnView.mount($("view"), state.view_url, { onPose: (p) => {
+        const poses = window.psn.poses;  // tagged with the control seq that produced them
+        poses.push(p); if (poses.length > 4000) poses.splice(0, 1000);
+      } });
       window.psn.view = view;
     }
     if (view) view.setLive(true);

@@ -1,0 +1,183 @@
+"""The dashboard's pages at /admin: server-rendered (Jinja2) with a light touch of JavaScript
+(web/static/js/admin*.js) for the live table, the live monitor and the replay controls.
+
+Why server-rendered: every page works from one request with no build step, is fast on a slow
+lab PC, and keeps forms, labels and landmarks plain HTML for keyboards and screen readers; only
+what must change without a reload (live status, traces, replay) is scripted."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+from urllib.parse import quote
+
+from fastapi import APIRouter, File, Form, Request, UploadFile
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.templating import Jinja2Templates
+from sqlalchemy import select
+
+from server.api import admin as api
+from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
+from server.config import ROOT
+from server.storage import db, repo
+from server.storage.models import Experimenter, Participant, Study, Trial
+from server.study.plan import steps
+from server.study.protocol import ProtocolError
+
+templates = Jinja2Templates(directory=ROOT / "web" / "admin")
+router = APIRouter(include_in_schema=False)
+
+
+class _Redirect(Exception):
+    def __init__(self, response: Response) -> None:
+        self.response = response
+
+
+def _staff(request: Request, roles: frozenset[str] = READ_ROLES) -> Staff:
+    staff = optional_staff(request)
+    if staff is None:
+        target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+        raise _Redirect(RedirectResponse("/admin/login?next=" + quote(target), status_code=303))
+    if staff.must_change_password:
+        raise _Redirect(RedirectResponse("/admin/password", status_code=303))
+    if staff.role not in roles:
+        raise _Redirect(_render(request, "error.html", staff, status=403,
+                                message=f"Your role ({staff.role}) may not open this page."))
+    return staff
+
+
+def _render(request: Request, name: str, staff: Staff | None, status: int = 200,
+            **context: Any) -> HTMLResponse:
+    return templates.TemplateResponse(request, name, {"staff": staff, **context},
+                                      status_code=status,
+                                      headers={"Cache-Control": "no-store"})
+
+
+def page(fn):  # noqa: ANN001, ANN201 - turns a _Redirect into its response
+    import functools
+    import inspect
+
+    if inspect.iscoroutinefunction(fn):
+        @functools.wraps(fn)
+        async def wrapper(*a: Any, **kw: Any) -> Response:
+            try:
+                return await fn(*a, **kw)
+            except _Redirect as r:
+                return r.response
+        return wrapper
+
+    @functools.wraps(fn)
+    def sync_wrapper(*a: Any, **kw: Any) -> Response:
+        try:
+            return fn(*a, **kw)
+        except _Redirect as r:
+            return r.response
+    return sync_wrapper
+
+
+@router.get("/admin", response_class=HTMLResponse)
+@page
+def studies_page(request: Request) -> Response:
+    staff = _staff(request)
+    with db.session_scope() as s:
+        studies = [api.study_summary(s, st)
+                   for st in s.scalars(select(Study).order_by(Study.id.desc()))]
+    return _render(request, "studies.html", staff, studies=studies, errors=None)
+
+
+@router.post("/admin/studies", response_class=HTMLResponse)
+@page
+async def create_study_form(request: Request, protocol: Annotated[UploadFile, File()],
+                            name: Annotated[str, Form(max_length=200)] = "") -> Response:
+    staff = _staff(request, RUN_ROLES)
+    await _check_csrf(request, staff)
+    data = await protocol.read(api.MAX_PROTOCOL_BYTES + 1)
+    try:
+        sid = api.create_study_from_upload(staff, protocol.filename or "protocol.yaml", data,
+                                           name)
+    except ProtocolError as exc:
+        with db.session_scope() as s:
+            studies = [api.study_summary(s, st)
+                       for st in s.scalars(select(Study).order_by(Study.id.desc()))]
+        return _render(request, "studies.html", staff, status=422, studies=studies,
+                       errors=str(exc).splitlines(), filename=protocol.filename, name=name)
+    return RedirectResponse(f"/admin/studies/{sid}", status_code=303)
+
+
+@router.get("/admin/studies/{study_id}", response_class=HTMLResponse)
+@page
+def study_page(study_id: int, request: Request) -> Response:
+    staff = _staff(request)
+    with db.session_scope() as s:
+        st = s.get(Study, study_id)
+        if st is None:
+            return _render(request, "error.html", staff, status=404,
+                           message=f"There is no study {study_id}.")
+        study = {**api.study_summary(s, st), "protocol_yaml": st.protocol_yaml, "seed": st.seed,
+                 "steps": steps(repo.study_protocol(st))}
+    from server.storage.export import TABLES
+
+    return _render(request, "study.html", staff, study=study, tables=TABLES)
+
+
+@router.get("/admin/participants/{pid}", response_class=HTMLResponse)
+@page
+def participant_page(pid: int, request: Request) -> Response:
+    staff = _staff(request)
+    with db.session_scope() as s:
+        p = s.get(Participant, pid)
+        if p is None:
+            return _render(request, "error.html", staff, status=404,
+                           message=f"There is no participant {pid}.")
+        st = s.get(Study, p.study_id)
+        info = {"id": p.id, "code": p.code, "study_id": st.id, "study_name": st.name,
+                "task": st.task, "conditions": st.protocol.get("conditions", [])}
+    return _render(request, "participant.html", staff, p=info)
+
+
+@router.get("/admin/trials/{trial_id}/replay", response_class=HTMLResponse)
+@page
+def replay_page(trial_id: int, request: Request) -> Response:
+    staff = _staff(request)
+    with db.session_scope() as s:
+        t = s.get(Trial, trial_id)
+        if t is None:
+            return _render(request, "error.html", staff, status=404,
+                           message=f"There is no trial {trial_id}.")
+        p = s.get(Participant, t.participant_id)
+        info = {"id": t.id, "seq": t.seq, "attempt": t.attempt, "phase": t.phase,
+                "status": t.status, "assistance": t.assistance, "participant_id": p.id,
+                "code": p.code, "study_id": t.study_id}
+    return _render(request, "replay.html", staff, trial=info)
+
+
+@router.get("/admin/audit", response_class=HTMLResponse)
+@page
+def audit_page(request: Request, study_id: str = "", participant_id: str = "",
+               trial_id: str = "", action: str = "", actor: str = "", before: str = ""
+               ) -> Response:
+    staff = _staff(request)
+
+    def num(v: str) -> int | None:
+        return int(v) if v.strip().isdigit() else None
+
+    filters = {"study_id": study_id, "participant_id": participant_id, "trial_id": trial_id,
+               "action": action[:64], "actor": actor[:120]}
+    with db.session_scope() as s:
+        events = api.query_events(s, study_id=num(study_id), participant_id=num(participant_id),
+                                  trial_id=num(trial_id), action=action[:64] or None,
+                                  actor=actor[:120] or None, before=num(before), limit=200)
+    older = None
+    if len(events) == 200:
+        q = "&".join(f"{k}={quote(str(v))}" for k, v in filters.items() if v)
+        older = f"/admin/audit?{q}&before={events[-1]['id']}"
+    return _render(request, "audit.html", staff, events=events, filters=filters, older=older)
+
+
+@router.get("/admin/accounts", response_class=HTMLResponse)
+@page
+def accounts_page(request: Request) -> Response:
+    staff = _staff(request, ADMIN_ROLES)
+    with db.session_scope() as s:
+        accounts = [{"id": e.id, "username": e.username, "role": e.role, "active": e.active}
+                    for e in s.scalars(select(Experimenter).order_by(Experimenter.id))]
+    return _render(request, "accounts.html", staff, accounts=accounts)

@@ -1,0 +1,110 @@
+"""`psnlab bench assist`: PSN decision time (racing beam search), NMPC solve time, and ticks
+missed over a parking trial run at real-time pace (60 Hz, the NMPC in its thread beside the tick).
+
+PSNLAB_BENCH_ASSIST_SECONDS shortens the real-time run (default 180 s, the paper's 3 minutes)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from server.bench.report import emit
+
+
+def _racing_decisions(sim_seconds: float = 40.0) -> tuple[list[float], list[float]]:
+    from server.assist.policy import make_policy
+    from server.sim.racing import RacingTask
+    from server.sim.simulation import Simulation
+
+    sim = Simulation(RacingTask(), seed=0)
+    pol = make_policy("psn", "racing", {})
+    info = sim.reset()
+    pol.reset(sim)
+    rng = np.random.default_rng(0)
+    tick_ms, u = [], np.zeros(3)
+    for _ in range(int(sim_seconds / sim.dt)):
+        if info.done:
+            break
+        u = np.array([np.clip(0.9 * u[0] + rng.normal(0, 0.2), -1, 1), 0.9, 0.0])
+        t0 = time.perf_counter()
+        d = pol.act(sim, u)
+        tick_ms.append((time.perf_counter() - t0) * 1000.0)
+        info = sim.step(d.applied)
+    pol.close()
+    return pol.decision_ms, tick_ms
+
+
+def _parking_realtime(seconds: float) -> dict[str, float]:
+    from server.assist.policy import make_policy
+    from server.sim.parking import ParkingTask
+    from server.sim.simulation import Simulation
+
+    task = ParkingTask()
+    sim = Simulation(task, seed=0)
+    pol = make_policy("psn", "parking", {})
+    starts = [*task.start_states("in_distribution", 4),
+              *task.start_states("out_of_distribution", 4)]
+    dt = sim.dt
+    n_ticks = int(round(seconds / dt))
+    missed, late_ms, work_ms, trials, parked = 0, [], [], 0, 0
+    info = sim.reset(options={"state": starts[0]})
+    pol.reset(sim)
+    start = time.perf_counter()
+    for k in range(n_ticks):
+        deadline = start + (k + 1) * dt
+        t0 = time.perf_counter()
+        if info.done:
+            parked += int(bool(info.outcome.get("parked")))
+            trials += 1
+            info = sim.reset(options={"state": starts[trials % len(starts)]})
+            pol.reset(sim)
+        d = pol.act(sim, np.zeros(3))
+        info = sim.step(d.applied)
+        now = time.perf_counter()
+        work_ms.append((now - t0) * 1000.0)
+        if now > deadline:
+            missed += 1
+            late_ms.append((now - deadline) * 1000.0)
+        else:
+            time.sleep(max(deadline - time.perf_counter(), 0.0))
+    solve = list(pol.expert.solve_ms)
+    pol.close()
+    return {"ticks": n_ticks, "ticks_missed": missed, "tick_work_ms_p99": float(
+        np.percentile(work_ms, 99)), "nmpc_solves": len(solve),
+        "nmpc_solve_ms_p50": float(np.median(solve)) if solve else float("nan"),
+        "nmpc_solve_ms_p99": float(np.percentile(solve, 99)) if solve else float("nan"),
+        "parking_trials_finished": trials, "parked": parked}
+
+
+def main(json_out: bool = False) -> None:
+    seconds = float(os.environ.get("PSNLAB_BENCH_ASSIST_SECONDS", "180"))
+    dec, tick = _racing_decisions()
+    rt = _parking_realtime(seconds)
+    summary = {
+        "psn_decision_ms_p50": float(np.median(dec)),
+        "psn_decision_ms_p99": float(np.percentile(dec, 99)),
+        "psn_decisions": len(dec),
+        "psn_tick_ms_p50": float(np.median(tick)),
+        "psn_tick_ms_p99": float(np.percentile(tick, 99)),
+        "nmpc_solve_ms_p50": rt["nmpc_solve_ms_p50"],
+        "nmpc_solve_ms_p99": rt["nmpc_solve_ms_p99"],
+        "ticks_missed": rt["ticks_missed"],
+        "realtime_seconds": seconds,
+        "realtime_ticks": rt["ticks"],
+        "realtime_tick_work_ms_p99": rt["tick_work_ms_p99"],
+        "parking_trials_finished": rt["parking_trials_finished"],
+        "parked": rt["parked"],
+    }
+    rows = [
+        {"metric": "psn_decision_ms_p50", "value": summary["psn_decision_ms_p50"], "goal": "<= 5"},
+        {"metric": "psn_decision_ms_p99", "value": summary["psn_decision_ms_p99"], "goal": "<= 12"},
+        {"metric": "psn_tick_ms_p50 (act, incl. decisions)", "value": summary["psn_tick_ms_p50"],
+         "goal": ""},
+        {"metric": "nmpc_solve_ms_p50", "value": summary["nmpc_solve_ms_p50"], "goal": ""},
+        {"metric": "nmpc_solve_ms_p99", "value": summary["nmpc_solve_ms_p99"], "goal": ""},
+        {"metric": f"ticks_missed ({seconds:.0f} s at 60 Hz)", "value": rt["ticks_missed"],
+         "goal": "0"},
+    ]
+    emit("assist", rows, summary, json_out)

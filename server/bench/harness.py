@@ -1,0 +1,84 @@
+"""A real `psnlab serve` process on 127.0.0.1, for benchmarks and the end-to-end tests."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from server.storage.tempserver import free_port
+
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: protocols, migrations
+
+
+def psnlab(*args: str, env: dict[str, str]) -> str:
+    res = subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=120)
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr)
+    return res.stdout
+
+
+class LiveServer:
+    def __init__(self, db_url: str, log_path: Path, extra_env: dict[str, str] | None = None):
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.env = {**os.environ, "DATABASE_URL": db_url, "PSNLAB_PORT": str(self.port),
+                    "PSNLAB_LOG_JSON": "true", **(extra_env or {})}
+        self.log_path = log_path
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def create_study(self, protocol: str, links: int) -> list[str]:
+        out = psnlab("study", "create", "--protocol", protocol, "--links", str(links),
+                     env=self.env)
+        return re.findall(r"/p/([A-Za-z0-9_-]+)", out)
+
+    def start(self) -> LiveServer:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
+             "--port", str(self.port)], cwd=ROOT, env=self.env,
+            stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(self.base + "/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None:
+                raise RuntimeError("server exited: " + self.log_path.read_text()[-3000:])
+            time.sleep(0.2)
+        raise RuntimeError("server did not become healthy")
+
+    def kill(self) -> None:
+        """kill -9: no shutdown handlers run."""
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+# Debian chromium, headless with WebGL (swiftshader), no network chatter; Playwright gives each
+# launch a fresh profile. Never `playwright install`: /usr/bin/chromium is the browser.
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+
+
+def launch_chromium(playwright):  # noqa: ANN001, ANN201 - playwright types
+    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                      args=CHROMIUM_ARGS)

@@ -1,0 +1,229 @@
+"""A bot participant: a synthetic driver (driver.py) taking part in a study through the real
+server, exactly as the participant page does — the participant HTTP API for the steps
+(`GET /api/p/{code}`, `POST /api/p/{code}/steps/{step}`, `POST /api/p/{code}/trial`) and the
+control WebSocket `/ws/p/{code}` for driving (controls in, `status` / `trial_end` out).
+
+Time scale: a bot session (created with `is_bot=True`) may ask for `time_scale` k > 1 when it
+starts a trial; the server then ticks k times faster and sends status k times as often, so the
+driver still perceives 20 statuses per simulated second. The bot sends a control every
+1 / min(60 k, MAX_SEND_HZ) wall seconds (each one covering k / rate simulated seconds), under the
+server's limit of 240 messages per second per connection."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+from websockets.asyncio.client import connect
+
+from server.learners.driver import ExpertReference, ParkingDriver, RacingDriver, make_driver
+
+MAX_SEND_HZ = 200.0  # wall messages per second (the server drops beyond 240)
+TICK_HZ = 60.0
+
+
+class BotError(RuntimeError):
+    pass
+
+
+@dataclass
+class BotResult:
+    code: str
+    trials: list[dict[str, Any]] = field(default_factory=list)  # trial_end messages
+    skill_before: dict[str, float] = field(default_factory=dict)
+    skill_after: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+_TASKS: dict[str, tuple[Any, ExpertReference | None]] = {}
+
+
+def _task(name: str) -> tuple[Any, ExpertReference | None]:
+    """One task object (track, experts) per process, shared by the bots."""
+    if name not in _TASKS:
+        from server.sim import make_task
+
+        task = make_task(name)
+        _TASKS[name] = (task, ExpertReference(task) if name == "racing" else None)
+    return _TASKS[name]
+
+
+def answers(items: list[dict[str, Any]], driver: RacingDriver | ParkingDriver,
+            mean_alpha: float, improved: bool, rng: np.random.Generator) -> dict[str, Any]:
+    """Plausible questionnaire answers from what the bot went through."""
+    out: dict[str, Any] = {}
+    racing = isinstance(driver, RacingDriver)
+    for it in items:
+        if it["type"] == "likert":
+            scale = int(it.get("scale", 7))
+            base = 0.45 + (0.2 if improved else -0.05) + (0.1 if mean_alpha > 0.3 else 0.0)
+            v = round(1 + (scale - 1) * base + rng.normal(0.0, 0.8))
+            out[it["id"]] = int(min(max(v, 1), scale))
+        else:
+            if mean_alpha > 0.3:
+                text = ("The assistance took the corners for me; I tried to follow its line."
+                        if racing else "The car steered itself into the gap; I watched when it "
+                        "turned the wheel.")
+            elif racing:
+                text = ("I learned to brake earlier before the tight turns and to use the whole "
+                        "track width." if improved else "The car is hard to keep on the track "
+                        "at speed.")
+            else:
+                text = ("I came to understand where to turn the wheel when reversing."
+                        if improved else "Reversing into the gap is hard to judge.")
+            out[it["id"]] = text
+    return out
+
+
+class Bot:
+    def __init__(self, base_url: str, code: str, seed: int, time_scale: float = 1.0,
+                 on_trial: Any = None) -> None:
+        self.base = base_url.rstrip("/")
+        self.code = code
+        self.rng = np.random.default_rng(seed)
+        self.time_scale = float(time_scale)
+        self.on_trial = on_trial  # callback(code, trial_end message)
+        self.driver: RacingDriver | ParkingDriver | None = None
+        self.alphas: list[float] = []
+
+    async def run(self) -> BotResult:
+        t0 = time.monotonic()
+        res = BotResult(self.code)
+        async with httpx.AsyncClient(base_url=self.base, timeout=30.0) as http:
+            state = await self._get(http)
+            task, ref = _task(state["task"])
+            self.driver = make_driver(state["task"], task, self.rng, ref)
+            res.skill_before = self.driver.describe()
+            for _ in range(1000):  # bounded: a protocol has far fewer steps
+                step = state["step"]
+                if step == "debrief":
+                    break
+                if step == "consent":
+                    state = await self._step(http, step, {"agree": True})
+                elif step == "instructions":
+                    state = await self._step(http, step, {})
+                elif step == "controls":
+                    state = await self._step(http, step, {"device": "bot"})
+                elif step == "questionnaire":
+                    lap = [m.get("metrics", {}) for m in res.trials]
+                    improved = _improved(lap)
+                    mean_alpha = float(np.mean(self.alphas)) if self.alphas else 0.0
+                    a = answers(state.get("items", []), self.driver, mean_alpha, improved,
+                                self.rng)
+                    state = await self._step(http, step, {"answers": a})
+                elif step.startswith("trial:"):
+                    end = await self._trial(http, state)
+                    res.trials.append(end)
+                    if self.on_trial:
+                        self.on_trial(self.code, end)
+                    state = await self._get(http)
+                else:
+                    raise BotError(f"{self.code}: unknown step {step!r}")
+            else:
+                raise BotError(f"{self.code}: did not reach the debrief")
+        res.skill_after = self.driver.describe()
+        res.wall_s = time.monotonic() - t0
+        return res
+
+    async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
+        r = await http.get(f"/api/p/{self.code}")
+        if r.status_code != 200:
+            raise BotError(f"{self.code}: GET state -> {r.status_code} {r.text[:200]}")
+        return r.json()
+
+    async def _step(self, http: httpx.AsyncClient, step: str, payload: dict[str, Any]
+                    ) -> dict[str, Any]:
+        r = await http.post(f"/api/p/{self.code}/steps/{step}", json={"payload": payload})
+        if r.status_code == 409:  # the server is elsewhere: follow it, as the page does
+            return r.json()["state"]
+        if r.status_code != 200:
+            raise BotError(f"{self.code}: step {step} -> {r.status_code} {r.text[:200]}")
+        return r.json()
+
+    async def _start(self, http: httpx.AsyncClient) -> dict[str, Any]:
+        for attempt in range(40):
+            r = await http.post(f"/api/p/{self.code}/trial", json={"time_scale": self.time_scale})
+            if r.status_code == 200:
+                return r.json()
+            if r.status_code == 503 and attempt < 39:  # the last trial is still being saved
+                await asyncio.sleep(0.25)
+                continue
+            raise BotError(f"{self.code}: start trial -> {r.status_code} {r.text[:200]}")
+        raise BotError(f"{self.code}: the trial did not start")
+
+    async def _trial(self, http: httpx.AsyncClient, state: dict[str, Any]) -> dict[str, Any]:
+        """Open the control socket, start the trial, drive until `trial_end`."""
+        assert self.driver is not None
+        driver = self.driver
+        driver.reset()
+        ws_url = self.base.replace("http", "ws", 1) + f"/ws/p/{self.code}"
+        k = self.time_scale
+        rate = min(TICK_HZ * k, MAX_SEND_HZ)
+        dt_sim = k / rate
+        limit = float(state["trial"]["time_limit_s"]) + float(state["trial"]["countdown_s"])
+        wall_limit = limit / k + 60.0
+        async with connect(ws_url, max_size=1 << 20, open_timeout=20) as ws:
+            started = await self._start(http)
+            trial_id = started["trial"]["id"]
+            done: dict[str, Any] = {}
+            driving = asyncio.Event()
+
+            async def receive() -> None:
+                async for raw in ws:
+                    m = json.loads(raw)
+                    if m.get("type") == "status" and m.get("trial_id") == trial_id:
+                        if m.get("phase") == "driving":
+                            driving.set()
+                            self.alphas.append(float(m.get("alpha", 0.0)))
+                        driver.observe(m)
+                    elif m.get("type") == "trial_end" and m.get("trial_id") == trial_id:
+                        done.update(m)
+                        return
+                    elif m.get("type") == "taken_over":
+                        raise BotError(f"{self.code}: session taken over")
+
+            async def send() -> None:
+                seq = 0
+                period = 1.0 / rate
+                nxt = time.monotonic()
+                while True:
+                    if driving.is_set():
+                        steer, throttle, brake = driver.act(dt_sim)
+                    else:  # countdown: hold the brake, as a person waiting for "go"
+                        steer, throttle, brake = 0.0, 0.0, 0.0
+                    await ws.send(json.dumps({"type": "control", "seq": seq,
+                                              "t": round(time.monotonic() * 1000.0, 1),
+                                              "steer": steer, "throttle": throttle,
+                                              "brake": brake}))
+                    seq += 1
+                    nxt += period
+                    delay = nxt - time.monotonic()
+                    if delay < -0.5:  # far behind (a busy machine): do not burst
+                        nxt = time.monotonic()
+                    await asyncio.sleep(max(delay, 0.0))
+
+            sender = asyncio.create_task(send())
+            try:
+                await asyncio.wait_for(receive(), timeout=wall_limit)
+            except TimeoutError:
+                raise BotError(f"{self.code}: trial {trial_id} did not end in time") from None
+            finally:
+                sender.cancel()
+        driver.end_trial()
+        return done
+
+
+def _improved(metrics: list[dict[str, Any]]) -> bool:
+    key = "lap_time_s" if any("lap_time_s" in m for m in metrics) else "parking_time_s"
+    vals = [m.get(key) for m in metrics if m.get(key) is not None]
+    return len(vals) >= 2 and vals[-1] < vals[0]
+
+
+async def run_bot(base_url: str, code: str, seed: int, time_scale: float = 1.0,
+                  on_trial: Any = None) -> BotResult:
+    return await Bot(base_url, code, seed, time_scale, on_trial).run()

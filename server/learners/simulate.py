@@ -1,0 +1,162 @@
+"""`psnlab simulate`: a whole study run by simulated, learning participants through the real
+server — study and bot participants created in the configured database, a `psnlab` server
+process started beside (headless: no viser view), the bots (driver.py + bot.py) taking part N at
+a time over HTTP and the control WebSocket, then the analysis report.
+
+Environment: PSNLAB_SIMULATE_URL uses an already running server instead of starting one (it must
+share the configured database); PSNLAB_BOT_TIME_SCALE (default 4) sets how much faster than real
+time the bots' trials run."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from server.config import ROOT, get_settings
+
+DEFAULT_TIME_SCALE = 4.0
+RESULTS = ROOT / "results" / "simulate"
+
+
+def serve_headless(port: int) -> None:
+    """The app without viser views (bots do not watch), on 127.0.0.1:port."""
+    import uvicorn
+
+    from server.app import create_app
+
+    uvicorn.run(create_app(with_view=False), host="127.0.0.1", port=port, log_level="warning",
+                ws_max_size=1 << 16)
+
+
+class HeadlessServer:
+    """A server process on a free port, sharing the configured database."""
+
+    def __init__(self, log_path: Path) -> None:
+        from server.storage.tempserver import free_port
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = log_path
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> HeadlessServer:
+        env = {**os.environ, "DATABASE_URL": get_settings().database_url}
+        code = f"from server.learners.simulate import serve_headless; serve_headless({self.port})"
+        self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env,
+                                     stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(self.url + "/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None:
+                raise RuntimeError("the server exited: " + self.log_path.read_text()[-2000:])
+            time.sleep(0.2)
+        self.__exit__()
+        raise RuntimeError("the server did not become healthy within 60 s")
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+def create(protocol: Path, participants: int, seed: int) -> tuple[int, list[tuple[str, str]], int]:
+    """The study and its bot participants: (study id, [(code, condition)], trials each)."""
+    from server.storage import db, repo
+    from server.study.protocol import load_protocol
+
+    model, text = load_protocol(protocol)
+    if model.task not in ("racing", "parking"):
+        raise SystemExit(f"psnlab simulate: no synthetic driver for task {model.task!r}")
+    db.upgrade()
+    with db.session_scope() as s:
+        study = repo.create_study(s, model, text, name=f"{model.name} (simulated)", seed=seed,
+                                  actor="simulate")
+        people = repo.create_participants(s, study, participants, is_bot=True, actor="simulate")
+        return study.id, [(p.code, p.condition) for p in people], model.n_trials()
+
+
+async def run_bots(base_url: str, people: list[tuple[str, str]], workers: int, seed: int,
+                   time_scale: float, on_trial: Any = None) -> list[Any]:
+    """All bots, `workers` at a time, in this process's event loop."""
+    from server.learners.bot import run_bot
+
+    gate = asyncio.Semaphore(workers)
+
+    async def one(i: int, code: str) -> Any:
+        async with gate:
+            return await run_bot(base_url, code, seed * 100_003 + i, time_scale, on_trial)
+
+    return await asyncio.gather(*(one(i, c) for i, (c, _) in enumerate(people)),
+                                return_exceptions=True)
+
+
+def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    if participants < 1 or workers < 1:
+        raise SystemExit("psnlab simulate: --participants and --workers must be >= 1")
+    time_scale = float(os.environ.get("PSNLAB_BOT_TIME_SCALE", DEFAULT_TIME_SCALE))
+    console = Console(stderr=True)
+    study_id, people, n_trials = create(Path(protocol), participants, seed)
+    out = RESULTS / f"study_{study_id}"
+    out.mkdir(parents=True, exist_ok=True)
+    console.print(f"study {study_id}: {participants} bots x {n_trials} trials, {workers} at "
+                  f"once, time scale {time_scale:g}")
+    t0 = time.monotonic()
+    url = os.environ.get("PSNLAB_SIMULATE_URL")
+    with Progress("[progress.description]{task.description}", BarColumn(),
+                  MofNCompleteColumn(), TimeElapsedColumn(), console=console) as bar:
+        job = bar.add_task("trials", total=participants * n_trials)
+
+        def tick(_code: str, _end: dict[str, Any]) -> None:
+            bar.advance(job)
+
+        if url:
+            results = asyncio.run(run_bots(url, people, workers, seed, time_scale, tick))
+        else:
+            with HeadlessServer(out / "server.log") as server:
+                results = asyncio.run(run_bots(server.url, people, workers, seed, time_scale,
+                                               tick))
+    wall = time.monotonic() - t0
+    failed = [(c, r) for (c, _), r in zip(people, results, strict=True)
+              if isinstance(r, BaseException)]
+    rows = [{"code": c, "condition": cond, "skill_before": r.skill_before,
+             "skill_after": r.skill_after, "wall_s": r.wall_s,
+             "trials": [{k: m.get(k) for k in ("trial_id", "end_reason", "metrics")}
+                        for m in r.trials]}
+            for (c, cond), r in zip(people, results, strict=True)
+            if not isinstance(r, BaseException)]
+    (out / "bots.json").write_text(json.dumps({"study_id": study_id, "wall_s": wall,
+                                               "workers": workers, "time_scale": time_scale,
+                                               "bots": rows}, indent=1, default=float))
+    console.print(f"study {study_id}: {len(rows)} of {participants} bots finished in "
+                  f"{wall:.0f} s wall ({workers} at once, time scale {time_scale:g})")
+    for code, exc in failed:
+        console.print(f"[red]bot {code} failed: {exc!r}[/red]")
+    if (ROOT / "analysis" / "report.py").exists() and rows:
+        from analysis.report import main as report_main
+
+        path = report_main(study_id, out)
+        console.print(f"report: {path}")
+    print(json.dumps({"study_id": study_id, "wall_s": round(wall, 1), "finished": len(rows),
+                      "failed": len(failed), "out": str(out)}))
+    if failed:
+        raise SystemExit(1)
+    return study_id

@@ -1,0 +1,75 @@
+// Shared helpers of the dashboard pages: JSON calls with the session's CSRF token, a status
+// toast for screen readers, and HTML escaping.
+(function () {
+  "use strict";
+  var meta = document.querySelector('meta[name="csrf-token"]');
+  var csrf = meta ? meta.content : "";
+
+  function call(method, url, body) {
+    var init = { method: method, headers: { "X-CSRF-Token": csrf }, credentials: "same-origin" };
+    if (body !== undefined) {
+      init.headers["Content-Type"] = "application/json";
+      init.body = JSON.stringify(body);
+    }
+    return fetch(url, init).then(function (r) {
+      return r.text().then(function (text) {
+        var data = null;
+        try { data = text ? JSON.parse(text) : null; } catch (e) { data = { detail: text }; }
+        if (!r.ok) {
+          var d = data && data.detail;
+          if (Array.isArray(d)) d = d.map(function (x) { return (x.loc || []).slice(1).join(".") + ": " + x.msg; }).join("; ");
+          var err = new Error(d || ("HTTP " + r.status));
+          err.status = r.status;
+          throw err;
+        }
+        return data;
+      });
+    });
+  }
+
+  function toast(text, bad) {
+    var el = document.getElementById("toast");
+    if (!el) return;
+    el.textContent = text;
+    el.className = "toast" + (bad ? " bad" : "");
+    el.hidden = false;
+    clearTimeout(toast._t);
+    toast._t = setTimeout(function () { el.hidden = true; }, 6000);
+  }
+
+  function esc(s) {
+    return String(s == null ? "" : s).replace(/[&<>"']/g, function (c) {
+      return { "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c];
+    });
+  }
+
+  function ago(iso) {
+    if (!iso) return "never";
+    var s = (Date.now() - Date.parse(iso)) / 1000;
+    if (s < 5) return "just now";
+    if (s < 90) return Math.round(s) + " s ago";
+    if (s < 5400) return Math.round(s / 60) + " min ago";
+    return iso.slice(0, 16).replace("T", " ");
+  }
+
+  function fmt(v, digits) {
+    if (v === null || v === undefined) return "–";
+    if (typeof v === "boolean") return v ? "yes" : "no";
+    if (typeof v === "number") return v.toFixed(digits === undefined ? 2 : digits);
+    return String(v);
+  }
+
+  // One line per trial: the main metrics of its task.
+  function trialResult(t) {
+    var m = t.metrics || {}, out = [];
+    if (m.lap_time_s !== undefined) out.push("lap " + fmt(m.lap_time_s, 1) + " s");
+    if (m.parking_time_s !== undefined) out.push("park " + fmt(m.parking_time_s, 1) + " s");
+    if (m.success !== undefined) out.push(m.success ? "parked" : "not parked");
+    if (m.dtw !== undefined) out.push("DTW " + fmt(m.dtw, 1));
+    if (m.collisions !== undefined) out.push(m.collisions + " coll.");
+    return out.join(", ");
+  }
+
+  window.Admin = { call: call, toast: toast, esc: esc, ago: ago, fmt: fmt, trialResult: trialResult,
+                   role: (document.querySelector('meta[name="staff-role"]') || {}).content };
+})();
