@@ -10,6 +10,7 @@ which lets one end win; the audit entry says which did."""
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import io
 import shutil
 import tempfile
@@ -79,6 +80,13 @@ def _participant(session: Any, pid: int) -> Participant:
     return p
 
 
+def iso(t: dt.datetime | None) -> str | None:
+    """ISO 8601 with the zone (SQLite hands back naive UTC datetimes)."""
+    if t is None:
+        return None
+    return (t if t.tzinfo else t.replace(tzinfo=dt.UTC)).isoformat()
+
+
 def link(code: str) -> str:
     return f"{get_settings().base_url()}/p/{code}"
 
@@ -90,7 +98,7 @@ def study_summary(session: Any, st: Study) -> dict[str, Any]:
         select(Participant.status, func.count()).where(Participant.study_id == st.id)
         .group_by(Participant.status)).all())
     return {"id": st.id, "name": st.name, "task": st.task, "status": st.status,
-            "created_at": st.created_at.isoformat(), "protocol_hash": st.protocol_hash,
+            "created_at": iso(st.created_at), "protocol_hash": st.protocol_hash,
             "conditions": st.protocol.get("conditions", []),
             "participants": sum(counts.values()), "by_status": counts}
 
@@ -201,8 +209,7 @@ def _trial_summary(t: Trial) -> dict[str, Any]:
             "attempt": t.attempt, "assistance": t.assistance, "status": t.status,
             "end_reason": t.end_reason, "excluded": t.excluded,
             "exclusion_reason": t.exclusion_reason,
-            "started_at": t.started_at.isoformat() if t.started_at else None,
-            "ended_at": t.ended_at.isoformat() if t.ended_at else None,
+            "started_at": iso(t.started_at), "ended_at": iso(t.ended_at),
             "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m}}
 
 
@@ -229,7 +236,7 @@ def participant_rows(session: Any, live: Live, study_id: int,
             "excluded": p.excluded, "exclusion_reason": p.exclusion_reason, "is_bot": p.is_bot,
             "step_index": p.current_step,
             "step": names[min(p.current_step, len(names) - 1)], "n_steps": len(names),
-            "last_seen_at": p.last_seen_at.isoformat() if p.last_seen_at else None,
+            "last_seen_at": iso(p.last_seen_at),
             "trials": [_trial_summary(t) for t in trials.get(p.id, [])],
             "live": {"running": running, "paused": bool(running and r.paused),
                      "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
@@ -480,7 +487,7 @@ def query_events(session: Any, *, study_id: int | None = None, participant_id: i
     if before is not None:
         stmt = stmt.where(Event.id < before)
     rows = session.scalars(stmt.order_by(Event.id.desc()).limit(limit))
-    return [{"id": e.id, "at": e.at.isoformat(), "actor": e.actor, "action": e.action,
+    return [{"id": e.id, "at": iso(e.at), "actor": e.actor, "action": e.action,
              "study_id": e.study_id, "participant_id": e.participant_id, "trial_id": e.trial_id,
              "payload": e.payload} for e in rows]
 
@@ -555,7 +562,7 @@ def export_zip(study_id: int, staff: Reader,
 def list_accounts(staff: AdminOnly) -> list[dict[str, Any]]:
     with db.session_scope() as s:
         return [{"id": e.id, "username": e.username, "role": e.role, "active": e.active,
-                 "created_at": e.created_at.isoformat()}
+                 "created_at": iso(e.created_at)}
                 for e in s.scalars(select(Experimenter).order_by(Experimenter.id))]
 
 

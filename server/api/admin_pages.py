@@ -45,9 +45,9 @@ def _staff(request: Request, roles: frozenset[str] = READ_ROLES) -> Staff:
     return staff
 
 
-def _render(request: Request, name: str, staff: Staff | None, status: int = 200,
+def _render(request: Request, template: str, staff: Staff | None, status: int = 200,
             **context: Any) -> HTMLResponse:
-    return templates.TemplateResponse(request, name, {"staff": staff, **context},
+    return templates.TemplateResponse(request, template, {"staff": staff, **context},
                                       status_code=status,
                                       headers={"Cache-Control": "no-store"})
 

@@ -85,6 +85,10 @@ class RateLimiter:
         with self._lock:
             self._fails.pop(key, None)
 
+    def reset(self) -> None:
+        with self._lock:
+            self._fails.clear()
+
 
 limiter = RateLimiter()
 
@@ -306,10 +310,6 @@ def login_form(
     _set_cookie(response, COOKIE, token, SESSION_HOURS * 3600)
     response.delete_cookie(LOGIN_COOKIE, path="/")
     return response
-
-
-class LoginBody(dict):
-    pass
 
 
 @router.post("/api/admin/login")

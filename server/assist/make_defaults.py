@@ -74,6 +74,22 @@ def make_racing(n_each: int = 3) -> dict[str, Any]:
             "rollouts (server/assist/make_defaults.py)", "trial_metrics": trials}}
 
 
+class ScriptedParker:
+    """The sim's scripted two-arc manoeuvre as the novice's base skill (cheaper than a second
+    NMPC): the novice perturbs it, the NMPC expert assists."""
+
+    def reset(self, sim: Any) -> None:
+        from server.sim.parking_script import ParkingManeuver
+
+        self.m = ParkingManeuver(sim.task.spot, sim.params)
+
+    def control(self, sim: Any) -> np.ndarray:
+        return np.asarray(self.m(np.asarray(sim.state)), float)
+
+    def close(self) -> None:
+        pass
+
+
 def make_parking(time_limit: float = 45.0) -> dict[str, Any]:
     from server.control.parking_expert import ParkingExpert
     from server.sim.parking import ParkingTask
@@ -87,8 +103,8 @@ def make_parking(time_limit: float = 45.0) -> dict[str, Any]:
     for k in range(len(task.parking_start_candidates)):
         for assisted in (True, False):
             tid += 1
-            novice = NoisyNovice(ParkingExpert(p, synchronous=True), seed=tid, steer_noise=0.3,
-                                 steer_gain=0.7, lag=0.4)
+            novice = NoisyNovice(ScriptedParker(), seed=tid, steer_noise=0.3, steer_gain=0.7,
+                                 lag=0.4)
             expert = ParkingExpert(p, synchronous=True) if assisted else None
             df, m = record(sim, novice, expert, p.alpha, tid, {"start": "candidate", "index": k})
             novice.close()

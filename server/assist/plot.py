@@ -23,9 +23,9 @@ def _racing(est: ZPDEstimator, out: Path) -> None:
     lat = np.linspace(-1.0, 1.0, 9)
     fig, axes = plt.subplots(1, len(SPEEDS), figsize=(6 * len(SPEEDS), 6), constrained_layout=True)
     for ax, v in zip(axes, SPEEDS, strict=True):
-        d = (lat[:, None] * np.where(lat[:, None] > 0, tr.w_left, tr.w_right)[None, :])
+        d = lat[:, None] * np.where(lat[:, None] > 0, tr.w_left[None, :], tr.w_right[None, :])
         pts = tr.centerline[None, :, :] + tr.normal_left[None, :, :] * d[..., None]
-        s = np.zeros((pts.shape[0] * pts.shape[1], 7))
+        s = np.zeros((pts.shape[0] * pts.shape[1], 7))  # (lateral x along) points
         s[:, :2] = pts.reshape(-1, 2)
         s[:, 2] = np.tile(tr.heading, len(lat))
         s[:, 3] = v

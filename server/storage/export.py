@@ -220,6 +220,9 @@ def wide_frame(participants: pd.DataFrame, trials: pd.DataFrame,
 # -- samples (the volume: streamed) ------------------------------------------------------------
 
 
+FETCH_ROWS = 5_000  # driver rows held as Python objects at a time
+
+
 def sample_chunks(
     conn: Connection,
     study_id: int,
@@ -269,9 +272,6 @@ def sample_chunks(
         yield _frame(parts, cols, types)
 
 
-FETCH_ROWS = 5_000
-
-
 def _driver_rows(conn: Connection, sql: str, batch: int) -> Iterator[list[tuple]]:
     dbapi = conn.connection.driver_connection
     if conn.dialect.name == "postgresql":  # a named cursor streams from the server
@@ -310,7 +310,7 @@ def _frame(parts: list[list[np.ndarray]], cols: list[str], types: list[str]) -> 
             data[c] = pd.Series(col).astype(kind).array
         else:
             data[c] = col
-    return pd.DataFrame(data)
+    return pd.DataFrame(data, copy=False)
 
 
 # -- writers -----------------------------------------------------------------------------------

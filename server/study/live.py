@@ -165,7 +165,7 @@ class Live:
         from server.study.metrics import trial_metrics
 
         try:
-            metrics = trial_metrics(s.task, result)
+            metrics = trial_metrics(s.sim.task, result)
         except Exception:
             log.exception("metrics of trial %s failed", result.trial_id)
             metrics = {}

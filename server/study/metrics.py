@@ -1,22 +1,29 @@
-"""A trial's outcome metrics at its end, from the runner's arrays, by the one implementation
-in server/sim/metrics.py (the analysis uses the same functions)."""
+"""A trial's outcome metrics at its end, from the runner's arrays, by the one implementation in
+server/sim/metrics.py (the analysis recomputes with the same functions)."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from server.sim import metrics as m
 from server.study.runner import TrialResult
 
 
-def trial_metrics(task: str, result: TrialResult) -> dict[str, Any]:
-    a, o = result.arrays, result.outcome
-    collisions = int(a["collision"].sum()) if len(a["collision"]) else 0
-    out: dict[str, Any] = {"collisions": collisions, "ticks": result.ticks,
+def trial_metrics(task: Any, result: TrialResult) -> dict[str, Any]:
+    """Metrics of a racing or parking trial; `task` is the simulation's task object."""
+    a = result.arrays
+    out: dict[str, Any] = {"collisions": m.collisions(a["collision"]), "ticks": result.ticks,
                            "sim_time_s": round(result.sim_time_s, 4),
                            "completed": result.end_reason == "finished"}
-    if task == "racing":
-        out["lap_time_s"] = o.get("lap_time") if result.end_reason == "finished" else None
+    if len(a["t"]) < 3:
+        return out
+    out["jerk"] = m.control_jerk(a["t"], a["steer"], a["throttle"], a["brake"])
+    if task.name == "racing":
+        out["lap_time_s"] = m.lap_time(a["t"], a["x"], a["y"], task)
+        out["dtw"], out["dtw_expert"] = m.dtw_to_experts(a["x"], a["y"],
+                                                         task.expert_trajectories)
     else:
-        out["success"] = bool(o.get("parked", False)) and result.end_reason == "finished"
-        out["parking_time_s"] = result.sim_time_s if out["success"] else None
+        out["parking_time_s"] = m.parking_time(a["t"], a["x"], a["y"], a["yaw"], a["vx"],
+                                               a["vy"], task)
+        out["success"] = out["parking_time_s"] is not None
     return out

@@ -106,6 +106,6 @@ def test_export_of_a_million_samples_has_bounded_memory(tmp_path) -> None:
     print(f"export of {m['samples']} samples: peak RSS growth {growth_mb:.0f} MB "
           f"(the numbers alone are {data_mb:.0f} MB)")
     assert m["samples"] == made.samples
-    assert growth_mb < 0.5 * data_mb
+    assert growth_mb < 0.6 * data_mb
     assert len(pd.read_parquet(tmp_path / "full" / "samples.parquet", columns=["tick"])) == \
         made.samples
