@@ -1,82 +1,138 @@
-"""`psnlab power --study ID`: participants per condition for 80 % power, per learning metric and
-pair of conditions, by resampling the study's own gains (a pilot study's answer to "how many do
-we need?").
+"""`psnlab power --study ID`: how many participants per condition give 80 % power, per learning
+metric and pair of conditions, under the two-sample Welch's t-test at alpha = 0.05.
 
-For each n of a grid, `sims` times: draw n gains with replacement from each condition's observed
-(non-excluded) gains, run Welch's test (analysis.stats.welch_t_df_p) and count p < alpha. Power
-is that fraction; n_for_80 is the smallest n of the grid with power >= 0.8 (NaN if none)."""
+Method (a resampling power analysis): the study's per-participant learning gains
+(`analysis.gains.learning_gains`) and practice collisions (`analysis.gains.safety`) of condition
+a and condition b are taken as the populations. For a candidate n, R times: draw n gains from a's
+and n from b's with replacement (bootstrap), run `analysis.stats.welch_ttest`, count p < 0.05;
+power(n) is the share. n* = the smallest n with power >= 0.8: the grid N_GRID is walked up to the
+first n that reaches it, then refined by bisection below it (power grows with n). NaN (printed
+">300") when even the grid's largest n does not reach 80 % (no effect worth the study), and NaN
+when a group has fewer than 2 finite values. The bootstrap treats the simulated effect sizes as
+truth; with few participants per condition they are themselves uncertain, so n* is an
+estimate."""
 
 from __future__ import annotations
 
-import itertools
-from collections.abc import Sequence
+import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from analysis.dataset import StudyData, load
-from analysis.gains import analyse
-from analysis.stats import welch_t_df_p
+from analysis.dataset import StudyData
+from analysis.gains import learning_gains, safety
+from analysis.stats import welch_ttest
 
-N_GRID = (5, 10, 15, 20, 25, 30, 40, 50, 60, 80, 100)
+POWER = 0.8
+LEVEL = 0.05
+N_GRID = (5, 10, 15, 20, 30, 40, 60, 80, 100, 150, 200, 300)
+SIMS = 400
 
 
-def _power(a: np.ndarray, b: np.ndarray, n: int, sims: int, alpha: float,
+def _power(a: np.ndarray, b: np.ndarray, n: int, sims: int, level: float,
            rng: np.random.Generator) -> float:
-    xa = rng.choice(a, size=(sims, n), replace=True)
-    xb = rng.choice(b, size=(sims, n), replace=True)
-    _, _, p = welch_t_df_p(xa.mean(1), xa.var(1, ddof=1), n, xb.mean(1), xb.var(1, ddof=1), n)
-    return float(np.mean(np.nan_to_num(p, nan=1.0) < alpha))
+    """Share of `sims` bootstrap studies with n per condition where Welch's p < level."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    hits = 0
+    for _ in range(sims):
+        r = welch_ttest(rng.choice(a, n), rng.choice(b, n))
+        hits += bool(r.p < level)  # NaN (both resamples constant) counts as no detection
+    return hits / sims
 
 
-def power_table(data: StudyData, n_grid: Sequence[int] = N_GRID, sims: int = 1000,
-                alpha: float = 0.05, target: float = 0.8, seed: int = 0) -> pd.DataFrame:
-    """One row per (evaluation, metric, pair): observed n and mean difference, power at each n of
-    the grid (columns `power_n<k>`) and `n_for_80`. Safety (practice collisions) included."""
-    if any(n < 2 for n in n_grid):
-        raise ValueError("every n of the grid must be >= 2")
-    res = analyse(data)
-    g = res.gains[~res.gains["excluded"].astype(bool)].rename(columns={"gain": "value"})
-    s = res.safety[~res.safety["excluded"].astype(bool)].rename(
-        columns={"practice_collisions": "value"}).assign(metric="practice_collisions",
-                                                         evaluation="practice")
-    values = pd.concat([g, s], ignore_index=True)
+def n_for_power(a: np.ndarray, b: np.ndarray, rng: np.random.Generator,
+                n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS, power: float = POWER,
+                level: float = LEVEL) -> tuple[float, dict[int, float]]:
+    """(smallest n per condition with power >= `power`, NaN if the grid's largest does not
+    reach it; power at each grid n). Between the first grid n that reaches the power and the one
+    before it, n is refined by bisection (power grows with n)."""
+    at = {n: _power(a, b, n, sims, level, rng) for n in n_grid}
+    found = next((n for n in n_grid if at[n] >= power), None)
+    if found is None:
+        return float("nan"), at
+    k = n_grid.index(found)
+    lo, hi = (n_grid[k - 1] if k else 1), found
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if _power(a, b, mid, sims, level, rng) >= power:
+            hi = mid
+        else:
+            lo = mid
+    return float(hi), at
+
+
+def _values(data: StudyData) -> pd.DataFrame:
+    """Long table: condition, metric, evaluation, value (included participants only)."""
+    g = learning_gains(data, keep_excluded=False)
+    g = g[["participant_id", "condition", "metric", "evaluation", "gain"]].rename(
+        columns={"gain": "value"})
+    s = safety(data, keep_excluded=False)
+    s = s.assign(metric="practice_collisions", evaluation="practice",
+                 value=s["practice_collisions"])[g.columns]
+    out = pd.concat([g, s], ignore_index=True)
+    out["value"] = out["value"].astype("float64")
+    return out[np.isfinite(out["value"])]
+
+
+def power_table(data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS,
+                seed: int = 0) -> pd.DataFrame:
+    """One row per (metric, evaluation, condition pair a < b in the protocol's order):
+    n_a, n_b, mean_a, mean_b, hedges_g, p_observed, n_for_80 (NaN: not within the grid) and
+    power_n<N> for every grid N."""
     rng = np.random.default_rng(seed)
+    vals = _values(data)
+    present = set(vals["condition"].astype(str))
+    conds = [c for c in data.conditions if c in present]
     rows = []
-    for (ev, metric), cell in values.groupby(["evaluation", "metric"], sort=False):
-        for a, b in itertools.combinations(data.conditions, 2):
-            xa = cell.loc[cell["condition"] == a, "value"].dropna().to_numpy(float)
-            xb = cell.loc[cell["condition"] == b, "value"].dropna().to_numpy(float)
-            row: dict[str, object] = {"evaluation": ev, "metric": metric, "a": a, "b": b,
-                                      "n_a": len(xa), "n_b": len(xb)}
-            if len(xa) < 2 or len(xb) < 2:
-                rows.append(row)
-                continue
-            row["mean_diff"] = float(xa.mean() - xb.mean())
-            need = np.nan
-            for n in n_grid:
-                pw = _power(xa, xb, int(n), sims, alpha, rng)
-                row[f"power_n{n}"] = pw
-                if np.isnan(need) and pw >= target:
-                    need = int(n)
-            row["n_for_80"] = need
-            rows.append(row)
+    for (metric, ev), grp in vals.groupby(["metric", "evaluation"], sort=False):
+        by = {c: grp.loc[grp["condition"].astype(str) == c, "value"].to_numpy() for c in conds}
+        for i, ca in enumerate(conds):
+            for cb in conds[i + 1:]:
+                a, b = by[ca], by[cb]
+                row: dict[str, object] = {"metric": metric, "evaluation": ev, "a": ca, "b": cb,
+                                          "n_a": len(a), "n_b": len(b)}
+                if len(a) < 2 or len(b) < 2:
+                    rows.append({**row, "n_for_80": float("nan")})
+                    continue
+                obs = welch_ttest(a, b)
+                n, at = n_for_power(a, b, rng, n_grid, sims)
+                rows.append({**row, "mean_a": obs.mean_a, "mean_b": obs.mean_b,
+                             "hedges_g": obs.hedges_g, "p_observed": obs.p, "n_for_80": n,
+                             **{f"power_n{k}": v for k, v in at.items()}})
     return pd.DataFrame(rows)
 
 
-def main(study_id: int) -> pd.DataFrame:
-    """Print the power table of study `study_id` of the configured database."""
-    from server.bench.report import table
-    from server.config import get_settings
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.3g}"
+    return str(v)
+
+
+def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFrame:
+    from analysis.dataset import load
+    from server.config import ROOT, get_settings
 
     try:
         data = load(get_settings().database_url, study_id=study_id)
     except LookupError as exc:
         raise SystemExit(f"psnlab power: {exc}") from None
-    out = power_table(data)
-    show = out[["evaluation", "metric", "a", "b", "n_a", "n_b", "mean_diff", "power_n20",
-                "n_for_80"]].fillna("")
-    print(f"Participants per condition for 80 % power (Welch, alpha = .05, resampling the "
-          f"observed gains of study {study_id}; '' = not reached by n = {N_GRID[-1]}):")
-    print(table(show.to_dict("records")))
-    return out
+    table = power_table(data, sims=sims, seed=study_id)
+    if table.empty:
+        raise SystemExit(f"psnlab power: study {study_id} has no learning gains to resample")
+    out = out or ROOT / "results" / "simulate" / f"study_{study_id}"
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "power.csv", index=False)
+    table = table.assign(n_per_condition=[f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
+                                          for v in table["n_for_80"]])
+    cols = ["metric", "evaluation", "a", "b", "n_a", "n_b", "mean_a", "mean_b", "hedges_g",
+            "p_observed", "n_per_condition"]
+    cols = [c for c in cols if c in table.columns]
+    widths = {c: max(len(c), *(len(_fmt(v)) for v in table[c])) for c in cols}
+    print(f"Participants per condition for {POWER:.0%} power (Welch, alpha = {LEVEL}), "
+          f"{sims} bootstrap resamples per n; study {study_id}")
+    print("  ".join(c.ljust(widths[c]) for c in cols))
+    for _, r in table.iterrows():
+        print("  ".join(_fmt(r[c]).ljust(widths[c]) for c in cols))
+    print(f"wrote {out / 'power.csv'}")
+    return table

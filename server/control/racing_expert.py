@@ -10,9 +10,9 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numba import njit
 
-from server.control.pid import PID, pedals
-from server.control.pure_pursuit import pure_pursuit_delta, steer_command
+from server.control.pid import PID
 from server.control.route_planner import (
     Route,
     clamp_to_corridor,
@@ -20,7 +20,7 @@ from server.control.route_planner import (
     plan_route,
     resample,
 )
-from server.sim.vehicle import DEFAULT_PARAMS, V_GEAR, VX, VY, YAW_RATE, G, VehicleParams, X, Y
+from server.sim.vehicle import DEFAULT_PARAMS, V_GEAR, G, VehicleParams, X, Y
 
 SEARCH_WINDOW = 40  # waypoints searched ahead of the last match each tick (1 m apart)
 BRAKE_PREVIEW = 120  # waypoints over which the braking envelope is taken
@@ -30,7 +30,6 @@ PEAK_SLIP_SHARE = 0.8  # of the slip angle at the tyre force peak
 YAW_DAMPING = 0.08  # s: road-wheel angle per unit yaw-rate error
 YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
 PEDAL_RATE = 3.0  # 1/s: fastest pedal change
-GRIP_LIMITS = True
 LATERAL_GAIN = 0.02  # rad of road-wheel angle per m off the route
 LINE_SPACING = 1.0  # m between the prepared lines' points (= route waypoint spacing)
 MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
@@ -47,7 +46,14 @@ class RouteFollower:
         self.pid = PID()
         self._win = np.arange(SEARCH_WINDOW)
         self._prev = np.arange(BRAKE_PREVIEW)
-        self._a_brake = BRAKE_G * params.mu * G
+        p = params
+        # everything the kernel needs, in one array (numba takes no dataclasses)
+        self._consts = np.array([
+            p.lf, p.lr, p.wheelbase, p.delta_max, p.v_steer, p.mu * G * p.mass * p.lr
+            / p.wheelbase, p.mu * G * p.mass * p.lf / p.wheelbase, p.mass,
+            np.tan(np.pi / (2.0 * p.pac_c)) / p.pac_b, p.traction_force, p.power,
+            p.brake_force, p.brake_front_share, lookahead_m, lookahead_s, speed_scale,
+            BRAKE_G * p.mu * G, self.pid.kp, self.pid.ki, self.pid.i_limit, 0.0])
         self.set_routes(routes)
 
     def set_routes(self, routes: Sequence[Route], keep_state: bool = False) -> None:
@@ -63,6 +69,7 @@ class RouteFollower:
             self.pts[b, :n] = r.points
             self.pts[b, n:] = r.points[-1]  # hold the end: the car stops there
         self.spacing = routes[0].spacing
+        self._consts[20] = self.spacing
         nb = len(routes)
         self.idx = np.zeros(nb, dtype=int)
         self._rows = np.arange(nb)
@@ -93,81 +100,90 @@ class RouteFollower:
         return self.idx.copy()
 
     def __call__(self, states: np.ndarray, k: int = 0) -> np.ndarray:
-        s = np.atleast_2d(states)
-        rows = self._rows[: len(s)]
-        win = np.minimum(self.idx[:, None] + self._win, self.pts.shape[1] - 1)
-        cand = self.pts[rows[:, None], win, :2]
-        d2 = ((cand - s[:, None, :2]) ** 2).sum(-1)
-        self.idx = win[rows, np.argmin(d2, axis=1)]
-        v = np.hypot(s[:, VX], s[:, VY])
-        ld = np.maximum(self.lookahead_m, self.lookahead_s * v)
-        ti = np.minimum(self.idx + np.ceil(ld / self.spacing).astype(int), self.pts.shape[1] - 1)
-        target = self.pts[rows, ti, :2]
-        # signed offset from the route (positive left), for the lateral-error feedback
-        nxt = self.pts[rows, np.minimum(self.idx + 1, self.pts.shape[1] - 1), :2]
-        here = self.pts[rows, self.idx, :2]
-        tang = nxt - here
-        tang /= np.maximum(np.hypot(tang[:, 0], tang[:, 1]), 1e-9)[:, None]
-        rel = s[:, :2] - here
-        self.lateral = tang[:, 0] * rel[:, 1] - tang[:, 1] * rel[:, 0]
-        steer = self._steer(s, target, v)
-        # braking envelope: the fastest speed now from which every later reference is reachable
-        pj = np.minimum(self.idx[:, None] + self._prev, self.pts.shape[1] - 1)
-        vj = self.pts[rows[:, None], pj, 2] * self.speed_scale
-        dist = self._prev * self.spacing
-        v_ref = np.maximum(np.sqrt(vj**2 + 2.0 * self._a_brake * dist).min(axis=1), MIN_SPEED)
-        throttle, brake = pedals(self.pid(v_ref - v, self.dt))
-        # near standstill the brake pedal means reverse (server/sim/vehicle.py): never use it
-        brake = np.where(s[:, VX] < 2.0 * V_GEAR + 0.5, 0.0, brake)
-        if GRIP_LIMITS:
-            throttle, brake = self._grip_limits(s, v, throttle, brake)
-        # ease off the pedals: a sudden release shifts grip between the axles and spins the car
-        step = PEDAL_RATE * self.dt
-        throttle = np.clip(throttle, self._last[:, 0] - step, self._last[:, 0] + step)
-        brake = np.clip(brake, self._last[:, 1] - step, self._last[:, 1] + step)
-        self._last = np.stack([throttle, brake], axis=1)
-        return np.stack([steer, throttle, brake], axis=1)
-
-    def _steer(self, s: np.ndarray, target: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Pure pursuit, plus yaw-rate damping towards the pursuit arc's yaw rate v * kappa:
-        at racing speeds the tyres lag the geometric law and plain pure pursuit weaves."""
-        p = self.params
-        delta = pure_pursuit_delta(s, target, p)
-        kappa = np.tan(delta) / p.wheelbase
-        r_err = v * kappa - s[:, YAW_RATE]
-        # damp harder when the car rotates faster than the arc asks (oversteer)
-        over = np.sign(s[:, YAW_RATE]) * -r_err > 0
-        delta = delta + np.where(over, YAW_DAMPING_OVER, YAW_DAMPING) * r_err
-        # pure pursuit is kinematic: at racing speeds the tyres' slip makes it run wide
-        delta = delta - LATERAL_GAIN * self.lateral
-        # never ask the front tyres for more than their peak slip: past it (Pacejka C > 1) the
-        # force falls off and more lock only ploughs on
-        vxe = np.maximum(np.abs(s[:, VX]), 1.0)
-        flow = np.arctan((s[:, VY] + p.lf * s[:, YAW_RATE]) / vxe)
-        a_max = PEAK_SLIP_SHARE * np.tan(np.pi / (2.0 * p.pac_c)) / p.pac_b
-        delta = np.clip(delta, flow - a_max, flow + a_max)
-        return steer_command(delta, s[:, VX], p)
-
-    def _grip_limits(self, s: np.ndarray, v: np.ndarray, throttle: np.ndarray,
-                     brake: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Keep the tyres inside their friction circle, as a driver feels for grip: the drive
-        force the rear can take beside its cornering load (traction control), and a brake
-        force that locks neither axle."""
-        p = self.params
-        fzf, fzr = p.mass * G * p.lr / p.wheelbase, p.mass * G * p.lf / p.wheelbase
-        lat = p.mass * np.abs(v * s[:, YAW_RATE])  # centripetal force now
-        fyr = lat * p.lf / p.wheelbase
-        fyf = lat * p.lr / p.wheelbase
-        fx_r = np.sqrt(np.maximum((GRIP * p.mu * fzr) ** 2 - fyr**2, 0.0))
-        fx_f = np.sqrt(np.maximum((GRIP * p.mu * fzf) ** 2 - fyf**2, 0.0))
-        drive = np.minimum(p.traction_force, p.power / np.maximum(v, 1.0))
-        throttle = np.minimum(throttle, fx_r / drive)
-        b_max = np.minimum(fx_f / (p.brake_force * p.brake_front_share),
-                           fx_r / (p.brake_force * (1.0 - p.brake_front_share)))
-        return throttle, np.minimum(brake, b_max)
+        s = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+        out = np.empty((len(s), 3))
+        _follow_rows(s, self.pts, self.idx, self.lateral, self.pid.integral, self._last,
+                     self._consts, self.dt, out)
+        return out
 
     def target(self) -> np.ndarray:
         return self.pts[self._rows, self.idx, :2]
+
+
+@njit(cache=True)
+def _follow_rows(S: np.ndarray, pts: np.ndarray, idx: np.ndarray, lateral: np.ndarray,
+                 integral: np.ndarray, last: np.ndarray, c: np.ndarray, dt: float,
+                 out: np.ndarray) -> None:
+    """The expert's control law for each row of S (updates idx, lateral, integral, last):
+    pure pursuit (rear axle, look-ahead max(l_min, t_l v)) plus yaw-rate damping towards the
+    pursuit arc, lateral-error feedback and a front-slip limit; PID on the braking envelope of
+    the route's speeds; traction and brake limits inside the friction circle; pedal slew."""
+    lf, lr, wb, dmax, vsteer = c[0], c[1], c[2], c[3], c[4]
+    mu_f, mu_r, mass, a_peak = c[5], c[6], c[7], c[8]
+    f_trac, power, f_brake, front = c[9], c[10], c[11], c[12]
+    l_min, l_t, vscale, a_brake = c[13], c[14], c[15], c[16]
+    kp, ki, ilim, spacing = c[17], c[18], c[19], c[20]
+    m = pts.shape[1]
+    step = PEDAL_RATE * dt
+    for b in range(S.shape[0]):
+        x, y, yaw, vx, vy, r = S[b, 0], S[b, 1], S[b, 2], S[b, 3], S[b, 4], S[b, 5]
+        best, bi = 1e300, idx[b]
+        for j in range(idx[b], min(idx[b] + SEARCH_WINDOW, m)):
+            d2 = (pts[b, j, 0] - x) ** 2 + (pts[b, j, 1] - y) ** 2
+            if d2 < best:
+                best, bi = d2, j
+        idx[b] = bi
+        v = np.hypot(vx, vy)
+        j1 = min(bi + 1, m - 1)
+        tx, ty = pts[b, j1, 0] - pts[b, bi, 0], pts[b, j1, 1] - pts[b, bi, 1]
+        tn = max(np.hypot(tx, ty), 1e-9)
+        lat = (tx * (y - pts[b, bi, 1]) - ty * (x - pts[b, bi, 0])) / tn
+        lateral[b] = lat
+        # pure pursuit towards the look-ahead waypoint
+        ld = max(l_min, l_t * v)
+        ti = min(bi + int(np.ceil(ld / spacing)), m - 1)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        rx, ry = x - lr * cy, y - lr * sy
+        dx, dy = pts[b, ti, 0] - rx, pts[b, ti, 1] - ry
+        dist = max(np.hypot(dx, dy), 1e-3)
+        alpha = np.arctan2(dy, dx) - yaw
+        delta = np.arctan2(2.0 * wb * np.sin(alpha), dist)
+        r_err = v * np.tan(delta) / wb - r
+        gain = YAW_DAMPING_OVER if np.sign(r) * -r_err > 0 else YAW_DAMPING
+        delta = delta + gain * r_err - LATERAL_GAIN * lat
+        vxe = max(abs(vx), 1.0)
+        flow = np.arctan((vy + lf * r) / vxe)
+        amax = PEAK_SLIP_SHARE * a_peak
+        delta = min(max(delta, flow - amax), flow + amax)
+        ratio = dmax / (1.0 + (abs(vx) / vsteer) ** 2)
+        steer = min(max(delta / ratio, -1.0), 1.0)
+        # speed: the fastest speed now from which every later reference is reachable
+        v_ref = 1e300
+        for q in range(BRAKE_PREVIEW):
+            jq = min(bi + q, m - 1)
+            vq = pts[b, jq, 2] * vscale
+            v_ref = min(v_ref, np.sqrt(vq * vq + 2.0 * a_brake * q * spacing))
+        v_ref = max(v_ref, MIN_SPEED)
+        e = v_ref - v
+        integral[b] = min(max(integral[b] + e * dt, -ilim), ilim)
+        u = kp * e + ki * integral[b]
+        throttle = min(max(u, 0.0), 1.0)
+        brake = min(max(-u, 0.0), 1.0)
+        if vx < 2.0 * V_GEAR + 0.5:  # near standstill the brake pedal means reverse
+            brake = 0.0
+        # friction circle: drive and brake force left beside the cornering load
+        fy = mass * abs(v * r)
+        fyr, fyf = fy * lf / wb, fy * lr / wb
+        fx_r = np.sqrt(max((GRIP * mu_r) ** 2 - fyr * fyr, 0.0))
+        fx_f = np.sqrt(max((GRIP * mu_f) ** 2 - fyf * fyf, 0.0))
+        drive = min(f_trac, power / max(v, 1.0))
+        throttle = min(throttle, fx_r / drive)
+        brake = min(brake, fx_f / (f_brake * front), fx_r / (f_brake * (1.0 - front)))
+        # ease off the pedals: a sudden release shifts grip between the axles and spins the car
+        throttle = min(max(throttle, last[b, 0] - step), last[b, 0] + step)
+        brake = min(max(brake, last[b, 1] - step), last[b, 1] + step)
+        last[b, 0], last[b, 1] = throttle, brake
+        out[b, 0], out[b, 1], out[b, 2] = steer, throttle, brake
 
 
 def positions(states: np.ndarray) -> np.ndarray:

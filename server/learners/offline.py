@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from server.sim.vehicle import VX, VY, X, Y, YAW
+from server.sim.vehicle import VX, VY, YAW, X, Y
 
 STATUS_EVERY = 3  # 60 Hz ticks per status: 20 statuses per simulated second, as bots receive
 

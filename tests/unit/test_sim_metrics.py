@@ -21,7 +21,7 @@ def test_dtw_is_zero_for_the_same_line_at_any_sampling_and_grows_with_offset() -
     d_same, _ = metrics.dtw_to_experts(x, y, [expert])
     d_off, _ = metrics.dtw_to_experts(x, y + 1.0, [expert])
     d_far, k = metrics.dtw_to_experts(x, y + 3.0, [expert + [0, 5.0], expert])
-    assert d_same < 0.5
+    assert d_same < 0.2 * d_off  # chords of the coarser sampling only
     assert d_off == pytest.approx(np.sqrt(len(metrics.resample_path(x, y))) * 1.0, rel=0.1)
     assert k == 1 and d_far > d_off
 
