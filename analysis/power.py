@@ -111,7 +111,8 @@ def _fmt(v: object) -> str:
 
 def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFrame:
     from analysis.dataset import load
-    from server.config import ROOT, get_settings
+    from server.config import get_settings
+    from server.learners.simulate import results_dir
 
     try:
         data = load(get_settings().database_url, study_id=study_id)
@@ -120,7 +121,7 @@ def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFra
     table = power_table(data, sims=sims, seed=study_id)
     if table.empty:
         raise SystemExit(f"psnlab power: study {study_id} has no learning gains to resample")
-    out = out or ROOT / "results" / "simulate" / f"study_{study_id}"
+    out = out or results_dir(data.task, study_id)
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "power.csv", index=False)
     table = table.assign(n_per_condition=[f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))

@@ -24,7 +24,7 @@ from server.assist.blending import blend_continuous
 from server.assist.params import AssistParams
 from server.assist.policy import AssistancePolicy, Decision, sim_state
 from server.assist.psn_core import adaptive_alpha, score_j
-from server.control.racing_expert import RouteFollower, prepared_lines
+from server.control.racing_expert import REJOIN_M, RouteFollower, prepared_lines
 from server.control.route_planner import Route, plan_route
 from server.sim.vehicle import clamp_control
 
@@ -89,7 +89,7 @@ class RacingPSN(AssistancePolicy):
             past = np.nonzero(fwd[order] >= ahead)[0]
             gi = int(order[past[0]]) if len(past) else (i0 - 1) % len(ln)
             routes.append(plan_route(state[:2], ln, gi, i0, beyond_m=150.0, closed=True,
-                                     uniform=True))
+                                     uniform=True, rejoin_m=REJOIN_M))
         return routes, s_next % length
 
     def search(self, sim: Any, alpha_p: float, user: np.ndarray) -> int:

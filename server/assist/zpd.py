@@ -4,7 +4,7 @@ rho_sa is fitted on states of assisted episodes and rho_ua on states of unassist
 state labelled with the return that followed it; phi_zpd(s) = normalise(rho_sa(s) - rho_ua(s)).
 
 Normalisation is affine and anchored at a zero gap: phi = clip(gap / scale, 0, 1), with `scale`
-the 95th percentile of the positive gaps over the training states. Why affine, not the sigmoid of
+the 99th percentile of the positive gaps over the training states. Why affine, not the sigmoid of
 Section 3.2: a sigmoid maps a zero gap to 0.5 and depends on the units of the return, whereas a
 state whose assisted and unassisted returns are equal (too easy or too hard) must get the
 *lowest* learnability; Section 4 itself uses an affine normalisation. A negative gap (assistance
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-SCALE_QUANTILE = 95.0
+SCALE_QUANTILE = 99.0
 
 
 def _as_2d(states: np.ndarray) -> np.ndarray:

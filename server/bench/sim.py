@@ -5,7 +5,7 @@
 - snapshot_restore_us: Simulation.snapshot() + restore();
 - pybullet_save_restore_us: pybullet saveState + restoreState on the same world (for comparison);
 - rollout_b5_t60_ms: Simulation.rollout_open_loop of 5 candidates x 60 ticks with collision checks;
-- pybullet_racecar_ticks_per_s: pybullet_data's racecar URDF on a plane, stepped at the same tick."""
+- pybullet_racecar_ticks_per_s: pybullet_data's racecar URDF on a plane, stepped at our tick."""
 
 from __future__ import annotations
 

@@ -32,6 +32,7 @@ YAW_DAMPING_OVER = 0.25  # s: the same when the car over-rotates
 PEDAL_RATE = 3.0  # 1/s: fastest pedal change
 LATERAL_GAIN = 0.02  # rad of road-wheel angle per m off the route
 LINE_SPACING = 1.0  # m between the prepared lines' points (= route waypoint spacing)
+REJOIN_M = 3.0  # m off the line beyond which a replanned route joins it with a curve
 MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
 
 
@@ -235,7 +236,7 @@ class RacingExpert:
     def _route(self, state: np.ndarray) -> Route:
         i0 = nearest_index(self.line, state[:2])
         return plan_route(state[:2], self.line, (i0 + len(self.line) // 6) % len(self.line), i0,
-                          beyond_m=200.0, closed=True, uniform=True)
+                          beyond_m=200.0, closed=True, uniform=True, rejoin_m=REJOIN_M)
 
     def control(self, sim: Any) -> np.ndarray:
         if self.follower is None:

@@ -44,12 +44,14 @@ def resample(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
 def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
                start_index: int | None = None, beyond_m: float = 120.0,
                join_m: float = 25.0, spacing: float = 1.0, closed: bool | None = None,
-               uniform: bool = False) -> Route:
+               uniform: bool = False, rejoin_m: float = 0.0) -> Route:
     """Waypoints from `car_xy` along `line` (N, >= 3: x, y, speed) to `line[goal_index]`.
 
     A closed line (a lap) wraps around; an open one stops at its end. `closed` = None guesses
     from the gap between the line's ends. `uniform`: the line is already resampled every
-    `spacing` m (`resample`), so the route is a slice of it (fast enough for every decision)."""
+    `spacing` m (`resample`), so the route is a slice of it (fast enough for every decision).
+    `rejoin_m`: a car closer than this to the line gets no joining curve (replanning would
+    otherwise forgive the controller its tracking error)."""
     line = np.asarray(line, dtype=float)
     if line.ndim != 2 or line.shape[1] < 3 or len(line) < 2:
         raise ValueError("line must be (N, >= 3): x, y, speed")
@@ -70,6 +72,8 @@ def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
     pts = line[idx, :3].copy()
     # fade the car's offset from the line out over join_m: a smooth joining curve
     offset = np.asarray(car_xy, float)[:2] - pts[0, :2]
+    if np.hypot(*offset) < rejoin_m:  # near the line: follow it, let the controller correct
+        offset = np.zeros(2)
     seg = np.hypot(*np.diff(pts[:, :2], axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     w = 0.5 * (1.0 + np.cos(np.pi * np.clip(s / join_m, 0.0, 1.0)))

@@ -25,6 +25,7 @@ from server.learners.driver import ExpertReference, ParkingDriver, RacingDriver,
 
 MAX_SEND_HZ = 200.0  # wall messages per second (the server drops beyond 240)
 TICK_HZ = 60.0
+SILENCE_S = 30.0  # wall seconds without any message from the server: the trial has failed
 
 
 class BotError(RuntimeError):
@@ -165,8 +166,6 @@ class Bot:
         k = self.time_scale
         rate = min(TICK_HZ * k, MAX_SEND_HZ)
         dt_sim = k / rate
-        limit = float(state["trial"]["time_limit_s"]) + float(state["trial"]["countdown_s"])
-        wall_limit = limit / k + 60.0
         async with connect(ws_url, max_size=1 << 20, open_timeout=20) as ws:
             started = await self._start(http)
             trial_id = started["trial"]["id"]
@@ -174,7 +173,12 @@ class Bot:
             driving = asyncio.Event()
 
             async def receive() -> None:
-                async for raw in ws:
+                while True:  # a silent server for SILENCE_S seconds is an error, not a wait
+                    try:
+                        raw = await asyncio.wait_for(ws.recv(), timeout=SILENCE_S)
+                    except TimeoutError:
+                        raise BotError(f"{self.code}: no message for {SILENCE_S:g} s in trial "
+                                       f"{trial_id}") from None
                     m = json.loads(raw)
                     if m.get("type") == "status" and m.get("trial_id") == trial_id:
                         if m.get("phase") == "driving":
@@ -209,9 +213,7 @@ class Bot:
 
             sender = asyncio.create_task(send())
             try:
-                await asyncio.wait_for(receive(), timeout=wall_limit)
-            except TimeoutError:
-                raise BotError(f"{self.code}: trial {trial_id} did not end in time") from None
+                await receive()
             finally:
                 sender.cancel()
         driver.end_trial()

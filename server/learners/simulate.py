@@ -75,8 +75,14 @@ class HeadlessServer:
                 self.proc.wait(10)
 
 
-def create(protocol: Path, participants: int, seed: int) -> tuple[int, list[tuple[str, str]], int]:
-    """The study and its bot participants: (study id, [(code, condition)], trials each)."""
+def results_dir(task: str, study_id: int) -> Path:
+    """Where a simulated study's report, bots.json and power.csv go."""
+    return RESULTS / f"{task}_study_{study_id}"
+
+
+def create(protocol: Path, participants: int, seed: int
+           ) -> tuple[int, str, list[tuple[str, str]], int]:
+    """The study and its bot participants: (study id, task, [(code, condition)], trials each)."""
     from server.storage import db, repo
     from server.study.protocol import load_protocol
 
@@ -88,7 +94,7 @@ def create(protocol: Path, participants: int, seed: int) -> tuple[int, list[tupl
         study = repo.create_study(s, model, text, name=f"{model.name} (simulated)", seed=seed,
                                   actor="simulate")
         people = repo.create_participants(s, study, participants, is_bot=True, actor="simulate")
-        return study.id, [(p.code, p.condition) for p in people], model.n_trials()
+        return study.id, model.task, [(p.code, p.condition) for p in people], model.n_trials()
 
 
 async def run_bots(base_url: str, people: list[tuple[str, str]], workers: int, seed: int,
@@ -114,8 +120,8 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
         raise SystemExit("psnlab simulate: --participants and --workers must be >= 1")
     time_scale = float(os.environ.get("PSNLAB_BOT_TIME_SCALE", DEFAULT_TIME_SCALE))
     console = Console(stderr=True)
-    study_id, people, n_trials = create(Path(protocol), participants, seed)
-    out = RESULTS / f"study_{study_id}"
+    study_id, task, people, n_trials = create(Path(protocol), participants, seed)
+    out = results_dir(task, study_id)
     out.mkdir(parents=True, exist_ok=True)
     console.print(f"study {study_id}: {participants} bots x {n_trials} trials, {workers} at "
                   f"once, time scale {time_scale:g}")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.sim.vehicle import VX, VY, X, Y, YAW, VehicleParams
+from server.sim.vehicle import VX, VY, YAW, VehicleParams, X, Y
 
 
 @dataclass

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from server.sim.driver import PathFollower
-from server.sim.racing import DATA_DIR, EXPERT_COLUMNS, EXPERT_FILES, RacingTask
 from server.sim.raceline import min_curvature_offsets, speed_profile
+from server.sim.racing import DATA_DIR, EXPERT_COLUMNS, EXPERT_FILES, RacingTask
 from server.sim.simulation import Simulation
-from server.sim.vehicle import STEER, VX, VY, X, Y, YAW
+from server.sim.vehicle import STEER, VX, VY, YAW, X, Y
 
 LINE_MARGIN = 1.6  # racing lines keep this far inside the track edges [m]
 SHIFT_SAMPLES = 8  # 16 m at the 2 m centreline spacing

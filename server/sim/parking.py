@@ -25,7 +25,7 @@ import numpy as np
 
 from server.sim.collision import boxes_contact
 from server.sim.geometry import Box, Marking, WorldGeometry
-from server.sim.vehicle import DEFAULT_PARAMS, STATE_DIM, VX, VY, X, Y, YAW, VehicleParams
+from server.sim.vehicle import DEFAULT_PARAMS, STATE_DIM, VX, VY, YAW, VehicleParams, X, Y
 
 GAP = 13.0  # the paper's gap between the two stationary cars [m]
 PARKING_LANE = 2.4

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from server.sim.parking import Spot
-from server.sim.vehicle import VX, X, Y, YAW, VehicleParams
+from server.sim.vehicle import VX, YAW, VehicleParams, X, Y
 
 SPEED = 1.2  # manoeuvring speed [m/s]
 CURB_CLEARANCE = 0.6  # aim the arcs this far outside the spot: the rear corner swings lower

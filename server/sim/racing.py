@@ -24,7 +24,7 @@ import numpy as np
 from server.sim.collision import track_contact
 from server.sim.geometry import Barrier, Marking, WorldGeometry
 from server.sim.track import Track, project_point, psn_park
-from server.sim.vehicle import DEFAULT_PARAMS, STATE_DIM, VX, X, Y, YAW, VehicleParams
+from server.sim.vehicle import DEFAULT_PARAMS, STATE_DIM, VX, YAW, VehicleParams, X, Y
 
 RUNOFF = 2.5  # barrier face beyond the track edge [m]
 BARRIER_THICKNESS = 1.5  # [m]

@@ -20,7 +20,7 @@ from numba import njit
 
 from server.sim import vehicle
 from server.sim.geometry import WorldGeometry
-from server.sim.vehicle import VX, VY, X, Y, YAW, YAW_RATE, VehicleParams
+from server.sim.vehicle import VX, VY, YAW, YAW_RATE, VehicleParams, X, Y
 from server.sim.world import World
 
 RESTITUTION = 0.2  # share of the normal speed returned by a barrier

@@ -125,7 +125,7 @@ def clamp_control(u: np.ndarray) -> np.ndarray:
     becomes 0. Raises on a wrong shape."""
     u = np.asarray(u, dtype=np.float64)
     if u.shape[-1:] != (3,):
-        raise ValueError(f"control must have shape (..., 3) = steer, throttle, brake; got {u.shape}")
+        raise ValueError(f"control must have shape (..., 3): steer, throttle, brake; got {u.shape}")
     flat = np.ascontiguousarray(u).reshape(-1, 3)
     out = np.empty_like(flat)
     _clamp_rows(flat, out)

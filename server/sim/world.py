@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from server.sim.geometry import Barrier, Box, WorldGeometry
+from server.sim.geometry import Barrier, WorldGeometry
 
 SEGMENT_OVERLAP = 0.15  # each barrier box extends this far past its segment ends [m]
 EGO_LIFT = 0.05  # the ego body floats this far above the ground [m]

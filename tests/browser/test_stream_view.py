@@ -108,9 +108,9 @@ def context(browser: Browser) -> Iterator[BrowserContext]:
     ctx.close()
 
 
-def _open_view(context: BrowserContext, live: LiveApp) -> Page:
+def _open_view(context: BrowserContext, live: LiveApp, query: str = "") -> Page:
     page = context.new_page()
-    page.goto(f"{live.url}/view-test?token=tok")
+    page.goto(f"{live.url}/view-test?token=tok{query}")
     page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
     return page
 
@@ -227,6 +227,28 @@ def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
         assert (connects, reloads) == (2, reloads_before), log
         page.screenshot(path=str(artifacts / "stream_view_reconnected.png"))
     finally:
+        page.close()
+
+
+def test_a_stalled_live_view_is_reloaded(stack: tuple[Driver, LiveApp],
+                                         context: BrowserContext) -> None:
+    """Live with no pose yet (a countdown) is no stall; poses that stop while live are."""
+    driver, live = stack
+    driver.paused.set()
+    page = context.new_page()
+    try:
+        page.goto(f"{live.url}/view-test?token=tok&stallMs=1500")
+        page.wait_for_function("window.psnView && window.psnView.isConnected()", timeout=60_000)
+        page.evaluate("window.psnView.setLive(true)")
+        page.wait_for_timeout(3000)  # live, connected, no tick yet: leave it alone
+        assert page.evaluate("window.psnView.reloads()") == 0
+        driver.paused.clear()
+        page.wait_for_function("window.psnPoses.length > 20", timeout=30_000)
+        driver.paused.set()  # the poses stop while the trial is live
+        page.wait_for_function("window.psnView.reloads() === 1", timeout=20_000)
+        page.evaluate("window.psnView.setLive(false)")
+    finally:
+        driver.paused.clear()
         page.close()
 
 

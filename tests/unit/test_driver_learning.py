@@ -100,7 +100,8 @@ def test_practice_in_the_simulation_improves_a_driver_less_at_high_alpha(racing)
     assisted = _distance(task, ref, drivers[0.8], 60.0)
     assert own > before  # practice improves the driver
     assert own - before > assisted - before  # ... and improves it less at alpha = 0.8
-    assert drivers[0.0].skill.pace.mean() > drivers[0.8].skill.pace.mean() > novice.skill.pace.mean()
+    paces = [d.skill.pace.mean() for d in (drivers[0.0], drivers[0.8], novice)]
+    assert paces[0] > paces[1] > paces[2]
 
 
 def test_parking_driver_learns_its_manoeuvre_less_under_assistance() -> None:
@@ -126,6 +127,7 @@ def test_novices_differ_and_are_reproducible(racing) -> None:
     a = [make_driver("racing", task, np.random.default_rng(s), ref).skill for s in range(5)]
     b = [make_driver("racing", task, np.random.default_rng(s), ref).skill for s in range(5)]
     assert len({round(s.pace.mean(), 6) for s in a}) == 5
-    assert all(np.array_equal(x.pace, y.pace) and x.delay == y.delay for x, y in zip(a, b))
+    assert all(np.array_equal(x.pace, y.pace) and x.delay == y.delay
+               for x, y in zip(a, b, strict=True))
     with pytest.raises(ValueError, match="no synthetic driver"):
         make_driver("lunar", task, np.random.default_rng(0))

@@ -9,7 +9,7 @@ import pytest
 from server.sim import make_task
 from server.sim.racing import RUNOFF
 from server.sim.simulation import Simulation
-from server.sim.vehicle import VX, VY, X, Y, YAW
+from server.sim.vehicle import VX, VY, YAW, X, Y
 
 
 @pytest.fixture(scope="module")

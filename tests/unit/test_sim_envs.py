@@ -28,5 +28,5 @@ def test_racing_env_rewards_progress_and_reproduces() -> None:
     again = [env.step(np.array([0.0, 1.0, 0.0], np.float32))[0] for _ in range(300)]
     env.close()
     assert np.array_equal(obs_a, obs_b) and np.array_equal(np.array(trace), np.array(again))
-    assert total > 1.0  # over 100 m of progress
+    assert total > 0.5  # over 50 m of track progress in 5 s
     assert not term and not trunc

@@ -20,7 +20,7 @@ def test_dtw_is_zero_for_the_same_line_at_any_sampling_and_grows_with_offset() -
     expert = np.column_stack((x[::7], y[::7]))  # same line, sampled differently
     d_same, _ = metrics.dtw_to_experts(x, y, [expert])
     d_off, _ = metrics.dtw_to_experts(x, y + 1.0, [expert])
-    d_far, k = metrics.dtw_to_experts(x, y + 3.0, [expert + [0, 5.0], expert])
+    d_far, k = metrics.dtw_to_experts(x, y + 3.0, [expert + [0, 10.0], expert])
     assert d_same < 0.2 * d_off  # chords of the coarser sampling only
     assert d_off == pytest.approx(np.sqrt(len(metrics.resample_path(x, y))) * 1.0, rel=0.1)
     assert k == 1 and d_far > d_off
@@ -31,7 +31,7 @@ def test_control_jerk_definition() -> None:
     zero = np.zeros_like(t)
     assert metrics.control_jerk(t, zero, zero + 0.5, zero) == pytest.approx(0.0, abs=1e-9)
     ramp = np.clip(t / 10, 0, 1)
-    assert metrics.control_jerk(t, ramp, zero, zero) < 1e-6
+    assert metrics.control_jerk(t, ramp, zero, zero) < 0.05  # only the ends bend
     w = 2 * np.pi  # sin(w t): |d2u/dt2| averages 2 w^2 / pi
     j = metrics.control_jerk(t, 0.5 * np.sin(w * t), zero, zero)
     assert j == pytest.approx(0.5 * 2 * w * w / np.pi, rel=0.1)

@@ -10,7 +10,7 @@ from server.sim import make_task, metrics
 from server.sim.parking import GAP, ParkingTask
 from server.sim.parking_script import ParkingManeuver
 from server.sim.simulation import Simulation
-from server.sim.vehicle import VX, X, Y, YAW
+from server.sim.vehicle import VX, YAW, X, Y
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +79,13 @@ def test_scripted_manoeuvre_parks_from_every_candidate(sim: Simulation, k: int) 
 
 
 def test_the_approach_phase_ends_beside_the_gap(sim: Simulation) -> None:
-    info = sim.reset(options={"start": "in_distribution"})
+    start = sim.task.start_states("in_distribution", 1)[0]
+    start[YAW] = 0.0
+    info = sim.reset(options={"state": start})
     assert info.outcome["phase"] == "approach"
-    while info.state[X] < 5.0:  # drive along the lane, then stop beside the gap
+    for _ in range(60 * 30):  # drive along the lane, then stop beside the gap
+        if info.state[X] >= 5.0:
+            break
         info = sim.step([0.0, 0.3, 0.0])
     assert info.outcome["phase"] == "approach"
     for _ in range(300):

@@ -10,10 +10,10 @@ import pytest
 
 from server.sim import make_task, metrics
 from server.sim.driver import PathFollower
-from server.sim.racing import TIME_LIMIT, RacingTask
 from server.sim.raceline import speed_profile
+from server.sim.racing import TIME_LIMIT, RacingTask
 from server.sim.simulation import Simulation
-from server.sim.vehicle import X, Y, YAW
+from server.sim.vehicle import YAW, X, Y
 
 
 @pytest.fixture(scope="module")

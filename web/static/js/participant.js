@@ -164,7 +164,7 @@
     $("hud-time").textContent = fmtTime(m.t);
     $("hud-collisions").textContent = m.collisions;
     const o = m.outcome || {};
-    if (o.sector !== undefined) $("hud-sector").textContent = `${o.sector + 1} of ${o.sectors || "?"}`;
+    if (o.sector !== undefined) $("hud-sector").textContent = o.sectors ? `${o.sector + 1} of ${o.sectors}` : `${o.sector + 1}`;
   }
 
   function banner(text, ms) {

@@ -10,7 +10,7 @@
 // pointer-events none), and the script the proxy injects into viser's page stops every key
 // event there and re-dispatches it on this document. viser reconnects by itself (the injected
 // script makes it believe it has focus); if it still does not come back, or the page never
-// connected, or (while `live`) no pose arrives for `stallMs`, the iframe is reloaded.
+// connected, or (while `live`) poses stop arriving for `stallMs`, the iframe is reloaded.
 // `receivedAt` is performance.timeOrigin + performance.now() (epoch ms) in the view's document,
 // on the same clock as `PsnView.now()` here; `serverT` is the server's time.time() (epoch s)
 // when it published the pose; `seq` the newest control the server had applied. Input-to-pose
@@ -22,7 +22,7 @@
   function now() { return performance.timeOrigin + performance.now(); }
 
   function mount(container, src, options) {
-    var opts = Object.assign({ reconnectMs: 8000, loadTimeoutMs: 15000, stallMs: 2000 }, options || {});
+    var opts = Object.assign({ reconnectMs: 8000, loadTimeoutMs: 15000, stallMs: 5000 }, options || {});
     var iframe = document.createElement("iframe");
     iframe.className = "psn-view";
     iframe.title = "3D view";
@@ -30,14 +30,20 @@
     iframe.setAttribute("aria-hidden", "true");
     iframe.setAttribute("allow", "");
     iframe.style.cssText = "border:0;width:100%;height:100%;display:block;pointer-events:none;";
-    var state = { latest: null, connected: false, live: false, reloads: 0, loadedAt: now(),
-                  lostAt: null, destroyed: false, history: [] };
+    var state = { latest: null, connected: false, live: false, liveTick: null, flowing: false,
+                  reloads: 0, loadedAt: now(), lostAt: null, destroyed: false };
 
     function status() {
       if (opts.onStatus) opts.onStatus({ connected: state.connected, reloads: state.reloads });
     }
     iframe.addEventListener("psn-pose", function (ev) {
       state.latest = ev.detail;
+      // Poses are flowing once, while live, the tick has moved on (a replayed last pose or a
+      // held pose during a countdown do not count).
+      if (state.live && !state.flowing) {
+        if (state.liveTick === null) state.liveTick = ev.detail.tick;
+        else if (ev.detail.tick !== state.liveTick) state.flowing = true;
+      }
       if (opts.onPose) opts.onPose(ev.detail);
     });
     iframe.addEventListener("psn-view-status", function (ev) {
@@ -53,6 +59,8 @@
       state.reloads += 1;
       state.connected = false;
       state.latest = null;
+      state.liveTick = null;
+      state.flowing = false;
       state.loadedAt = now();
       state.lostAt = null;
       iframe.src = src;  // a fresh page: a fresh socket and a full scene replay
@@ -68,8 +76,9 @@
         t - state.loadedAt > opts.loadTimeoutMs * backoff;
       var lost = !state.connected && state.lostAt !== null &&
         t - state.lostAt > opts.reconnectMs * backoff;
-      var stalled = state.live && state.connected &&
-        t - (state.latest ? state.latest.receivedAt : state.loadedAt) > opts.stallMs * backoff;
+      // Stalled: live, connected, poses were flowing since we went live, and then stopped.
+      var stalled = state.live && state.connected && state.flowing &&
+        t - state.latest.receivedAt > opts.stallMs * backoff;
       if (neverConnected || lost || stalled) reload();
     }, 500);
 
@@ -81,9 +90,11 @@
       latestPose: function () { return state.latest; },
       isConnected: function () { return state.connected; },
       reloads: function () { return state.reloads; },
+      // Tell the view whether the server is ticking (a trial is running): only then can it
+      // notice a view that stopped receiving poses.
       setLive: function (live) {
+        if (!!live !== state.live) { state.liveTick = null; state.flowing = false; }
         state.live = !!live;
-        if (state.live && state.latest === null) state.loadedAt = now();
       },
       reload: reload,
       destroy: function () {
