@@ -4,7 +4,6 @@ way (ORM objects, one session add per row), and the tick jitter while the writer
 from __future__ import annotations
 
 import tempfile
-import threading
 import time
 from pathlib import Path
 

@@ -37,7 +37,8 @@ def emit(
     benchmark's name and the machine) as one JSON object on the last line."""
     print(f"== psnlab bench {name} ==")
     print(table(rows))
-    result = {"bench": name, **summary, "machine": f"{platform.machine()} {platform.python_version()}"}
+    machine = f"{platform.machine()} {platform.python_version()}"
+    result = {"bench": name, **summary, "machine": machine}
     if json_out:
         print(json.dumps(result, default=float))
     else:
