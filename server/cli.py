@@ -92,6 +92,12 @@ def bench_sim(json_out: JsonOpt = False) -> None:
     _call("server.bench.sim", json_out=json_out)
 
 
+@bench_app.command("stream")
+def bench_stream(json_out: JsonOpt = False) -> None:
+    """The 3D view: per-tick scene update cost with 0, 1 and 4 viewers."""
+    _call("server.stream.bench", json_out=json_out)
+
+
 @bench_app.command("assist")
 def bench_assist(json_out: JsonOpt = False) -> None:
     """Assistance: PSN decision time, NMPC solve time, ticks missed at real-time pace."""

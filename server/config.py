@@ -29,7 +29,9 @@ class Settings(BaseSettings):
     sample_buffer_max: int = Field(
         default=60 * 60 * 5, description="Samples held in memory while the database is away."
     )
-    workers: int = Field(default=0, description="Trial worker processes (0: run in the app).")
+    process_per_participant: bool = Field(
+        default=True, description="Run each participant's simulation, view and trial in a "
+        "process of its own (False: threads of the app's process).")
     log_json: bool = True
     allow_bot_time_scale: bool = Field(
         default=True, description="Bot sessions may run faster than real time."

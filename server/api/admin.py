@@ -14,6 +14,8 @@ import datetime as dt
 import io
 import shutil
 import tempfile
+import threading
+import time
 import zipfile
 from pathlib import Path
 from typing import Annotated, Any
@@ -251,6 +253,13 @@ def list_participants(study_id: int, request: Request, staff: Reader) -> list[di
         return participant_rows(s, _live(request), study_id)
 
 
+def _view_url(ls: Any) -> str | None:
+    """The participant's own 3D view (viser accepts several clients: we watch alongside)."""
+    if ls is None or ls.host is None or getattr(ls.host, "port", None) is None:
+        return None
+    return f"/view/{ls.view_token}/"
+
+
 @router.get("/participants/{pid}")
 def get_participant(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
     live = _live(request)
@@ -262,7 +271,7 @@ def get_participant(pid: int, request: Request, staff: Reader) -> dict[str, Any]
         row["study"] = {"id": st.id, "name": st.name, "task": st.task,
                         "conditions": st.protocol.get("conditions", [])}
         row["steps"] = steps(repo.study_protocol(st))
-        row["view_url"] = f"/view/{ls.view_token}/" if ls and ls.host is not None else None
+        row["view_url"] = _view_url(ls)
         row["can_change_condition"] = not _started_practice(s, pid)
         return row
 
@@ -275,13 +284,13 @@ def live_status(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
     if r is None or not r.alive:
         return {"running": False}
     st = r.status
-    return {"running": True, "trial_id": r.cfg.trial_id,
+    return {"running": True, "trial_id": r.trial_id,
             "phase": "paused" if r.paused else st.phase, "tick": st.tick, "t": st.t,
             "speed": st.speed, "x": st.x, "y": st.y, "yaw": st.yaw, "collisions": st.collisions,
             "raw": list(st.raw), "applied": list(st.applied), "alpha": st.alpha,
             "phi_zpd": st.phi_zpd, "goal": list(st.goal) if st.goal else None,
             "watchdog": st.watchdog,
-            "view_url": f"/view/{ls.view_token}/" if ls.host is not None else None}
+            "view_url": _view_url(ls)}
 
 
 def _notify(request: Request, pid: int) -> None:
@@ -326,15 +335,34 @@ def resume(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str,
     return {"ok": True, "trial_id": tid}
 
 
+_abort_locks: dict[int, threading.Lock] = {}
+_abort_locks_guard = threading.Lock()
+
+
 def _abort(live: Live, pid: int, staff: Staff, reason: str, action: str) -> dict[str, Any]:
     """Interrupt the running trial (the participant's next attempt is a redo). If the trial
-    ends by itself at the same moment, one end wins and the audit entry says which."""
+    ends by itself at the same moment, one end wins and the audit entry says which; two
+    experimenters aborting at once take turns, and the second finds nothing running."""
+    with _abort_locks_guard:
+        lock = _abort_locks.setdefault(pid, threading.Lock())
+    with lock:
+        return _abort_locked(live, pid, staff, reason, action)
+
+
+def _abort_locked(live: Live, pid: int, staff: Staff, reason: str, action: str
+                  ) -> dict[str, Any]:
     with db.session_scope() as s:
         p = _participant(s, pid)
         study_id, tid = p.study_id, _running_trial_id(s, pid)
     if tid is None:
         return {"aborted": False, "trial_id": None, "outcome": "no trial running"}
     stopped = live.abort(pid, reason="aborted")  # the runner's end goes through finish_trial
+    deadline = time.monotonic() + 10.0
+    while stopped and time.monotonic() < deadline:  # until the end is recorded
+        with db.session_scope() as s:
+            if s.scalar(select(Trial.status).where(Trial.id == tid)) != "running":
+                break
+        time.sleep(0.05)
     with db.session_scope() as s:
         if not stopped:  # no live runner (e.g. a stale row): end the row here, once
             engine.finish_trial(s, tid, "interrupted", "aborted", {}, actor_name=staff.actor)

@@ -223,19 +223,21 @@ def login(username: str, password: str, ip: str) -> tuple[str, Staff]:
         # Verify against a dummy hash for unknown users, so that timing tells nothing.
         ok = verify_password(e.password_hash if e else _DUMMY_HASH, password) and e is not None \
             and e.active
-        if not ok:
-            limiter.fail([user_key, ip_key])
-            repo.log_event(s, f"ip:{ip}", "auth.login_failed", payload={"username": username[:80]})
-            raise HTTPException(401, "wrong username or password")
-        limiter.clear(user_key)
-        token = new_token()
-        csrf = secrets.token_urlsafe(32)
-        now = utcnow()
-        s.execute(delete(AdminSession).where(AdminSession.expires_at < now))
-        s.add(AdminSession(token_hash=token_hash(token), csrf_token=csrf, experimenter_id=e.id,
-                           created_at=now, expires_at=now + dt.timedelta(hours=SESSION_HOURS)))
-        repo.log_event(s, f"experimenter:{e.username}", "auth.login", payload={"ip": ip})
-        return token, Staff(e.id, e.username, e.role, csrf, _must_change(s, e))
+        if ok:
+            limiter.clear(user_key)
+            token = new_token()
+            csrf = secrets.token_urlsafe(32)
+            now = utcnow()
+            s.execute(delete(AdminSession).where(AdminSession.expires_at < now))
+            s.add(AdminSession(token_hash=token_hash(token), csrf_token=csrf,
+                               experimenter_id=e.id, created_at=now,
+                               expires_at=now + dt.timedelta(hours=SESSION_HOURS)))
+            repo.log_event(s, f"experimenter:{e.username}", "auth.login", payload={"ip": ip})
+            return token, Staff(e.id, e.username, e.role, csrf, _must_change(s, e))
+    with db.session_scope() as s:  # its own transaction: the refusal is kept
+        repo.log_event(s, f"ip:{ip}", "auth.login_failed", payload={"username": username[:80]})
+    limiter.fail([user_key, ip_key])
+    raise HTTPException(401, "wrong username or password")
 
 
 _DUMMY_HASH = hash_password(secrets.token_urlsafe(16))

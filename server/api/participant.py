@@ -48,7 +48,7 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
-    running = s.runner is not None and s.runner.alive and not s.ending
+    running = s.runner is not None
     out = engine.view(session, ctx, live=running)
     if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
         live.warm(s)
@@ -229,10 +229,10 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             except TimeoutError:
                 pass
             r = s.runner
-            if r is not None and r.alive:
+            if r is not None:
                 st = r.status
                 await ws.send_json({
-                    "type": "status", "trial_id": r.cfg.trial_id, "phase": "paused" if r.paused else st.phase,
+                    "type": "status", "trial_id": r.trial_id, "phase": "paused" if r.paused else st.phase,
                     "countdown": round(st.countdown, 2), "t": round(st.t, 3),
                     "speed": round(st.speed, 2), "collisions": st.collisions,
                     "x": round(st.x, 3), "y": round(st.y, 3), "yaw": round(st.yaw, 4),

@@ -120,8 +120,30 @@ def make_parking(time_limit: float = 45.0) -> dict[str, Any]:
             "rollouts (server/assist/make_defaults.py)", "trial_metrics": trials}}
 
 
+def refit_parking() -> dict[str, Any]:
+    """Refit the parking table from the trial outcomes stored with the shipped default (each
+    trial's state is its start-of-parking candidate, so no rollout needs repeating)."""
+    from server.sim.parking import ParkingTask
+
+    old = json.loads(default_path("parking").read_text())
+    trials = old["provenance"]["trial_metrics"]
+    cands = ParkingTask().parking_start_candidates
+    rows = []
+    for t in trials:
+        k = (int(t["trial_id"]) - 1) // 2  # make_parking's order: candidate k, assisted, not
+        s = cands[k]
+        rows.append({"trial_id": t["trial_id"], "tick": 0, "t": 0.0, "x": s[0], "y": s[1],
+                     "yaw": s[2], "vx": 0.0, "vy": 0.0, "yaw_rate": 0.0, "collision": False})
+    est, prov = train_from_frames("parking", pd.DataFrame(trials), pd.DataFrame(rows))
+    return {"estimator": est.to_dict(), "provenance": {**old["provenance"], **prov,
+                                                       "refit": "table refitted on new grid"}}
+
+
 def main(task: str) -> None:
-    out = make_racing() if task == "racing" else make_parking()
+    if task == "parking-refit":
+        out, task = refit_parking(), "parking"
+    else:
+        out = make_racing() if task == "racing" else make_parking()
     path = default_path(task)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, default=lambda o: float(o) if isinstance(o, np.floating)
@@ -130,6 +152,7 @@ def main(task: str) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or sys.argv[1] not in ("racing", "parking"):
-        raise SystemExit("usage: python -m server.assist.make_defaults racing|parking")
+    if len(sys.argv) != 2 or sys.argv[1] not in ("racing", "parking", "parking-refit"):
+        raise SystemExit("usage: python -m server.assist.make_defaults racing|parking|"
+                         "parking-refit")
     main(sys.argv[1])

@@ -58,6 +58,9 @@ def load_estimator(task: str, params: AssistParams) -> ZPDEstimator | None:
     """The protocol's artifact if given, else the shipped default (None if there is none)."""
     if params.zpd is not None:
         return from_dict(params.zpd)
+    if params.estimator != "default":
+        raise ValueError(f"estimator {params.estimator!r} must be resolved to its artifact "
+                         "(pass the stored params as `zpd`) before make_policy")
     try:
         return load_default(task)
     except FileNotFoundError:

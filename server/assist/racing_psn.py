@@ -50,6 +50,9 @@ class RacingPSN(AssistancePolicy):
         self.lines = lines[: self.beam]
         # track progress (arc length) of every point of every line, for the interval goals
         self.line_s = [self.track.progress(self.track.project(ln[:, :2])[0]) for ln in self.lines]
+        # each line's points sorted by track progress: goals and nearest points by bisection
+        self.line_order = [np.argsort(ls, kind="stable") for ls in self.line_s]
+        self.line_sorted = [ls[o] for ls, o in zip(self.line_s, self.line_order, strict=True)]
         self.horizon = max(int(round(self.params.horizon_s / sim.dt)), 1)
         self.replan_ticks = max(int(round(self.params.replan_s / sim.dt)), 1)
         self.dt = sim.dt
@@ -81,13 +84,10 @@ class RacingPSN(AssistancePolicy):
         s_next = self._next_interval(s_car)
         ahead = (s_next - s_car) % length
         routes = []
-        for ln, ls in zip(self.lines, self.line_s, strict=True):
-            d2 = ((ln[:, :2] - state[:2]) ** 2).sum(1)
-            i0 = int(np.argmin(d2))
-            fwd = (ls - s_car) % length  # forward distance of each point along the track
-            order = (i0 + np.arange(len(ln))) % len(ln)
-            past = np.nonzero(fwd[order] >= ahead)[0]
-            gi = int(order[past[0]]) if len(past) else (i0 - 1) % len(ln)
+        for ln, order, srt in zip(self.lines, self.line_order, self.line_sorted, strict=True):
+            n = len(ln)
+            i0 = int(order[np.searchsorted(srt, s_car) % n])
+            gi = int(order[np.searchsorted(srt, (s_car + ahead) % length) % n])
             routes.append(plan_route(state[:2], ln, gi, i0, beyond_m=150.0, closed=True,
                                      uniform=True, rejoin_m=REJOIN_M))
         return routes, s_next % length

@@ -115,18 +115,23 @@ def parking_dataset(trials: pd.DataFrame, samples: pd.DataFrame
 
 
 def parking_grid(task: Any = None) -> TableZPD:
-    """The discretised approach-state table: cells of x, y around the spot and three yaw bins
-    (approach angle), sized from the parking task's start-of-parking candidates."""
+    """The discretised approach-state table: one cell per start-of-parking candidate (edges
+    half-way between their x and y), open-ended outer cells, the parking lane below them, and
+    three heading bins (approach angle)."""
     if task is None:
         from server.sim.parking import ParkingTask
 
         task = ParkingTask()
     c = np.asarray(task.parking_start_candidates, float)
-    sx, sy = float(task.spot.x), float(task.spot.y)
-    span_x = max(np.abs(c[:, 0] - sx).max() + 3.0, 8.0)
-    span_y = max(np.abs(c[:, 1] - sy).max() + 1.5, 4.0)
-    ex = np.linspace(sx - span_x, sx + span_x, 9)
-    ey = np.linspace(sy - span_y, sy + span_y, 7)
+
+    def edges(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+        u = np.unique(np.round(v, 6))
+        mid = (u[1:] + u[:-1]) / 2 if len(u) > 1 else np.array([])
+        step = float(np.diff(u).mean()) if len(u) > 1 else 2.0
+        return np.unique(np.concatenate([[lo], [u[0] - step / 2], mid, [u[-1] + step / 2], [hi]]))
+
+    ex = edges(c[:, 0], -60.0, 60.0)
+    ey = edges(c[:, 1], -5.0, 25.0)
     eyaw = np.array([-np.pi, -0.15, 0.15, np.pi])
     return TableZPD([ex, ey, eyaw], (0, 1, 2))
 

@@ -43,12 +43,14 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
 
     task = ParkingTask()
     sim = Simulation(task, seed=0)
-    pol = make_policy("psn", "parking", {})
+    # blended: the NMPC runs in its thread beside the tick exactly as under psn, and with the
+    # (silent) user the expert's 80 % share still parks the car
+    pol = make_policy("blended", "parking", {})
     starts = [*task.start_states("in_distribution", 4),
               *task.start_states("out_of_distribution", 4)]
     dt = sim.dt
     n_ticks = int(round(seconds / dt))
-    missed, late_ms, work_ms, trials, parked = 0, [], [], 0, 0
+    missed, late_ms, work_ms, trials, parked = 0, [0.0], [], 0, 0
     info = sim.reset(options={"state": starts[0]})
     pol.reset(sim)
     start = time.perf_counter()
@@ -71,7 +73,8 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
             time.sleep(max(deadline - time.perf_counter(), 0.0))
     solve = list(pol.expert.solve_ms)
     pol.close()
-    return {"ticks": n_ticks, "ticks_missed": missed, "tick_work_ms_p99": float(
+    return {"ticks": n_ticks, "ticks_missed": missed, "late_ms_max": max(late_ms),
+            "tick_work_ms_p99": float(
         np.percentile(work_ms, 99)), "nmpc_solves": len(solve),
         "nmpc_solve_ms_p50": float(np.median(solve)) if solve else float("nan"),
         "nmpc_solve_ms_p99": float(np.percentile(solve, 99)) if solve else float("nan"),
@@ -94,6 +97,8 @@ def main(json_out: bool = False) -> None:
         "realtime_seconds": seconds,
         "realtime_ticks": rt["ticks"],
         "realtime_tick_work_ms_p99": rt["tick_work_ms_p99"],
+        "realtime_late_ms_max": rt["late_ms_max"],
+        "load_average_1min": os.getloadavg()[0],
         "parking_trials_finished": rt["parking_trials_finished"],
         "parked": rt["parked"],
     }

@@ -1,4 +1,5 @@
-"""`psnlab bench sim`: the simulation's speed, measured side by side in one run, single core.
+"""`psnlab bench sim`: the simulation's speed, measured side by side in one run, single core
+(CPU time of this process, best of 3; wall-clock rates in the notes).
 
 - ticks_per_s: one racing Simulation (vehicle model + pybullet sweep ray + closest-point contacts
   + lap logic) replaying expert 0's recorded controls;
@@ -13,30 +14,33 @@ import time
 
 import numpy as np
 
+CLOCK = time.process_time  # CPU seconds of this (single-threaded) process: the cost on one
+# core, robust to the other processes sharing the machine; wall-clock rates are printed beside
 
-def _best_of(fn, reps: int, rounds: int = 3) -> float:  # noqa: ANN001
-    """Seconds per call, best of `rounds` (the machine is shared)."""
+
+def _best_of(fn, reps: int, rounds: int = 3, clock=CLOCK) -> float:  # noqa: ANN001
+    """Seconds per call, best of `rounds`."""
     best = np.inf
     for _ in range(rounds):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(reps):
             fn()
-        best = min(best, (time.perf_counter() - t0) / reps)
+        best = min(best, (clock() - t0) / reps)
     return float(best)
 
 
-def _sim_ticks_per_s(sim, controls: np.ndarray) -> float:  # noqa: ANN001
+def _sim_ticks_per_s(sim, controls: np.ndarray, clock=CLOCK) -> float:  # noqa: ANN001
     best = 0.0
     for _ in range(3):
         sim.reset()
-        t0 = time.perf_counter()
+        t0 = clock()
         for u in controls:
             sim.step(u)
-        best = max(best, len(controls) / (time.perf_counter() - t0))
+        best = max(best, len(controls) / (clock() - t0))
     return best
 
 
-def _racecar_ticks_per_s(dt: float, ticks: int) -> float:
+def _racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:  # noqa: ANN001
     import pybullet as p
     import pybullet_data
 
@@ -58,7 +62,7 @@ def _racecar_ticks_per_s(dt: float, ticks: int) -> float:
                                         physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
 
-        return 1.0 / _best_of(tick, ticks)
+        return 1.0 / _best_of(tick, ticks, clock=clock)
     finally:
         p.disconnect(physicsClientId=cid)
 
@@ -74,6 +78,7 @@ def main(json_out: bool = False) -> dict:
     controls = np.repeat(expert[:, 5:8], 3, axis=0)[:6000]  # 20 Hz record -> 60 Hz ticks
     sim.rollout_open_loop(np.zeros((5, 60, 3)))  # compile and warm up
     ticks_per_s = _sim_ticks_per_s(sim, controls)
+    wall_ticks_per_s = _sim_ticks_per_s(sim, controls, time.perf_counter)
     collisions = sim.collisions
 
     sim.reset()
@@ -96,12 +101,14 @@ def main(json_out: bool = False) -> dict:
                    + rng.normal(0, 0.1, (5, 60, 3)), [-1, 0, 0], [1, 1, 1])
     rollout_ms = _best_of(lambda: sim.rollout_open_loop(cand), 200) * 1e3
     racecar = _racecar_ticks_per_s(sim.dt, 3000)
+    racecar_wall = _racecar_ticks_per_s(sim.dt, 3000, time.perf_counter)
     bodies = len(sim.world.obstacles)
     sim.close()
 
     rows = [
         {"metric": "ticks_per_s", "value": ticks_per_s, "goal": ">= 20000",
-         "note": f"racing, {len(controls)} ticks, {collisions} collisions, {bodies} bodies"},
+         "note": f"racing, {len(controls)} ticks, {collisions} collisions, {bodies} bodies; "
+                 f"wall clock {wall_ticks_per_s:,.0f}/s"},
         {"metric": "snapshot_restore_us", "value": snapshot_us, "goal": "<= 50",
          "note": "Simulation.snapshot + restore"},
         {"metric": "pybullet_save_restore_us", "value": pybullet_us, "goal": "(compare)",
@@ -109,7 +116,7 @@ def main(json_out: bool = False) -> dict:
         {"metric": "rollout_b5_t60_ms", "value": rollout_ms, "goal": "<= 2",
          "note": "open loop, collision checks"},
         {"metric": "pybullet_racecar_ticks_per_s", "value": racecar, "goal": "(compare)",
-         "note": "pybullet_data racecar.urdf, stepSimulation at 60 Hz"},
+         "note": f"racecar.urdf, stepSimulation at 60 Hz; wall clock {racecar_wall:,.0f}/s"},
     ]
     summary = {r["metric"]: round(float(r["value"]), 3) for r in rows}
     return emit("sim", rows, summary, json_out)

@@ -95,7 +95,7 @@ class Bot:
     async def run(self) -> BotResult:
         t0 = time.monotonic()
         res = BotResult(self.code)
-        async with httpx.AsyncClient(base_url=self.base, timeout=30.0) as http:
+        async with httpx.AsyncClient(base_url=self.base, timeout=60.0) as http:
             state = await self._get(http)
             task, ref = _task(state["task"])
             self.driver = make_driver(state["task"], task, self.rng, ref)

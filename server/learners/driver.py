@@ -65,7 +65,9 @@ two-arc manoeuvre of `server/sim/parking_script.py` re-derived on the perceived 
 errors: it starts the first (right-lock) arc b_1 metres late, uses a fraction `lock` of full lock,
 switches to the counter arc b_2 rad of heading early/late, then straightens and stops at the
 spot's x. After a collision or when stopped off the spot it pulls forward and retries (at most
-twice). Skill: b_x, b_1, b_2 (biases, 0 = expert), lock, k_h, sigma (motor noise), delay.
+twice). Speed: pedal = 0.3 per m/s of error; the direction of motion (the status carries |v|)
+is seen from the last two delayed percepts. Skill: b_x, b_1, b_2 (biases, 0 = expert), lock,
+k_h, sigma (motor noise), delay.
 Learning rule (parking), at the end of each attempt, kappa_m = mean(1 - alpha) over the
 manoeuvre's statuses, kappa_a over the approach's:
     b_k *= 1 - eta_b * kappa_m        (k = 1, 2: the manoeuvre's timing errors)
@@ -159,12 +161,28 @@ class _Perception:
         mid = yaw + 0.5 * r * h
         return x + v * h * math.cos(mid), y + v * h * math.sin(mid), yaw + r * h, v
 
-    def push(self, status: dict[str, Any]) -> None:
+    def signed_speed(self) -> float:
+        """Speed with the sign of the motion seen between the last two delayed percepts
+        (forward positive): the status carries |v| only, a driver sees which way it rolls."""
+        c, p = self.current, self.previous
+        v = float(c["speed"])
+        if p is None or v < 0.05:
+            return v
+        dx, dy = float(c["x"]) - float(p["x"]), float(c["y"]) - float(p["y"])
+        yaw = float(c["yaw"])
+        return v if dx * math.cos(yaw) + dy * math.sin(yaw) >= 0.0 else -v
+
+    def push(self, status: dict[str, Any]) -> bool:
+        """Queue a percept; False for a repeat of the last one (the server re-sends the status
+        when its tick has not advanced), which carries nothing new."""
+        if self.q and status["t"] <= self.q[-1]["t"]:
+            return False
         self.q.append(status)
         while self.q and self.q[0]["t"] <= status["t"] - self.delay:
             self.previous, self.current = self.current, self.q.popleft()
         if self.current is None:  # nothing old enough yet (trial start): use the first
             self.current = self.q[0]
+        return True
 
 
 class _MotorNoise:
@@ -290,7 +308,9 @@ class RacingDriver:
         if status.get("phase") != "driving":
             return
         t = float(status["t"])
-        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        if self.last_t is not None and t <= self.last_t:
+            return  # a repeated status (the tick has not advanced)
+        dt = 0.0 if self.last_t is None else t - self.last_t
         self.last_t = t
         alpha = float(status.get("alpha", 0.0))
         own = 1.0 - min(max(alpha, 0.0), 1.0)
@@ -411,6 +431,7 @@ X_STOP = 7.5  # where an expert stops beside the gap: in the middle of the candi
 APPROACH_SPEED = 4.0  # [m/s]
 MANOEUVRE_SPEED = 1.2  # [m/s]
 CLEARANCE = 0.6  # aim the arcs this far outside the spot (as parking_script.py)
+K_SPEED_PARKING = 0.3  # pedal per m/s of speed error (1.5 oscillated with the reaction delay)
 
 
 @dataclass
@@ -454,7 +475,9 @@ class ParkingDriver:
         if status.get("phase") != "driving":
             return
         t = float(status["t"])
-        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        if self.last_t is not None and t <= self.last_t:
+            return  # a repeated status (the tick has not advanced)
+        dt = 0.0 if self.last_t is None else t - self.last_t
         self.last_t = t
         own = 1.0 - min(max(float(status.get("alpha", 0.0)), 0.0), 1.0)
         self.skill.practice_s += own * dt
@@ -489,13 +512,14 @@ class ParkingDriver:
 
     def _speed(self, v: float, target: float) -> tuple[float, float]:
         err = target - v  # reverse: brake drives backwards (vehicle.py), so the sign rule holds
-        return min(max(1.5 * err, 0.0), 1.0), min(max(-1.5 * err, 0.0), 1.0)
+        k = K_SPEED_PARKING
+        return min(max(k * err, 0.0), 1.0), min(max(-k * err, 0.0), 1.0)
 
     def _plan(self) -> None:
         st = self.perception.current
         s, p, spot = self.skill, self.p, self.task.spot
         x, y, psi = float(st["x"]), float(st["y"]), float(st["yaw"])
-        v = float(st["speed"]) * (1.0 if self.mode in ("approach", "stop", "pull") else -1.0)
+        v = self.perception.signed_speed()
         ry = y - p.lr * math.sin(psi)
         rx = x - p.lr * math.cos(psi)
         steer, target_v = 0.0, -MANOEUVRE_SPEED
@@ -510,7 +534,7 @@ class ParkingDriver:
             if dist < 0.3:
                 self.mode = "stop"
         if self.mode == "stop":
-            if abs(v) < 0.1:
+            if v < 0.1:
                 self.mode = "reverse0"
             else:
                 self.target = np.array([0.0, 0.0, 1.0])
@@ -539,16 +563,17 @@ class ParkingDriver:
         if self.mode == "pull":  # pull forward out of trouble, then try the arcs again
             target_v = MANOEUVRE_SPEED
             steer = min(max(-2.0 * psi + 0.5 * (3.8 - y), -1.0), 1.0)
-            if x >= self.pull_until_x:
-                self.mode = "reverse0" if abs(v) < 0.1 else "pull"
-                if abs(v) >= 0.1:
-                    self.target = np.array([steer, 0.0, 1.0])
+            if x >= self.pull_until_x:  # far enough: stop (pedal against the motion)
+                if abs(v) < 0.1:
+                    self.mode = "reverse0"
+                else:
+                    pedal = min(1.0, 5.0 * abs(v))
+                    self.target = np.array([steer, pedal if v < 0 else 0.0,
+                                            pedal if v > 0 else 0.0])
                     return
-        if self.mode == "hold":
-            pedal = min(1.0, 5.0 * abs(v))
-            moving_back = v < 0
-            self.target = np.array([0.0, pedal if moving_back else 0.0,
-                                    0.0 if moving_back else pedal])
+        if self.mode == "hold":  # brake against the motion; nothing once stopped
+            pedal = min(1.0, 5.0 * abs(v)) if abs(v) > 0.02 else 0.0
+            self.target = np.array([0.0, pedal if v < 0 else 0.0, pedal if v > 0 else 0.0])
             return
         throttle, brake = self._speed(v, target_v)
         self.target = np.array([min(max(steer, -1.0), 1.0), throttle, brake])

@@ -156,7 +156,13 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
                   f"{wall:.0f} s wall ({workers} at once, time scale {time_scale:g})")
     for code, exc in failed:
         console.print(f"[red]bot {code} failed: {exc!r}[/red]")
-    if (ROOT / "analysis" / "report.py").exists() and rows:
+    from server.study.protocol import load_protocol
+
+    phases = {ph.name for ph in load_protocol(Path(protocol))[0].phases}
+    if not {"baseline", "evaluation"} <= phases:  # e.g. zpd_calibration: data for `zpd train`
+        console.print(f"no learning report: the protocol has phases {sorted(phases)}; "
+                      f"train the estimator with `psnlab zpd train --study {study_id}`")
+    elif (ROOT / "analysis" / "report.py").exists() and rows:
         from analysis.report import main as report_main
 
         path = report_main(study_id, out)

@@ -142,8 +142,8 @@ def plot_parking(out: Path = Path("parking.png")) -> Path:
             _box(ax, b, fc="#b5b5b5", ec="#e0e0e0", lw=2.0, zorder=1.5)
     if geo.target is not None:
         _box(ax, geo.target, fc="none", ec="#38e038", lw=2, ls="--", zorder=3)
-        ax.annotate("13 m gap", (geo.target.x, 0.25), color="#38e038", ha="center",
-                    fontsize=9, zorder=6)
+        ax.annotate("target: 13 m gap", (geo.target.x, -1.6), color="#1a7a1a", ha="center",
+                    fontsize=9, weight="bold", zorder=6)
     for k, s in enumerate(task.parking_start_candidates):
         _box(ax, Box(s[0], s[1], s[2], 4.5, 1.8, 0, "c"), fc="none", ec="orange", lw=0.8,
              zorder=5)
@@ -158,14 +158,14 @@ def plot_parking(out: Path = Path("parking.png")) -> Path:
                 (-58, 7.2), color="white", fontsize=8, zorder=6)
     runs = parking_expert_runs()
     lc = _speed_lines(ax, runs, max(float(r[:, 2].max()) for r in runs), lw=1.4)
-    fig.colorbar(lc, ax=ax, shrink=0.7, label="manoeuvre speed [m/s]")
+    fig.colorbar(lc, ax=ax, shrink=0.5, pad=0.01, label="manoeuvre speed [m/s]")
     ax.set_xlim(-62, 40)
     ax.set_ylim(-3, 21.8)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (traffic on the near side drives to +x)")
     ax.set_ylabel("y [m]")
-    ax.set_title("Parallel parking street: 4 lanes, parking lanes, curbs; target gap (green) "
-                 "and the 8 candidate parking starts (orange) with scripted manoeuvres")
+    ax.set_title("Parallel parking street: target gap (green), the 8 candidate parking starts "
+                 "(orange) and their scripted manoeuvres", fontsize=11)
     out = Path(out)
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)

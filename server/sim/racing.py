@@ -79,6 +79,7 @@ class RacingTask:
         self._cp_tan_list = [tuple(t) for t in self._cp_tangent.tolist()]
         self._wl_list = tr.w_left.tolist()
         self._wr_list = tr.w_right.tolist()
+        self._n = tr.n
         self._far = float(max(self._lim_left.max(), self._lim_right.max()) + 5.0)
 
     @classmethod
@@ -169,7 +170,8 @@ class RacingTask:
         idx, d = project_point(bx, by, tr.centerline, tr.normal_left, pr.idx, 40)
         if abs(d) > self._far:  # lost the local window (e.g. across the infield): search all
             idx, d = project_point(bx, by, tr.centerline, tr.normal_left, 0, -1)
-        step = (idx - pr.idx + tr.n // 2) % tr.n - tr.n // 2
+        n = self._n
+        step = (idx - pr.idx + n // 2) % n - n // 2
         pr.lap_distance += step * tr.ds
         pr.idx = idx
         pr.off_track = bool(d > self._wl_list[idx] or -d > self._wr_list[idx])

@@ -11,6 +11,7 @@ ego body has mass > 0 (two static bodies produce no contact points) and
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,8 +122,8 @@ class World:
 
     def place_ego(self, x: float, y: float, yaw: float) -> None:
         p.resetBasePositionAndOrientation(
-            self.ego, [x, y, self.ego_half_height + EGO_LIFT],
-            [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], physicsClientId=self.cid)
+            self.ego, (x, y, self.ego_half_height + EGO_LIFT),
+            (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)), physicsClientId=self.cid)
 
     def near_bodies(self, x: float, y: float) -> tuple[int, ...]:
         """Obstacle bodies whose bounding box is within reach of a car centred at (x, y)."""
@@ -138,7 +139,7 @@ class World:
         for body in near:
             for cp in p.getClosestPoints(self.ego, body, CONTACT_SLOP, physicsClientId=self.cid):
                 n = cp[7]  # contact normal on B, pointing from B (obstacle) to A (ego)
-                norm = float(np.hypot(n[0], n[1]))
+                norm = math.hypot(n[0], n[1])
                 if norm > 1e-9:
                     out.append(Contact((n[0] / norm, n[1] / norm), -float(cp[8]), body))
         return out

@@ -66,7 +66,9 @@ def main(json_out: bool = False) -> None:
                      "frames_per_client_s": frames / max(n_clients, 1) / (TICKS / 60)})
         summary[f"update_mean_ms_{n_clients}c"] = float(ms.mean())
         summary[f"update_p99_ms_{n_clients}c"] = float(np.percentile(ms, 99))
-    summary["build_ms"] = rows[0]["build_ms"]
+    # The first build in a process also pays one-off warm-up (imports, first serialisation).
+    summary["build_ms_first"] = rows[0]["build_ms"]
+    summary["build_ms_warm"] = float(np.median([r["build_ms"] for r in rows[1:]]))
     emit("stream", rows, summary, json_out)
 
 

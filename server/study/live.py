@@ -1,6 +1,7 @@
-"""Live participants: each has a viser view (its own server on 127.0.0.1, reached through the
-app's proxy), a simulation, and while a trial runs a TrialRunner. This module connects the
-runner's thread to the database (the study engine) and to the participant's WebSocket."""
+"""Live participants: each has a host (`server.study.host`) holding its simulation, its viser
+view (reached through the app's proxy at /view/{token}/) and, during a trial, its runner — in a
+process of its own by default. This module connects a host to the database (the study engine),
+to the participant's WebSocket and to the dashboards."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ from server.storage import db
 from server.storage.models import Participant
 from server.storage.samples import SampleWriter
 from server.study import engine
-from server.study.runner import RunnerConfig, TrialResult, TrialRunner
+from server.study.host import EndSummary, ParticipantHost, RemoteHost
+from server.study.runner import RunnerConfig
 
 log = logging.getLogger(__name__)
 
@@ -34,20 +36,24 @@ class LiveSession:
     task: str
     task_options: dict[str, Any]
     view_token: str = field(default_factory=lambda: secrets.token_urlsafe(24))
-    host: Any = None  # server.stream.viser_host.ViserHost
-    scene: Any = None  # server.stream.scene.ParticipantScene
-    sim: Any = None
-    runner: TrialRunner | None = None
+    host: ParticipantHost | RemoteHost | None = None
     trial_id: int | None = None
     connection: int = 0  # id of the WebSocket that owns the session (a new tab takes over)
     notify: Notify | None = None  # sends a message to the owning WebSocket
     disconnected_at: float | None = None
     paused_by_experimenter: bool = False
     time_scale: float = 1.0
+    grace_s: float = 20.0  # the protocol's reconnect grace for the running trial
     warming: bool = False
     ending: bool = False  # a trial has ended and is being recorded
     lock: threading.Lock = field(default_factory=threading.Lock)
     start_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def runner(self) -> ParticipantHost | RemoteHost | None:
+        """The live trial (alive, paused, status, set_control, trial_id), or None."""
+        h = self.host
+        return h if h is not None and h.alive and not self.ending else None
 
 
 class Live:
@@ -56,18 +62,19 @@ class Live:
     def __init__(self, settings: Settings, with_view: bool = True) -> None:
         self.settings = settings
         self.url = settings.database_url
-        self.writer = SampleWriter(db.engine_for(self.url), settings.flush_interval_s,
-                                   settings.sample_buffer_max)
         self.with_view = with_view
+        self.processes = settings.process_per_participant
+        self.writer = None if self.processes else SampleWriter(
+            db.engine_for(self.url), settings.flush_interval_s, settings.sample_buffer_max)
         self.sessions: dict[int, LiveSession] = {}
         self._by_token: dict[str, LiveSession] = {}
         self._lock = threading.Lock()
-        self.listeners: list[Notify] = []  # admin dashboards: participant/trial changes
+        self.listeners: list[Notify] = []  # dashboards: participant and trial changes
         self._stop = threading.Event()
         self._grace = threading.Thread(target=self._grace_loop, name="live-grace", daemon=True)
         self._grace.start()
 
-    # -- lookup ------------------------------------------------------------------------------
+    # -- lookup ----------------------------------------------------------------------------
     def port_of(self, token: str) -> int | None:
         s = self._by_token.get(token)
         return s.host.port if s and s.host else None
@@ -83,27 +90,36 @@ class Live:
             return s
 
     def ensure_view(self, s: LiveSession) -> None:
-        """Start the participant's simulation and viser view (once)."""
+        """Start the participant's host: simulation and view (once)."""
         with s.lock:
-            if s.sim is None:
-                from server.sim import Simulation, make_task
-
-                s.sim = Simulation(make_task(s.task, **s.task_options))
-            if self.with_view and s.host is None:
-                from server.stream.scene import ParticipantScene
-                from server.stream.viser_host import ViserHost
-
-                s.host = ViserHost(label=f"psnlab-{s.participant_id}")
-                s.scene = ParticipantScene(s.host.server, s.sim.task.geometry())
-                s.scene.place(s.sim.state)
+            if s.host is not None:
+                return
+            label = f"psnlab-p{s.participant_id}"
+            if self.processes:
+                host: ParticipantHost | RemoteHost = RemoteHost(
+                    s.task, s.task_options, self.with_view, self.url,
+                    self.settings.flush_interval_s, self.settings.sample_buffer_max, label)
+            else:
+                host = ParticipantHost(s.task, s.task_options, self.with_view, self.writer,
+                                       label)
+            host.on_end = lambda summary, s=s: self._on_end(s, summary)
+            s.host = host
 
     def warm(self, s: LiveSession) -> None:
-        """Build the simulation and the view in the background before the first trial, so that
-        pressing Start does not wait for pybullet and viser to come up."""
-        if s.sim is None and not s.warming:
+        """Start the host in the background before the first trial, so that pressing Start
+        does not wait for a process, pybullet and viser to come up."""
+        if s.host is None and not s.warming:
             s.warming = True
-            threading.Thread(target=self.ensure_view, args=(s,), daemon=True,
+            threading.Thread(target=self._warm, args=(s,), daemon=True,
                              name=f"warm-{s.participant_id}").start()
+
+    def _warm(self, s: LiveSession) -> None:
+        try:
+            self.ensure_view(s)
+        except Exception:
+            log.exception("warming participant %s failed", s.participant_id)
+        finally:
+            s.warming = False
 
     def broadcast(self, message: dict[str, Any]) -> None:
         for fn in list(self.listeners):
@@ -112,9 +128,9 @@ class Live:
             except Exception:  # a closed dashboard must not break a trial
                 log.exception("listener failed")
 
-    # -- trials ------------------------------------------------------------------------------
+    # -- trials ----------------------------------------------------------------------------
     def start_trial(self, participant_id: int) -> int:
-        """Create the next attempt of the participant's current trial and start its runner."""
+        """Create the next attempt of the participant's current trial and start it."""
         s = self.sessions[participant_id]
         with s.start_lock:  # two tabs or a double click start one trial, not two
             return self._start_trial(s, participant_id)
@@ -122,79 +138,64 @@ class Live:
     def _start_trial(self, s: LiveSession, participant_id: int) -> int:
         if s.ending:
             raise TrialStartError("the last trial is still being saved; try again")
-        if s.runner is not None and s.runner.alive:
+        if s.runner is not None:
             return s.trial_id  # already running (double click, second tab)
-        self.ensure_view(s)
+        try:
+            self.ensure_view(s)
+        except Exception as exc:
+            log.exception("the host of participant %s could not start", participant_id)
+            raise TrialStartError(f"the simulation could not start ({exc})") from exc
         with db.session_scope(self.url) as session:
             ctx = engine.context(session, session.get(Participant, participant_id))
             spec, proto = ctx.trial_spec(), ctx.protocol
         if spec is None:
             raise engine.StepConflict(ctx.step)
-        from server.assist.policy import make_policy
-
-        # Build everything that can fail before the trial's row exists.
         params = getattr(proto.assist, spec.assistance, None)
-        try:
-            policy = make_policy(spec.assistance, s.task,
-                                 params.model_dump() if params is not None else None)
-        except Exception as exc:
-            log.exception("assistance %s could not start", spec.assistance)
-            raise TrialStartError(f"the assistance could not start ({exc.__class__.__name__})"
-                                  ) from exc
         with db.session_scope(self.url) as session:
             ctx = engine.context(session, session.get(Participant, participant_id))
-            trial_id = engine.start_trial(session, ctx).id
-        options = None if spec.start_variant == "default" else {"start": spec.start_variant}
-        cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
-                           countdown_s=proto.trial.countdown_s, tick_hz=self.settings.tick_hz,
-                           watchdog_s=self.settings.watchdog_s, time_scale=s.time_scale,
-                           show_goal=proto.show_nudge_target, reset_options=options,
-                           reconnect_grace_s=proto.trial.reconnect_grace_s)
-        runner = TrialRunner(s.sim, policy, cfg, self.writer,
-                             on_end=lambda r, s=s: self._on_end(s, r), scene=s.scene)
-        s.runner, s.trial_id, s.paused_by_experimenter = runner, trial_id, False
-        runner.start()
+            trial = engine.start_trial(session, ctx)
+            trial_id = trial.id
+            options = None if spec.start_variant == "default" else {"start": spec.start_variant}
+            cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
+                               countdown_s=proto.trial.countdown_s,
+                               tick_hz=self.settings.tick_hz,
+                               watchdog_s=self.settings.watchdog_s, time_scale=s.time_scale,
+                               show_goal=proto.show_nudge_target, reset_options=options,
+                               reconnect_grace_s=proto.trial.reconnect_grace_s)
+            try:  # the policy is built here: if it fails, the trial's row is rolled back
+                s.host.start_trial(cfg, spec.assistance,
+                                   params.model_dump() if params is not None else None)
+            except Exception as exc:
+                log.exception("assistance %s could not start", spec.assistance)
+                raise TrialStartError(f"the assistance could not start ({exc})") from exc
+        s.trial_id, s.paused_by_experimenter = trial_id, False
+        s.grace_s = proto.trial.reconnect_grace_s
         self.broadcast({"type": "trial", "participant_id": participant_id, "trial_id": trial_id,
                         "status": "running"})
         return trial_id
 
-    def _on_end(self, s: LiveSession, result: TrialResult) -> None:
-        """Runs on the runner's thread once the trial has ended."""
+    def _on_end(self, s: LiveSession, summary: EndSummary) -> None:
+        """Once per trial, on the host's thread: record the end and tell everyone."""
         s.ending = True  # no new trial until this one is recorded
-        flushed = self.writer.flush(timeout=5.0)
-        from server.study.metrics import trial_metrics
-
-        try:
-            metrics = trial_metrics(s.sim.task, result)
-        except Exception:
-            log.exception("metrics of trial %s failed", result.trial_id)
-            metrics = {}
-        metrics.update(late_ticks=result.late_ticks,
-                       max_lateness_ms=round(result.max_lateness_ms, 2),
-                       samples_flushed=bool(flushed))
-        status = result.status
-        if status == "completed" and not flushed:
-            status, result.end_reason = "interrupted", "storage"
         try:
             with db.session_scope(self.url) as session:
-                won = engine.finish_trial(session, result.trial_id, status, result.end_reason,
-                                          metrics)
+                won = engine.finish_trial(session, summary["trial_id"], summary["status"],
+                                          summary["end_reason"], summary["metrics"])
         except Exception:
-            log.exception("recording the end of trial %s failed", result.trial_id)
+            log.exception("recording the end of trial %s failed", summary["trial_id"])
             won = False
+        finally:
+            s.ending = False
         log.info("trial ended", extra={"fields": {
-            "trial_id": result.trial_id, "status": status, "reason": result.end_reason,
-            "ticks": result.ticks, "late_ticks": result.late_ticks, "recorded": won}})
-        if s.trial_id == result.trial_id:
-            s.runner = None  # the trial is over for every reader from here on
-        s.ending = False
-        msg = {"type": "trial_end", "trial_id": result.trial_id, "status": status,
-               "end_reason": result.end_reason, "metrics": metrics}
+            **{k: summary[k] for k in ("trial_id", "status", "end_reason", "ticks")},
+            "late_ticks": summary["metrics"].get("late_ticks"), "recorded": won}})
+        msg = {"type": "trial_end", **{k: summary[k] for k in
+                                       ("trial_id", "status", "end_reason", "metrics")}}
         if s.notify:
             s.notify(msg)
         self.broadcast({**msg, "participant_id": s.participant_id})
 
-    # -- connection and interventions ----------------------------------------------------------
+    # -- connection and interventions --------------------------------------------------------
     def connect(self, s: LiveSession, notify: Notify) -> int:
         """A WebSocket takes over the session; the previous one is told and dropped."""
         with s.lock:
@@ -205,7 +206,7 @@ class Live:
             s.notify = notify
             s.disconnected_at = None
             r = s.runner
-            if r is not None and r.alive and r.paused and not s.paused_by_experimenter:
+            if r is not None and r.paused and not s.paused_by_experimenter:
                 r.resume()  # back after a reload or a dropped network
             return s.connection
 
@@ -215,22 +216,22 @@ class Live:
                 return  # an old tab that was taken over
             s.notify = None
             s.disconnected_at = time.monotonic()
-            if s.runner is not None and s.runner.alive:
+            if s.runner is not None:
                 s.runner.pause()  # freeze the trial while nobody drives
 
     def _grace_loop(self) -> None:
         while not self._stop.wait(0.5):
             for s in list(self.sessions.values()):
-                if s.disconnected_at is None or s.runner is None or not s.runner.alive:
+                r = s.runner
+                if s.disconnected_at is None or r is None:
                     continue
-                grace = s.runner.cfg.reconnect_grace_s
-                if time.monotonic() - s.disconnected_at > grace:
-                    s.runner.stop("disconnected")
+                if time.monotonic() - s.disconnected_at > s.grace_s:
+                    r.stop("disconnected")
                     s.disconnected_at = None
 
     def pause(self, participant_id: int, by_experimenter: bool = True) -> bool:
         s = self.sessions.get(participant_id)
-        if s is None or s.runner is None or not s.runner.alive:
+        if s is None or s.runner is None:
             return False
         s.paused_by_experimenter = by_experimenter
         s.runner.pause()
@@ -240,7 +241,7 @@ class Live:
 
     def resume(self, participant_id: int) -> bool:
         s = self.sessions.get(participant_id)
-        if s is None or s.runner is None or not s.runner.alive:
+        if s is None or s.runner is None:
             return False
         s.paused_by_experimenter = False
         s.runner.resume()
@@ -250,18 +251,17 @@ class Live:
 
     def abort(self, participant_id: int, reason: str = "aborted") -> bool:
         s = self.sessions.get(participant_id)
-        if s is None or s.runner is None or not s.runner.alive:
+        if s is None or s.runner is None:
             return False
-        s.runner.stop(reason)
-        s.runner.join(5.0)
+        host = s.runner
+        host.stop(reason)
+        host.join(5.0)
         return True
 
     def shutdown(self) -> None:
         self._stop.set()
         for s in list(self.sessions.values()):
-            if s.runner is not None and s.runner.alive:
-                s.runner.stop("server_stopped")
-                s.runner.join(5.0)
             if s.host is not None:
-                s.host.stop()
-        self.writer.close()
+                s.host.close()
+        if self.writer is not None:
+            self.writer.close()

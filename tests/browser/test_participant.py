@@ -52,7 +52,7 @@ def test_participant_completes_the_study(browser: Browser, live_server: LiveServ
                                          artifacts: Path) -> None:
     code = live_server.create_study(PROTOCOL, 1)[0]
     live_server.start()
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page = browser.new_page(viewport={"width": 960, "height": 600})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
@@ -120,7 +120,7 @@ def test_reload_in_the_middle_of_a_trial_resumes(browser: Browser, live_server: 
     which resumes where it was: nothing completed is lost or repeated."""
     code = live_server.create_study(PROTOCOL, 1)[0]
     live_server.start()
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page = browser.new_page(viewport={"width": 960, "height": 600})
     page.goto(f"{live_server.base}/p/{code}")
     consent_to_controls(page, artifacts)
     page.locator("#trial-start").click()

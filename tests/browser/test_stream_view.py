@@ -265,7 +265,7 @@ def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserCo
         scene.place(sim.reset().state)
         driver.ports["park"] = host.port
         page = context.new_page()
-        page.goto(f"{live.url}/view-test?token=park")
+        page.goto(f"{live.url}/view-test?token=park&dpr=0.5")  # half resolution: still a view
         page.wait_for_function("window.psnView && window.psnView.isConnected()", timeout=60_000)
         spot = geometry.target
         for k in range(60):
@@ -275,6 +275,7 @@ def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserCo
         page.wait_for_function("(window.psnView.latestPose() || {}).seq === 59", timeout=30_000)
         frame = _still_frames(page, artifacts / "stream_view_parking.png")
         assert frame.std() > 20.0
+        assert page.evaluate("document.querySelector('iframe').src").endswith("fixedDpr=0.5")
         page.close()
     finally:
         driver.ports.pop("park", None)

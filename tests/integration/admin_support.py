@@ -3,6 +3,7 @@ study with participants, and the app in-process (its lifespan running) with a cl
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -13,10 +14,30 @@ from server.api import auth
 from server.config import get_settings
 from server.security import hash_password
 from server.storage import db, repo
-from server.study.protocol import load_protocol
+from server.study.protocol import parse_protocol
 
 PASSWORD = "correct horse battery"
+PROTOCOL_YAML = """# The admin tests' own protocol: two conditions, two short trials.
+name: Admin test
+task: racing
+conditions: [none, psn]
+show_assistance: true
+texts:
+  consent: Test consent.
+  instructions: Test instructions.
+phases:
+  - {name: baseline, trials: 1, assistance: none}
+  - {name: practice, trials: 1, assistance: condition}
+trial: {time_limit_s: 6, countdown_s: 1, reconnect_grace_s: 20}
+questionnaire:
+  - {id: confidence, type: likert, prompt: "I feel confident.", scale: 5}
+"""
 ROLES = {"ada": "admin", "eve": "experimenter", "ana": "analyst", "eli": "experimenter"}
+
+
+@functools.cache
+def password_hash() -> str:
+    return hash_password(PASSWORD)  # argon2 is slow on purpose: hash once for all accounts
 
 
 @dataclass
@@ -49,10 +70,9 @@ def make_env(url: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[AdminEnv]:
     auth.limiter.reset()
     with db.session_scope(url) as s:
         for user, role in ROLES.items():
-            repo.create_experimenter(s, user, hash_password(PASSWORD), role)
+            repo.create_experimenter(s, user, password_hash(), role)
             repo.log_event(s, f"experimenter:{user}", "account.password_changed")
-        model, text = load_protocol("tests/data/short_racing.yaml")
-        st = repo.create_study(s, model, text)
+        st = repo.create_study(s, parse_protocol(PROTOCOL_YAML, "admin.yaml"), PROTOCOL_YAML)
         parts = [(p.id, p.code) for p in repo.create_participants(s, st, 3)]
         sid = st.id
     from server.app import create_app

@@ -11,7 +11,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from server.config import get_settings
-from tests.integration.admin_support import PASSWORD, AdminEnv, make_env
+from tests.integration.admin_support import PASSWORD, PROTOCOL_YAML, AdminEnv, make_env
 
 PAGES = ["/admin", "/admin/studies/1", "/admin/participants/1", "/admin/trials/1/replay",
          "/admin/audit", "/admin/accounts"]
@@ -106,7 +106,7 @@ def test_an_analyst_reads_and_exports_but_cannot_intervene(env: AdminEnv) -> Non
         assert "analyst" in r.json()["detail"]
     assert ana.get(f"/api/admin/studies/{sid}/links.csv").status_code == 403
     assert env.post("ana", "/api/admin/studies", files={
-        "protocol": ("p.yaml", open("tests/data/short_racing.yaml", "rb").read())},
+        "protocol": ("p.yaml", PROTOCOL_YAML.encode())},
         json=None).status_code == 403
     assert (count(env, "select count(*) from participants"),
             count(env, "select count(*) from events")) == before
@@ -120,6 +120,7 @@ def test_a_request_without_the_csrf_token_changes_nothing(env: AdminEnv) -> None
     pid, _ = env.participants[0]
     sid = env.study_id
     eve = env.client("eve")
+    env.client("ana")  # another session's token is not this session's
     changes = [(f"/api/admin/participants/{pid}/exclude", {"reason": "r"}),
                (f"/api/admin/participants/{pid}/condition", {"reason": "r", "condition": "none"}),
                (f"/api/admin/studies/{sid}/links", {"n": 2}),
@@ -131,14 +132,13 @@ def test_a_request_without_the_csrf_token_changes_nothing(env: AdminEnv) -> None
             assert r.status_code == 403 and "CSRF" in r.json()["detail"], (path, headers)
     # The form routes: a missing form field is refused just the same.
     r = eve.post("/admin/studies", files={"protocol": (
-        "p.yaml", open("tests/data/short_racing.yaml", "rb").read())})
+        "p.yaml", PROTOCOL_YAML.encode())})
     assert r.status_code == 403
     assert eve.post("/admin/logout", data={}).status_code == 403
     assert eve.get("/api/admin/me").status_code == 200  # still logged in
     assert count(env, "select count(*) from events") == events
     assert count(env, "select count(*) from participants") == 3
     assert count(env, "select count(*) from studies") == 1
-    assert count(env, "select status from studies") == 0 or True
     with sa.create_engine(env.url).connect() as c:
         assert c.execute(sa.text("select status from studies")).scalar() == "open"
         assert not c.execute(sa.text("select excluded from participants where id = :i"),

@@ -38,6 +38,7 @@ def test_assistance_reduces_the_novices_collisions() -> None:
     none, blended, psn = (np.sum(counts[m]) for m in ("none", "blended", "psn"))
     assert none >= 2 * len(SEEDS), counts  # the novice alone does crash
     assert blended < none and psn < none, counts
-    # blended helps in every run; psn, which withdraws help where phi is high, on the whole
+    # in every seeded run, not one lucky run carrying the sum
     assert all(b < n for b, n in zip(counts["blended"], counts["none"], strict=True)), counts
+    assert all(p < n for p, n in zip(counts["psn"], counts["none"], strict=True)), counts
     print("collisions per seed:", counts)

@@ -86,3 +86,18 @@ def test_rollout_flags_collisions_and_holds_the_candidate(sims) -> None:  # noqa
     k = int(np.argmax(roll.collided[1]))
     assert roll.collided[1, k:].all()
     assert np.array_equal(roll.states[1, k + 1, :2], roll.states[1, -1, :2])
+
+
+def test_bad_input_gets_a_clear_error(sims) -> None:  # noqa: ANN001
+    sim = sims[0]
+    with pytest.raises(ValueError, match="unknown racing reset options"):
+        sim.reset(options={"speedd": 3})
+    sim.reset()
+    with pytest.raises(ValueError, match="steer, throttle, brake"):
+        sim.step([0.0, 1.0])
+    with pytest.raises(ValueError, match="unknown task"):
+        make_task("drifting")
+    info = sim.step([np.nan, 2.0, -1.0])  # clamped: no steer, full throttle, no brake
+    assert info.state[3] > 0
+    with pytest.raises(ValueError, match="read-only"):
+        info.state[0] = 1.0

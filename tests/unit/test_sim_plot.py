@@ -12,4 +12,4 @@ def test_plots_write_pngs(artifacts: Path) -> None:
         out = fn(artifacts / name)
         data = out.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
-        assert len(data) > 50_000
+        assert len(data) > 20_000

@@ -3,6 +3,7 @@
 //   const view = PsnView.mount(document.getElementById("view"), "/view/TOKEN/", {
 //     onPose: (pose) => {...},      // every tagged pose: {x, y, yaw, seq, tick, serverT, receivedAt}
 //     onStatus: (s) => {...},       // {connected: bool, reloads: n}
+//     dpr: 0.5,                     // optional: fixed render resolution (slow machines, tests)
 //   });
 //   view.latestPose();  view.setLive(true);  view.reload();  view.destroy();
 //
@@ -22,7 +23,11 @@
   function now() { return performance.timeOrigin + performance.now(); }
 
   function mount(container, src, options) {
-    var opts = Object.assign({ reconnectMs: 8000, loadTimeoutMs: 15000, stallMs: 5000 }, options || {});
+    var opts = Object.assign({ reconnectMs: 8000, loadTimeoutMs: 15000, stallMs: 5000, dpr: null },
+                             options || {});
+    // `dpr`: render at a fixed device-pixel ratio (viser's `fixedDpr`), e.g. 0.5 for a slow
+    // machine or a software-rendering (headless) browser: a quarter of the pixels to shade.
+    if (opts.dpr) src += (src.indexOf("?") < 0 ? "?" : "&") + "fixedDpr=" + Number(opts.dpr);
     var iframe = document.createElement("iframe");
     iframe.className = "psn-view";
     iframe.title = "3D view";
