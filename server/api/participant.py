@@ -232,7 +232,8 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             if r is not None:
                 st = r.status
                 await ws.send_json({
-                    "type": "status", "trial_id": r.trial_id, "phase": "paused" if r.paused else st.phase,
+                    "type": "status", "trial_id": r.trial_id,
+                    "phase": "paused" if r.paused else st.phase,
                     "countdown": round(st.countdown, 2), "t": round(st.t, 3),
                     "speed": round(st.speed, 2), "collisions": st.collisions,
                     "x": round(st.x, 3), "y": round(st.y, 3), "yaw": round(st.yaw, 4),
