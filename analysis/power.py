@@ -8,9 +8,9 @@ and n from b's with replacement (bootstrap), run `analysis.stats.welch_ttest`, c
 power(n) is the share. n* = the smallest n with power >= 0.8: the grid N_GRID is walked up to the
 first n that reaches it, then refined by bisection below it (power grows with n). NaN (printed
 ">300") when even the grid's largest n does not reach 80 % (no effect worth the study), and NaN
-when a group has fewer than 2 finite values. The bootstrap treats the simulated effect sizes as
-truth; with few participants per condition they are themselves uncertain, so n* is an
-estimate."""
+(printed "-") when a group has fewer than 2 finite values. The bootstrap treats the simulated
+effect sizes as truth; with few participants per condition they are themselves uncertain, so n*
+is an estimate."""
 
 from __future__ import annotations
 
@@ -124,8 +124,10 @@ def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFra
     out = out or results_dir(data.task, study_id)
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "power.csv", index=False)
-    table = table.assign(n_per_condition=[f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
-                                          for v in table["n_for_80"]])
+    enough = (table["n_a"] >= 2) & (table["n_b"] >= 2)
+    table = table.assign(n_per_condition=[
+        "-" if not ok else f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
+        for v, ok in zip(table["n_for_80"], enough, strict=True)])
     cols = ["metric", "evaluation", "a", "b", "n_a", "n_b", "mean_a", "mean_b", "hedges_g",
             "p_observed", "n_per_condition"]
     cols = [c for c in cols if c in table.columns]

@@ -1,7 +1,10 @@
 """`psnlab bench assist`: PSN decision time (racing beam search), NMPC solve time, and ticks
 missed over a parking trial run at real-time pace (60 Hz, the NMPC in its thread beside the tick).
 
-PSNLAB_BENCH_ASSIST_SECONDS shortens the real-time run (default 180 s, the paper's 3 minutes)."""
+PSNLAB_BENCH_ASSIST_SECONDS shortens the real-time run (default 180 s, the paper's 3 minutes).
+ticks_missed counts ticks finished after their deadline (any cause, including the OS waking the
+process late on a busy machine); ticks_overrun counts ticks whose own work took longer than a
+tick (the policy's share)."""
 
 from __future__ import annotations
 
@@ -73,7 +76,9 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
             time.sleep(max(deadline - time.perf_counter(), 0.0))
     solve = list(pol.expert.solve_ms)
     pol.close()
+    over = int(np.sum(np.asarray(work_ms) > dt * 1000.0))
     return {"ticks": n_ticks, "ticks_missed": missed, "late_ms_max": max(late_ms),
+            "ticks_overrun": over,
             "tick_work_ms_p99": float(
         np.percentile(work_ms, 99)), "nmpc_solves": len(solve),
         "nmpc_solve_ms_p50": float(np.median(solve)) if solve else float("nan"),
@@ -98,6 +103,7 @@ def main(json_out: bool = False) -> None:
         "realtime_ticks": rt["ticks"],
         "realtime_tick_work_ms_p99": rt["tick_work_ms_p99"],
         "realtime_late_ms_max": rt["late_ms_max"],
+        "ticks_overrun": rt["ticks_overrun"],
         "load_average_1min": os.getloadavg()[0],
         "parking_trials_finished": rt["parking_trials_finished"],
         "parked": rt["parked"],
@@ -110,6 +116,8 @@ def main(json_out: bool = False) -> None:
         {"metric": "nmpc_solve_ms_p50", "value": summary["nmpc_solve_ms_p50"], "goal": ""},
         {"metric": "nmpc_solve_ms_p99", "value": summary["nmpc_solve_ms_p99"], "goal": ""},
         {"metric": f"ticks_missed ({seconds:.0f} s at 60 Hz)", "value": rt["ticks_missed"],
+         "goal": "0"},
+        {"metric": "ticks_overrun (tick work > 16.7 ms)", "value": rt["ticks_overrun"],
          "goal": "0"},
     ]
     emit("assist", rows, summary, json_out)

@@ -39,6 +39,9 @@ class BotResult:
     skill_before: dict[str, float] = field(default_factory=dict)
     skill_after: dict[str, float] = field(default_factory=dict)
     wall_s: float = 0.0
+    # control-to-status loop latency in simulated seconds (wall latency x time scale): the
+    # delay the machine adds on top of the driver's own reaction delay
+    loop_latency_s: dict[str, float] = field(default_factory=dict)
 
 
 _TASKS: dict[str, tuple[Any, ExpertReference | None]] = {}
@@ -91,6 +94,7 @@ class Bot:
         self.on_trial = on_trial  # callback(code, trial_end message)
         self.driver: RacingDriver | ParkingDriver | None = None
         self.alphas: list[float] = []
+        self.latencies: list[float] = []
 
     async def run(self) -> BotResult:
         t0 = time.monotonic()
@@ -129,6 +133,10 @@ class Bot:
                 raise BotError(f"{self.code}: did not reach the debrief")
         res.skill_after = self.driver.describe()
         res.wall_s = time.monotonic() - t0
+        if self.latencies:
+            lat = np.asarray(self.latencies) * self.time_scale
+            res.loop_latency_s = {"median": float(np.median(lat)),
+                                  "p95": float(np.percentile(lat, 95))}
         return res
 
     async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
@@ -171,6 +179,7 @@ class Bot:
             trial_id = started["trial"]["id"]
             done: dict[str, Any] = {}
             driving = asyncio.Event()
+            sent_at: dict[int, float] = {}
 
             async def receive() -> None:
                 while True:  # a silent server for SILENCE_S seconds is an error, not a wait
@@ -181,6 +190,9 @@ class Bot:
                                        f"{trial_id}") from None
                     m = json.loads(raw)
                     if m.get("type") == "status" and m.get("trial_id") == trial_id:
+                        sent = sent_at.pop(m.get("seq"), None)
+                        if sent is not None:
+                            self.latencies.append(time.monotonic() - sent)
                         if m.get("phase") == "driving":
                             driving.set()
                             self.alphas.append(float(m.get("alpha", 0.0)))
@@ -204,6 +216,8 @@ class Bot:
                                               "t": round(time.monotonic() * 1000.0, 1),
                                               "steer": steer, "throttle": throttle,
                                               "brake": brake}))
+                    sent_at[seq] = time.monotonic()
+                    sent_at.pop(seq - 400, None)  # bounded: statuses name only recent ones
                     seq += 1
                     nxt += period
                     delay = nxt - time.monotonic()

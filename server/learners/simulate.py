@@ -5,13 +5,15 @@ a time over HTTP and the control WebSocket, then the analysis report.
 
 Environment: PSNLAB_SIMULATE_URL uses an already running server instead of starting one (it must
 share the configured database); PSNLAB_BOT_TIME_SCALE (default 4) sets how much faster than real
-time the bots' trials run."""
+time the bots' trials run; PSNLAB_SIMULATE_OUT the folder results go under (default
+results/simulate)."""
 
 from __future__ import annotations
 
 import asyncio
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -76,8 +78,9 @@ class HeadlessServer:
 
 
 def results_dir(task: str, study_id: int) -> Path:
-    """Where a simulated study's report, bots.json and power.csv go."""
-    return RESULTS / f"{task}_study_{study_id}"
+    """Where a simulated study's report, bots.json and power.csv go (PSNLAB_SIMULATE_OUT
+    overrides the folder they are put under)."""
+    return Path(os.environ.get("PSNLAB_SIMULATE_OUT", RESULTS)) / f"{task}_study_{study_id}"
 
 
 def create(protocol: Path, participants: int, seed: int
@@ -112,6 +115,10 @@ async def run_bots(base_url: str, people: list[tuple[str, str]], workers: int, s
                                 return_exceptions=True)
 
 
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
@@ -119,6 +126,8 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
     if participants < 1 or workers < 1:
         raise SystemExit("psnlab simulate: --participants and --workers must be >= 1")
     time_scale = float(os.environ.get("PSNLAB_BOT_TIME_SCALE", DEFAULT_TIME_SCALE))
+    # SIGTERM unwinds like Ctrl-C, so the server this command started is stopped too
+    signal.signal(signal.SIGTERM, _interrupt)
     console = Console(stderr=True)
     study_id, task, people, n_trials = create(Path(protocol), participants, seed)
     out = results_dir(task, study_id)
@@ -145,6 +154,7 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
               if isinstance(r, BaseException)]
     rows = [{"code": c, "condition": cond, "skill_before": r.skill_before,
              "skill_after": r.skill_after, "wall_s": r.wall_s,
+             "loop_latency_s": r.loop_latency_s,
              "trials": [{k: m.get(k) for k in ("trial_id", "end_reason", "metrics")}
                         for m in r.trials]}
             for (c, cond), r in zip(people, results, strict=True)

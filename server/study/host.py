@@ -18,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
+import numpy as np
+
 from server.study.runner import LiveStatus, RunnerConfig, TrialResult, TrialRunner
 
 log = logging.getLogger(__name__)
@@ -31,6 +33,9 @@ class ParticipantHost:
         from server.sim import Simulation, make_task
 
         self.sim = Simulation(make_task(task, **task_options))
+        self.sim.rollout_open_loop(np.zeros((5, 60, 3)))  # compile the batch kernels now
+        self.sim.step(np.zeros(3))
+        self.sim.reset()
         self.writer = writer
         self.view = self.scene = None
         self.port: int | None = None
@@ -50,6 +55,10 @@ class ParticipantHost:
         from server.assist.policy import make_policy
 
         policy = make_policy(mode, self.sim.task, params)
+        # One decision before the clock starts: compiles the kernels (numba) and fills caches
+        # in a fresh process, so that the first ticks are not late. The runner resets both.
+        policy.reset(self.sim)
+        policy.act(self.sim, np.zeros(3))
         self.runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene)
         self.runner.start()
 

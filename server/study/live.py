@@ -48,6 +48,7 @@ class LiveSession:
     ending: bool = False  # a trial has ended and is being recorded
     lock: threading.Lock = field(default_factory=threading.Lock)
     start_lock: threading.Lock = field(default_factory=threading.Lock)
+    host_lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def runner(self) -> ParticipantHost | RemoteHost | None:
@@ -90,8 +91,9 @@ class Live:
             return s
 
     def ensure_view(self, s: LiveSession) -> None:
-        """Start the participant's host: simulation and view (once)."""
-        with s.lock:
+        """Start the participant's host: simulation and view (once). Takes seconds: it holds
+        its own lock, never the one the WebSocket handlers take."""
+        with s.host_lock:
             if s.host is not None:
                 return
             label = f"psnlab-p{s.participant_id}"

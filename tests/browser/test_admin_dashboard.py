@@ -21,8 +21,8 @@ from server.storage import db, repo
 from tests.support.live_server import LiveServer
 from tests.support.scripted import Scripted
 
-T = 30_000  # ms: generous, the machine is shared
-PROTOCOL = """# A test protocol: two 40-second trials.
+T = 60_000  # ms: generous, the machine is shared
+PROTOCOL = """# A test protocol: two 2-minute trials (long: an abort never races the clock).
 name: Dashboard test
 task: racing
 conditions: [none, psn]
@@ -33,7 +33,7 @@ texts:
 phases:
   - {name: baseline, trials: 1, assistance: none}
   - {name: practice, trials: 1, assistance: condition}
-trial: {time_limit_s: 40, countdown_s: 1, reconnect_grace_s: 30}
+trial: {time_limit_s: 120, countdown_s: 1, reconnect_grace_s: 30}
 """
 BAD_PROTOCOL = "name: Broken\ntask: flying\nconditions: [none]\n"
 
@@ -98,7 +98,7 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     page.get_by_label("Protocol file (YAML)").set_input_files(str(tmp_path / "study.yaml"))
     page.get_by_role("button", name="Create study").click()
     expect(page.get_by_role("heading", level=1)).to_contain_text("Dashboard test")
-    expect(page.locator("#protocol-yaml")).to_contain_text("time_limit_s: 40", use_inner_text=False)
+    expect(page.locator("#protocol-yaml")).to_contain_text("time_limit_s: 120", use_inner_text=False)
     study_url = page.url
 
     # -- links: generate two, download them as CSV ----------------------------------------------
@@ -157,8 +157,8 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
         c.execute(sa.text("update participants set is_bot = :t where id = :i"),
                   {"t": True, "i": pid})
     driver = drive_in_background(sp)
-    sp.http.post(f"/api/p/{code}/trial", json={"time_scale": 8}).raise_for_status()
-    driver.join(60)
+    sp.http.post(f"/api/p/{code}/trial", json={"time_scale": 50}).raise_for_status()
+    driver.join(120)
     expect(page.locator("#trials tbody tr")).to_have_count(2, timeout=T)
     second = page.locator("#trials tbody tr").nth(1)
     expect(second.locator("td").nth(2)).to_have_text("2")
@@ -169,12 +169,14 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     second.get_by_role("link", name="Replay").click()
     expect(page.locator("#replay-status")).to_contain_text("expert trajectory", timeout=T)
     page.wait_for_function("document.querySelector('#view iframe') !== null", timeout=T)
+    # The 3D view renders in software (swiftshader) in this page's renderer: on a loaded
+    # machine frames are slow, so press the controls without waiting for a frame to hit-test.
     page.locator("#rp-speed").select_option("4")
-    page.get_by_role("button", name="Play").click()
+    page.get_by_role("button", name="Play").dispatch_event("click")
     expect(page.locator("#replay-status")).to_have_attribute("data-playing", "1", timeout=T)
     page.wait_for_function(
         "parseFloat(document.querySelector('#rp-scrub').value) > 2", timeout=T)
-    page.get_by_role("button", name="Pause").click()
+    page.get_by_role("button", name="Pause").dispatch_event("click")
     expect(page.locator("#replay-status")).to_have_attribute("data-playing", "0", timeout=T)
     page.locator("#rp-scrub").fill("7")
     page.locator("#rp-scrub").dispatch_event("change")
@@ -196,7 +198,7 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     assert list(mine["status"]) == ["interrupted", "completed"]
     assert list(mine["end_reason"])[0] == "aborted"
     done = int(mine["trial_id"].iloc[1])
-    assert (samples["trial_id"] == done).sum() == 40 * 60  # every tick of the 40 s redo
+    assert (samples["trial_id"] == done).sum() == 120 * 60  # every tick of the redo
     with page.expect_download(timeout=60_000) as dl:
         page.locator("#export-samples").click()
     csv_samples = pd.read_csv(dl.value.path())
