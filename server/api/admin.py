@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import io
+import re
 import shutil
 import tempfile
 import threading
@@ -21,8 +22,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, HTTPException, Query, Request, UploadFile
+from fastapi import Path as FastPath
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy import and_, delete, exists, func, select, update
 from starlette.background import BackgroundTask
 
@@ -49,6 +51,17 @@ router = APIRouter(prefix="/api/admin", tags=["admin"])
 
 MAX_PROTOCOL_BYTES = 256 * 1024
 MAX_LINKS = 500
+MAX_ID = 2**31 - 1  # ids are 32-bit integers on PostgreSQL: larger ones cannot exist
+RowId = Annotated[int, FastPath(ge=1, le=MAX_ID)]
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+
+
+def clean_text(value: str) -> str:
+    """Text as people typed it, without control characters (PostgreSQL refuses NUL)."""
+    return _CONTROL.sub("", value).strip()
+
+
+Clean = Annotated[str, AfterValidator(clean_text)]
 SUMMARY_METRICS = ("lap_time_s", "dtw", "collisions", "parking_time_s", "success", "jerk")
 
 
@@ -57,8 +70,8 @@ def _live(request: Request) -> Live:
 
 
 class Reason(BaseModel):
-    reason: str = Field(..., min_length=1, max_length=500,
-                        description="Why: written to the audit log.")
+    reason: Clean = Field(..., min_length=1, max_length=500,
+                          description="Why: written to the audit log.")
 
 
 def _reason(body: Reason) -> str:
@@ -122,7 +135,7 @@ def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str
         raise ProtocolError(f"{filename}: not a UTF-8 text file") from None
     model = parse_protocol(text, filename or "<upload>")
     with db.session_scope() as s:
-        st = repo.create_study(s, model, text, name=(name or "").strip()[:200] or None,
+        st = repo.create_study(s, model, text, name=clean_text(name or "")[:200] or None,
                                actor=staff.actor)
         return st.id
 
@@ -143,7 +156,7 @@ async def create_study(
 
 
 @router.get("/studies/{study_id}")
-def get_study(study_id: int, staff: Reader) -> dict[str, Any]:
+def get_study(study_id: RowId, staff: Reader) -> dict[str, Any]:
     with db.session_scope() as s:
         st = _study(s, study_id)
         return {**study_summary(s, st), "protocol": st.protocol, "protocol_yaml": st.protocol_yaml,
@@ -152,11 +165,11 @@ def get_study(study_id: int, staff: Reader) -> dict[str, Any]:
 
 class StatusBody(BaseModel):
     status: str = Field(..., pattern="^(open|closed)$")
-    reason: str = Field("", max_length=500)
+    reason: Clean = Field("", max_length=500)
 
 
 @router.post("/studies/{study_id}/status")
-def set_study_status(study_id: int, body: StatusBody, staff: Runner) -> dict[str, Any]:
+def set_study_status(study_id: RowId, body: StatusBody, staff: Runner) -> dict[str, Any]:
     """Open or close recruitment (a closed study's unused links stop working)."""
     with db.session_scope() as s:
         st = _study(s, study_id)
@@ -172,7 +185,7 @@ class LinksBody(BaseModel):
 
 
 @router.post("/studies/{study_id}/links")
-def create_links(study_id: int, body: LinksBody, staff: Runner) -> list[dict[str, Any]]:
+def create_links(study_id: RowId, body: LinksBody, staff: Runner) -> list[dict[str, Any]]:
     """Generate `n` single-use participant links; conditions follow the permuted blocks."""
     with db.session_scope() as s:
         st = _study(s, study_id)
@@ -184,7 +197,7 @@ def create_links(study_id: int, body: LinksBody, staff: Runner) -> list[dict[str
 
 
 @router.get("/studies/{study_id}/links.csv")
-def links_csv(study_id: int, staff: Runner,
+def links_csv(study_id: RowId, staff: Runner,
               unused: Annotated[bool, Query(description="only links not used yet")] = False
               ) -> StreamingResponse:
     with db.session_scope() as s:
@@ -248,7 +261,7 @@ def participant_rows(session: Any, live: Live, study_id: int,
 
 
 @router.get("/studies/{study_id}/participants")
-def list_participants(study_id: int, request: Request, staff: Reader) -> list[dict[str, Any]]:
+def list_participants(study_id: RowId, request: Request, staff: Reader) -> list[dict[str, Any]]:
     with db.session_scope() as s:
         return participant_rows(s, _live(request), study_id)
 
@@ -261,7 +274,7 @@ def _view_url(ls: Any) -> str | None:
 
 
 @router.get("/participants/{pid}")
-def get_participant(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
+def get_participant(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     live = _live(request)
     with db.session_scope() as s:
         p = _participant(s, pid)
@@ -277,7 +290,7 @@ def get_participant(pid: int, request: Request, staff: Reader) -> dict[str, Any]
 
 
 @router.get("/participants/{pid}/live")
-def live_status(pid: int, request: Request, staff: Reader) -> dict[str, Any]:
+def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose)."""
     ls = _live(request).sessions.get(pid)
     r = ls.runner if ls else None
@@ -304,7 +317,7 @@ def _running_trial_id(session: Any, pid: int) -> int | None:
 
 
 @router.post("/participants/{pid}/pause")
-def pause(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Pause the participant's running trial (the participant sees why it stopped)."""
     reason = _reason(body)
     live = _live(request)
@@ -321,7 +334,7 @@ def pause(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, 
 
 
 @router.post("/participants/{pid}/resume")
-def resume(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+def resume(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     reason = _reason(body)
     ok = _live(request).resume(pid)
     with db.session_scope() as s:
@@ -378,7 +391,7 @@ def _abort_locked(live: Live, pid: int, staff: Staff, reason: str, action: str
 
 
 @router.post("/participants/{pid}/abort")
-def abort(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+def abort(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Abort the running trial: it is marked interrupted and the participant redoes it."""
     out = _abort(_live(request), pid, staff, _reason(body), "intervention.abort")
     _notify(request, pid)
@@ -388,7 +401,7 @@ def abort(pid: int, body: Reason, request: Request, staff: Runner) -> dict[str, 
 
 
 @router.post("/participants/{pid}/exclude")
-def exclude_participant(pid: int, body: Reason, request: Request, staff: Runner
+def exclude_participant(pid: RowId, body: Reason, request: Request, staff: Runner
                         ) -> dict[str, Any]:
     """Exclude a participant from the analysis; a running trial is stopped."""
     reason = _reason(body)
@@ -407,7 +420,7 @@ def exclude_participant(pid: int, body: Reason, request: Request, staff: Runner
 
 
 @router.post("/trials/{trial_id}/exclude")
-def exclude_trial(trial_id: int, body: Reason, request: Request, staff: Runner
+def exclude_trial(trial_id: RowId, body: Reason, request: Request, staff: Runner
                   ) -> dict[str, Any]:
     reason = _reason(body)
     with db.session_scope() as s:
@@ -432,11 +445,11 @@ def _started_practice(session: Any, pid: int) -> bool:
 
 
 class ConditionBody(Reason):
-    condition: str = Field(..., min_length=1, max_length=32)
+    condition: Clean = Field(..., min_length=1, max_length=32)
 
 
 @router.post("/participants/{pid}/condition")
-def change_condition(pid: int, body: ConditionBody, request: Request, staff: Runner
+def change_condition(pid: RowId, body: ConditionBody, request: Request, staff: Runner
                      ) -> dict[str, Any]:
     """Change the condition; refused once a practice (non-baseline) trial has started."""
     reason = _reason(body)
@@ -461,11 +474,12 @@ def change_condition(pid: int, body: ConditionBody, request: Request, staff: Run
 
 
 class DeleteBody(Reason):
-    confirm: str = Field(..., description="the participant's code, typed to confirm")
+    confirm: Clean = Field(..., max_length=100,
+                           description="the participant's code, typed to confirm")
 
 
 @router.post("/participants/{pid}/delete")
-def delete_participant(pid: int, body: DeleteBody, request: Request, staff: Runner
+def delete_participant(pid: RowId, body: DeleteBody, request: Request, staff: Runner
                        ) -> dict[str, Any]:
     """Delete one participant's data on request (trials, samples, answers); the audit log
     keeps that it happened, by whom and why (its entries lose the participant's id link)."""
@@ -508,6 +522,7 @@ def query_events(session: Any, *, study_id: int | None = None, participant_id: i
         stmt = stmt.where(Event.participant_id == participant_id)
     if trial_id is not None:
         stmt = stmt.where(Event.trial_id == trial_id)
+    action, actor = clean_text(action or ""), clean_text(actor or "")
     if action:
         stmt = stmt.where(Event.action.startswith(action, autoescape=True))
     if actor:
@@ -522,9 +537,12 @@ def query_events(session: Any, *, study_id: int | None = None, participant_id: i
 
 @router.get("/events")
 def list_events(
-    staff: Reader, study_id: int | None = None, participant_id: int | None = None,
-    trial_id: int | None = None, action: Annotated[str | None, Query(max_length=64)] = None,
-    actor: Annotated[str | None, Query(max_length=120)] = None, before: int | None = None,
+    staff: Reader, study_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+    participant_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+    trial_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+    action: Annotated[str | None, Query(max_length=64)] = None,
+    actor: Annotated[str | None, Query(max_length=120)] = None,
+    before: Annotated[int | None, Query(ge=0, le=2**62)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
 ) -> list[dict[str, Any]]:
     """The audit log, newest first; `action` is a prefix (e.g. `intervention.`), `actor` a
@@ -545,7 +563,7 @@ def _log_export(staff: Staff, study_id: int, what: str) -> None:
 
 
 @router.get("/studies/{study_id}/export/{table}.csv")
-def export_table_csv(study_id: int, table: str, staff: Reader) -> StreamingResponse:
+def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingResponse:
     """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
     streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`)."""
     from server.storage import export
@@ -560,7 +578,7 @@ def export_table_csv(study_id: int, table: str, staff: Reader) -> StreamingRespo
 
 
 @router.get("/studies/{study_id}/export.zip")
-def export_zip(study_id: int, staff: Reader,
+def export_zip(study_id: RowId, staff: Reader,
                format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",  # noqa: A002
                ) -> FileResponse:
     """Every table of the study and manifest.json in one zip, written by
@@ -617,7 +635,7 @@ class ActiveBody(BaseModel):
 
 
 @router.post("/accounts/{account_id}/active")
-def set_account_active(account_id: int, body: ActiveBody, staff: AdminOnly) -> dict[str, Any]:
+def set_account_active(account_id: RowId, body: ActiveBody, staff: AdminOnly) -> dict[str, Any]:
     with db.session_scope() as s:
         e = s.get(Experimenter, account_id)
         if e is None:

@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from server.api.admin import participant_rows
+from server.api.admin import RowId, participant_rows
 from server.api.auth import READ_ROLES, Reader, require_connection
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
@@ -49,7 +49,7 @@ def _sse(event: str, data: Any) -> bytes:
 
 
 @router.get("/studies/{study_id}/stream")
-async def participant_stream(study_id: int, request: Request, staff: Reader
+async def participant_stream(study_id: RowId, request: Request, staff: Reader
                              ) -> StreamingResponse:
     """`text/event-stream` of `row` events (a participant's table row, whenever its status,
     step, trial or live state changes) and `deleted` events, for one study."""
@@ -232,7 +232,7 @@ def _state(r: ReplaySession) -> dict[str, Any]:
 
 
 @router.post("/trials/{trial_id}/replay")
-async def open_replay(trial_id: int, request: Request, staff: Reader) -> dict[str, Any]:
+async def open_replay(trial_id: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     """Open a 3D replay of a finished trial; returns its view URL and state."""
     r = await run_in_threadpool(replays_of(request).open, trial_id)
     with db.session_scope() as s:

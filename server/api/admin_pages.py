@@ -16,6 +16,7 @@ from fastapi.templating import Jinja2Templates
 from sqlalchemy import select
 
 from server.api import admin as api
+from server.api.admin import RowId
 from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
 from server.config import ROOT
 from server.storage import db, repo
@@ -105,7 +106,7 @@ async def create_study_form(request: Request, protocol: Annotated[UploadFile, Fi
 
 @router.get("/admin/studies/{study_id}", response_class=HTMLResponse)
 @page
-def study_page(study_id: int, request: Request) -> Response:
+def study_page(study_id: RowId, request: Request) -> Response:
     staff = _staff(request)
     with db.session_scope() as s:
         st = s.get(Study, study_id)
@@ -121,7 +122,7 @@ def study_page(study_id: int, request: Request) -> Response:
 
 @router.get("/admin/participants/{pid}", response_class=HTMLResponse)
 @page
-def participant_page(pid: int, request: Request) -> Response:
+def participant_page(pid: RowId, request: Request) -> Response:
     staff = _staff(request)
     with db.session_scope() as s:
         p = s.get(Participant, pid)
@@ -136,7 +137,7 @@ def participant_page(pid: int, request: Request) -> Response:
 
 @router.get("/admin/trials/{trial_id}/replay", response_class=HTMLResponse)
 @page
-def replay_page(trial_id: int, request: Request) -> Response:
+def replay_page(trial_id: RowId, request: Request) -> Response:
     staff = _staff(request)
     with db.session_scope() as s:
         t = s.get(Trial, trial_id)
@@ -158,7 +159,8 @@ def audit_page(request: Request, study_id: str = "", participant_id: str = "",
     staff = _staff(request)
 
     def num(v: str) -> int | None:
-        return int(v) if v.strip().isdigit() else None
+        v = v.strip()
+        return int(v) if v.isdigit() and len(v) <= 9 else None  # ids are 32-bit
 
     filters = {"study_id": study_id, "participant_id": participant_id, "trial_id": trial_id,
                "action": action[:64], "actor": actor[:120]}

@@ -213,7 +213,8 @@ def _set_cookie(response: Response, name: str, value: str, max_age: int) -> None
 def login(username: str, password: str, ip: str) -> tuple[str, Staff]:
     """Check the password; raise HTTPException 429 (rate limited) or 401; return the new
     session's token and account."""
-    user_key, ip_key = f"user:{username.lower()[:80]}", f"ip:{ip}"
+    username = username.replace("\x00", "")[:80]  # PostgreSQL text never holds NUL
+    user_key, ip_key = f"user:{username.lower()}", f"ip:{ip}"
     wait = limiter.retry_after([user_key, ip_key])
     if wait:
         raise HTTPException(429, f"too many failed logins: try again in {wait} s",

@@ -21,6 +21,8 @@ from server.sim.vehicle import STEER, VX, YAW, X, Y
 APPROACH_SPEED = 5.0  # m/s
 APPROACH_DECEL = 1.2  # m/s^2: the approach stops at its goal with this deceleration
 APPROACH_LOOKAHEAD = 6.0  # m
+K_HEADING = 1.5  # steer per rad of heading error
+HEADING_SLOW = 0.5  # rad: heading error at which the approach slows to a creep
 SPEED_GAIN = 0.8  # pedal per m/s of speed error
 PLAN_LEAD = 0.1  # s: follow the plan this far ahead (steering and pedal lag)
 DEFAULT_CANDIDATE = 2  # beside the front parked car, 3.5 m from the curb: the textbook start
@@ -144,9 +146,16 @@ class ParkingExpert:
         target = np.array([g[X] + a * c, g[Y] + a * sn])
         if -along < 1.0:  # at the goal: aim straight along its heading
             target = np.array([s[X] + APPROACH_LOOKAHEAD * c, s[Y] + APPROACH_LOOKAHEAD * sn])
-        steer = float(pure_pursuit_steer(s, target, self.vehicle))
+        # the paper's proportional heading controller on top of pure pursuit: an angled start
+        # beside the parked cars needs more lock than the pursuit arc asks for
+        herr_s = (g[YAW] - s[YAW] + np.pi) % (2 * np.pi) - np.pi
+        steer = float(np.clip(pure_pursuit_steer(s, target, self.vehicle) + K_HEADING * herr_s,
+                              -1.0, 1.0))
         dist = max(-along, 0.0)
-        v_ref = min(APPROACH_SPEED, np.sqrt(2.0 * APPROACH_DECEL * dist))
+        # creep while the heading is far off the lane: the turn then needs far less road
+        herr = abs(herr_s)
+        slow = float(np.clip(1.0 - herr / HEADING_SLOW, 0.25, 1.0))
+        v_ref = min(APPROACH_SPEED * slow, np.sqrt(2.0 * APPROACH_DECEL * dist))
         throttle, brake = pedals(SPEED_GAIN * (v_ref - s[VX]))
         if s[VX] < 0.6:  # never let the brake pedal engage reverse during the approach
             brake = 0.0

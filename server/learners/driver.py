@@ -5,6 +5,14 @@ was run with it; its constants were checked only for plausibility on single unas
 novice finishes a lap, sometimes touching a barrier) and were not changed after looking at any
 comparison between conditions.
 
+History (so that the record is honest): the racing model ran its first study as written here
+except that repeated statuses were not yet dropped (they carried dt = 0, so only the segment
+averages weighted them twice). The parking driver's first pilot through the server was stopped
+after 7 trials because of perception bugs, seen on the unassisted baseline trials only: the
+direction of motion was guessed from the manoeuvre phase instead of seen, repeated statuses
+(the server re-sends when its tick lags) hid the motion, the pull-forward step reversed on the
+brake, and the approach speed loop (gain 1.5) oscillated; fixed as described below, then rerun.
+
 What the driver perceives
 -------------------------
 Only what a participant's page receives: the control WebSocket's `status` messages (20 per second

@@ -54,17 +54,25 @@ class HeadlessServer:
         code = f"from server.learners.simulate import serve_headless; serve_headless({self.port})"
         self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env,
                                      stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+        try:
+            self._wait_healthy()
+        except BaseException:  # interrupted or failed while starting: do not leave it running
+            self.__exit__()
+            raise
+        return self
+
+    def _wait_healthy(self) -> None:
+        assert self.proc is not None
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             try:
                 if httpx.get(self.url + "/health", timeout=1).status_code == 200:
-                    return self
+                    return
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None:
                 raise RuntimeError("the server exited: " + self.log_path.read_text()[-2000:])
             time.sleep(0.2)
-        self.__exit__()
         raise RuntimeError("the server did not become healthy within 60 s")
 
     def __exit__(self, *exc: Any) -> None:

@@ -218,6 +218,9 @@ class Live:
                 return  # an old tab that was taken over
             s.notify = None
             s.disconnected_at = time.monotonic()
+            log.info("participant disconnected", extra={"fields": {
+                "participant_id": s.participant_id, "trial_id": s.trial_id,
+                "running": s.runner is not None}})
             if s.runner is not None:
                 s.runner.pause()  # freeze the trial while nobody drives
 
@@ -228,6 +231,10 @@ class Live:
                 if s.disconnected_at is None or r is None:
                     continue
                 if time.monotonic() - s.disconnected_at > s.grace_s:
+                    log.warning("participant away past the grace: trial interrupted",
+                                extra={"fields": {"participant_id": s.participant_id,
+                                                  "trial_id": s.trial_id,
+                                                  "grace_s": s.grace_s}})
                     r.stop("disconnected")
                     s.disconnected_at = None
 

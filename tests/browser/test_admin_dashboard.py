@@ -98,7 +98,8 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     page.get_by_label("Protocol file (YAML)").set_input_files(str(tmp_path / "study.yaml"))
     page.get_by_role("button", name="Create study").click()
     expect(page.get_by_role("heading", level=1)).to_contain_text("Dashboard test")
-    expect(page.locator("#protocol-yaml")).to_contain_text("time_limit_s: 120", use_inner_text=False)
+    expect(page.locator("#protocol-yaml")).to_contain_text("time_limit_s: 120",
+                                                           use_inner_text=False)
     study_url = page.url
 
     # -- links: generate two, download them as CSV ----------------------------------------------

@@ -282,3 +282,44 @@ def test_a_trial_ending_while_an_experimenter_aborts_it(env_any: AdminEnv) -> No
             assert p["won"] == (status == "interrupted")
         outcomes.append(status)
     assert set(outcomes) <= {"completed", "interrupted"}
+
+
+def test_hostile_input_is_refused_with_a_4xx_never_a_5xx(env_any: AdminEnv) -> None:
+    env = env_any
+    (pid, code), (pid2, _), _ = env.participants
+    sid = env.study_id
+    eve = env.client("eve")
+    huge = 2**63 + 5
+    tries = [
+        ("POST", f"/api/admin/participants/{pid}/exclude", {"reason": "\x00\x01"}),
+        ("POST", f"/api/admin/participants/{pid}/condition", {"reason": "x", "condition": "\x00"}),
+        ("POST", f"/api/admin/participants/{pid}/delete", {"reason": "x", "confirm": "\x00" * 5}),
+        ("POST", f"/api/admin/participants/{huge}/pause", {"reason": "x"}),
+        ("POST", f"/api/admin/participants/{2**31}/abort", {"reason": "x"}),
+        ("POST", f"/api/admin/studies/{sid}/links", {"n": 1e300}),
+        ("POST", f"/api/admin/studies/{sid}/links", {"n": "NaN"}),
+        ("POST", f"/api/admin/studies/{sid}/status", {"status": "open; drop table studies"}),
+        ("POST", "/api/admin/replays/" + "x" * 5000, {"action": "seek", "value": 1e308}),
+        ("POST", "/api/admin/trials/1/exclude", ["not", "an", "object"]),
+        ("GET", f"/api/admin/events?study_id={huge}", None),
+        ("GET", "/api/admin/events?action=%00intervention&actor=%00", None),
+        ("GET", f"/api/admin/studies/{sid}/export/..%2F..%2Fetc%2Fpasswd.csv", None),
+        ("GET", "/api/admin/studies/999999/export.zip", None),
+        ("GET", "/api/admin/studies/999999/export/samples.csv", None),
+        ("GET", f"/admin/audit?study_id={huge}&participant_id=-1&action=%00", None),
+        ("GET", f"/admin/participants/{huge}", None),
+    ]
+    for method, path, body in tries:
+        r = eve.request(method, path, json=body, headers={"X-CSRF-Token": env.csrf["eve"]})
+        assert r.status_code < 500, (method, path, r.status_code, r.text[:200])
+        assert r.status_code >= 400 or method == "GET", (method, path, r.status_code)
+    # A reason with a NUL byte is stored without it (PostgreSQL text cannot hold NUL).
+    r = env.post("eve", f"/api/admin/participants/{pid2}/exclude", {"reason": "ill\x00ness"})
+    assert r.status_code == 200
+    assert rows(env, "select exclusion_reason from participants where id = :i", i=pid2)[0][0] \
+        == "illness"
+    r = env.anon.post("/api/admin/login", json={"username": "eve\x00", "password": "x"})
+    assert r.status_code == 401
+    r = env.post("eve", "/api/admin/studies", files={"protocol": ("p.yaml", b"name: \x00")})
+    assert r.status_code == 422 and "YAML" in r.json()["errors"][0]
+    assert env.anon.get(f"/api/p/{code}").status_code == 200  # the server is still fine

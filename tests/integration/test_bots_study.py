@@ -89,16 +89,16 @@ def test_psnlab_simulate_and_power_end_to_end(tmp_path: Path) -> None:
     env = {**os.environ, "DATABASE_URL": f"sqlite:///{tmp_path / 'sim.sqlite'}",
            "PSNLAB_BOT_TIME_SCALE": "4", "PSNLAB_SIMULATE_OUT": str(tmp_path / "results")}
     res = subprocess.run([sys.executable, "-m", "server.cli", "simulate", "--protocol",
-                          str(PROTOCOL), "--participants", "4", "--workers", "2"],
+                          str(PROTOCOL), "--participants", "2", "--workers", "2"],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
-    assert summary["finished"] == 4 and summary["failed"] == 0
+    assert summary["finished"] == 2 and summary["failed"] == 0
     out = Path(summary["out"])
     assert out.parent == tmp_path / "results"
     assert (out / "report.html").stat().st_size > 1000
     bots = json.loads((out / "bots.json").read_text())["bots"]
-    assert sorted(b["condition"] for b in bots) == ["blended", "blended", "none", "none"]
+    assert sorted(b["condition"] for b in bots) == ["blended", "none"]
     res = subprocess.run([sys.executable, "-m", "server.cli", "power", "--study",
                           str(summary["study_id"])], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=600)

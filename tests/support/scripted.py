@@ -38,7 +38,7 @@ class Scripted:
         """Open the control socket, start the trial, send controls for `seconds` (or until the
         trial ends), recording status messages."""
         url = self.base.replace("http", "ws") + f"/ws/p/{self.code}"
-        async with websockets.connect(url) as ws:
+        async with websockets.connect(url, close_timeout=0.5) as ws:
             if start:
                 await asyncio.to_thread(self.start_trial)
             loop = asyncio.get_running_loop()

@@ -71,7 +71,7 @@ def test_phi_in_unit_interval_and_lowest_where_returns_are_equal(kind: str) -> N
     est = {
         "linear": lambda: LinearZPD(n_centres=20),
         "table": lambda: TableZPD([np.linspace(0, 200, 11), np.linspace(-10, 10, 3)], (0, 1)),
-        "mlp": lambda: MLPZPD(epochs=300),
+        "mlp": lambda: MLPZPD(epochs=150, lr=2e-2),
     }[kind]()
     est.fit(sa, r_sa, ua, r_ua)
     probe = np.zeros((400, 7))

@@ -49,8 +49,8 @@ def test_racing_expert_laps_without_collisions(line: int) -> None:
     assert info.outcome["lap_time"] < 1.2 * recorded
 
 
-@pytest.mark.parametrize("kind,k", [("in_distribution", 0), ("in_distribution", 3),
-                                    ("out_of_distribution", 0), ("out_of_distribution", 5)])
+# one start of each kind here; `python -m server.control.evaluate parking` runs all 16
+@pytest.mark.parametrize("kind,k", [("in_distribution", 3), ("out_of_distribution", 5)])
 def test_parking_expert_parks_without_collision(kind: str, k: int) -> None:
     task = ParkingTask()
     sim = Simulation(task, seed=0)
