@@ -98,6 +98,12 @@ def bench_stream(json_out: JsonOpt = False) -> None:
     _call("server.stream.bench", json_out=json_out)
 
 
+@bench_app.command("admin-export")
+def bench_admin_export(json_out: JsonOpt = False) -> None:
+    """Streamed study export through the admin routes: time and the server's peak memory."""
+    _call("server.bench.admin_export", json_out=json_out)
+
+
 @bench_app.command("assist")
 def bench_assist(json_out: JsonOpt = False) -> None:
     """Assistance: PSN decision time, NMPC solve time, ticks missed at real-time pace."""

@@ -23,10 +23,19 @@ from server.study.live import Live, TrialStartError
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["participant"])
 PAGE = ROOT / "web" / "participant" / "index.html"
-NOT_FOUND = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>Link not found
-</title><link rel="stylesheet" href="/static/css/site.css"></head><body><main class="card">
-<h1>This link is not valid</h1><p>Please check the link you were given, or contact the
-researcher who sent it.</p></main></body></html>"""
+
+
+def _plain_page(heading: str, text: str) -> str:
+    return ('<!doctype html><html lang="en"><head><meta charset="utf-8">'
+            f'<title>{heading}</title><link rel="stylesheet" href="/static/css/site.css">'
+            f'</head><body><main class="card"><h1>{heading}</h1><p>{text}</p></main>'
+            '</body></html>')
+
+
+NOT_FOUND = _plain_page("This link is not valid", "Please check the link you were given, or "
+                        "contact the researcher who sent it.")
+CLOSED = _plain_page("This study is not recruiting", "Recruitment for this study has closed. "
+                     "Thank you for your interest.")
 
 MAX_MESSAGE = 1024  # bytes of one control message
 MAX_RATE = 240  # control messages per second per connection; the rest are dropped
@@ -37,9 +46,21 @@ def _live(request: Request | WebSocket) -> Live:
     return request.app.state.live
 
 
-def _lookup(session: Any, code: str) -> Participant:
+def _usable(session: Any, code: str) -> tuple[Participant | None, str | None]:
+    """The participant of a link, or why the link cannot be used."""
     p = repo.participant_by_code(session, code)
     if p is None or p.status == "withdrawn":
+        return None, "unknown"
+    if p.status == "invited" and p.study.status == "closed":
+        return None, "closed"  # unused links stop working when recruitment closes
+    return p, None
+
+
+def _lookup(session: Any, code: str) -> Participant:
+    p, why = _usable(session, code)
+    if p is None:
+        if why == "closed":
+            raise HTTPException(410, "this study is no longer recruiting")
         raise HTTPException(404, "unknown participant link")
     return p
 
@@ -61,8 +82,10 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
 @router.get("/p/{code}", response_class=HTMLResponse, include_in_schema=False)
 def participant_page(code: str) -> Any:
     with db.session_scope() as session:
-        if repo.participant_by_code(session, code) is None:
-            return HTMLResponse(NOT_FOUND, status_code=404)
+        p, why = _usable(session, code)
+        if p is None:
+            return HTMLResponse(CLOSED if why == "closed" else NOT_FOUND,
+                                status_code=410 if why == "closed" else 404)
     return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
 
 

@@ -25,6 +25,7 @@ from server.learners.driver import ExpertReference, ParkingDriver, RacingDriver,
 
 MAX_SEND_HZ = 200.0  # wall messages per second (the server drops beyond 240)
 TICK_HZ = 60.0
+MAX_SERVER_ERRORS = 3  # 5xx answers to "start trial" retried per trial before giving up
 SILENCE_S = 30.0  # wall seconds without any message from the server: the trial has failed
 
 
@@ -42,6 +43,7 @@ class BotResult:
     # control-to-status loop latency in simulated seconds (wall latency x time scale): the
     # delay the machine adds on top of the driver's own reaction delay
     loop_latency_s: dict[str, float] = field(default_factory=dict)
+    server_errors: list[str] = field(default_factory=list)  # retried 5xx answers
 
 
 _TASKS: dict[str, tuple[Any, ExpertReference | None]] = {}
@@ -95,6 +97,7 @@ class Bot:
         self.driver: RacingDriver | ParkingDriver | None = None
         self.alphas: list[float] = []
         self.latencies: list[float] = []
+        self.server_errors: list[str] = []
 
     async def run(self) -> BotResult:
         t0 = time.monotonic()
@@ -133,6 +136,7 @@ class Bot:
                 raise BotError(f"{self.code}: did not reach the debrief")
         res.skill_after = self.driver.describe()
         res.wall_s = time.monotonic() - t0
+        res.server_errors = self.server_errors
         if self.latencies:
             lat = np.asarray(self.latencies) * self.time_scale
             res.loop_latency_s = {"median": float(np.median(lat)),
@@ -155,12 +159,19 @@ class Bot:
         return r.json()
 
     async def _start(self, http: httpx.AsyncClient) -> dict[str, Any]:
+        errors = 0
         for attempt in range(40):
             r = await http.post(f"/api/p/{self.code}/trial", json={"time_scale": self.time_scale})
             if r.status_code == 200:
                 return r.json()
             if r.status_code == 503 and attempt < 39:  # the last trial is still being saved
                 await asyncio.sleep(0.25)
+                continue
+            if r.status_code >= 500 and errors < MAX_SERVER_ERRORS:
+                # as a person clicks Start again after an error page; counted and reported
+                errors += 1
+                self.server_errors.append(f"start trial -> {r.status_code}")
+                await asyncio.sleep(1.0)
                 continue
             raise BotError(f"{self.code}: start trial -> {r.status_code} {r.text[:200]}")
         raise BotError(f"{self.code}: the trial did not start")

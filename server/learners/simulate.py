@@ -162,7 +162,7 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
               if isinstance(r, BaseException)]
     rows = [{"code": c, "condition": cond, "skill_before": r.skill_before,
              "skill_after": r.skill_after, "wall_s": r.wall_s,
-             "loop_latency_s": r.loop_latency_s,
+             "loop_latency_s": r.loop_latency_s, "server_errors": r.server_errors,
              "trials": [{k: m.get(k) for k in ("trial_id", "end_reason", "metrics")}
                         for m in r.trials]}
             for (c, cond), r in zip(people, results, strict=True)

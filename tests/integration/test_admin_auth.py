@@ -53,6 +53,11 @@ def test_every_admin_api_refuses_a_request_without_a_valid_session(env: AdminEnv
     for path in ("/admin/studies", "/admin/logout", "/admin/password"):
         assert env.anon.post(path, data={"csrf_token": "x"}).status_code in (401, 422), path
     assert env.anon.get("/admin/replay-view/whatever/").status_code == 401
+    from starlette.testclient import WebSocketDenialResponse
+
+    with pytest.raises(WebSocketDenialResponse):  # the replay's viser socket, too
+        with env.anon.websocket_connect("/admin/replay-view/whatever"):
+            pass
 
 
 def test_an_expired_session_is_refused(env: AdminEnv) -> None:
