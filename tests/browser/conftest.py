@@ -13,8 +13,10 @@ from server.bench.harness import CHROMIUM_ARGS, LiveServer, launch_chromium
 __all__ = ["CHROMIUM_ARGS"]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
+    # Module scope: Playwright's sync API keeps an event loop running while it is open, and
+    # tests elsewhere call asyncio.run().
     with sync_playwright() as pw:
         b = launch_chromium(pw)
         yield b

@@ -38,23 +38,27 @@ function open() {
   };
 }
 
+function send(c) {
+  const msg = { type: "control", seq: seq++, t: now(), steer: c.steer, throttle: c.throttle,
+                brake: c.brake };
+  ws.send(JSON.stringify(msg));
+  postMessage({ type: "sent", seq: msg.seq, t: msg.t, c });
+}
+
+const live = () => driving && ws && ws.readyState === WebSocket.OPEN;
 let tick = 0;
 setInterval(() => {
   const c = control();
-  if (driving && ws && ws.readyState === WebSocket.OPEN) {
-    const msg = { type: "control", seq: seq++, t: now(), steer: c.steer, throttle: c.throttle,
-                  brake: c.brake };
-    ws.send(JSON.stringify(msg));
-    postMessage({ type: "sent", seq: msg.seq, t: msg.t, c });
-  } else if (++tick % 2 === 0) {
-    postMessage({ type: "preview", c });  // the controls check's live readout
-  }
+  if (live()) send(c);
+  else if (++tick % 2 === 0) postMessage({ type: "preview", c });  // the controls check's readout
 }, 1000 / HZ);
 
 onmessage = (e) => {
   const m = e.data;
   if (m.type === "connect") { url = m.url; closedByPage = false; open(); }
-  else if (m.type === "keys") { keys = m.keys; keyAt = m.at; }
+  // A change of input goes out at once, not at the next tick: a key press reaches the
+  // simulation up to one send period sooner.
+  else if (m.type === "keys") { keys = m.keys; keyAt = m.at; if (live()) send(control()); }
   else if (m.type === "pad") { pad = m.pad; padAt = m.at; }
   else if (m.type === "drive") { driving = !!m.on; }
   else if (m.type === "send" && ws && ws.readyState === WebSocket.OPEN) { ws.send(m.data); }
