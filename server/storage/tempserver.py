@@ -1,6 +1,8 @@
 """A throwaway PostgreSQL server for tests and benchmarks: initdb into a temporary folder,
 listen on 127.0.0.1 at a free port, stop and delete on exit. Uses Debian's postgresql binaries;
-as root it runs them as the `postgres` user (PostgreSQL refuses to run as root)."""
+as root it runs them as the `postgres` user (PostgreSQL refuses to run as root). fsync is off
+(there is no OS crash to survive here) but commits stay synchronous, so a stopped or killed
+server loses no committed row."""
 
 from __future__ import annotations
 
@@ -57,7 +59,7 @@ class TempPostgres:
         self.proc = subprocess.Popen(
             [*self._as_user, str(self.bindir / "postgres"), "-D", str(self.datadir),
              "-h", "127.0.0.1", "-p", str(self.port), "-k", str(self.root),
-             "-c", "fsync=off", "-c", "synchronous_commit=off", "-c", "full_page_writes=off",
+             "-c", "fsync=off", "-c", "full_page_writes=off",
              "-c", "max_connections=200"],
             stdout=subprocess.DEVNULL, stderr=open(self.root / "server.log", "ab"))
         self.wait_ready()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -31,10 +32,21 @@ def test_kill_9_during_a_trial(tmp_path: Path, artifacts: Path) -> None:
         eng = sa.create_engine(url)
         with eng.connect() as c:
             t1, t2 = c.execute(sa.text("select id from trials order by id")).scalars().all()
-            flushed = c.execute(sa.text("select count(*) from samples where trial_id=:i"),
-                                {"i": t2}).scalar()
             before = c.execute(sa.text("select status, metrics from trials where id=:i"),
                                {"i": t1}).one()
+
+        def count() -> int:
+            with eng.connect() as c:
+                return c.execute(sa.text("select count(*) from samples where trial_id=:i"),
+                                 {"i": t2}).scalar()
+
+        # The participant's worker process outlives the app by a moment: it sees the pipe
+        # close, stops the trial and writes what it holds. Wait until the count is still.
+        flushed, settled_at = count(), time.monotonic()
+        while time.monotonic() - settled_at < 2.0:
+            time.sleep(0.5)
+            if (n := count()) != flushed:
+                flushed, settled_at = n, time.monotonic()
         lost = ticks_seen - flushed
         assert ticks_seen > 60 and flushed > 0
         assert lost <= 30 + 12  # at most the 0.5 s flush interval's worth (+ status lag)
