@@ -25,7 +25,7 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001 - DB-API conne
     cur.execute("PRAGMA journal_mode=WAL")  # readers never block the sample writer
     cur.execute("PRAGMA synchronous=NORMAL")  # durable at each checkpoint; WAL keeps it safe
     cur.execute("PRAGMA foreign_keys=ON")
-    cur.execute("PRAGMA busy_timeout=10000")
+    cur.execute("PRAGMA busy_timeout=30000")  # many worker processes write; wait, never fail
     cur.close()
 
 
@@ -35,7 +35,7 @@ def make_engine(url: str | None = None) -> Engine:
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10})
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
     if u.drivername == "postgresql":  # the psycopg 3 driver, also for COPY
