@@ -28,9 +28,11 @@ SECURITY_HEADERS = {
 }
 
 
-def create_app(with_view: bool = True) -> FastAPI:
-    """The app; `with_view=False` runs trials without viser (API-only tests, headless bots)."""
+def create_app(with_view: bool | None = None) -> FastAPI:
+    """The app; `with_view=False` (or PSNLAB_VIEWS=false) runs trials without viser views
+    (API-only tests, headless bot studies)."""
     settings = get_settings()
+    with_view = settings.views if with_view is None else with_view
     setup_logging(settings.log_json)
 
     @asynccontextmanager

@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     sample_buffer_max: int = Field(
         default=60 * 60 * 5, description="Samples held in memory while the database is away."
     )
+    views: bool = Field(default=True, description="Serve each participant's 3D view (viser); "
+                        "off for headless bot studies.")
     process_per_participant: bool = Field(
         default=True, description="Run each participant's simulation, view and trial in a "
         "process of its own (False: threads of the app's process).")

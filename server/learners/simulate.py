@@ -14,75 +14,28 @@ import asyncio
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import httpx
-
+from server.bench.harness import LiveServer
 from server.config import ROOT, get_settings
 
 DEFAULT_TIME_SCALE = 4.0
+
+
+@contextmanager
+def headless_server(log_path: Path) -> Iterator[LiveServer]:
+    """A `psnlab serve` process on the configured database, without viser views (bots do not
+    watch)."""
+    server = LiveServer(get_settings().database_url, log_path, {"PSNLAB_VIEWS": "false"})
+    try:
+        yield server.start()
+    finally:
+        server.stop()
 RESULTS = ROOT / "results" / "simulate"
-
-
-def serve_headless(port: int) -> None:
-    """The app without viser views (bots do not watch), on 127.0.0.1:port."""
-    import uvicorn
-
-    from server.app import create_app
-
-    uvicorn.run(create_app(with_view=False), host="127.0.0.1", port=port, log_level="warning",
-                ws_max_size=1 << 16)
-
-
-class HeadlessServer:
-    """A server process on a free port, sharing the configured database."""
-
-    def __init__(self, log_path: Path) -> None:
-        from server.storage.tempserver import free_port
-
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = log_path
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def __enter__(self) -> HeadlessServer:
-        env = {**os.environ, "DATABASE_URL": get_settings().database_url}
-        code = f"from server.learners.simulate import serve_headless; serve_headless({self.port})"
-        self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env,
-                                     stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
-        try:
-            self._wait_healthy()
-        except BaseException:  # interrupted or failed while starting: do not leave it running
-            self.__exit__()
-            raise
-        return self
-
-    def _wait_healthy(self) -> None:
-        assert self.proc is not None
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(self.url + "/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None:
-                raise RuntimeError("the server exited: " + self.log_path.read_text()[-2000:])
-            time.sleep(0.2)
-        raise RuntimeError("the server did not become healthy within 60 s")
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
 
 
 def results_dir(task: str, study_id: int) -> Path:
@@ -154,8 +107,8 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
         if url:
             results = asyncio.run(run_bots(url, people, workers, seed, time_scale, tick))
         else:
-            with HeadlessServer(out / "server.log") as server:
-                results = asyncio.run(run_bots(server.url, people, workers, seed, time_scale,
+            with headless_server(out / "server.log") as server:
+                results = asyncio.run(run_bots(server.base, people, workers, seed, time_scale,
                                                tick))
     wall = time.monotonic() - t0
     failed = [(c, r) for (c, _), r in zip(people, results, strict=True)
