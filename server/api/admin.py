@@ -28,6 +28,7 @@ from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy import and_, delete, exists, func, select, update
 from starlette.background import BackgroundTask
 
+from server.api import errors
 from server.api.auth import AdminOnly, Reader, Runner, Staff
 from server.config import get_settings
 from server.security import hash_password, new_password
@@ -47,7 +48,8 @@ from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import ProtocolError, parse_protocol
 
-router = APIRouter(prefix="/api/admin", tags=["admin"])
+router = APIRouter(prefix="/api/admin", tags=["admin"],
+                   responses=errors(400, 401, 403, 404, 409, 413, 422))
 
 MAX_PROTOCOL_BYTES = 256 * 1024
 MAX_LINKS = 500
@@ -196,7 +198,8 @@ def create_links(study_id: RowId, body: LinksBody, staff: Runner) -> list[dict[s
                 for p in parts]
 
 
-@router.get("/studies/{study_id}/links.csv")
+@router.get("/studies/{study_id}/links.csv", response_class=StreamingResponse,
+            responses={200: {"content": {"text/csv": {}}, "description": "CSV"}})
 def links_csv(study_id: RowId, staff: Runner,
               unused: Annotated[bool, Query(description="only links not used yet")] = False
               ) -> StreamingResponse:
@@ -562,7 +565,8 @@ def _log_export(staff: Staff, study_id: int, what: str) -> None:
                        payload={"what": what})
 
 
-@router.get("/studies/{study_id}/export/{table}.csv")
+@router.get("/studies/{study_id}/export/{table}.csv", response_class=StreamingResponse,
+            responses={200: {"content": {"text/csv": {}}, "description": "CSV"}})
 def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingResponse:
     """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
     streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`)."""
@@ -577,7 +581,8 @@ def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingRes
                  "Cache-Control": "no-store"})
 
 
-@router.get("/studies/{study_id}/export.zip")
+@router.get("/studies/{study_id}/export.zip", response_class=StreamingResponse,
+            responses={200: {"content": {"application/zip": {}}, "description": "zip"}})
 def export_zip(study_id: RowId, staff: Reader,
                format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",  # noqa: A002
                ) -> FileResponse:

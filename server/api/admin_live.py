@@ -26,13 +26,15 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from server.api import errors
 from server.api.admin import RowId, participant_rows
 from server.api.auth import READ_ROLES, Reader, require_connection
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
 
 log = logging.getLogger(__name__)
-router = APIRouter(prefix="/api/admin", tags=["admin"])
+router = APIRouter(prefix="/api/admin", tags=["admin"],
+                   responses=errors(400, 401, 403, 404, 409, 422, 503))
 
 SSE_LIFETIME_S = 120.0  # then the browser's EventSource reconnects (server stops never wait)
 HEARTBEAT_S = 15.0

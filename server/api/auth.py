@@ -28,6 +28,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from sqlalchemy import delete, select
 from starlette.requests import HTTPConnection
 
+from server.api import errors
 from server.config import get_settings
 from server.security import hash_password, new_token, token_hash, verify_password
 from server.storage import db, repo
@@ -43,7 +44,7 @@ RUN_ROLES = frozenset({"admin", "experimenter"})
 ADMIN_ROLES = frozenset({"admin"})
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
-router = APIRouter(tags=["admin-auth"])
+router = APIRouter(tags=["admin-auth"], responses=errors(400, 401, 403, 422, 429))
 
 
 # -- login rate limiting ---------------------------------------------------------------------

@@ -14,6 +14,7 @@ from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisco
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from pydantic import BaseModel, Field
 
+from server.api import errors
 from server.config import ROOT
 from server.storage import db, repo
 from server.storage.models import Participant
@@ -21,7 +22,7 @@ from server.study import engine
 from server.study.live import Live, TrialStartError
 
 log = logging.getLogger(__name__)
-router = APIRouter(tags=["participant"])
+router = APIRouter(tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503))
 PAGE = ROOT / "web" / "participant" / "index.html"
 
 
