@@ -319,36 +319,30 @@ def _running_trial_id(session: Any, pid: int) -> int | None:
                           .order_by(Trial.id.desc()).limit(1))
 
 
-@router.post("/participants/{pid}/pause")
-def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
-    """Pause the participant's running trial (the participant sees why it stopped)."""
+def _pause_or_resume(pid: int, body: Reason, request: Request, staff: Any, action: str,
+                     apply: Any) -> dict[str, Any]:
     reason = _reason(body)
-    live = _live(request)
-    ok = live.pause(pid)
+    ok = apply(pid)
     with db.session_scope() as s:
         p = _participant(s, pid)
         tid = _running_trial_id(s, pid)
         if not ok:
             raise HTTPException(409, "no trial of this participant is running")
-        repo.log_event(s, staff.actor, "intervention.pause", study_id=p.study_id,
+        repo.log_event(s, staff.actor, f"intervention.{action}", study_id=p.study_id,
                        participant_id=pid, trial_id=tid, payload={"reason": reason})
     _notify(request, pid)
     return {"ok": True, "trial_id": tid}
+
+
+@router.post("/participants/{pid}/pause")
+def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+    """Pause the participant's running trial (the participant sees why it stopped)."""
+    return _pause_or_resume(pid, body, request, staff, "pause", _live(request).pause)
 
 
 @router.post("/participants/{pid}/resume")
 def resume(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
-    reason = _reason(body)
-    ok = _live(request).resume(pid)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        tid = _running_trial_id(s, pid)
-        if not ok:
-            raise HTTPException(409, "no trial of this participant is running")
-        repo.log_event(s, staff.actor, "intervention.resume", study_id=p.study_id,
-                       participant_id=pid, trial_id=tid, payload={"reason": reason})
-    _notify(request, pid)
-    return {"ok": True, "trial_id": tid}
+    return _pause_or_resume(pid, body, request, staff, "resume", _live(request).resume)
 
 
 _abort_locks: dict[int, threading.Lock] = {}
