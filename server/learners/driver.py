@@ -275,6 +275,22 @@ class _SegmentVisit:
     incident: bool = False
 
 
+def _practise(driver: Any, status: dict[str, Any]) -> float | None:
+    """Credit the driver's own practice for the time since its last status: the share 1 - alpha
+    that was its own control (the paper's attribution argument). Returns that share, or None
+    for a status to ignore (not driving, or repeated: the tick has not advanced)."""
+    if status.get("phase") != "driving":
+        return None
+    t = float(status["t"])
+    if driver.last_t is not None and t <= driver.last_t:
+        return None
+    dt = 0.0 if driver.last_t is None else t - driver.last_t
+    driver.last_t = t
+    own = 1.0 - min(max(float(status.get("alpha", 0.0)), 0.0), 1.0)
+    driver.skill.practice_s += own * dt
+    return own
+
+
 class RacingDriver:
     """Perceives statuses, outputs (steer, throttle, brake), learns on leaving each segment."""
 
@@ -313,16 +329,9 @@ class RacingDriver:
     # -- perception and learning --------------------------------------------------------------
     def observe(self, status: dict[str, Any]) -> None:
         """One status message (t, x, y, yaw, speed, collisions, alpha, outcome)."""
-        if status.get("phase") != "driving":
+        own = _practise(self, status)
+        if own is None:
             return
-        t = float(status["t"])
-        if self.last_t is not None and t <= self.last_t:
-            return  # a repeated status (the tick has not advanced)
-        dt = 0.0 if self.last_t is None else t - self.last_t
-        self.last_t = t
-        alpha = float(status.get("alpha", 0.0))
-        own = 1.0 - min(max(alpha, 0.0), 1.0)
-        self.skill.practice_s += own * dt
         idx = self._index(float(status["x"]), float(status["y"]))
         j = self.ref.segment(idx)
         if j != self.visit.j:
@@ -480,15 +489,9 @@ class ParkingDriver:
         self.pull_until_x = 0.0
 
     def observe(self, status: dict[str, Any]) -> None:
-        if status.get("phase") != "driving":
+        own = _practise(self, status)
+        if own is None:
             return
-        t = float(status["t"])
-        if self.last_t is not None and t <= self.last_t:
-            return  # a repeated status (the tick has not advanced)
-        dt = 0.0 if self.last_t is None else t - self.last_t
-        self.last_t = t
-        own = 1.0 - min(max(float(status.get("alpha", 0.0)), 0.0), 1.0)
-        self.skill.practice_s += own * dt
         if self.mem.psi0 is None:
             self.mem.psi0 = float(status["yaw"])
         manoeuvring = self.mode not in ("approach", "stop")
