@@ -65,6 +65,11 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
             trials += 1
             info = sim.reset(options={"state": starts[trials % len(starts)]})
             pol.reset(sim)
+            # The trial runner resets between trials, before the countdown, and starts the
+            # clock after it: re-anchor the schedule here likewise, so a reset is not a tick.
+            start = time.perf_counter() - k * dt
+            deadline = start + (k + 1) * dt
+            t0 = time.perf_counter()
         d = pol.act(sim, np.zeros(3))
         info = sim.step(d.applied)
         now = time.perf_counter()
