@@ -9,6 +9,7 @@ tick (the policy's share)."""
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 import numpy as np
@@ -43,7 +44,9 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     from server.assist.policy import make_policy
     from server.sim.parking import ParkingTask
     from server.sim.simulation import Simulation
+    from server.study.runner import SWITCH_INTERVAL_S
 
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the trial runner sets it
     task = ParkingTask()
     sim = Simulation(task, seed=0)
     # blended: the NMPC runs in its thread beside the tick exactly as under psn, and with the
