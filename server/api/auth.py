@@ -338,14 +338,18 @@ def _end_session(request: Request) -> None:
             s.execute(delete(AdminSession).where(AdminSession.token_hash == token_hash(token)))
 
 
+def _logout(request: Request, staff: Staff) -> None:
+    _end_session(request)
+    with db.session_scope() as s:
+        repo.log_event(s, staff.actor, "auth.logout")
+
+
 @router.post("/admin/logout", include_in_schema=False)
 def logout_form(
     request: Request,
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
 ) -> Response:
-    _end_session(request)
-    with db.session_scope() as s:
-        repo.log_event(s, staff.actor, "auth.logout")
+    _logout(request, staff)
     response = RedirectResponse("/admin/login", status_code=303)
     response.delete_cookie(COOKIE, path="/")
     return response
@@ -356,9 +360,7 @@ def logout_api(
     request: Request,
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
 ) -> JSONResponse:
-    _end_session(request)
-    with db.session_scope() as s:
-        repo.log_event(s, staff.actor, "auth.logout")
+    _logout(request, staff)
     response = JSONResponse({"ok": True})
     response.delete_cookie(COOKIE, path="/")
     return response

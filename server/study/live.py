@@ -238,9 +238,12 @@ class Live:
                     r.stop("disconnected")
                     s.disconnected_at = None
 
-    def pause(self, participant_id: int, by_experimenter: bool = True) -> bool:
+    def _live_trial(self, participant_id: int) -> LiveSession | None:
         s = self.sessions.get(participant_id)
-        if s is None or s.runner is None:
+        return s if s is not None and s.runner is not None else None
+
+    def pause(self, participant_id: int, by_experimenter: bool = True) -> bool:
+        if (s := self._live_trial(participant_id)) is None:
             return False
         s.paused_by_experimenter = by_experimenter
         s.runner.pause()
@@ -249,8 +252,7 @@ class Live:
         return True
 
     def resume(self, participant_id: int) -> bool:
-        s = self.sessions.get(participant_id)
-        if s is None or s.runner is None:
+        if (s := self._live_trial(participant_id)) is None:
             return False
         s.paused_by_experimenter = False
         s.runner.resume()
@@ -259,8 +261,7 @@ class Live:
         return True
 
     def abort(self, participant_id: int, reason: str = "aborted") -> bool:
-        s = self.sessions.get(participant_id)
-        if s is None or s.runner is None:
+        if (s := self._live_trial(participant_id)) is None:
             return False
         host = s.runner
         host.stop(reason)
