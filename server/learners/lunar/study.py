@@ -82,6 +82,10 @@ def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
         done = {(m, int(s)) for m, s, e in zip(prev.method, prev.seed, prev.episodes,
                                                 strict=True) if e == episodes}
     jobs = [(m, s) for s in range(seeds) for m in methods if (m, s) not in done]
+    # Longest first (PSN plans ahead at every step; Reddy trains its assistant), so that both
+    # workers stay busy to the end instead of one finishing a long student alone.
+    cost = {"psn": 0, "reddy": 1, "bragg": 2, "blended": 3, "none": 4}
+    jobs.sort(key=lambda j: (cost.get(j[0], 5), j[1]))
 
     import typer  # the progress bar of the CLI
 

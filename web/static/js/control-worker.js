@@ -62,5 +62,5 @@ onmessage = (e) => {
   else if (m.type === "pad") { pad = m.pad; padAt = m.at; }
   else if (m.type === "drive") { driving = !!m.on; }
   else if (m.type === "send" && ws && ws.readyState === WebSocket.OPEN) { ws.send(m.data); }
-  else if (m.type === "close" && ws) { closedByPage = true; ws.close(); }
+  else if (m.type === "close" && ws) { closedByPage = true; driving = false; ws.close(1000, "page left"); }
 };

@@ -102,13 +102,15 @@
   });
 
   // -- trials -------------------------------------------------------------------------------------
+  const limitText = (s) => s < 120 ? `${Math.round(s)} seconds` : `${Math.round(s / 60)} minutes`;
+
   function renderTrial(s) {
     const t = s.trial;
     const phase = { baseline: "Baseline", practice: "Practice", evaluation: "Evaluation",
                     evaluation_ood: "Evaluation", calibration: "Calibration" }[t.phase] || t.phase;
     $("h-trial").textContent = `Trial ${t.k} of ${t.n} — ${phase} ${t.phase_k} of ${t.phase_n}`;
     $("trial-text").textContent = state.task === "racing"
-      ? `Drive one lap as fast as you can (at most ${Math.round(t.time_limit_s / 60)} minutes).`
+      ? `Drive one lap as fast as you can (at most ${limitText(t.time_limit_s)}).`
       : "Park in the marked spot as quickly as you can without touching anything.";
     const fb = feedbackText(s.last_trial);
     $("feedback").hidden = !fb; $("feedback").textContent = fb;
@@ -247,6 +249,10 @@
       else if (driving && m.code !== 4409) banner("Connection lost — reconnecting…");
     }
   };
+  // Leaving the page (reload, close, navigate) closes the control socket at once, so the server
+  // pauses the trial now rather than when the browser gets round to ending the worker.
+  window.addEventListener("pagehide", () => worker.postMessage({ type: "close" }));
+
   function connect() {
     const proto = location.protocol === "https:" ? "wss" : "ws";
     worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}` });
