@@ -8,6 +8,7 @@ tick (the policy's share)."""
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import time
@@ -44,12 +45,12 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     from server.assist.policy import make_policy
     from server.sim.parking import ParkingTask
     from server.sim.simulation import Simulation
-    from server.study.runner import SWITCH_INTERVAL_S
+    from server.study.runner import SWITCH_INTERVAL_S, warm_up
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the trial runner sets it
     task = ParkingTask()
     sim = Simulation(task, seed=0)
-    # blended: the NMPC runs in its thread beside the tick exactly as under psn, and with the
+    # blended: the NMPC runs in its process beside the tick exactly as under psn, and with the
     # (silent) user the expert's 80 % share still parks the car
     pol = make_policy("blended", "parking", {})
     starts = [*task.start_states("in_distribution", 4),
@@ -57,8 +58,7 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     dt = sim.dt
     n_ticks = int(round(seconds / dt))
     missed, late_ms, work_ms, trials, parked = 0, [0.0], [], 0, 0
-    info = sim.reset(options={"state": starts[0]})
-    pol.reset(sim)
+    info = warm_up(sim, pol, 0, {"state": starts[0]})  # as the trial runner starts a trial
     start = time.perf_counter()
     for k in range(n_ticks):
         deadline = start + (k + 1) * dt
@@ -66,8 +66,8 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
         if info.done:
             parked += int(bool(info.outcome.get("parked")))
             trials += 1
-            info = sim.reset(options={"state": starts[trials % len(starts)]})
-            pol.reset(sim)
+            gc.unfreeze()
+            info = warm_up(sim, pol, 0, {"state": starts[trials % len(starts)]})
             # The trial runner resets between trials, before the countdown, and starts the
             # clock after it: re-anchor the schedule here likewise, so a reset is not a tick.
             start = time.perf_counter() - k * dt
@@ -82,6 +82,7 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
             late_ms.append((now - deadline) * 1000.0)
         else:
             time.sleep(max(deadline - time.perf_counter(), 0.0))
+    gc.unfreeze()
     solve = list(pol.expert.solve_ms)
     pol.close()
     over = int(np.sum(np.asarray(work_ms) > dt * 1000.0))

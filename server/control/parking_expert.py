@@ -1,18 +1,18 @@
 """The parking expert (Section 5.2): pure pursuit towards a start-of-parking goal state during
 the approach, then the NMPC (server/control/parking_nmpc.py) for the parking manoeuvre.
 
-The NMPC is queried every `nmpc_every` frames from a worker thread beside the tick (IPOPT
-releases the GIL while it solves), warm-started from its previous plan; each tick follows the
+The NMPC is queried every `nmpc_every` frames from a process of its own beside the tick
+(server/control/nmpc_process.py), warm-started from its previous plan; each tick follows the
 latest plan, so a solve that outlasts a tick never delays one. `synchronous=True` solves inline
 instead, for deterministic offline evaluation."""
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
 
+from server.control.nmpc_process import NMPCProcess
 from server.control.parking_nmpc import Box, ParkingNMPC, ParkingScene, Plan
 from server.control.pid import pedals
 from server.control.pure_pursuit import pure_pursuit_steer, steer_command
@@ -39,63 +39,6 @@ def scene_of(task: Any) -> ParkingScene:
     return ParkingScene((sp.x, sp.y, sp.yaw), boxes, (0.0, 1.0), curb_y)
 
 
-class NMPCWorker:
-    """Runs NMPC solves in one background thread; `submit` never waits."""
-
-    def __init__(self, nmpc: ParkingNMPC) -> None:
-        self.nmpc = nmpc
-        self.plan: Plan | None = None
-        self.solve_ms: list[float] = []
-        self._req: tuple[np.ndarray, float, float] | None = None
-        self._busy = False
-        self._stop = False
-        self._cv = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name="nmpc", daemon=True)
-        self._thread.start()
-
-    def submit(self, x0: np.ndarray, delta0: float, t0: float) -> bool:
-        """Queue a solve unless one is running (then the request is dropped: the tick goes on
-        with the latest plan)."""
-        with self._cv:
-            if self._busy or self._stop:
-                return False
-            self._req = (x0.copy(), float(delta0), float(t0))
-            self._busy = True
-            self._cv.notify()
-            return True
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._req is None and not self._stop:
-                    self._cv.wait()
-                if self._stop:
-                    return
-                req, self._req = self._req, None
-            assert req is not None
-            plan = self.nmpc.solve(*req)
-            self.solve_ms.append(plan.solve_ms)
-            if plan.ok:
-                self.plan = plan  # a reference swap: the tick thread reads it without a lock
-            with self._cv:
-                self._busy = False
-
-    def wait_idle(self, timeout: float = 5.0) -> None:
-        """For tests and benchmarks: wait until no solve is running."""
-        end = threading.Event()
-        for _ in range(int(timeout / 0.005)):
-            with self._cv:
-                if not self._busy:
-                    return
-            end.wait(0.005)
-
-    def close(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
-        self._thread.join(timeout=5.0)
-
-
 class ParkingExpert:
     """Approach to `goal` (a start-of-parking state), then NMPC to the spot."""
 
@@ -105,8 +48,8 @@ class ParkingExpert:
         self.goal_state = None if goal is None else np.asarray(goal, float)
         self.synchronous = bool(getattr(params, "nmpc_sync", False)) if synchronous is None \
             else synchronous
-        self.nmpc: ParkingNMPC | None = None
-        self.worker: NMPCWorker | None = None
+        self.nmpc: ParkingNMPC | None = None  # synchronous: solved in the tick's thread
+        self.worker: NMPCProcess | None = None  # otherwise: in a process beside it
         self.plan: Plan | None = None
         self.phase = "approach"
         self._tick = 0
@@ -116,15 +59,16 @@ class ParkingExpert:
         task = sim.task
         if self.goal_state is None:
             self.goal_state = np.asarray(task.parking_start_candidates[DEFAULT_CANDIDATE], float)
-        if self.nmpc is None:
-            self.nmpc = ParkingNMPC(scene_of(task), self.params.nmpc_horizon,
-                                    self.params.nmpc_dt, sim.params)
-        self.nmpc.reset()
-        if not self.synchronous and self.worker is None:
-            self.worker = NMPCWorker(self.nmpc)
-        if self.worker is not None:
-            self.worker.wait_idle()
-            self.worker.plan = None
+        if self.synchronous:
+            if self.nmpc is None:
+                self.nmpc = ParkingNMPC(scene_of(task), self.params.nmpc_horizon,
+                                        self.params.nmpc_dt, sim.params)
+            self.nmpc.reset()
+        elif self.worker is None:  # it builds its problem while the car approaches
+            self.worker = NMPCProcess(scene_of(task), self.params.nmpc_horizon,
+                                      self.params.nmpc_dt, sim.params)
+        else:
+            self.worker.reset()
         self.plan = None
         self.phase = "approach"
         self._tick = 0
@@ -165,17 +109,17 @@ class ParkingExpert:
 
     def _query(self, s: np.ndarray, t: float) -> None:
         x0 = np.array([s[X], s[Y], s[YAW], s[VX]])
-        assert self.nmpc is not None
-        if self.synchronous:
+        if self.nmpc is not None:
             plan = self.nmpc.solve(x0, float(s[STEER]), t)
             if plan.ok:
                 self.plan = plan
         elif self.worker is not None:
             self.worker.submit(x0, float(s[STEER]), t)
-            self.plan = self.worker.plan
 
     def _follow(self, s: np.ndarray, t: float) -> np.ndarray:
-        plan = self.plan if self.synchronous or self.worker is None else self.worker.plan
+        if self.worker is not None:
+            self.plan = self.worker.latest()
+        plan = self.plan
         if plan is None:  # no plan yet: stand still (no pedal: the brake would mean reverse)
             return np.array([0.0, 0.0, 0.0 if abs(s[VX]) < 0.6 else 1.0])
         delta, v_ref = plan.at(t + PLAN_LEAD)
@@ -186,7 +130,7 @@ class ParkingExpert:
     def control(self, sim: Any) -> np.ndarray:
         s = np.asarray(sim.state, float)
         t = float(sim.t)
-        if self.nmpc is None:
+        if self.nmpc is None and self.worker is None:
             self.reset(sim)
         if self.phase == "approach" and sim.last.outcome.get("phase") == "parking":
             self.phase = "parking"

@@ -8,6 +8,7 @@ handed to a callback on another thread."""
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
@@ -100,6 +101,24 @@ class LiveStatus:
     watchdog: bool = False
 
 
+def warm_up(sim: Any, policy: Any, seed: int | None, options: dict[str, Any] | None) -> Any:
+    """Reset the trial after one untimed, unrecorded tick, and return the reset's StepInfo.
+
+    In a fresh process numba loads its cached machine code on a function's first call and torch
+    builds its kernels (0.2 to 0.3 s measured), which would otherwise be the first tick the
+    participant drives. Then what is alive is frozen out of the garbage collector's reach, so
+    that a full collection (about 30 ms with torch, casadi and pybullet loaded) never lands in a
+    tick; the caller runs `gc.unfreeze()` when the trial ends."""
+    sim.reset(seed=seed, options=options)
+    policy.reset(sim)
+    sim.step(policy.act(sim, np.zeros(3)).applied)
+    info = sim.reset(seed=seed, options=options)
+    policy.reset(sim)
+    gc.collect()
+    gc.freeze()
+    return info
+
+
 class TrialRunner:
     """Ticks `sim` under `policy` in its own thread until the trial ends."""
 
@@ -165,8 +184,7 @@ class TrialRunner:
         cfg = self.cfg
         period = 1.0 / (cfg.tick_hz * cfg.time_scale)
         dt = 1.0 / cfg.tick_hz
-        info = self.sim.reset(seed=cfg.trial_id, options=cfg.reset_options)
-        self.policy.reset(self.sim)
+        info = warm_up(self.sim, self.policy, cfg.trial_id, cfg.reset_options)
         end_reason, status = "error", "interrupted"
         try:
             self._countdown(info.state, period)
@@ -214,6 +232,7 @@ class TrialRunner:
         except Exception:
             log.exception("trial %s failed", cfg.trial_id)
         finally:
+            gc.unfreeze()  # see warm_up: the trial's objects may be collected again
             close = getattr(self.policy, "close", None)
             if close:
                 close()

@@ -90,6 +90,31 @@ def test_sample_writer_batches_and_never_duplicates(db_url: str) -> None:
     assert first.collision is True and first.candidate == 0 and first.goal_y == 2.0
 
 
+def test_written_samples_read_back_exactly_with_nulls_and_nan(db_url: str) -> None:
+    """Every value survives the fast path (PostgreSQL: a binary COPY stream built with numpy):
+    NULL in each nullable column in every combination, NaN, negative and extreme floats."""
+    trial_id = _study_with_trial(db_url)
+    rows = []
+    for k in range(64):
+        phi = None if k & 1 else (float("nan") if k % 7 == 0 else k / 64)
+        cand = None if k & 2 else k % 3
+        gx = None if k & 4 else -1e300 * k
+        gy = None if k & 8 else 5e-324 * (k % 2 + 1)
+        rows.append((trial_id, k, k / 60.0, *[(-1) ** j * (k + j / 7) for j in range(16)],
+                     0.25, phi, k % 3 == 0, cand, gx, gy))
+    assert write_rows(_engine(db_url), rows) == 64
+    with _engine(db_url).connect() as c:
+        got = c.execute(text(f"select {', '.join(SAMPLE_COLUMNS)} from samples "
+                             "where trial_id = :t order by tick"), {"t": trial_id}).all()
+    assert len(got) == 64
+    for want, row in zip(rows, got, strict=True):
+        for w, g in zip(want, row, strict=True):
+            if isinstance(w, float) and w != w:  # NaN stays NaN (SQLite has none: NULL)
+                assert g is None if db_url.startswith("sqlite") else g != g
+            else:
+                assert g == w and (w is None) == (g is None)
+
+
 def test_sample_writer_holds_rows_while_database_is_away(tmp_path) -> None:
     """With the table unavailable the rows are held (never dropped) and written on recovery."""
     url = f"sqlite:///{tmp_path / 'away.sqlite'}"

@@ -1,5 +1,5 @@
 """The experts on the real simulation: racing laps without collisions, parking from in- and
-out-of-distribution starts without collisions; the NMPC worker never makes the tick wait."""
+out-of-distribution starts without collisions; the NMPC process never makes the tick wait."""
 
 from __future__ import annotations
 
@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from server.assist.params import AssistParams
-from server.control.parking_expert import NMPCWorker, ParkingExpert, scene_of
-from server.control.parking_nmpc import ParkingNMPC
+from server.control.nmpc_process import NMPCProcess
+from server.control.parking_expert import ParkingExpert, scene_of
 from server.control.pure_pursuit import pure_pursuit_steer
 from server.control.racing_expert import RacingExpert
 from server.control.route_planner import plan_route
 from server.sim.parking import ParkingTask
 from server.sim.racing import RacingTask
 from server.sim.simulation import Simulation
-from server.sim.vehicle import make_state
+from server.sim.vehicle import DEFAULT_PARAMS, make_state
 
 
 def test_pure_pursuit_steers_towards_the_target() -> None:
@@ -65,16 +65,30 @@ def test_parking_expert_parks_without_collision(kind: str, k: int) -> None:
     assert info.collisions == 0
 
 
-def test_nmpc_worker_drops_requests_while_it_solves() -> None:
-    nmpc = ParkingNMPC(scene_of(ParkingTask()), horizon=40, dt=0.25)
-    worker = NMPCWorker(nmpc)
+def test_nmpc_process_drops_requests_while_it_solves() -> None:
+    worker = NMPCProcess(scene_of(ParkingTask()), horizon=40, dt=0.25, params=DEFAULT_PARAMS)
     try:
         x0 = np.array([8.5, 3.5, 0.0, 0.0])
+        worker.wait_idle()  # the problem is built in the solver's process
         assert worker.submit(x0, 0.0, 0.0)
         assert not worker.submit(x0, 0.0, 0.0)  # busy: dropped, the caller goes on at once
-        worker.wait_idle(timeout=30.0)
-        assert worker.plan is not None and worker.plan.ok
+        worker.wait_idle()
+        plan = worker.latest()
+        assert plan is not None and plan.ok and plan.t0 == 0.0
         assert worker.solve_ms and worker.submit(x0, 0.0, 0.1)
-        worker.wait_idle(timeout=30.0)
+        worker.reset()  # a new trial while that solve runs: its plan must not be followed
+        assert worker.latest() is None
+        worker.wait_idle()
+        assert worker.latest() is None and len(worker.solve_ms) == 2
+        assert worker.submit(x0, 0.0, 0.0)
+        worker.wait_idle()
+        assert worker.latest() is not None
     finally:
         worker.close()
+    assert worker._proc.returncode == 0
+
+
+def test_nmpc_process_exits_when_its_parent_end_closes() -> None:
+    worker = NMPCProcess(scene_of(ParkingTask()), horizon=40, dt=0.25, params=DEFAULT_PARAMS)
+    worker._conn.close()  # as when the host process is killed
+    assert worker._proc.wait(timeout=30) == 0
