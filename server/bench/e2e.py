@@ -35,13 +35,13 @@ JS_LATENCIES = """() => {
     if (!s) continue;
     const p = poses.find((q) => q.seq >= s[0]);
     if (!p) continue;
-    out.push([tk, s[1] - tk, p.receivedAt - tk]);
+    out.push([tk, s[1] - tk, p.receivedAt - tk, p.serverT * 1000 - s[1]]);
   }
   return out;
 }"""
 
 
-def main(json_out: bool = False, presses: int = 80) -> dict:
+def main(json_out: bool = False, presses: int = 80, dpr: float | None = None) -> dict:
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -58,7 +58,7 @@ def main(json_out: bool = False, presses: int = 80) -> dict:
             with sync_playwright() as pw:
                 browser = launch_chromium(pw)
                 page = browser.new_page(viewport={"width": 640, "height": 400})
-                page.goto(f"{server.base}/p/{code}")
+                page.goto(f"{server.base}/p/{code}" + (f"?dpr={dpr}" if dpr else ""))
                 page.locator("#trial-start").click()
                 page.wait_for_function(
                     "window.psn.status && window.psn.status.phase === 'driving' && "
@@ -77,10 +77,17 @@ def main(json_out: bool = False, presses: int = 80) -> dict:
             server.stop()
     lat = lat[1:]  # the throttle press came before the first steering press
     to_send, to_pose = lat[:, 1], lat[:, 2]
+    # where the time goes: sent -> the server published the pose (socket, tick, scene update),
+    # then published -> received in the view's page (viser's stream, the page's main thread)
+    to_publish = lat[:, 3]
+    to_receive = to_pose - to_send - to_publish
     rows = [{"measure": name, "n": len(a), "p50_ms": round(float(np.percentile(a, 50)), 2),
              "p95_ms": round(float(np.percentile(a, 95)), 2),
              "max_ms": round(float(a.max()), 2)}
-            for name, a in (("key -> control sent", to_send), ("key -> pose received", to_pose))]
+            for name, a in (("key -> control sent", to_send),
+                            ("control sent -> pose published", to_publish),
+                            ("pose published -> received", to_receive),
+                            ("key -> pose received", to_pose))]
     summary = {"inputs": len(to_pose),
                "input_to_pose_ms_p50": round(float(np.percentile(to_pose, 50)), 2),
                "input_to_pose_ms_p95": round(float(np.percentile(to_pose, 95)), 2),

@@ -108,7 +108,13 @@ class ParticipantScene:
         scene, g = self.server.scene, self.geometry
         scene.set_up_direction("+z")
         scene.set_background_image(_sky_image(), format="png")
+        # No environment map: image-based lighting per pixel doubled the frame time of a
+        # software-rendered view (183 -> 83 ms per frame headless, 640 x 400), and a frame that
+        # takes long delays every pose the view receives. A hemisphere light gives the fill.
         scene.configure_default_lights(enabled=True, cast_shadow=False)
+        scene.configure_environment_map(hdri=None)
+        scene.add_light_hemisphere("/fill", sky_color=(235, 242, 255),
+                                   ground_color=(150, 145, 130), intensity=1.6)
         xmin, ymin, xmax, ymax = g.bounds
         if xmax <= xmin or ymax <= ymin:  # bounds not filled in: take them from the road
             pts = np.concatenate([np.concatenate(s) for s in g.road_strips])

@@ -136,7 +136,10 @@
     $("drive").hidden = false;
     document.querySelector("main").hidden = true;
     if (!view && state.view_url) {
-      view = PsnView.mount($("view"), state.view_url, { onPose: (p) => {
+      // ?dpr=0.5 renders the view at a fixed, lower resolution: for slow machines (and headless
+      // software rendering), where a full-resolution frame delays the stream it shows.
+      const dpr = Number(new URLSearchParams(location.search).get("dpr")) || null;
+      view = PsnView.mount($("view"), state.view_url, { dpr, onPose: (p) => {
         const poses = window.psn.poses;  // tagged with the control seq that produced them
         poses.push(p); if (poses.length > 4000) poses.splice(0, 1000);
       } });
