@@ -45,9 +45,10 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     from server.assist.policy import make_policy
     from server.sim.parking import ParkingTask
     from server.sim.simulation import Simulation
-    from server.study.runner import SWITCH_INTERVAL_S, warm_up
+    from server.study.runner import SWITCH_INTERVAL_S, lock_memory, warm_up
 
-    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the trial runner sets it
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the trial runner sets them
+    lock_memory()
     task = ParkingTask()
     sim = Simulation(task, seed=0)
     # blended: the NMPC runs in its process beside the tick exactly as under psn, and with the

@@ -27,6 +27,7 @@ import numpy as np
 from server.control.parking_nmpc import ParkingNMPC, ParkingScene, Plan
 
 ROOT = Path(__file__).resolve().parents[2]
+SOLVER_NICE = 5
 
 
 class NMPCProcess:
@@ -135,4 +136,7 @@ def _serve(conn: Connection) -> None:
 
 
 if __name__ == "__main__":
+    # Background work next to the tick: at equal priority the woken solver preempts the tick
+    # thread that just sent it a request (measured: 4-5 ms on one request in six).
+    os.nice(SOLVER_NICE)
     _serve(Connection(int(sys.argv[1])))

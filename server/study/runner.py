@@ -8,9 +8,11 @@ handed to a callback on another thread."""
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -101,6 +103,33 @@ class LiveStatus:
     watchdog: bool = False
 
 
+_MCL_ALL_ON_FAULT = 1 | 2 | 4  # MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT (Linux >= 4.4)
+_memory_locked: bool | None = None
+
+
+def lock_memory() -> bool:
+    """Keep this process's pages in RAM once touched (mlockall with MCL_ONFAULT: no page is
+    faulted in early, so resident memory does not grow). The kernel otherwise pages out library
+    code that a tick has not run for a while (here DAMON's `pageout` scheme does so
+    continuously), and the next tick that runs it waits for the disk: measured on the parking
+    bench, 100 major page faults a minute and ticks up to 66 ms late with an idle machine.
+    Needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK; without them it says so once and the
+    trial runs as before."""
+    global _memory_locked
+    if _memory_locked is None:
+        _memory_locked = False
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.mlockall(_MCL_ALL_ON_FAULT) == 0:
+                _memory_locked = True
+            else:
+                log.info("memory not locked (mlockall: %s): ticks may wait for page faults",
+                         os.strerror(ctypes.get_errno()))
+        except (OSError, AttributeError):
+            log.info("memory not locked: no mlockall on this platform")
+    return _memory_locked
+
+
 def warm_up(sim: Any, policy: Any, seed: int | None, options: dict[str, Any] | None) -> Any:
     """Reset the trial after one untimed, unrecorded tick, and return the reset's StepInfo.
 
@@ -142,9 +171,11 @@ class TrialRunner:
     # -- commands from other threads -------------------------------------------------------
     def start(self) -> None:
         # Hand the GIL back to the tick thread sooner than Python's default 5 ms when another
-        # thread (the NMPC solver's Python side, the viser server) holds it: measured on the
-        # 3-minute parking bench, 7 missed ticks become 1 and the worst lateness 35 -> 12 ms.
+        # thread (the viser server, the sample writer) holds it: measured on the 3-minute parking
+        # bench with the NMPC still in a thread, 7 missed ticks became 1 and the worst lateness
+        # 35 -> 12 ms.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
+        lock_memory()
         self._thread.start()
 
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
