@@ -13,6 +13,7 @@ import gc
 import logging
 import math
 import os
+import resource
 import sys
 import threading
 import time
@@ -113,11 +114,16 @@ def lock_memory() -> bool:
     code that a tick has not run for a while (here DAMON's `pageout` scheme does so
     continuously), and the next tick that runs it waits for the disk: measured on the parking
     bench, 100 major page faults a minute and ticks up to 66 ms late with an idle machine.
-    Needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK; without them it says so once and the
+    Only as root or with an unlimited RLIMIT_MEMLOCK: under a finite limit MCL_FUTURE would
+    make later allocations fail once the limit is reached. Otherwise it says so once and the
     trial runs as before."""
     global _memory_locked
     if _memory_locked is None:
         _memory_locked = False
+        soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+        if os.geteuid() != 0 and soft != resource.RLIM_INFINITY:
+            log.info("memory not locked (RLIMIT_MEMLOCK is finite): ticks may wait for page faults")
+            return False
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.mlockall(_MCL_ALL_ON_FAULT) == 0:
