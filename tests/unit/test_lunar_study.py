@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -38,3 +39,22 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path) -> None:
         study.main(seeds=0, episodes=4, workers=1, out=tmp_path)
     with pytest.raises(ValueError, match="unknown methods"):
         study.main(seeds=1, episodes=4, workers=1, out=tmp_path, methods=("psn", "copilot"))
+
+
+def test_welch_tests_compare_methods_over_seeds() -> None:
+    from scipy import stats as sps
+
+    from server.learners.lunar.plots import welch_tests
+
+    rng = np.random.default_rng(3)
+    rows = [{"method": m, "seed": s, "unassisted_return": base + rng.normal(0, 10),
+             "landing_rate": rng.uniform(), "assisted_return": rng.normal(), "crashes": s}
+            for m, base in (("psn", 150.0), ("none", 20.0), ("reddy", 0.0)) for s in range(4)]
+    r = pd.DataFrame(rows)
+    t = welch_tests(r)
+    row = t[(t.metric == "unassisted_return") & (t.a == "psn") & (t.b == "none")].iloc[0]
+    ref = sps.ttest_ind(r[r.method == "psn"].unassisted_return,
+                        r[r.method == "none"].unassisted_return, equal_var=False)
+    assert row.p == pytest.approx(ref.pvalue, rel=1e-10) and row.mean_diff > 100
+    assert set(t.metric) == {"unassisted_return", "landing_rate", "assisted_return", "crashes"}
+    assert len(t) == 4 * 3  # every metric x every pair of the three methods

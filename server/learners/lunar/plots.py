@@ -33,6 +33,17 @@ def summary_table(results: pd.DataFrame) -> pd.DataFrame:
     return table.loc[order]
 
 
+def welch_tests(results: pd.DataFrame) -> pd.DataFrame:
+    """Welch's t-test of every metric for every pair of methods over seeds (the analysis
+    package's implementation), Holm-corrected within a metric; `mean_diff` is a − b."""
+    from analysis.stats import pairwise_welch
+
+    cols = [m for m, _ in METRICS]
+    long = results.melt(id_vars=["method", "seed"], value_vars=cols, var_name="metric")
+    return pairwise_welch(long, group="method",
+                          groups=["psn", *[m for m in LABELS if m != "psn"]])
+
+
 def plot_results(results: pd.DataFrame, path: Path) -> None:
     fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.6))
     bars = [m for m in ("blended", "bragg", "reddy", "psn") if m in set(results.method)]
@@ -113,6 +124,8 @@ def plot_all(out: Path, episodes: int) -> None:
     if results.empty:
         raise ValueError(f"no results for {episodes} episodes in {out / 'results.csv'}")
     plot_results(results, out / "lunar_results.png")
+    if results.groupby("method").seed.nunique().min() >= 2:
+        welch_tests(results).to_csv(out / "tests.csv", index=False)
     curves = pd.read_csv(out / "curves.csv")
     plot_curves(curves[curves.episodes == episodes], out / "lunar_curves.png")
     heat = sorted(out.glob(f"phi_heatmap_seed*_ep{episodes}.npz"))

@@ -117,7 +117,12 @@ def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
     plots.plot_all(out, episodes)
     if not quiet:
         print(plots.summary_table(results).to_string())
-        print(f"\nwrote {out}/results.csv, curves.csv and lunar_*.png")
+        if (out / "tests.csv").exists():
+            tests = pd.read_csv(out / "tests.csv")
+            cols = ["metric", "a", "b", "n_a", "n_b", "mean_diff", "p", "p_holm", "stars"]
+            print("\nWelch's t-tests over seeds, PSN against each method (Holm within a metric):")
+            print(tests.loc[tests.a == "psn", cols].to_string(index=False))
+        print(f"\nwrote {out}/results.csv, curves.csv, tests.csv and lunar_*.png")
     return results
 
 
