@@ -1,5 +1,5 @@
 """`psnlab bench assist`: PSN decision time (racing beam search), NMPC solve time, and ticks
-missed over a parking trial run at real-time pace (60 Hz, the NMPC in its thread beside the tick).
+missed over a parking trial run at real-time pace (60 Hz, the NMPC in its process beside the tick).
 
 PSNLAB_BENCH_ASSIST_SECONDS shortens the real-time run (default 180 s, the paper's 3 minutes).
 ticks_missed counts ticks finished after their deadline (any cause, including the OS waking the
