@@ -117,9 +117,15 @@ def bench_db(json_out: JsonOpt = False) -> None:
 
 
 @bench_app.command("e2e")
-def bench_e2e(json_out: JsonOpt = False) -> None:
+def bench_e2e(
+    browser_nice: Annotated[int, typer.Option(
+        help="CPU priority of the browser below the server's (0: equal).")] = 10,
+    dpr: Annotated[float, typer.Option(
+        help="Fixed render resolution of the view (0: the page's own).")] = 0.0,
+    json_out: JsonOpt = False,
+) -> None:
     """Input-to-pose latency in a real browser."""
-    _call("server.bench.e2e", json_out=json_out)
+    _call("server.bench.e2e", json_out=json_out, browser_nice=browser_nice, dpr=dpr or None)
 
 
 @bench_app.command("load")

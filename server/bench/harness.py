@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -79,6 +80,13 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
                  "--disable-sync", "--no-first-run"]
 
 
-def launch_chromium(playwright):  # noqa: ANN001, ANN201 - playwright types
-    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                      args=CHROMIUM_ARGS)
+def launch_chromium(playwright, nice: int = 0):  # noqa: ANN001, ANN201 - playwright types
+    """`nice` > 0 runs the browser at a lower CPU priority than the server: in a study they are
+    on different machines, and here software WebGL would otherwise take the server's cores."""
+    exe = CHROMIUM
+    if nice:
+        wrapper = Path(tempfile.mkdtemp(prefix="psnlab-chromium-")) / "chromium"
+        wrapper.write_text(f'#!/bin/sh\nexec nice -n {int(nice)} {CHROMIUM} "$@"\n')
+        wrapper.chmod(0o755)
+        exe = str(wrapper)
+    return playwright.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS)

@@ -32,7 +32,7 @@
   var state = window.__psnView = {
     connected: false, connects: 0, batches: 0, poses: 0,
     pose: { x: NaN, y: NaN, yaw: NaN },
-    latest: null, // {x, y, yaw, seq, tick, serverT, receivedAt} of the newest tagged batch
+    latest: null, // {x, y, yaw, seq, tick, serverT, receivedAt, deliveredAt} of the newest batch
   };
   function emit(type, detail) {
     if (!embedder) return;
@@ -64,9 +64,24 @@
     state.latest = {
       x: state.pose.x, y: state.pose.y, yaw: state.pose.yaw, moved: moved,
       seq: tag[0], tick: tag[1], serverT: tag[2],
-      receivedAt: performance.timeOrigin + performance.now(),
+      receivedAt: data.psnAt || performance.timeOrigin + performance.now(),
+      deliveredAt: performance.timeOrigin + performance.now(),
     };
     emit("psn-pose", state.latest);
+  }
+
+  // The worker's own clock on each decoded batch (`psnAt`): when the browser had the pose off
+  // the network, before the page's main thread (busy rendering) gets round to it. viser's worker
+  // script is loaded by a small one that wraps its postMessage first.
+  function stamped(url, options) {
+    try {
+      var src = JSON.stringify(new URL(String(url), location.href).href);
+      var wrap = "var psnPost = self.postMessage.bind(self);" +
+        "self.postMessage = function (m, t) { if (m && m.type === 'message_batch') " +
+        "m.psnAt = performance.timeOrigin + performance.now(); return psnPost(m, t); };\n" +
+        (options && options.type === "module" ? "import(" + src + ");" : "importScripts(" + src + ");");
+      return URL.createObjectURL(new Blob([wrap], { type: "text/javascript" }));
+    } catch (e) { return url; }
   }
 
   // viser's WebSocket lives in a Worker that posts decoded batches to the page through
@@ -77,7 +92,7 @@
   }
   if (NativeWorker && desc && desc.get && desc.set) {
     var HookedWorker = function (url, options) {
-      var w = new NativeWorker(url, options);
+      var w = new NativeWorker(stamped(url, options), options);
       Object.defineProperty(w, "onmessage", {
         configurable: true,
         get: function () { return desc.get.call(w); },
