@@ -6,7 +6,7 @@ from alembic import context
 
 from server.config import get_settings
 from server.storage.db import engine_for
-from server.storage.models import Base
+from server.storage.models import Base, schema_comparison_filter
 
 config = context.config
 url = config.attributes.get("url") or get_settings().database_url
@@ -17,6 +17,7 @@ with engine_for(url).connect() as connection:
         target_metadata=Base.metadata,
         render_as_batch=connection.dialect.name == "sqlite",  # SQLite alters by copying tables
         compare_type=True,
+        include_object=schema_comparison_filter(connection.dialect.name),
     )
     with context.begin_transaction():
         context.run_migrations()

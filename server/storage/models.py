@@ -4,6 +4,7 @@ migrations in `migrations/`; a test fails when the two drift apart."""
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import (
@@ -130,7 +131,10 @@ class Trial(Base):
 
 
 class Sample(Base):
-    """One simulation tick. The volume of the database: written in batches (SampleWriter)."""
+    """One simulation tick. The volume of the database: written in batches (SampleWriter).
+
+    On PostgreSQL the foreign key to trials is enforced per statement by triggers, not per row
+    (migration 0002: the per-row check halved the writer's throughput)."""
 
     __tablename__ = "samples"
     trial_id: Mapped[int] = mapped_column(
@@ -208,3 +212,19 @@ class ZpdArtifact(Base):
     provenance: Mapped[dict[str, Any]] = mapped_column(JSON)
     study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+
+SAMPLES_TRIAL_FK = "fk_samples_trial_id_trials"
+
+
+def schema_comparison_filter(dialect: str) -> Callable[..., bool]:
+    """Alembic autogenerate's `include_object` for a database of `dialect`: everything, except
+    that on PostgreSQL the samples -> trials foreign key is enforced by triggers (migration
+    0002), so its absence there is no drift."""
+
+    def include(obj: Any, name: str | None, type_: str, reflected: bool, compare_to: Any) -> bool:
+        return not (dialect == "postgresql" and type_ == "foreign_key_constraint"
+                    and name == SAMPLES_TRIAL_FK)
+
+    return include

@@ -8,7 +8,15 @@ from alembic.migration import MigrationContext
 from sqlalchemy import func, inspect, select, text
 
 from server.storage import db, repo
-from server.storage.models import SAMPLE_COLUMNS, Base, Event, Participant, Sample, Trial
+from server.storage.models import (
+    SAMPLE_COLUMNS,
+    Base,
+    Event,
+    Participant,
+    Sample,
+    Trial,
+    schema_comparison_filter,
+)
 from server.storage.samples import SampleWriter, write_rows
 from server.study.protocol import load_protocol
 
@@ -31,7 +39,9 @@ def test_migrations_round_trip(db_url: str) -> None:
 def test_models_match_migrations(db_url: str) -> None:
     """Alembic's autogenerate finds no difference between the models and the migrated schema."""
     with _engine(db_url).connect() as conn:
-        ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+        ctx = MigrationContext.configure(conn, opts={
+            "compare_type": True,
+            "include_object": schema_comparison_filter(conn.dialect.name)})
         diff = compare_metadata(ctx, Base.metadata)
     assert diff == []
 
@@ -113,6 +123,29 @@ def test_written_samples_read_back_exactly_with_nulls_and_nan(db_url: str) -> No
                 assert g is None if db_url.startswith("sqlite") else g != g
             else:
                 assert g == w and (w is None) == (g is None)
+
+
+def test_samples_belong_to_a_trial_and_go_with_it(db_url: str) -> None:
+    """The samples -> trials rule on both engines (PostgreSQL: checked per statement by
+    migration 0002's triggers; SQLite: its foreign key): a batch for a trial that does not
+    exist is refused whole, and deleting a trial deletes its samples."""
+    keep, gone = _study_with_trial(db_url), _study_with_trial(db_url)
+    eng = _engine(db_url)
+    write_rows(eng, _rows(keep, 0, 50))
+    write_rows(eng, _rows(gone, 0, 50))
+    with pytest.raises(Exception, match="(?i)foreign key|does not exist"):
+        write_rows(eng, _rows(keep, 50, 10) + _rows(987654, 0, 10))
+    with eng.begin() as c:
+        counts = dict(c.execute(text("select trial_id, count(*) from samples "
+                                     "where trial_id in (:a, :b) group by trial_id"),
+                                {"a": keep, "b": gone}).all())
+        assert counts == {keep: 50, gone: 50}  # the refused batch left nothing behind
+        c.execute(text("delete from trials where id = :b"), {"b": gone})
+    with eng.connect() as c:
+        left = dict(c.execute(text("select trial_id, count(*) from samples "
+                                   "where trial_id in (:a, :b) group by trial_id"),
+                              {"a": keep, "b": gone}).all())
+    assert left == {keep: 50}
 
 
 def test_sample_writer_holds_rows_while_database_is_away(tmp_path) -> None:
