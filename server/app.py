@@ -17,6 +17,7 @@ from server.logs import setup_logging
 from server.storage import db
 from server.study import engine
 from server.study.live import Live
+from server.study.runner import lock_memory
 
 log = logging.getLogger("psnlab")
 
@@ -43,6 +44,7 @@ def create_app(with_view: bool | None = None) -> FastAPI:
         if n:
             log.warning("marked %d trials interrupted after a restart", n)
         app.state.live = Live(settings, with_view=with_view)
+        lock_memory()  # the app relays every control and view frame: no page-fault stalls
         yield
         app.state.live.shutdown()
 
