@@ -54,13 +54,20 @@ class ParticipantHost:
         """Build the policy (raises if it cannot start) and start the runner."""
         from server.assist.policy import make_policy
 
+        if cfg.time_scale > 1:
+            # Faster than real time (bot sessions only) a solve's wall-clock time is k times
+            # longer in simulated time than the parking expert is built for, and its plans go
+            # stale (blended bots: 0 of 6 parked at k = 4). Solve in the tick instead: the
+            # simulated clock then waits for the plan.
+            params = {**(params or {}), "nmpc_sync": True}
         policy = make_policy(mode, self.sim.task, params)
-        # One decision before the clock starts: compiles the kernels (numba) and fills caches
-        # in a fresh process, so that the first ticks are not late. The runner resets both.
-        policy.reset(self.sim)
-        policy.act(self.sim, np.zeros(3))
-        self.runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene)
-        self.runner.start()
+        runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene)
+        try:
+            runner.start()  # warms the policy up first (runner.warm_up): may raise
+        except Exception:
+            policy.close()
+            raise
+        self.runner = runner
 
     def _ended(self, result: TrialResult) -> None:
         """On the runner's thread: flush the samples, compute the metrics, report."""

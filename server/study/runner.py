@@ -173,6 +173,7 @@ class TrialRunner:
         n = int(cfg.time_limit_s * cfg.tick_hz) + 2
         self._rec = np.zeros((n, 12), dtype=np.float64)  # t, x, y, yaw, vx, vy, steer..brake
         self._n = 0
+        self._info: Any = None  # the trial's first StepInfo, from start()
 
     # -- commands from other threads -------------------------------------------------------
     def start(self) -> None:
@@ -182,6 +183,8 @@ class TrialRunner:
         # 35 -> 12 ms.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         lock_memory()
+        # Here, not on the trial's thread: a policy that cannot act fails the start, clearly.
+        self._info = warm_up(self.sim, self.policy, self.cfg.trial_id, self.cfg.reset_options)
         self._thread.start()
 
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
@@ -221,7 +224,7 @@ class TrialRunner:
         cfg = self.cfg
         period = 1.0 / (cfg.tick_hz * cfg.time_scale)
         dt = 1.0 / cfg.tick_hz
-        info = warm_up(self.sim, self.policy, cfg.trial_id, cfg.reset_options)
+        info = self._info
         end_reason, status = "error", "interrupted"
         try:
             self._countdown(info.state, period)

@@ -104,3 +104,27 @@ def test_psnlab_simulate_and_power_end_to_end(tmp_path: Path) -> None:
                          text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "practice_collisions" in res.stdout and (out / "power.csv").exists()
+
+
+def test_assisted_parking_bots_park_at_a_bot_time_scale(configured: str, tmp_path: Path) -> None:
+    """Faster than real time the parking expert's NMPC must not fall behind the simulated clock:
+    with it solving beside the tick at k = 4, blended bots parked in 0 of 6 trials; solving in
+    the tick (host.start_trial), the expert's 80 % share parks them."""
+    protocol = ROOT / "tests" / "data" / "bots_parking_assisted.yaml"
+    study_id, task, people, n_trials = simulate.create(protocol, 2, seed=3)
+    assert task == "parking" and n_trials == 2
+    server = LiveServer(configured, tmp_path / "server.log").start()
+    try:
+        results = asyncio.run(simulate.run_bots(server.base, people, 2, 3, 4.0,
+                                                lambda c, m: None))
+    finally:
+        server.stop()
+    assert not [r for r in results if isinstance(r, BaseException)], results
+    with sa.create_engine(configured).connect() as c:
+        rows = c.execute(sa.text(
+            "select t.end_reason, t.metrics from trials t join participants p on "
+            "p.id = t.participant_id where p.study_id = :s"), {"s": study_id}).all()
+    assert len(rows) == 4
+    outcomes = [(r.end_reason, json.loads(r.metrics) if isinstance(r.metrics, str) else r.metrics)
+                for r in rows]
+    assert all(reason == "finished" and m["success"] for reason, m in outcomes), outcomes
