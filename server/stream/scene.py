@@ -93,6 +93,10 @@ class ParticipantScene:
         server.initial_camera.up = (0.0, 0.0, 1.0)
         server.initial_camera.fov = p.fov_rad
         server.initial_camera.far = 2000.0
+        # Nothing comes nearer the chase camera than half a metre; viser's default 0.01 m near
+        # plane left so little depth precision that the grass 5 cm under the road won through it
+        # a few tens of metres ahead (software WebGL, screenshot looked at).
+        server.initial_camera.near = 0.5
         with server.atomic():
             self.world = server.scene.add_frame(WORLD_NODE, show_axes=False)
             self._build_world()
