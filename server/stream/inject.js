@@ -72,15 +72,24 @@
 
   // The worker's own clock on each decoded batch (`psnAt`): when the browser had the pose off
   // the network, before the page's main thread (busy rendering) gets round to it. viser's worker
-  // script is loaded by a small one that wraps its postMessage first.
+  // script is loaded by a small one that wraps its postMessage first. It must load viser's
+  // synchronously: the page posts to the worker at once, and a message that arrives before
+  // viser's handler is set is dropped (a dynamic import() lost it about one load in ten, and
+  // the view never connected). So static imports for a module worker, importScripts otherwise.
+  function blobUrl(code) {
+    return URL.createObjectURL(new Blob([code], { type: "text/javascript" }));
+  }
   function stamped(url, options) {
     try {
       var src = JSON.stringify(new URL(String(url), location.href).href);
       var wrap = "var psnPost = self.postMessage.bind(self);" +
         "self.postMessage = function (m, t) { if (m && m.type === 'message_batch') " +
-        "m.psnAt = performance.timeOrigin + performance.now(); return psnPost(m, t); };\n" +
-        (options && options.type === "module" ? "import(" + src + ");" : "importScripts(" + src + ");");
-      return URL.createObjectURL(new Blob([wrap], { type: "text/javascript" }));
+        "m.psnAt = performance.timeOrigin + performance.now(); return psnPost(m, t); };\n";
+      if (options && options.type === "module") {
+        // Static imports run in order, both before the worker takes its first message.
+        return blobUrl("import " + JSON.stringify(blobUrl(wrap)) + ";\nimport " + src + ";\n");
+      }
+      return blobUrl(wrap + "importScripts(" + src + ");\n");
     } catch (e) { return url; }
   }
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi import FastAPI
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 from PIL import Image
 from playwright.sync_api import Browser, BrowserContext, Page
@@ -21,7 +21,7 @@ from playwright.sync_api import Browser, BrowserContext, Page
 from server.control.pure_pursuit import pure_pursuit_steer
 from server.sim import Simulation, make_task
 from server.stream.probe import LiveApp
-from server.stream.proxy import make_view_router
+from server.stream.proxy import INJECT_JS, make_view_router
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
 
@@ -95,6 +95,17 @@ def stack() -> Iterator[tuple[Driver, LiveApp]]:
     def view_test() -> FileResponse:
         return FileResponse(WEB / "participant" / "view-test.html")
 
+    @app.get("/worker-test")
+    def worker_test() -> HTMLResponse:  # a page with only the script the proxy injects
+        return HTMLResponse(f"<!doctype html><html><head><script>{INJECT_JS}</script></head>"
+                            "<body></body></html>")
+
+    @app.get("/echo-worker.js")
+    def echo_worker() -> Response:  # answers each message with a batch, as viser's worker does
+        return Response("self.onmessage = (e) => self.postMessage("
+                        "{type: 'message_batch', messages: [], echo: e.data});",
+                        media_type="text/javascript")
+
     with LiveApp(app) as live:
         yield driver, live
     driver.stop()
@@ -112,6 +123,7 @@ def _open_view(context: BrowserContext, live: LiveApp, query: str = "") -> Page:
     page = context.new_page()
     page.goto(f"{live.url}/view-test?token=tok{query}")
     page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
+    assert page.evaluate("window.psnView.reloads()") == 0  # it connected the first time
     return page
 
 
@@ -280,3 +292,27 @@ def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserCo
     finally:
         driver.ports.pop("park", None)
         host.stop()
+
+
+@pytest.mark.parametrize("kind", ["module", "classic"])
+def test_the_hooked_worker_gets_its_first_message(stack: tuple[Driver, LiveApp],
+                                                  context: BrowserContext, kind: str) -> None:
+    """viser's page posts to its worker the moment it creates it. Our hook loads viser's worker
+    script from a small one of its own; a message sent before viser's handler is set would be
+    lost, and the view would never connect (it was, about one load in ten). And each batch the
+    worker posts carries the worker's receipt time."""
+    _driver, live = stack
+    page = context.new_page()
+    try:
+        page.goto(f"{live.url}/worker-test")
+        reply = page.evaluate("""(kind) => new Promise((resolve) => {
+            const w = new Worker("/echo-worker.js", kind === "module" ? {type: "module"} : {});
+            w.onmessage = (e) => resolve(e.data);
+            w.postMessage("hello");
+            setTimeout(() => resolve(null), 5000);
+        })""", kind)
+        assert reply is not None, "the worker's first message was lost"
+        assert reply["echo"] == "hello"
+        assert reply["psnAt"] > page.evaluate("performance.timeOrigin")  # stamped in the worker
+    finally:
+        page.close()
