@@ -181,9 +181,12 @@ def plot_zpd(
 def zpd_train(
     study: Annotated[int, typer.Option(help="Study id with calibration trials.")],
     task: Annotated[str, typer.Option(help="racing | parking")],
+    export_default: Annotated[bool, typer.Option(
+        help="Also write it as the default shipped in server/assist/data/.")] = False,
 ) -> None:
     """Train a phi_zpd estimator from recorded trials and store it, versioned, in the database."""
-    _call("server.assist.train", "train_from_study", study_id=study, task=task)
+    _call("server.assist.train", "train_from_study", study_id=study, task=task,
+          export_default=export_default)
 
 
 @app.command()

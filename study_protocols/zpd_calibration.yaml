@@ -1,6 +1,7 @@
 # Calibration data for the phi_zpd estimators (paper, Section 6): novices drive assisted
 # (alpha = 0.8) and unassisted trials in random order. The paper used 50 racing demonstrations,
-# and 17 drivers x 4 trials x 8 spots for parking; run this protocol once per task option.
+# and 17 drivers x 4 trials x 8 spots for parking (zpd_calibration_parking.yaml).
+# Then: psnlab zpd train --study ID --task racing [--export-default]
 name: Learnability calibration (racing)
 version: 1
 task: racing

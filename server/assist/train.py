@@ -16,6 +16,7 @@ Trials under `none` give rho_ua; under `blended` or `psn`, rho_sa."""
 from __future__ import annotations
 
 import datetime as dt
+import json
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from server.assist.zpd import LinearZPD, TableZPD, ZPDEstimator
+from server.assist.zpd import LinearZPD, TableZPD, ZPDEstimator, default_path
 
 WINDOW_S = 5.0
 COLLISION_PENALTY_M = 100.0
@@ -175,9 +176,21 @@ def trials_frame(trials: list[Any]) -> pd.DataFrame:
                          "metrics": [t.metrics for t in trials]})
 
 
-def train_from_study(study_id: int, task: str) -> int:
-    """`psnlab zpd train`: fit on a study's calibration trials, store the next version."""
+def write_default(task: str, est: ZPDEstimator, provenance: dict[str, Any]) -> Path:
+    """Write `est` as the estimator shipped in the repository for `task` (zpd.default_path)."""
+    path = default_path(task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"estimator": est.to_dict(), "provenance": provenance},
+                               default=lambda o: float(o) if isinstance(o, np.floating)
+                               else str(o)))
+    return path
+
+
+def train_from_study(study_id: int, task: str, export_default: bool = False) -> int:
+    """`psnlab zpd train`: fit on a study's calibration trials, store the next version (and,
+    with `export_default`, ship it as the repository's default for the task)."""
     from server.storage import db, repo
+    from server.storage.models import Study
 
     if task not in ("racing", "parking"):
         raise ValueError(f"unknown task {task!r}: use racing or parking")
@@ -186,9 +199,15 @@ def train_from_study(study_id: int, task: str) -> int:
         tf = trials_frame(trials)
         samples = repo.samples_frame(session, [int(t) for t in tf["trial_id"]])
         est, prov = train_from_frames(task, tf, samples)
-        version = repo.save_zpd_artifact(session, task, est.kind, est.to_dict(),
-                                         {**prov, "study_id": study_id}, study_id=study_id)
+        prov = {**prov, "study_id": study_id}
+        version = repo.save_zpd_artifact(session, task, est.kind, est.to_dict(), prov,
+                                         study_id=study_id)
+        study = session.get(Study, study_id)
+        source = f"study {study_id} ({study.name if study else '?'}), `psnlab zpd train`"
     print(f"stored phi_zpd estimator for {task}: version {version} ({est.kind}, "
           f"{prov['n_assisted_states']} assisted / {prov['n_unassisted_states']} unassisted "
           f"states from {len(prov['trials'])} trials)")
+    if export_default:
+        path = write_default(task, est, {**prov, "source": source, "version": version})
+        print(f"wrote the shipped default {path}")
     return version

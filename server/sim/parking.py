@@ -37,6 +37,7 @@ SIDEWALK = 3.0
 APPROACH_X = -45.0
 LANE1_Y = PARKING_LANE + LANE / 2  # 4.15
 TIME_LIMIT = 90.0  # [s]
+N_CANDIDATES = 8  # the paper's B: candidate start-of-parking states (Section 5.2)
 ZONE = (-8.0, 16.0, 6.5)  # parking zone: x_min, x_max, y_max
 
 
@@ -177,8 +178,8 @@ class ParkingTask:
             kind = opts.get("start", self.start)
             if kind == "candidate":
                 k = int(opts.get("index", 0))
-                if not 0 <= k < 8:
-                    raise ValueError("candidate index must be in 0..7")
+                if not 0 <= k < N_CANDIDATES:
+                    raise ValueError(f"candidate index must be in 0..{N_CANDIDATES - 1}")
                 state = self.parking_start_candidates[k].copy()
             else:
                 state = self._start(kind, rng)

@@ -17,7 +17,7 @@ from server.config import Settings
 from server.storage import db
 from server.storage.models import Participant
 from server.storage.samples import SampleWriter
-from server.study import engine
+from server.study import engine, plan
 from server.study.host import EndSummary, ParticipantHost, RemoteHost
 from server.study.runner import RunnerConfig
 
@@ -157,7 +157,7 @@ class Live:
             ctx = engine.context(session, session.get(Participant, participant_id))
             trial = engine.start_trial(session, ctx)
             trial_id = trial.id
-            options = None if spec.start_variant == "default" else {"start": spec.start_variant}
+            options = plan.reset_options(spec)
             cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
                                countdown_s=proto.trial.countdown_s,
                                tick_hz=self.settings.tick_hz,

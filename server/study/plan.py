@@ -6,9 +6,11 @@ server can always tell a returning participant where they are from `current_step
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from server.sim.parking import N_CANDIDATES
 from server.study.protocol import Protocol
 
 PRE_STEPS = ("consent", "instructions", "controls")
@@ -38,6 +40,16 @@ def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialS
         for k, mode in enumerate(modes):
             specs.append(TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start))
     return specs
+
+
+def reset_options(spec: TrialSpec) -> dict[str, Any] | None:
+    """The simulation's reset options for a trial. `candidates` (parking calibration): the
+    phase's trials start from the B start-of-parking states in turn."""
+    if spec.start_variant == "default":
+        return None
+    if spec.start_variant == "candidates":
+        return {"start": "candidate", "index": spec.phase_index % N_CANDIDATES}
+    return {"start": spec.start_variant}
 
 
 def steps(protocol: Protocol) -> list[str]:

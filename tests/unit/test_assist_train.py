@@ -86,3 +86,20 @@ def test_training_needs_both_conditions(sqlite_url: str) -> None:
         train.train_from_frames("racing", trials, pd.DataFrame())
     with pytest.raises(ValueError):
         train.train_from_study(1, "chess")
+
+
+def test_export_writes_the_shipped_default(calibration_study: int, tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """`zpd train --export-default`: the estimator becomes the task's default, read back by
+    `zpd.load_default` with the study named as its source."""
+    monkeypatch.setattr(zpd, "DATA_DIR", tmp_path)
+    version = train.train_from_study(calibration_study, "racing", export_default=True)
+    shipped = zpd.load_default("racing")
+    with db.session_scope() as s:
+        art = repo.load_zpd_artifact(s, "racing", version=version)
+        stored = zpd.from_dict(art.params)
+    states = np.zeros((4, 7))
+    states[:, 0], states[:, 3] = [60.0, 140.0, 200.0, 280.0], 20.0
+    assert np.allclose(shipped(states), stored(states))
+    text = (tmp_path / "zpd_racing.json").read_text()
+    assert f"study {calibration_study}" in text

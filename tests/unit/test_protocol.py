@@ -8,13 +8,14 @@ from pathlib import Path
 import pytest
 
 from server.study.assignment import condition_for, permuted_blocks
-from server.study.plan import steps, trial_plan
+from server.study.plan import reset_options, steps, trial_plan
 from server.study.protocol import ProtocolError, load_protocol, parse_protocol
 
 PROTOCOLS = Path(__file__).resolve().parents[2] / "study_protocols"
 
 
-@pytest.mark.parametrize("name", ["racing", "parking", "zpd_calibration", "demo"])
+@pytest.mark.parametrize("name", ["racing", "parking", "zpd_calibration",
+                                  "zpd_calibration_parking", "demo"])
 def test_shipped_protocols_are_valid(name: str) -> None:
     protocol, text = load_protocol(PROTOCOLS / f"{name}.yaml")
     assert text.startswith("#") and protocol.n_trials() >= 3
@@ -40,6 +41,24 @@ def test_calibration_mix_is_shuffled_per_seed() -> None:
     orders = {tuple(t.assistance for t in trial_plan(cal, "blended", seed)) for seed in range(20)}
     assert len(orders) > 1
     assert all(Counter(o) == {"blended": 2, "none": 2} for o in orders)
+
+
+def test_parking_calibration_starts_from_every_candidate_once() -> None:
+    """`start: candidates`: the phase's trials start from the B = 8 start-of-parking states in
+    turn, which the parking task accepts; other variants pass through unchanged."""
+    from server.sim.parking import ParkingTask
+
+    cal, _ = load_protocol(PROTOCOLS / "zpd_calibration_parking.yaml")
+    plan = trial_plan(cal, "blended", seed=4)
+    options = [reset_options(t) for t in plan]
+    assert [o["index"] for o in options] == list(range(8))
+    assert Counter(t.assistance for t in plan) == {"blended": 4, "none": 4}
+    task = ParkingTask()
+    state, _ = task.initial_state(None, options[5])  # type: ignore[arg-type]
+    assert state.tolist() == task.parking_start_candidates[5].tolist()
+    parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
+    assert {str(reset_options(t)) for t in trial_plan(parking, "psn")} == {
+        "{'start': 'in_distribution'}", "{'start': 'out_of_distribution'}"}
 
 
 def test_steps_cover_the_whole_way() -> None:

@@ -1,0 +1,22 @@
+# Calibration data for the parking phi_zpd table (paper, Section 6): each driver makes 8
+# attempts, one from each of the B = 8 start-of-parking states (start: candidates), half of them
+# assisted (alpha = 0.8) and half alone, in random order. The paper had 17 drivers x 4 trials x
+# 8 spots. Then: psnlab zpd train --study ID --task parking [--export-default]
+name: Learnability calibration (parking)
+version: 1
+task: parking
+conditions: [blended]
+texts:
+  consent: |
+    You are invited to help calibrate a driving simulator. You will make 8 parking attempts,
+    some with help from an assistant. We record your driving inputs and the car's motion under a
+    pseudonymous code; no name or contact detail is stored. You may stop at any time.
+  instructions: |
+    The car stands beside the gap. Reverse into the marked spot between the two parked cars,
+    as quickly as you can and without touching them or the curb. Hold brake to reverse.
+phases:
+  - {name: calibration, trials: 8, mix: {blended: 4, none: 4}, start: candidates}
+trial: {time_limit_s: 60, countdown_s: 3, laps: 1}
+assist:
+  blended: {alpha: 0.8}
+questionnaire: []
