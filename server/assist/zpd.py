@@ -393,7 +393,7 @@ def default_path(task: str) -> Path:
 
 
 def load_default(task: str) -> ZPDEstimator:
-    """The estimator shipped in the repository for `task` (see server/assist/make_defaults.py)."""
+    """The estimator shipped in the repository for `task` (`psnlab zpd train --export-default`)."""
     p = default_path(task)
     if not p.exists():
         raise FileNotFoundError(f"no default phi_zpd estimator for task {task!r} at {p}")

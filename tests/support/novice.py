@@ -1,7 +1,8 @@
-"""A noisy scripted novice: the perturbed expert that stands in for a learner until synthetic
-novices exist. It drives the expert's own controller, perturbed the way beginners err: it
-over-drives (racing: `overspeed` times the expert's speed), steers with a gain error and an
-Ornstein-Uhlenbeck wobble, and reacts late (a first-order lag on its inputs)."""
+"""A noisy scripted novice for in-process closed-loop tests: a perturbed expert that does not
+learn (the learning drivers are server/learners/). It drives the expert's own controller,
+perturbed the way beginners err: it over-drives (racing: `overspeed` times the expert's speed),
+steers with a gain error and an Ornstein-Uhlenbeck wobble, and reacts late (a first-order lag
+on its inputs)."""
 
 from __future__ import annotations
 
