@@ -202,8 +202,8 @@ def train_from_study(study_id: int, task: str, export_default: bool = False) -> 
         prov = {**prov, "study_id": study_id}
         version = repo.save_zpd_artifact(session, task, est.kind, est.to_dict(), prov,
                                          study_id=study_id)
-        study = session.get(Study, study_id)
-        source = f"study {study_id} ({study.name if study else '?'}), `psnlab zpd train`"
+        # trials were found, so the study exists
+        source = f"study {study_id} ({session.get(Study, study_id).name}), `psnlab zpd train`"
     print(f"stored phi_zpd estimator for {task}: version {version} ({est.kind}, "
           f"{prov['n_assisted_states']} assisted / {prov['n_unassisted_states']} unassisted "
           f"states from {len(prov['trials'])} trials)")

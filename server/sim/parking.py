@@ -37,7 +37,11 @@ SIDEWALK = 3.0
 APPROACH_X = -45.0
 LANE1_Y = PARKING_LANE + LANE / 2  # 4.15
 TIME_LIMIT = 90.0  # [s]
-N_CANDIDATES = 8  # the paper's B: candidate start-of-parking states (Section 5.2)
+# The paper's B = 8 candidate start-of-parking states (Section 5.2): two distances from the
+# parked cars, four positions from beside the front car to just past the gap.
+CANDIDATE_Y = (3.5, 4.3)
+CANDIDATE_X = (3.5, 6.0, 8.5, 11.0)
+N_CANDIDATES = len(CANDIDATE_Y) * len(CANDIDATE_X)
 ZONE = (-8.0, 16.0, 6.5)  # parking zone: x_min, x_max, y_max
 
 
@@ -157,8 +161,8 @@ class ParkingTask:
         """The B = 8 candidate start-of-parking states (8, 7): stopped, parallel to the curb,
         beside the front car or just past the gap, at two distances from the parked cars."""
         out = []
-        for y in (3.5, 4.3):
-            for x in (3.5, 6.0, 8.5, 11.0):
+        for y in CANDIDATE_Y:
+            for x in CANDIDATE_X:
                 s = np.zeros(STATE_DIM)
                 s[X], s[Y] = x, y
                 out.append(s)

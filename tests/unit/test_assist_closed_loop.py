@@ -4,6 +4,7 @@ alone (`none`), over several seeded runs on the real simulation with the shipped
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.assist.params import AssistParams
 from server.assist.policy import make_policy
@@ -52,6 +53,6 @@ def test_assistance_reduces_the_novices_collisions() -> None:
     for mode in ("blended", "psn_full_alpha"):
         assert all(c < n for c, n in zip(counts[mode], none, strict=True)), (mode, counts)
     assert sum(counts["psn"]) < sum(none), counts
-    assert all(a == 0.8 for _, a in runs["psn_full_alpha"])
+    assert all(a == pytest.approx(0.8) for _, a in runs["psn_full_alpha"])
     assert all(a < 0.8 for _, a in runs["psn"])  # the adaptive alpha did give way
     print("collisions per seed:", counts)

@@ -57,8 +57,8 @@ def test_parking_calibration_starts_from_every_candidate_once() -> None:
     state, _ = task.initial_state(None, options[5])  # type: ignore[arg-type]
     assert state.tolist() == task.parking_start_candidates[5].tolist()
     parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
-    assert {str(reset_options(t)) for t in trial_plan(parking, "psn")} == {
-        "{'start': 'in_distribution'}", "{'start': 'out_of_distribution'}"}
+    assert {tuple(reset_options(t).items()) for t in trial_plan(parking, "psn")} == {
+        (("start", "in_distribution"),), (("start", "out_of_distribution"),)}
 
 
 def test_steps_cover_the_whole_way() -> None:
