@@ -1,7 +1,8 @@
-# Calibration data for the parking phi_zpd table (paper, Section 6): each driver makes 8
-# attempts, one from each of the B = 8 start-of-parking states (start: candidates), half of them
-# assisted (alpha = 0.8) and half alone, in random order. The paper had 17 drivers x 4 trials x
-# 8 spots. Then: psnlab zpd train --study ID --task parking [--export-default]
+# Calibration data for the parking phi_zpd table (paper, Section 5.2): each driver makes 8
+# attempts, each from its own cell of the discretised approach region (start: candidates; 18
+# cells of 1.5 m x 0.4 m beside the front parked car, drawn per driver), half of them assisted
+# (alpha = 0.8) and half alone, in random order. The paper had 17 drivers x 4 trials x 8 spots.
+# Then: psnlab zpd train --study ID --task parking [--export-default]
 name: Learnability calibration (parking)
 version: 1
 task: parking

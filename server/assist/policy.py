@@ -15,6 +15,7 @@ import numpy as np
 
 from server.assist.blending import blend_continuous
 from server.assist.params import AssistParams
+from server.assist.psn_core import BeamRecord
 from server.assist.zpd import ZPDEstimator, from_dict, load_default
 from server.sim.vehicle import clamp_control
 
@@ -26,6 +27,7 @@ class Decision:
     phi_zpd: float  # learnability of the current state (nan without an estimator)
     candidate: int | None = None  # beam candidate the planner chose (psn)
     goal: tuple[float, float] | None = None  # where the expert steers towards
+    beam: BeamRecord | None = None  # set on the tick of a new PSN beam search, else None
 
 
 class Expert(Protocol):

@@ -115,26 +115,21 @@ def parking_dataset(trials: pd.DataFrame, samples: pd.DataFrame
     return np.array(xs), np.array(rs), np.array(xu), np.array(ru)
 
 
-def parking_grid(task: Any = None) -> TableZPD:
-    """The discretised approach-state table: one cell per start-of-parking candidate (edges
-    half-way between their x and y), open-ended outer cells, the parking lane below them, and
-    three heading bins (approach angle)."""
-    if task is None:
-        from server.sim.parking import ParkingTask
+def parking_grid() -> TableZPD:
+    """The discretised approach region as a table: one cell per start-of-parking candidate
+    (`server/sim/parking.py`: 1.5 m along the street by 0.4 m across), and open-ended cells
+    around them, so that every approach state has an estimate (the nearest cell with data in
+    both conditions). Heading is not binned: every candidate is parallel to the curb."""
+    from server.sim import parking
 
-        task = ParkingTask()
-    c = np.asarray(task.parking_start_candidates, float)
+    def edges(centres: tuple[float, ...], step: float, lo: float, hi: float) -> np.ndarray:
+        c = np.asarray(centres, float)
+        inner = np.concatenate([c - step / 2, [c[-1] + step / 2]])
+        return np.concatenate([[lo], inner, [hi]])
 
-    def edges(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
-        u = np.unique(np.round(v, 6))
-        mid = (u[1:] + u[:-1]) / 2 if len(u) > 1 else np.array([])
-        step = float(np.diff(u).mean()) if len(u) > 1 else 2.0
-        return np.unique(np.concatenate([[lo], [u[0] - step / 2], mid, [u[-1] + step / 2], [hi]]))
-
-    ex = edges(c[:, 0], -60.0, 60.0)
-    ey = edges(c[:, 1], -5.0, 25.0)
-    eyaw = np.array([-np.pi, -0.15, 0.15, np.pi])
-    return TableZPD([ex, ey, eyaw], (0, 1, 2))
+    ex = edges(parking.CANDIDATE_X, parking.CELL_X, -60.0, 60.0)
+    ey = edges(parking.CANDIDATE_Y, parking.CELL_Y, -5.0, 25.0)
+    return TableZPD([ex, ey], (0, 1))
 
 
 def fit_estimator(task: str, sa: np.ndarray, rsa: np.ndarray, ua: np.ndarray, rua: np.ndarray,

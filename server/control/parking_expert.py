@@ -25,7 +25,7 @@ K_HEADING = 1.5  # steer per rad of heading error
 HEADING_SLOW = 0.5  # rad: heading error at which the approach slows to a creep
 SPEED_GAIN = 0.8  # pedal per m/s of speed error
 PLAN_LEAD = 0.1  # s: follow the plan this far ahead (steering and pedal lag)
-DEFAULT_CANDIDATE = 2  # beside the front parked car, 3.5 m from the curb: the textbook start
+DEFAULT_CANDIDATE = 3  # (8.5, 3.5): beside the front parked car, 3.5 m out: the textbook start
 OBSTACLE_RANGE = 16.0  # parked cars whose centre is this close to the spot enter the NMPC
 
 

@@ -37,10 +37,15 @@ SIDEWALK = 3.0
 APPROACH_X = -45.0
 LANE1_Y = PARKING_LANE + LANE / 2  # 4.15
 TIME_LIMIT = 90.0  # [s]
-# The paper's B = 8 candidate start-of-parking states (Section 5.2): two distances from the
-# parked cars, four positions from beside the front car to just past the gap.
-CANDIDATE_Y = (3.5, 4.3)
-CANDIDATE_X = (3.5, 6.0, 8.5, 11.0)
+# The discretised approach region (Section 5.2: "we discretize the high-level state space near
+# the parking spot"): start-of-parking states, stopped and parallel to the curb, on a grid of
+# cells beside and just behind the front parked car. Cells are 1.5 m along the street (a third
+# of a car length: the scale at which the reversing start changes the manoeuvre) by 0.4 m across
+# (about the spot's lateral tolerance, 0.45 m). PSN samples B = 8 of these per attempt; the
+# parking phi_zpd table has one cell per candidate.
+CANDIDATE_X = (4.0, 5.5, 7.0, 8.5, 10.0, 11.5)  # cell centres along the street [m]
+CANDIDATE_Y = (3.5, 3.9, 4.3)  # cell centres from the curb [m]
+CELL_X, CELL_Y = 1.5, 0.4  # cell sizes [m]
 N_CANDIDATES = len(CANDIDATE_Y) * len(CANDIDATE_X)
 ZONE = (-8.0, 16.0, 6.5)  # parking zone: x_min, x_max, y_max
 
@@ -70,7 +75,8 @@ class ParkingProgress:
 
 @dataclass
 class ParkingTask:
-    """The street, the spot, start poses and the B = 8 candidate parking-phase starts."""
+    """The street, the spot, start poses and the candidate parking-phase starts (the cells of
+    the approach region, of which PSN samples B = 8)."""
 
     params: VehicleParams = DEFAULT_PARAMS
     time_limit: float = TIME_LIMIT
@@ -158,8 +164,8 @@ class ParkingTask:
 
     @property
     def parking_start_candidates(self) -> np.ndarray:
-        """The B = 8 candidate start-of-parking states (8, 7): stopped, parallel to the curb,
-        beside the front car or just past the gap, at two distances from the parked cars."""
+        """The candidate start-of-parking states (N_CANDIDATES, 7), one per cell centre of the
+        approach region, row by row (y), x increasing: stopped, parallel to the curb."""
         out = []
         for y in CANDIDATE_Y:
             for x in CANDIDATE_X:
@@ -171,7 +177,7 @@ class ParkingTask:
     def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None
                       ) -> tuple[np.ndarray, ParkingProgress]:
         """options: `start` ("in_distribution" | "out_of_distribution" | "candidate"),
-        `index` (candidate 0..7), or a full `state` (7,)."""
+        `index` (candidate 0..N_CANDIDATES-1), or a full `state` (7,)."""
         opts = dict(options or {})
         unknown = set(opts) - {"start", "index", "state"}
         if unknown:

@@ -107,6 +107,7 @@ class Simulation:
         self._u = np.zeros((1, 3))
         self._s = np.zeros((1, 7))
         self._seed = seed
+        self.episode_seed = seed  # the seed of the latest reset that gave one
         self.rng = np.random.default_rng(seed)
         self.reset(seed)
 
@@ -115,6 +116,7 @@ class Simulation:
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> StepInfo:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
+            self.episode_seed = seed
         self.state, self.progress = self.task.initial_state(self.rng, options)
         self.state = np.asarray(self.state, dtype=np.float64).copy()
         self.tick = 0

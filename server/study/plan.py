@@ -25,6 +25,7 @@ class TrialSpec:
     phase_trials: int
     assistance: str  # none | blended | psn
     start_variant: str
+    start_index: int | None = None  # `candidates`: which start-of-parking candidate
 
 
 def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialSpec]:
@@ -37,18 +38,26 @@ def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialS
         else:
             mode = condition if phase.assistance == "condition" else phase.assistance
             modes = [mode] * phase.trials
+        cells: list[int | None] = [None] * len(modes)
+        if phase.start == "candidates":
+            # distinct candidate cells in random order, so that a calibration study's
+            # participants together cover the whole approach region
+            cells = [int(c) for c in rng.choice(N_CANDIDATES, size=len(modes),
+                                                replace=len(modes) > N_CANDIDATES)]
         for k, mode in enumerate(modes):
-            specs.append(TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start))
+            specs.append(TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start,
+                                   cells[k]))
     return specs
 
 
 def reset_options(spec: TrialSpec) -> dict[str, Any] | None:
-    """The simulation's reset options for a trial. `candidates` (parking calibration): the
-    phase's trials start from the B start-of-parking states in turn."""
+    """The simulation's reset options for a trial. `candidates` (parking calibration): each of
+    the phase's trials starts from its own cell of the approach region (`trial_plan`)."""
     if spec.start_variant == "default":
         return None
     if spec.start_variant == "candidates":
-        return {"start": "candidate", "index": spec.phase_index % N_CANDIDATES}
+        index = spec.phase_index if spec.start_index is None else spec.start_index
+        return {"start": "candidate", "index": index % N_CANDIDATES}
     return {"start": spec.start_variant}
 
 

@@ -55,17 +55,26 @@ def test_psn_racing_uses_adaptive_alpha_and_picks_a_candidate(racing_sim: Simula
     assert d.candidate == int(np.argmax(pol.last_scores))  # Eq. 2: argmax J
 
 
-def test_psn_parking_goes_for_the_most_learnable_candidate() -> None:
+def test_psn_parking_goes_for_the_most_learnable_of_its_sampled_candidates() -> None:
     task = ParkingTask()
     sim = Simulation(task, seed=0)
-    sim.reset()
-    pol = make_policy("psn", "parking", {"nmpc_sync": True})
-    pol.reset(sim)
     phi = load_default("parking")(task.parking_start_candidates)
-    assert pol.candidate == int(np.argmax(phi))
-    d = pol.act(sim, np.zeros(3))
-    goal = task.parking_start_candidates[pol.candidate]
-    assert d.goal == pytest.approx((goal[0], goal[1]))
+    pol = make_policy("psn", "parking", {"nmpc_sync": True})
+    beams, chosen = set(), set()
+    for seed in range(6):
+        sim.reset(seed=seed)
+        pol.reset(sim)
+        sampled = pol.sampled
+        assert len(set(sampled.tolist())) == 8  # B = 8 distinct cells of the region
+        assert pol.candidate == int(sampled[np.argmax(phi[sampled])])  # Eq. 2, R constant
+        d = pol.act(sim, np.zeros(3))
+        goal = task.parking_start_candidates[pol.candidate]
+        assert d.goal == pytest.approx((goal[0], goal[1]))
+        assert d.beam is not None and d.beam.chosen_id == pol.candidate
+        assert pol.act(sim, np.zeros(3)).beam is None  # one record per decision
+        beams.add(tuple(sampled.tolist()))
+        chosen.add(pol.candidate)
+    assert len(beams) == 6  # every attempt samples its own beam
     pol.close()
 
 

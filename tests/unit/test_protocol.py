@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from server.sim.parking import N_CANDIDATES
 from server.study.assignment import condition_for, permuted_blocks
 from server.study.plan import reset_options, steps, trial_plan
 from server.study.protocol import ProtocolError, load_protocol, parse_protocol
@@ -51,11 +52,14 @@ def test_parking_calibration_starts_from_every_candidate_once() -> None:
     cal, _ = load_protocol(PROTOCOLS / "zpd_calibration_parking.yaml")
     plan = trial_plan(cal, "blended", seed=4)
     options = [reset_options(t) for t in plan]
-    assert [o["index"] for o in options] == list(range(8))
+    cells = [o["index"] for o in options]
+    assert len(set(cells)) == 8 and all(0 <= c < N_CANDIDATES for c in cells)  # distinct cells
+    other = [reset_options(t)["index"] for t in trial_plan(cal, "blended", seed=5)]
+    assert other != cells  # each participant draws their own cells
     assert Counter(t.assistance for t in plan) == {"blended": 4, "none": 4}
     task = ParkingTask()
     state, _ = task.initial_state(None, options[5])  # type: ignore[arg-type]
-    assert state.tolist() == task.parking_start_candidates[5].tolist()
+    assert state.tolist() == task.parking_start_candidates[cells[5]].tolist()
     parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
     assert {tuple(reset_options(t).items()) for t in trial_plan(parking, "psn")} == {
         (("start", "in_distribution"),), (("start", "out_of_distribution"),)}

@@ -39,7 +39,7 @@ def test_start_poses_differ_in_heading() -> None:
     assert np.abs(ind[:, YAW]).max() <= np.deg2rad(5) + 1e-12
     assert np.abs(ood[:, YAW]).min() >= np.deg2rad(15) - 1e-12
     assert (ood[:, YAW] > 0).any() and (ood[:, YAW] < 0).any()
-    assert task.parking_start_candidates.shape == (8, 7)
+    assert task.parking_start_candidates.shape == (18, 7)  # the approach region's cells
     with pytest.raises(ValueError, match="start kind"):
         task.start_states("sideways")
 
