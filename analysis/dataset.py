@@ -14,15 +14,24 @@ trials        one row per trial (attempts included), the stored metrics expanded
     from 0); seq Int64 (position in the protocol); attempt Int64; assistance category (none,
     blended, psn); start_variant, status, end_reason, exclusion_reason string; started_at,
     ended_at datetime64[UTC]; excluded boolean. Metrics (server/sim/metrics.py, computed at
-    trial end): lap_time_s, dtw, jerk, parking_time_s float64; collisions Int64; success,
-    completed boolean. Added here: condition category (the participant's),
-    participant_excluded boolean, and `included` boolean = status completed, neither the trial
-    nor its participant excluded, and the last attempt at its protocol position.
+    trial end): lap_time_s [s], dtw [m], jerk (mean |d^2u/dt^2| of the controls [1/s^2]),
+    parking_time_s [s] float64; collisions Int64; success,
+    task_completed boolean. status `completed` = the trial ran to its natural end (data
+    complete): end_reason `finished` (the task ended by itself) or `time_limit`; task_completed
+    = the laps were driven / the car parked. Exact meanings: server/storage/export.py
+    TRIAL_CODEBOOK (also in an export's manifest.json). Added here: condition category (the
+    participant's), participant_excluded boolean, and `included` boolean = status completed,
+    neither the trial nor its participant excluded, and the last attempt at its protocol
+    position.
 answers       one row per questionnaire answer
     response_id, participant_id int64, item_id string, value_num float64, value_text string,
     answered_at datetime64[UTC], plus condition and participant_excluded.
 events        the audit log of the study (event_id, at, actor, action, participant_id,
     trial_id, payload as JSON text).
+decisions     PSN beam searches, one row per candidate (server/storage/export.py
+    DECISION_CODEBOOK): trial_id, tick int64, t float64, candidate int64 (position in the
+    beam), candidate_id Int64, chosen boolean, phi_mean, reward, j, alpha, goal_x, goal_y
+    float64. Empty for studies without PSN, and for export folders older than the table.
 samples       lazy: `data.samples` reads every sample (all columns, float64: ~200 bytes a row,
     so ~1.3 GB for 6.5 M samples). For big studies use `data.load_samples(columns=...,
     trial_ids=..., every=k)` (a subset, `every=k` keeps ticks divisible by k) or
@@ -124,6 +133,8 @@ class StudyData:
     events: pd.DataFrame
     source: str
     _samples: _Samples = field(repr=False)
+    decisions: pd.DataFrame = field(
+        default_factory=lambda: ex.coerce(pd.DataFrame(), ex.DECISION_TYPES))
 
     @property
     def task(self) -> str:
@@ -174,7 +185,7 @@ def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:
 
 def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFrame,
             answers: pd.DataFrame, events: pd.DataFrame, source: str,
-            samples: _Samples) -> StudyData:
+            samples: _Samples, decisions: pd.DataFrame | None = None) -> StudyData:
     proto_conditions = list((study.get("protocol") or {}).get("conditions") or [])
     order = [c for c in CONDITION_ORDER if c in proto_conditions or not proto_conditions]
     order += [c for c in proto_conditions if c not in order]
@@ -197,9 +208,11 @@ def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFr
     answers["condition"] = _categorical(answers["participant_id"].map(info["condition"]), order)
     answers["participant_excluded"] = answers["participant_id"].map(info["excluded"]).astype(
         "boolean").fillna(False)
+    if decisions is None:
+        decisions = ex.coerce(pd.DataFrame(), ex.DECISION_TYPES)
     return StudyData(study, participants.reset_index(drop=True), trials.reset_index(drop=True),
                      answers.reset_index(drop=True), events.reset_index(drop=True), source,
-                     samples)
+                     samples, decisions.reset_index(drop=True))
 
 
 def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
@@ -221,8 +234,10 @@ def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
         answers = ex.answers_frame(conn, study_id)
         events = pd.concat(list(ex._events_chunks(conn, study_id, 100_000)) or
                            [ex.coerce(pd.DataFrame(), ex.EVENT_TYPES)], ignore_index=True)
+        decisions = pd.concat(list(ex.decision_chunks(conn, study_id)), ignore_index=True)
     return _finish(study, participants, trials, answers, events,
-                   engine.url.render_as_string(hide_password=True), _DbSamples(engine, study_id))
+                   engine.url.render_as_string(hide_password=True), _DbSamples(engine, study_id),
+                   decisions)
 
 
 def _read_table(folder: Path, name: str, types: dict[str, str]) -> pd.DataFrame:
@@ -246,7 +261,14 @@ def _load_folder(folder: Path) -> StudyData:
                    _read_table(folder, "trials", ex.TRIAL_TYPES),
                    _read_table(folder, "answers", ex.ANSWER_TYPES),
                    _read_table(folder, "events", ex.EVENT_TYPES),
-                   str(folder), _FileSamples(folder))
+                   str(folder), _FileSamples(folder), _read_decisions(folder))
+
+
+def _read_decisions(folder: Path) -> pd.DataFrame | None:
+    """An export made before the decisions table has none: an empty frame, not an error."""
+    if not any((folder / f"decisions.{ext}").exists() for ext in ("parquet", "csv")):
+        return None
+    return _read_table(folder, "decisions", ex.DECISION_TYPES)
 
 
 def load(source: str | Path | Engine, study_id: int | None = None) -> StudyData:

@@ -1,8 +1,8 @@
-"""Learning gains and safety (paper, Section 6).
+"""Learning gains and safety (paper, Section 5).
 
 Learning gain of participant p on metric m = mean over p's baseline trials - mean over p's
 evaluation trials ("the difference between average baseline and evaluation performance, so
-larger values indicate stronger learning gains", Sec. 6.2), signed so that larger is always
+larger values indicate stronger learning gains", Sec. 5.2), signed so that larger is always
 stronger learning:
     lap_time_s, dtw, jerk, parking_time_s, collisions: lower is better -> gain = baseline - eval
     success (rate): higher is better                                   -> gain = eval - baseline
@@ -12,7 +12,20 @@ Safety = total collisions over p's practice trials (lower is safer).
 
 Only included trials count (completed, last attempt, trial and participant not excluded); the
 rows of excluded participants are kept in the tables with `excluded=True` and left out of the
-statistics."""
+statistics.
+
+Unfinished trials (the one rule, used by the report and by `psnlab power`): an included trial
+that ran to its end without finishing its lap (racing: `lap_time_s` missing, the trial hit its
+time limit) or without parking (parking: `parking_time_s` missing, the attempt failed: time
+limit or left the street) counts on that time metric at a penalty equal to the trial's time
+limit, the protocol's `trial.time_limit_s` (`time_limit_s(data)`; 180 s by default), so the
+participant keeps a gain instead of silently dropping out. The limit is a lower bound on the
+time such a trial would have taken, never better than a finished one. How many trials were
+penalised is reported beside each gain: `n_penalised_baseline`, `n_penalised_evaluation` and
+`n_penalised` per participant row, `n_penalised` per condition in the summary. Interrupted
+trials (aborted, disconnected, ...: status not completed) are not the participant's failure
+and stay out, as before; the other metrics of an unfinished trial (DTW, jerk, collisions,
+success) are measured as recorded."""
 
 from __future__ import annotations
 
@@ -23,6 +36,7 @@ import pandas as pd
 
 from analysis.dataset import StudyData
 from analysis.stats import pairwise_welch
+from server.study.protocol import TrialSettings
 
 
 @dataclass(frozen=True)
@@ -41,7 +55,8 @@ class Metric:
 METRICS: dict[str, Metric] = {
     "lap_time_s": Metric("lap_time_s", "Lap time", "s", True),
     "dtw": Metric("dtw", "DTW to expert", "m", True),
-    "jerk": Metric("jerk", "Control jerk", "1/s\u00b3", True),
+    # control jerk = mean |d^2u/dt^2| of the controls (server/sim/metrics.py:control_jerk)
+    "jerk": Metric("jerk", "Control jerk", "1/s\u00b2", True),
     "collisions": Metric("collisions", "Collisions", "count", True),
     "parking_time_s": Metric("parking_time_s", "Parking time", "s", True),
     "success": Metric("success", "Success rate", "fraction", False),
@@ -55,6 +70,9 @@ EVALUATIONS: dict[str, tuple[str, ...]] = {
     "parking": ("evaluation", "evaluation_ood"),
 }
 EVALUATION_LABEL = {"evaluation": "in-distribution", "evaluation_ood": "out-of-distribution"}
+# Time metrics that an unfinished trial lacks; they count at the trial's time limit (module doc).
+PENALISED_METRICS: dict[str, str] = {"lap_time_s": "lap not finished",
+                                     "parking_time_s": "not parked"}
 
 
 def metrics_for(task: str) -> tuple[str, ...]:
@@ -63,18 +81,57 @@ def metrics_for(task: str) -> tuple[str, ...]:
     return TASK_METRICS[task]
 
 
-def _per_participant_means(trials: pd.DataFrame, phase: str, metrics: list[str]) -> pd.DataFrame:
-    sel = trials[(trials["phase"] == phase) & trials["included"]]
-    values = sel[["participant_id", *metrics]].astype({m: "float64" for m in metrics})
-    means = values.groupby("participant_id")[metrics].mean()
-    counts = values.groupby("participant_id")[metrics].count()
-    return pd.concat({"mean": means, "n": counts}, axis=1)
+def time_limit_s(data: StudyData) -> float:
+    """The trials' time limit [s]: the study protocol's `trial.time_limit_s`, else the
+    protocol default (180 s)."""
+    trial = (data.study.get("protocol") or {}).get("trial") or {}
+    limit = trial.get("time_limit_s")
+    return float(limit) if limit is not None else float(TrialSettings().time_limit_s)
+
+
+def penalised_values(trials: pd.DataFrame, metrics: list[str], limit: float
+                     ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(metric values as float64 with the time metric of every included unfinished trial set to
+    `limit`, the boolean frame of the cells so penalised); same index as `trials`."""
+    values = trials[metrics].astype("float64")
+    penalised = pd.DataFrame(False, index=trials.index, columns=metrics)
+    for m in metrics:
+        if m in PENALISED_METRICS:
+            missing = values[m].isna() & trials["included"].astype(bool)
+            values.loc[missing, m] = limit
+            penalised[m] = missing
+    return values, penalised
+
+
+def penalised_trials(data: StudyData) -> pd.DataFrame:
+    """The included trials of the baseline and evaluation phases counted at the time limit:
+    trial_id, participant_id, condition, phase, metric (one row per trial and metric)."""
+    metrics = [m for m in metrics_for(data.task)
+               if m in PENALISED_METRICS and m in data.trials.columns]
+    trials = data.trials[data.trials["phase"].isin(
+        ["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])]
+    _, penalised = penalised_values(trials, metrics, time_limit_s(data))
+    rows = [trials.loc[penalised[m], ["trial_id", "participant_id", "condition", "phase"]]
+            .assign(metric=m) for m in metrics]
+    cols = ["trial_id", "participant_id", "condition", "phase", "metric"]
+    return pd.concat(rows, ignore_index=True)[cols] if rows else pd.DataFrame(columns=cols)
+
+
+def _per_participant_means(trials: pd.DataFrame, values: pd.DataFrame, penalised: pd.DataFrame,
+                           phase: str, metrics: list[str]) -> pd.DataFrame:
+    sel = (trials["phase"] == phase) & trials["included"]
+    who = trials.loc[sel, "participant_id"]
+    v, pen = values.loc[sel, metrics], penalised.loc[sel, metrics].astype(int)
+    return pd.concat({"mean": v.groupby(who).mean(), "n": v.groupby(who).count(),
+                      "penalised": pen.groupby(who).sum()}, axis=1)
 
 
 def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
     """Long table, one row per participant x metric x evaluation split: participant_id,
     condition, excluded, metric, evaluation, baseline_mean, evaluation_mean, n_baseline,
-    n_evaluation, gain (NaN when either side has no included trial)."""
+    n_evaluation, n_penalised_baseline, n_penalised_evaluation, n_penalised (unfinished trials
+    counted at the time limit, see the module doc), gain (NaN when either side has no included
+    trial)."""
     task = data.task
     metrics = [m for m in metrics_for(task) if m in data.trials.columns]
     # Excluded participants are scored on all their trials (flagged), so their row shows what
@@ -83,13 +140,14 @@ def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFra
     if keep_excluded:
         own = trials["participant_excluded"] & ~trials["excluded"]
         trials["included"] = trials["included"] | (own & (trials["status"] == "completed"))
-    base = _per_participant_means(trials, "baseline", metrics)
+    values, penalised = penalised_values(trials, metrics, time_limit_s(data))
+    base = _per_participant_means(trials, values, penalised, "baseline", metrics)
     people = data.participants.set_index("participant_id")[["condition", "excluded"]]
     if not keep_excluded:
         people = people[~people["excluded"]]
     frames = []
     for ev in EVALUATIONS.get(task, ("evaluation",)):
-        evm = _per_participant_means(trials, ev, metrics)
+        evm = _per_participant_means(trials, values, penalised, ev, metrics)
         for m in metrics:
             sign = METRICS[m].sign
             df = pd.DataFrame(index=people.index)
@@ -97,13 +155,18 @@ def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFra
             df["evaluation_mean"] = evm["mean"][m] if len(evm) else np.nan
             df["n_baseline"] = (base["n"][m] if len(base) else 0)
             df["n_evaluation"] = (evm["n"][m] if len(evm) else 0)
+            df["n_penalised_baseline"] = (base["penalised"][m] if len(base) else 0)
+            df["n_penalised_evaluation"] = (evm["penalised"][m] if len(evm) else 0)
             df["gain"] = sign * (df["baseline_mean"] - df["evaluation_mean"])
             df["metric"], df["evaluation"] = m, ev
             frames.append(df)
     out = pd.concat(frames).join(people).reset_index()
-    out[["n_baseline", "n_evaluation"]] = out[["n_baseline", "n_evaluation"]].fillna(0).astype(int)
+    counts = ["n_baseline", "n_evaluation", "n_penalised_baseline", "n_penalised_evaluation"]
+    out[counts] = out[counts].fillna(0).astype(int)
+    out["n_penalised"] = out["n_penalised_baseline"] + out["n_penalised_evaluation"]
     cols = ["participant_id", "condition", "excluded", "metric", "evaluation", "baseline_mean",
-            "evaluation_mean", "n_baseline", "n_evaluation", "gain"]
+            "evaluation_mean", "n_baseline", "n_evaluation", "n_penalised_baseline",
+            "n_penalised_evaluation", "n_penalised", "gain"]
     return out[cols].sort_values(["evaluation", "metric", "participant_id"],
                                  kind="stable").reset_index(drop=True)
 
@@ -129,11 +192,14 @@ def safety(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
 
 
 def summary(values: pd.DataFrame, value: str, by: list[str]) -> pd.DataFrame:
-    """Mean, standard error (sd / sqrt(n)), sd and n of `value` per group (non-excluded)."""
+    """Mean, standard error (sd / sqrt(n)), sd and n of `value` per group (non-excluded), and
+    n_penalised (trials counted at the time limit) when `values` has that column."""
     v = values[~values["excluded"].astype(bool)]
     g = v.groupby(by, observed=True)[value]
     out = pd.DataFrame({"n": g.count(), "mean": g.mean(), "sd": g.std(ddof=1)})
     out["se"] = out["sd"] / np.sqrt(out["n"])
+    if "n_penalised" in v.columns:
+        out["n_penalised"] = v.groupby(by, observed=True)["n_penalised"].sum().astype(int)
     return out.reset_index()
 
 

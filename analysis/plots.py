@@ -1,4 +1,4 @@
-"""The paper's figures (Section 6, Figs. 3 and 4) with matplotlib (Agg): bars of mean +/- SE
+"""The paper's figures (Section 5, Figs. 3 and 4) with matplotlib (Agg): bars of mean +/- SE
 per condition with Welch significance markers, phi_zpd heatmaps over the track and over the
 parking approach states, trajectories per condition overlaid on the track, learning curves.
 
@@ -148,7 +148,7 @@ def phi_zpd_map(samples: pd.DataFrame, task: str, bins: int = 80,
     axes[0].set_title(f"\u03c6_zpd {where}", fontsize=10)
     if {"vx", "vy"} <= set(s.columns):
         speed = np.hypot(s["vx"].to_numpy(float), s["vy"].to_numpy(float))
-        # phi_zpd against speed: learnability depends on velocity as well as on place (Sec. 6.1)
+        # phi_zpd against speed: learnability depends on velocity as well as on place (Sec. 5.1)
         hb = axes[1].hexbin(speed, s["phi_zpd"].to_numpy(float), gridsize=40, cmap="viridis",
                             mincnt=1, bins="log")
         fig.colorbar(hb, ax=axes[1], shrink=0.8, label="samples (log)")
@@ -234,4 +234,61 @@ def learning_curves(trials: pd.DataFrame, metrics: Sequence[str],
                frameon=False)
     fig.suptitle("Learning curves: mean \u00b1 SE per trial", fontsize=10, x=0.2)
     fig.tight_layout(rect=(0, 0, 1, 0.93))
+    return fig
+
+
+def psn_behaviour(decisions: pd.DataFrame, counts: pd.DataFrame, samples: pd.DataFrame,
+                  outline: Sequence[np.ndarray] | None = None, bins: int = 40) -> Figure:
+    """What PSN did in the practice trials: how often each beam candidate was chosen
+    (`counts` from analysis.psn.chosen_counts), the alpha' it applied over the trial (thin:
+    each trial; bold: the mean per time bin) and phi_zpd along the paths driven."""
+    fig, axes = _subplots(1, 3, (14.0, 4.2))
+    ax_hist, ax_alpha, ax_phi = axes[0]
+    colour = _color("psn")
+    if len(counts):
+        ax_hist.bar(counts["candidate"], counts["decisions"], color=colour)
+        ax_hist.set_xticks(counts["candidate"].tolist())
+        ax_hist.set_xlabel("chosen candidate")
+        ax_hist.set_ylabel("beam searches")
+        n = decisions.drop_duplicates(["trial_id", "tick"]).shape[0]
+        ax_hist.set_title(f"Chosen candidate ({n} searches)", fontsize=10)
+    else:
+        ax_hist.text(0.5, 0.5, "no PSN decisions recorded", ha="center",
+                     transform=ax_hist.transAxes)
+        ax_hist.set_axis_off()
+    s = samples.dropna(subset=["alpha"])
+    if len(s):
+        for _tid, g in s.groupby("trial_id"):
+            ax_alpha.plot(g["t"], g["alpha"], color="#888888", linewidth=0.5, alpha=0.3)
+        t, a = s["t"].to_numpy(float), s["alpha"].to_numpy(float)
+        edges = np.linspace(t.min(), t.max() + 1e-9, bins + 1)
+        total, _ = np.histogram(t, edges, weights=a)
+        count, _ = np.histogram(t, edges)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(count > 0, total / count, np.nan)
+        ax_alpha.plot((edges[:-1] + edges[1:]) / 2, mean, color=colour, linewidth=2,
+                      label="mean")
+        ax_alpha.legend(fontsize=7, loc="best")
+    ax_alpha.set_ylim(0, 1)
+    ax_alpha.set_xlabel("time in trial (s)")
+    ax_alpha.set_ylabel("\u03b1\u2032")
+    ax_alpha.set_title("\u03b1\u2032 over the trial", fontsize=10)
+    p = samples.dropna(subset=["phi_zpd"])
+    if len(p):
+        sc = ax_phi.scatter(p["x"], p["y"], c=p["phi_zpd"], cmap="RdYlGn", vmin=0, vmax=1,
+                            s=2, linewidths=0)
+        fig.colorbar(sc, ax=ax_phi, shrink=0.8, label="\u03c6_zpd")
+        ext = _extent(p["x"].to_numpy(float), p["y"].to_numpy(float))
+        for line in outline or ():
+            ax_phi.plot(line[:, 0], line[:, 1], color="black", linewidth=0.5)
+        ax_phi.set_xlim(ext[0], ext[1])
+        ax_phi.set_ylim(ext[2], ext[3])
+        ax_phi.set_aspect("equal")
+        ax_phi.set_xlabel("x (m)")
+        ax_phi.set_ylabel("y (m)")
+    else:
+        ax_phi.text(0.5, 0.5, "no phi_zpd logged", ha="center", transform=ax_phi.transAxes)
+        ax_phi.set_axis_off()
+    ax_phi.set_title("\u03c6_zpd along the visited path", fontsize=10)
+    fig.tight_layout()
     return fig

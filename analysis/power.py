@@ -5,7 +5,9 @@ Method (a resampling power analysis): the study's per-participant learning gains
 (`analysis.gains.learning_gains`) and practice collisions (`analysis.gains.safety`) of condition
 a and condition b are taken as the populations. For a candidate n, R times: draw n gains from a's
 and n from b's with replacement (bootstrap), run `analysis.stats.welch_ttest`, count p < 0.05;
-power(n) is the share. n* = the smallest n with power >= 0.8: the grid N_GRID is walked up to the
+power(n) is the share. Unfinished trials count at the time limit (the rule of `analysis.gains`,
+the same gains as the report); n_penalised_a / n_penalised_b say how many of each group's trials
+were so counted. n* = the smallest n with power >= 0.8: the grid N_GRID is walked up to the
 first n that reaches it, then refined by bisection below it (power grows with n). NaN (printed
 ">300") when even the grid's largest n does not reach 80 % (no effect worth the study), and NaN
 (printed "-") when a group has fewer than 2 finite values. The bootstrap treats the simulated
@@ -21,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from analysis.dataset import StudyData
-from analysis.gains import learning_gains, safety
+from analysis.gains import learning_gains, safety, time_limit_s
 from analysis.stats import welch_ttest
 
 POWER = 0.8
@@ -63,13 +65,14 @@ def n_for_power(a: np.ndarray, b: np.ndarray, rng: np.random.Generator,
 
 
 def _values(data: StudyData) -> pd.DataFrame:
-    """Long table: condition, metric, evaluation, value (included participants only)."""
+    """Long table: condition, metric, evaluation, value, n_penalised (trials counted at the time
+    limit; included participants only)."""
     g = learning_gains(data, keep_excluded=False)
-    g = g[["participant_id", "condition", "metric", "evaluation", "gain"]].rename(
+    g = g[["participant_id", "condition", "metric", "evaluation", "gain", "n_penalised"]].rename(
         columns={"gain": "value"})
     s = safety(data, keep_excluded=False)
     s = s.assign(metric="practice_collisions", evaluation="practice",
-                 value=s["practice_collisions"])[g.columns]
+                 value=s["practice_collisions"], n_penalised=0)[g.columns]
     out = pd.concat([g, s], ignore_index=True)
     out["value"] = out["value"].astype("float64")
     return out[np.isfinite(out["value"])]
@@ -78,8 +81,8 @@ def _values(data: StudyData) -> pd.DataFrame:
 def power_table(data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS,
                 seed: int = 0) -> pd.DataFrame:
     """One row per (metric, evaluation, condition pair a < b in the protocol's order):
-    n_a, n_b, mean_a, mean_b, hedges_g, p_observed, n_for_80 (NaN: not within the grid) and
-    power_n<N> for every grid N."""
+    n_a, n_b, n_penalised_a, n_penalised_b (trials counted at the time limit), mean_a, mean_b,
+    hedges_g, p_observed, n_for_80 (NaN: not within the grid) and power_n<N> for every grid N."""
     rng = np.random.default_rng(seed)
     vals = _values(data)
     present = set(vals["condition"].astype(str))
@@ -87,11 +90,14 @@ def power_table(data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = S
     rows = []
     for (metric, ev), grp in vals.groupby(["metric", "evaluation"], sort=False):
         by = {c: grp.loc[grp["condition"].astype(str) == c, "value"].to_numpy() for c in conds}
+        pen = {c: int(grp.loc[grp["condition"].astype(str) == c, "n_penalised"].sum())
+               for c in conds}
         for i, ca in enumerate(conds):
             for cb in conds[i + 1:]:
                 a, b = by[ca], by[cb]
                 row: dict[str, object] = {"metric": metric, "evaluation": ev, "a": ca, "b": cb,
-                                          "n_a": len(a), "n_b": len(b)}
+                                          "n_a": len(a), "n_b": len(b),
+                                          "n_penalised_a": pen[ca], "n_penalised_b": pen[cb]}
                 if len(a) < 2 or len(b) < 2:
                     rows.append({**row, "n_for_80": float("nan")})
                     continue
@@ -128,12 +134,14 @@ def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFra
     table = table.assign(n_per_condition=[
         "-" if not ok else f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
         for v, ok in zip(table["n_for_80"], enough, strict=True)])
-    cols = ["metric", "evaluation", "a", "b", "n_a", "n_b", "mean_a", "mean_b", "hedges_g",
-            "p_observed", "n_per_condition"]
+    cols = ["metric", "evaluation", "a", "b", "n_a", "n_b", "n_penalised_a", "n_penalised_b",
+            "mean_a", "mean_b", "hedges_g", "p_observed", "n_per_condition"]
     cols = [c for c in cols if c in table.columns]
     widths = {c: max(len(c), *(len(_fmt(v)) for v in table[c])) for c in cols}
     print(f"Participants per condition for {POWER:.0%} power (Welch, alpha = {LEVEL}), "
           f"{sims} bootstrap resamples per n; study {study_id}")
+    print(f"Unfinished laps / failed parking attempts count at the time limit, "
+          f"{time_limit_s(data):g} s (n_penalised_a, n_penalised_b: trials so counted)")
     print("  ".join(c.ljust(widths[c]) for c in cols))
     for _, r in table.iterrows():
         print("  ".join(_fmt(r[c]).ljust(widths[c]) for c in cols))

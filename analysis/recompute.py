@@ -19,11 +19,13 @@ COLUMNS = ["t", "x", "y", "yaw", "vx", "vy", "steer", "throttle", "brake", "coll
 
 
 def make_task(data: StudyData) -> Any:
-    """The study's task object, with the protocol's task options."""
+    """The study's task object, built from its protocol as the server built it."""
     from server.sim import make_task as _make_task
+    from server.study.protocol import Protocol
 
-    options = dict((data.study.get("protocol") or {}).get("task_options") or {})
-    return _make_task(data.task, **options)
+    protocol = data.study.get("protocol")
+    kwargs = Protocol.model_validate(protocol).task_kwargs() if protocol else {}
+    return _make_task(data.task, **kwargs)
 
 
 def trial_metrics(samples: pd.DataFrame, task_name: str, task: Any) -> dict[str, Any]:

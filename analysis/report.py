@@ -1,6 +1,6 @@
 """`psnlab report --study ID [--out DIR]`: a self-contained HTML report of a study (figures as
 base64 PNG, tables, a methods paragraph with n per condition, the exclusions and the tests used)
-and its tables as CSV, laid out like the paper's results section (Section 6)."""
+and its tables as CSV, laid out like the paper's results section (Section 5)."""
 
 from __future__ import annotations
 
@@ -16,9 +16,19 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from analysis import plots
+from analysis import plots, psn
 from analysis.dataset import StudyData, load
-from analysis.gains import EVALUATION_LABEL, EVALUATIONS, METRICS, Results, analyse, metrics_for
+from analysis.gains import (
+    EVALUATION_LABEL,
+    EVALUATIONS,
+    METRICS,
+    PENALISED_METRICS,
+    Results,
+    analyse,
+    metrics_for,
+    penalised_trials,
+    time_limit_s,
+)
 from analysis.world import outline
 
 FIGURE_SAMPLE_ROWS = 400_000  # samples read for the maps and paths (a uniform subsample)
@@ -109,6 +119,16 @@ def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
                             for m in metrics_for(data.task))
     split = (" Parking gains are computed separately for the in-distribution and the "
              "out-of-distribution evaluation trials." if data.task == "parking" else "")
+    timed = [m for m in metrics_for(data.task) if m in PENALISED_METRICS]
+    if timed:  # the unfinished-trial rule of analysis.gains, and how often it applied
+        pen = penalised_trials(data)
+        by = "; ".join(f"{plots._label(c)} {int((pen['condition'] == c).sum())}"
+                       for c in data.conditions)
+        what = ", ".join(f"{_lower(METRICS[m].label)}: {PENALISED_METRICS[m]}" for m in timed)
+        split += (f" A baseline or evaluation trial that ran to its end unfinished ({what}) "
+                  f"counts at the trial's time limit, {time_limit_s(data):g} s, so that no "
+                  f"participant drops out of the gain: {len(pen)} trial(s) were so penalised "
+                  f"({by}); the summary table gives the count beside each gain.")
     correction = ("p-values are Holm-corrected within the three pairwise comparisons of each "
                   "metric" if holm_correction else "p-values are uncorrected")
     return (
@@ -167,6 +187,9 @@ def _summary_table(results: Results) -> pd.DataFrame:
     both["condition"] = both["condition"].map(plots._label)
     both["mean \u00b1 SE"] = [f"{m:.3g} \u00b1 {e:.2g}" if np.isfinite(e) else f"{m:.3g}"
                                for m, e in zip(both["mean"], both["se"], strict=True)]
+    timed = both["metric"].isin(list(PENALISED_METRICS))  # unfinished trials at the time limit
+    both.loc[timed, "mean \u00b1 SE"] += [f" ({int(k)} penalised)"
+                                           for k in both.loc[timed, "n_penalised"]]
     wide = both.pivot_table(index="quantity", columns="condition", values="mean \u00b1 SE",
                             aggfunc="first", sort=False)
     return wide.reset_index()
@@ -235,12 +258,17 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
     results = analyse(data, holm_correction=holm_correction)
     t1 = time.perf_counter()
     figs = make_figures(data, results, samples)
+    decisions = psn.psn_decisions(data)
+    chosen = psn.chosen_counts(decisions)
+    if not psn.psn_trials(data).empty:  # else the section says there is nothing to show
+        figs["psn"] = plots.psn_behaviour(decisions, chosen, psn.psn_samples(data),
+                                          outline(data.task))
     t2 = time.perf_counter()
     report = ReportOutput(out / "report.html")
     tables = {"gains": results.gains, "safety": results.safety,
               "gain_summary": results.gain_summary, "safety_summary": results.safety_summary,
               "tests": results.tests, "exclusions": _exclusions(data),
-              "questionnaire": _questionnaire(data)}
+              "questionnaire": _questionnaire(data), "psn_chosen": chosen}
     for name, df in tables.items():
         path = out / f"{name}.csv"
         df.to_csv(path, index=False)
@@ -304,6 +332,15 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
               else "<p>None.</p>"]
     if len(tables["questionnaire"]):
         parts += ["<h3>Questionnaire (numeric items)</h3>", _table(tables["questionnaire"])]
+    parts += ["<h2>What PSN did (practice trials)</h2>",
+              psn.summary_html(data, decisions, chosen)]
+    if "psn" in imgs:
+        parts.append(figure(
+            "psn", "(Left) How often each candidate of PSN's beam was chosen (Eq. 2: argmax "
+            "of J = w<sub>1</sub> mean \u03c6<sub>zpd</sub> + w<sub>2</sub> R). (Middle) The "
+            "assistance \u03b1\u2032 = \u03b1(1 \u2212 \u03c6<sub>zpd</sub>(s)) applied over "
+            "the PSN practice trials. (Right) \u03c6<sub>zpd</sub> of the states the "
+            "participants visited in them."))
     parts.append("<p class='meta'>Tables as CSV next to this file: "
                  + ", ".join(p.name for p in report.csv) + ".</p>")
     doc = ("<!doctype html><html><head><meta charset='utf-8'><title>"

@@ -1,4 +1,4 @@
-"""Welch's two-sample t-test (the paper's test for every bar of Figs. 3 and 4, Section 6) and
+"""Welch's two-sample t-test (the paper's test for every bar of Figs. 3 and 4, Section 5) and
 the tidy table of every metric x every pair of conditions, with optional Holm correction."""
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ from server.study.protocol import load_protocol, protocol_hash
 LOWER_IS_BETTER = ("lap_time_s", "dtw", "jerk", "collisions", "parking_time_s")
 
 GAINS: dict[str, dict[str, dict[str, float]]] = {
-    # Shaped like the paper's Figs. 3 and 4 (Section 6): larger = stronger learning.
+    # Shaped like the paper's Figs. 3 and 4 (Section 5): larger = stronger learning.
     "racing": {
         "none": {"lap_time_s": 10.0, "dtw": 2.0, "jerk": 0.3, "collisions": 1.0},
         "blended": {"lap_time_s": 1.0, "dtw": 1.0, "jerk": 0.2, "collisions": 0.0},
@@ -82,6 +82,7 @@ class SynthSpec:
     exclude_one_trial: bool = True
     protocol_path: Path | None = None
     name: str | None = None
+    psn_decisions: bool = True  # PSN practice trials get beam-search rows (psn_decisions)
 
     def resolved(self) -> SynthSpec:
         if self.task not in GAINS:
@@ -186,7 +187,37 @@ def write_study(engine: Engine, spec: SynthSpec | None = None) -> SynthResult:
         conn.execute(insert(t["events"]), events)
     result.participants, result.trials = len(participants), len(trials)
     result.samples = _write_samples(engine, spec, trials, order, pid0, rng)
+    if spec.psn_decisions:
+        _write_decisions(engine, spec, trials)
     return result
+
+
+DECISION_EVERY = 30  # ticks between racing beam searches (the policy's 0.5 s replan at 60 Hz)
+
+
+def _write_decisions(engine: Engine, spec: SynthSpec, trials: list[dict]) -> int:
+    """Beam searches for the PSN practice trials: racing every DECISION_EVERY ticks over 5
+    candidates, parking once over 8; the chosen one maximises J = 0.5 phi + 0.5 R (Eq. 2).
+    A generator of its own, so the samples and metrics stay as they were without it."""
+    rng = np.random.default_rng([spec.seed, 2])
+    beam = 5 if spec.task == "racing" else 8
+    rows = []
+    for tr in trials:
+        if tr["assistance"] != "psn" or tr["phase"] != "practice":
+            continue
+        n = max(1, spec.samples_per_trial)
+        ticks = range(0, n, DECISION_EVERY) if spec.task == "racing" else range(1)
+        for tick in ticks:
+            phi, reward = rng.uniform(0, 1, beam), rng.uniform(0, 1, beam)
+            j = 0.5 * phi + 0.5 * reward
+            rows.append(dict(trial_id=tr["id"], tick=tick, t=tick / spec.hz,
+                             chosen=int(np.argmax(j)), alpha=float(0.8 * (1 - rng.uniform())),
+                             phi_mean=phi.tolist(), reward=reward.tolist(), j=j.tolist(),
+                             goals=None, ids=list(range(beam))))
+    if rows:
+        with engine.begin() as conn:
+            conn.execute(insert(Base.metadata.tables["psn_decisions"]), rows)
+    return len(rows)
 
 
 def _trial_metrics(spec: SynthSpec, metrics: Sequence[str], phase: str, k: int, n_phase: int,
@@ -216,9 +247,9 @@ def _trial_metrics(spec: SynthSpec, metrics: Sequence[str], phase: str, k: int, 
                 value = base - (g[m] if g is not None else 0.0)
             out[m] = float(value + rng.normal(0, TRIAL_SD[m] * spec.noise))
     if spec.task == "racing":
-        out["completed"] = True
+        out["task_completed"] = True
     else:
-        out["completed"] = bool(out.get("success", True))
+        out["task_completed"] = bool(out.get("success", True))
     return out
 
 
@@ -257,7 +288,7 @@ def _racing_trial(n: int, hz: float, rng: np.random.Generator, skill: float) -> 
     offset = (2.5 - skill) * np.sin(t / 3 + rng.uniform(0, 6)) + rng.normal(0, 0.05, n)
     x, y = cx - dy / norm * offset, cy + dx / norm * offset
     yaw = np.arctan2(dy, dx)
-    tight = np.clip(curv / 0.03, 0, 1)  # learnable where the turns are tight (Sec. 6.1)
+    tight = np.clip(curv / 0.03, 0, 1)  # learnable where the turns are tight (Sec. 5.1)
     phi = np.clip(0.1 + 0.75 * tight * (1 - 0.3 * (speed - 25) / 8) + 0.05 * offset / 3, 0, 1)
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 
@@ -282,7 +313,7 @@ def _parking_trial(n: int, hz: float, rng: np.random.Generator, skill: float) ->
     yaw = np.arctan2(np.gradient(y), np.gradient(x) + 1e-9)
     yaw = np.where(u < 0.55, yaw, yaw + np.pi)  # reversing: the car faces +x
     speed = np.hypot(np.gradient(x), np.gradient(y)) * hz
-    # highest learnability directly in front of the target spot (Sec. 6.2, Fig. 4)
+    # highest learnability directly in front of the target spot (Sec. 5.2, Fig. 4)
     phi = np.clip(0.1 + 0.85 * np.exp(-((x - 5) ** 2 / 10 + (y - 3.6) ** 2 / 0.8)), 0, 1)
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 

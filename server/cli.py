@@ -147,6 +147,13 @@ def bench_analysis(
     _call("server.bench.analysis", samples=samples, json_out=json_out)
 
 
+@bench_app.command("nudge")
+def bench_nudge(json_out: JsonOpt = False) -> None:
+    """PSN's mechanism: a planted phi_zpd under psn vs blended; the beam's spread with the
+    shipped estimators."""
+    _call("server.bench.nudge", json_out=json_out)
+
+
 @bench_app.command("lunar")
 def bench_lunar(json_out: JsonOpt = False) -> None:
     """LunarLander students: environment steps per second."""

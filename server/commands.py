@@ -130,4 +130,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, demo: bool = False) -> None
     typer.echo(f"serving PSN Lab on http://{host}:{port}  (database "
                f"{db.describe(get_settings().database_url)})")
     sys.stdout.flush()
-    uvicorn.run(create_app(), host=host, port=port, log_level="warning", ws_max_size=1 << 16)
+    # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback
+    # peer; the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
+    uvicorn.run(create_app(), host=host, port=port, log_level="warning", ws_max_size=1 << 16,
+                proxy_headers=False)

@@ -1,4 +1,4 @@
-# Parallel Parking (paper, Section 6.2): 2 baseline, 4 practice, 2 in-distribution and
+# Parallel Parking (paper, Section 5.2): 2 baseline, 4 practice, 2 in-distribution and
 # 2 out-of-distribution evaluation trials.
 name: Parallel Parking
 version: 1

@@ -1,4 +1,4 @@
-# High Performance Racing (paper, Section 6.1): 2 baseline, 2 practice, 2 evaluation trials.
+# High Performance Racing (paper, Section 5.1): 2 baseline, 2 practice, 2 evaluation trials.
 name: High Performance Racing
 version: 1
 task: racing

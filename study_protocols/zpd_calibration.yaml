@@ -1,4 +1,4 @@
-# Calibration data for the phi_zpd estimators (paper, Section 6): novices drive assisted
+# Calibration data for the phi_zpd estimators (paper, Sections 5.1, 5.2): novices drive assisted
 # (alpha = 0.8) and unassisted trials in random order. The paper used 50 racing demonstrations,
 # and 17 drivers x 4 trials x 8 spots for parking (zpd_calibration_parking.yaml).
 # Then: psnlab zpd train --study ID --task racing [--export-default]

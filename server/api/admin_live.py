@@ -118,6 +118,7 @@ class ReplaySession:
     t0: float  # the first and last sample's trial time
     t1: float
     used: float = field(default_factory=time.monotonic)
+    decisions: list[dict[str, Any]] = field(default_factory=list)  # PSN, in tick order
 
 
 class Replays:
@@ -168,11 +169,12 @@ class Replays:
             if t.status == "running":
                 raise HTTPException(409, "this trial is still running: watch it live instead")
             st = s.get(Study, t.study_id)
-            options = repo.study_protocol(st).task_options
+            task_kwargs = repo.study_protocol(st).task_kwargs()
             samples = repo.samples_frame(s, [trial_id])
+            decisions = repo.psn_decisions(s, trial_id)
         if len(samples) < 2:
             raise HTTPException(409, "this trial has no logged samples to replay")
-        task = make_task(st.task, **options)
+        task = make_task(st.task, **task_kwargs)
         with self._lock:
             self._reap()
         host = ViserHost(label=f"psnlab-replay-{trial_id}")
@@ -186,7 +188,7 @@ class Replays:
             raise
         t = samples["t"].to_numpy(float)
         r = ReplaySession(secrets.token_urlsafe(24), trial_id, host, replay, expert,
-                          float(t[0]), float(t[-1]))
+                          float(t[0]), float(t[-1]), decisions=decisions)
         with self._lock:
             self._by_token[r.token] = r
         return r
@@ -227,10 +229,17 @@ def replays_of(request: Request) -> Replays:
 
 
 def _state(r: ReplaySession) -> dict[str, Any]:
+    """The replay's state; `decision` is the PSN decision in effect at the shown time (None
+    before the first or without PSN), its `t` from the replay's start like the state's."""
+    from server.stream.replay import decision_at
+
     rp = r.replay
+    d = decision_at(r.decisions, rp.t)
     return {"token": r.token, "trial_id": r.trial_id, "url": f"/admin/replay-view/{r.token}/",
             "t": rp.t - r.t0, "duration": rp.duration, "playing": rp.playing, "speed": rp.speed,
-            "expert_index": r.expert_index}
+            "expert_index": r.expert_index,
+            "decision": None if d is None else {**d, "t": d["t"] - r.t0},
+            "decisions": len(r.decisions)}
 
 
 @router.post("/trials/{trial_id}/replay")

@@ -69,7 +69,7 @@ def _lookup(session: Any, code: str) -> Participant:
 def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
-    s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+    s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
     running = s.runner is not None
     out = engine.view(session, ctx, live=running)
     if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
@@ -138,7 +138,7 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
             raise HTTPException(409, f"the current step is {ctx.step}, not a trial")
         if p.excluded:
             raise HTTPException(409, "this participation has been ended by the experimenter")
-        s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+        s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
         scale = body.time_scale if body else 1.0
         if scale != 1.0 and not (p.is_bot and live.settings.allow_bot_time_scale):
             raise HTTPException(403, "only bot sessions may change the time scale")
@@ -190,7 +190,7 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
             await websocket.close(code=4404, reason="unknown participant link")
             return
         ctx = engine.context(session, p)
-        s = live.session(p, ctx.protocol.task, ctx.protocol.task_options)
+        s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
     await websocket.accept()
     loop = asyncio.get_running_loop()
     outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)

@@ -1,17 +1,27 @@
 """PSN for High Performance Racing (Section 5.1, Eq. 2, Algorithm 1).
 
 At fixed intervals along the track (`interval_m`), each of the B = 5 expert laps gives a goal:
-its first point past the start of the next interval. The route planner joins the car to that
-lap and follows it to the goal; the expert (PID + pure pursuit) follows the route, and
-pi_shared(alpha') blends it with the user's control, which over the horizon is predicted by
-holding the last input (`user_model="hold"`; "zero" predicts no input). Each candidate is rolled
-out with the simulation's batch rollout (T = `horizon_s`) and scored by
-    J = w1 * mean_i phi_zpd(s_i) + w2 * R,  R = (L_min / L_b) * (1 - collided_b),
-where L_b is the route length to candidate b's goal: the inverse trajectory length, scaled so
-that the shortest candidate scores 1 and both terms lie in [0, 1]; a candidate whose rollout hits
-a barrier scores R = 0. The first action of argmax J is executed (the live expert follows that
-route until the next decision), and the beam is searched again every `replan_s` or when the car
-reaches the goal."""
+its first point past the start of the next interval. The route planner (our stand-in for
+CARLA's Global Route Planner) joins the car to that lap and follows it to the goal: the B
+waypoint trajectories are the beam B_t(s). Each is scored by Eq. 2,
+
+    J = w1 * mean_i phi_zpd(s_i) + w2 * R,
+
+- the phi term over the trajectory's own states: its waypoints to the goal every
+  `PHI_EVERY_M` metres, heading along the path and the expert lap's speed there (x
+  `speed_scale`), as the expert would drive them;
+- R, the inverse trajectory length, made commensurate with the phi term (which spans [0, 1]):
+  R = clip(1 - (L_b / L_min - 1) / R_SPAN, 0, 1), so the shortest trajectory of the beam
+  scores 1 and one R_SPAN (25 %) longer scores 0. The 1 / L of the paper is nearly constant
+  across routes to the same goal (the longest of a beam is a median ~2 % longer than the
+  shortest), so as it stands the phi term alone would decide; R_SPAN is chosen so that a
+  typical difference in length across the beam weighs about as much as a typical difference
+  in mean phi (`psnlab bench nudge` reports both spreads: docs/psn.md). A candidate whose
+  closed-loop rollout under pi_shared(alpha') (T = `horizon_s`; the user's control predicted
+  by holding the last input, `user_model="hold"`) hits a barrier scores R = 0.
+
+The expert (PID + pure pursuit) then follows the chosen route, blended with the user at alpha'
+(Eq. 1); the beam is searched again every `replan_s` or when the car reaches the goal."""
 
 from __future__ import annotations
 
@@ -23,13 +33,39 @@ import numpy as np
 from server.assist.blending import blend_continuous
 from server.assist.params import AssistParams
 from server.assist.policy import AssistancePolicy, Decision, sim_state
-from server.assist.psn_core import adaptive_alpha, score_j
+from server.assist.psn_core import BeamRecord, adaptive_alpha, score_j
 from server.control.racing_expert import REJOIN_M, RouteFollower, prepared_lines
 from server.control.route_planner import Route, plan_route
 from server.sim.vehicle import clamp_control
 
 ROLLOUT_HOLD = 3  # ticks a rollout holds the expert's control
 MIN_GOAL_AHEAD = 0.35  # a goal closer than this share of an interval moves to the next one
+PHI_EVERY_M = 2.0  # spacing of the trajectory states at which phi_zpd is averaged
+R_SPAN = 0.25  # a trajectory this much longer than the beam's shortest scores R = 0
+
+
+def inverse_length_reward(lengths: np.ndarray, collided: np.ndarray) -> np.ndarray:
+    """R of Eq. 2 for racing: the inverse trajectory length on the phi term's scale (module
+    doc); 1 for the shortest trajectory of the beam, 0 from R_SPAN longer or on a collision."""
+    lengths = np.maximum(np.asarray(lengths, float), 1e-6)
+    excess = lengths / lengths.min() - 1.0
+    return np.clip(1.0 - excess / R_SPAN, 0.0, 1.0) * (1.0 - np.asarray(collided, float))
+
+
+def trajectory_states(route: Route, speed_scale: float, every_m: float = PHI_EVERY_M
+                      ) -> np.ndarray:
+    """The states (M, 7) of a waypoint trajectory from the car to its goal: position, heading
+    along the path, the expert's speed (x `speed_scale`) as forward velocity."""
+    pts = route.points[: max(route.goal_index, 1) + 1]
+    step = max(int(round(every_m / max(route.spacing, 1e-6))), 1)
+    idx = np.arange(0, len(pts), step)
+    nxt = np.minimum(idx + 1, len(route.points) - 1)
+    d = route.points[nxt, :2] - route.points[np.maximum(nxt - 1, 0), :2]
+    out = np.zeros((len(idx), 7))
+    out[:, 0], out[:, 1] = pts[idx, 0], pts[idx, 1]
+    out[:, 2] = np.arctan2(d[:, 1], d[:, 0])
+    out[:, 3] = pts[idx, 2] * speed_scale
+    return out
 
 
 class RacingPSN(AssistancePolicy):
@@ -64,6 +100,7 @@ class RacingPSN(AssistancePolicy):
         self.goal_xy: tuple[float, float] | None = None
         self.follower = None
         self.last_scores: np.ndarray | None = None
+        self._record: BeamRecord | None = None
 
     # -- the beam --------------------------------------------------------------------------
 
@@ -115,14 +152,20 @@ class RacingPSN(AssistancePolicy):
 
         ro = sim.rollout(controller, self.horizon, len(routes))
         lengths = np.array([r.length_to_goal for r in routes])
-        reward = (lengths.min() / np.maximum(lengths, 1e-6)) * (1.0 - ro.collided[:, -1])
+        reward = inverse_length_reward(lengths, ro.collided[:, -1])
+        trajs = [trajectory_states(r, self.params.speed_scale) for r in routes]
         if self.phi_zpd is not None:
-            phi = self.phi_zpd(ro.states[:, 1:].reshape(-1, 7)).reshape(len(routes), -1)
+            phi_all = self.phi_zpd(np.concatenate(trajs))
+            cuts = np.cumsum([len(t) for t in trajs])[:-1]
+            phi_mean = np.array([p.mean() for p in np.split(phi_all, cuts)])
         else:
-            phi = np.zeros((len(routes), self.horizon))
-        j = score_j(phi, reward, self.params.w1, self.params.w2)
+            phi_mean = np.zeros(len(routes))
+        j = score_j(phi_mean[:, None], reward, self.params.w1, self.params.w2)
         best = int(np.argmax(j))
         self.last_scores = j
+        goals = np.array([r.points[min(r.goal_index, len(r.points) - 1), :2] for r in routes])
+        self._record = BeamRecord.of(phi_mean[:, None], reward, j, best, alpha_p, goals,
+                                     list(range(len(routes))))
         chosen = routes[best]
         if self.follower is None:
             self.follower = RouteFollower([chosen], self.dt, self.params.lookahead_m,
@@ -160,4 +203,5 @@ class RacingPSN(AssistancePolicy):
         assert self.follower is not None
         u_exp = self.follower(state[None, :])[0]
         applied = clamp_control(blend_continuous(u_user, u_exp, alpha_p))
-        return Decision(applied, alpha_p, phi_s, self.candidate, self.goal_xy)
+        record, self._record = self._record, None  # reported once, on the search's tick
+        return Decision(applied, alpha_p, phi_s, self.candidate, self.goal_xy, record)

@@ -108,54 +108,74 @@ class ZPDEstimator:
         return est
 
 
-# -- racing: linear regression on state features including velocity --------------------------
+# -- racing: linear regression on track-frame features ----------------------------------------
+
+
+def _track(name: str) -> Any:
+    """A shipped circuit by name (an estimator is trained on, and valid for, one track)."""
+    from server.sim.track import psn_park
+
+    tracks = {"psn_park": psn_park}
+    if name not in tracks:
+        raise ValueError(f"unknown track {name!r} for a racing phi_zpd; known: {sorted(tracks)}")
+    return tracks[name]()
 
 
 class LinearZPD(ZPDEstimator):
-    """rho(s) = w . f(s), ridge least squares, with f(s) = [1, v, v^2, g_k(x, y), v g_k(x, y)]:
-    Gaussian bumps g_k at `centres` along the track make a linear model able to vary over the
-    track, and the v-products let learnability depend on speed there (Section 5.1).
+    """rho(s) = w . f(s), ridge least squares (Section 5.1: "a Linear Regression model"), on
+    features of the state in the track's frame, which is what tells one racing line from
+    another at the same place:
+
+    - u = d / w: lateral offset from the centreline, as a share of the half-width (-1 right
+      edge, +1 left edge); u^2 tells the middle from both edges;
+    - psi: heading relative to the track's tangent (rad, wrapped): pointing into or out of a
+      corner;
+    - v: speed |(vx, vy)| divided by the fastest training speed;
+    - position along the track: periodic Gaussian bumps g_k(s) every `spacing_m` metres of arc
+      length (width `spacing_m`), so that the model can vary around the lap.
+
+    f(s) = [1, u, u^2, psi, v, v^2] followed by g_k(s) * [1, u, u^2, psi, v] for every bump k:
+    learnability may depend on the line (u), the attitude (psi) and the speed (v) differently at
+    each part of the track. 40 m bumps resolve a corner (entry, apex, exit are 40-80 m apart on
+    PSN Park) while each keeps thousands of training states at 10 Hz.
 
     States are the sim's vehicle state (N, 7): x, y, yaw, vx, vy, yaw_rate, steer."""
 
     kind = "linear"
+    N_LOCAL = 5  # local terms per bump: 1, u, u^2, psi, v
 
-    def __init__(
-        self,
-        centres: np.ndarray | None = None,
-        n_centres: int = 48,
-        width: float | None = None,
-        ridge: float = 1e-2,
-    ) -> None:
+    def __init__(self, track: str = "psn_park", spacing_m: float = 40.0,
+                 ridge: float = 1e-3) -> None:
         super().__init__()
-        self.centres = None if centres is None else np.asarray(centres, float).reshape(-1, 2)
-        self.n_centres = n_centres
-        self.width = width
-        self.ridge = ridge
+        self.track_name, self.spacing_m, self.ridge = track, float(spacing_m), float(ridge)
+        self.track = _track(track)
+        self.n_bumps = max(int(round(self.track.length / self.spacing_m)), 1)
+        self.centres = np.arange(self.n_bumps) * (self.track.length / self.n_bumps)
+        self.v_scale = 1.0
         self.w_sa: np.ndarray | None = None
         self.w_ua: np.ndarray | None = None
-        self.v_scale = 1.0
+
+    def track_frame(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                        np.ndarray]:
+        """(s, u, psi, v) of states (N, 7): arc length, lateral share, relative heading, speed."""
+        st = _as_2d(states)
+        tr = self.track
+        idx, d = tr.project(st[:, :2])
+        half = np.where(d >= 0, tr.w_left[idx], tr.w_right[idx])
+        u = d / np.maximum(half, 1e-6)
+        psi = (st[:, 2] - tr.heading[idx] + np.pi) % (2 * np.pi) - np.pi
+        v = np.hypot(st[:, 3], st[:, 4])
+        return tr.progress(idx).astype(float), u, psi, v
 
     def features(self, states: np.ndarray) -> np.ndarray:
-        s = _as_2d(states)
-        if self.centres is None or self.width is None:
-            raise RuntimeError("LinearZPD has no feature centres yet")
-        xy = s[:, :2]
-        v = np.hypot(s[:, 3], s[:, 4])[:, None] / self.v_scale
-        d2 = ((xy[:, None, :] - self.centres[None, :, :]) ** 2).sum(-1)
-        g = np.exp(-0.5 * d2 / self.width**2)
-        return np.hstack([np.ones_like(v), v, v**2, g, v * g])
-
-    def _choose_centres(self, xy: np.ndarray) -> None:
-        # Farthest-point sampling spreads the bumps evenly over the visited part of the world.
-        k = min(self.n_centres, len(xy))
-        idx = [0]
-        d = ((xy - xy[0]) ** 2).sum(1)
-        for _ in range(1, k):
-            i = int(np.argmax(d))
-            idx.append(i)
-            d = np.minimum(d, ((xy - xy[i]) ** 2).sum(1))
-        self.centres = xy[idx].copy()
+        s, u, psi, v = self.track_frame(states)
+        v = v / self.v_scale
+        length = self.track.length
+        ds = (s[:, None] - self.centres[None, :] + length / 2) % length - length / 2
+        g = np.exp(-0.5 * (ds / self.spacing_m) ** 2)
+        local = np.stack([np.ones_like(u), u, u * u, psi, v], axis=1)  # (N, 5)
+        glob = np.stack([np.ones_like(u), u, u * u, psi, v, v * v], axis=1)
+        return np.hstack([glob, (g[:, :, None] * local[:, None, :]).reshape(len(s), -1)])
 
     def _solve(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         f = self.features(x)
@@ -165,16 +185,6 @@ class LinearZPD(ZPDEstimator):
 
     def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
         allx = np.concatenate([xs, xu])
-        if self.centres is None:
-            self._choose_centres(allx[:, :2])
-        if self.width is None:
-            c = self.centres
-            if len(c) > 1:
-                dc = np.sqrt(((c[:, None] - c[None]) ** 2).sum(-1))
-                np.fill_diagonal(dc, np.inf)
-                self.width = float(np.median(dc.min(1)))
-            else:
-                self.width = 10.0
         self.v_scale = max(float(np.hypot(allx[:, 3], allx[:, 4]).max()), 1e-6)
         self.w_sa = self._solve(xs, rs)
         self.w_ua = self._solve(xu, ru)
@@ -186,9 +196,7 @@ class LinearZPD(ZPDEstimator):
 
     def _params(self) -> dict[str, Any]:
         return {
-            "centres": None if self.centres is None else self.centres.tolist(),
-            "width": self.width,
-            "ridge": self.ridge,
+            "track": self.track_name, "spacing_m": self.spacing_m, "ridge": self.ridge,
             "v_scale": self.v_scale,
             "w_sa": None if self.w_sa is None else self.w_sa.tolist(),
             "w_ua": None if self.w_ua is None else self.w_ua.tolist(),
@@ -196,7 +204,10 @@ class LinearZPD(ZPDEstimator):
 
     @classmethod
     def _from_params(cls, p: dict[str, Any]) -> LinearZPD:
-        est = cls(centres=p["centres"], width=p["width"], ridge=p["ridge"])
+        if "track" not in p:
+            raise ValueError("this racing phi_zpd was stored by an older version (position bumps "
+                             "without track-frame features); retrain it: psnlab zpd train")
+        est = cls(track=p["track"], spacing_m=p["spacing_m"], ridge=p["ridge"])
         est.v_scale = float(p["v_scale"])
         est.w_sa = np.asarray(p["w_sa"], float)
         est.w_ua = np.asarray(p["w_ua"], float)

@@ -14,10 +14,11 @@ Definitions
   DTW_SPACING = 2 m of arc length (so the distance measures the line driven, not the speed);
   then dtaidistance's `dtw_ndim.distance_fast`, whose value is sqrt(sum of squared Euclidean
   point distances along the optimal warping path) [m]; the minimum over the experts.
-- control jerk: each control channel (steer in [-1, 1], throttle, brake in [0, 1]) is smoothed by
-  a centred moving average over JERK_SMOOTH = 0.1 s, then differentiated twice by finite
-  differences in time (the control's "acceleration", i.e. the jerk of a control that acts as a
-  force); the metric is the time-mean of |d^2u/dt^2| summed over the three channels [1/s^2].
+- control jerk = mean |d^2u/dt^2| [1/s^2]: each control channel u (steer in [-1, 1], throttle,
+  brake in [0, 1]; dimensionless) is smoothed by a centred moving average over JERK_SMOOTH =
+  0.1 s, then differentiated twice by finite differences in time; the metric is the time-mean
+  of |d^2u/dt^2| summed over the three channels, in 1/s^2 (see `control_jerk` for why the
+  second derivative).
 - parking time: time from the start of the parking phase to the first tick parked [s]; None if
   the car never parked. Parking success: parked at any tick (in the spot, within tolerances,
   stopped)."""
@@ -132,7 +133,23 @@ def dtw_to_experts(x: Any, y: Any, experts: Sequence[np.ndarray],
 
 def control_jerk(t: Any, steer: Any, throttle: Any, brake: Any,
                  smooth: float = JERK_SMOOTH) -> float:
-    """Time-mean of |d^2u/dt^2| summed over the three smoothed control channels [1/s^2]."""
+    """Control jerk = mean |d^2u/dt^2| [1/s^2]: the time-mean of the absolute second time
+    derivative of each control channel u (smoothed over `smooth` seconds), summed over steer,
+    throttle and brake. The controls are dimensionless, so the unit is 1/s^2.
+
+    Why the second derivative. The paper measures racing "smoothness (measured as jerk action
+    input)" (Section 5.1.1) without giving the order. Treating a pedal or steering position u as
+    the input's "position", du/dt is the input rate and d^2u/dt^2 the derivative of the input
+    rate (the input's acceleration); that is what this metric is. It is not d^3u/dt^3, the
+    literal third derivative of the input. We keep d^2u/dt^2 because (1) unsmooth driving
+    input is an abrupt change of the input rate (a stab at a pedal, sawing at the wheel):
+    d^2u/dt^2 scores a steady ramp of the input zero and grows with such changes; (2) every
+    further finite difference at 60 Hz amplifies tick-level input noise (keyboard and gamepad
+    steps) by up to 2/dt = 120 more, so a third difference would weigh that noise far more than
+    the driver's corrections; (3) it is the definition documented in docs/architecture.md and
+    behind every recorded value, so earlier studies stay comparable. Note that the vehicle's
+    own jerk (d^3 of its position) is roughly proportional to du/dt, since throttle and brake
+    set a force and steering sets a curvature."""
     t = _arr(t, "t")
     chans = [_arr(steer, "steer"), _arr(throttle, "throttle"), _arr(brake, "brake")]
     _same_length(t=t, steer=chans[0], throttle=chans[1], brake=chans[2])

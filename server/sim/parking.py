@@ -1,4 +1,4 @@
-"""Parallel Parking (paper Section 6.2): a four-lane street with parking lanes and curbs; two
+"""Parallel Parking (paper Section 5.2): a four-lane street with parking lanes and curbs; two
 stationary cars leave a 13 m gap at the right-hand curb. The car approaches along the right lane
 (approach phase), stops beside the gap, and parks (parking phase).
 
@@ -36,7 +36,7 @@ CURB_HEIGHT = 0.15
 SIDEWALK = 3.0
 APPROACH_X = -45.0
 LANE1_Y = PARKING_LANE + LANE / 2  # 4.15
-TIME_LIMIT = 90.0  # [s]
+TIME_LIMIT = 90.0  # [s] offline default; a study uses its trial.time_limit_s (task_kwargs)
 # The discretised approach region (Section 5.2: "we discretize the high-level state space near
 # the parking spot"): start-of-parking states, stopped and parallel to the curb, on a grid of
 # cells beside and just behind the front parked car. Cells are 1.5 m along the street (a third

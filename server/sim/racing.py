@@ -1,4 +1,4 @@
-"""High Performance Racing (paper Section 6.1): one lap of a closed circuit, as fast as possible,
+"""High Performance Racing (paper Section 5.1): one lap of a closed circuit, as fast as possible,
 within a 3-minute limit.
 
 Laps and sectors: `checkpoints` are lines across the track (barrier to barrier) every

@@ -1,9 +1,10 @@
 """The one export writer of a study: participants, trials with their metrics, samples,
-questionnaire answers and events, as CSV and/or Parquet.
+questionnaire answers, events and PSN decisions, as CSV and/or Parquet.
 
-Long format (one row per participant / trial / sample / answer / event) plus one wide row per
-participant (`participants_wide`: the participant, each protocol trial's metrics as
-`<phase><k>_<metric>` and each answer as `q_<item_id>`). Samples and events are streamed in
+Long format (one row per participant / trial / sample / answer / event / candidate of a PSN
+beam search, see DECISION_CODEBOOK) plus one wide row per participant (`participants_wide`:
+the participant, each protocol trial's metrics as `<phase><k>_<metric>` and each answer as
+`q_<item_id>`). Samples, events and decisions are streamed in
 chunks of `chunk_rows` rows, so the memory of an export does not grow with the study: a
 10-million-sample study is written with the same peak memory as a small one.
 
@@ -29,7 +30,8 @@ from sqlalchemy import Connection, Engine, text
 
 from server.storage.models import SAMPLE_COLUMNS
 
-TABLES = ("participants", "participants_wide", "trials", "samples", "answers", "events")
+TABLES = ("participants", "participants_wide", "trials", "samples", "answers", "events",
+          "decisions")
 FORMATS = ("csv", "parquet")
 EXPORT_VERSION = 1
 
@@ -41,7 +43,29 @@ METRIC_TYPES: dict[str, str] = {
     "collisions": "Int64",
     "parking_time_s": "float64",
     "success": "boolean",
-    "completed": "boolean",
+    # the task done: all laps driven (racing) / parked (parking); see TRIAL_CODEBOOK
+    "task_completed": "boolean",
+}
+
+# What the trial outcome columns mean (also written into manifest.json as "codebook").
+TRIAL_CODEBOOK: dict[str, str] = {
+    "status": "completed: the trial ran to its natural end, so its data are complete (the task "
+              "ended by itself, or the time limit was reached); interrupted: it was cut short "
+              "(see end_reason) and is run again as the next attempt; running: not ended yet.",
+    "end_reason": "why the trial ended. finished: the task ended by itself (racing: the "
+                  "protocol's laps driven; parking: parked, or the car left the street); "
+                  "time_limit: trial.time_limit_s of simulated time reached first (status "
+                  "completed); aborted (experimenter), disconnected (participant away past the "
+                  "reconnect grace), storage (samples could not be written), error (server "
+                  "fault), worker_lost (the participant's simulation process died), "
+                  "server_restart / server_lost / server_stopped (the server went down or "
+                  "stopped): all of these are status interrupted.",
+    "task_completed": "the participant did the task: every lap of trial.laps driven (racing), "
+                      "or the car parked (parking). False for a trial that ran out of time, "
+                      "even though its status is completed. (Trials recorded before this "
+                      "column existed carry `completed` instead, which meant end_reason == "
+                      "finished and counted time-outs as finished.)",
+    "success": "parking: parked within the spot's tolerances (= parking_time_s is not NA).",
 }
 
 PARTICIPANT_TYPES: dict[str, str] = {
@@ -70,6 +94,31 @@ SAMPLE_TYPES: dict[str, str] = {
     c: ("int64" if c in ("trial_id", "tick") else "boolean" if c == "collision"
         else "Int16" if c == "candidate" else "float64")
     for c in SAMPLE_COLUMNS
+}
+# PSN decisions, long: one row per candidate of each beam search (the psn_decisions table holds
+# one row per search with JSON lists; tidy rows are what R and pandas group and count).
+DECISION_TYPES: dict[str, str] = {
+    "trial_id": "int64", "tick": "int64", "t": "float64", "candidate": "int64",
+    "candidate_id": "Int64", "chosen": "boolean", "phi_mean": "float64", "reward": "float64",
+    "j": "float64", "alpha": "float64", "goal_x": "float64", "goal_y": "float64",
+}
+DECISION_CODEBOOK: dict[str, str] = {
+    "(table)": "one row per candidate of each PSN beam search (Eq. 2): racing searches at every "
+               "replan (~0.5 s), parking once per trial; trials without PSN have no rows.",
+    "tick": "the tick of the search: the samples row (trial_id, tick) it was made on; t is "
+            "that row's simulated time in s.",
+    "candidate": "position in the beam, from 0.",
+    "candidate_id": "which candidate it is, comparable across searches (racing: the expert "
+                    "lap its route follows; parking: the approach cell); NA where the policy "
+                    "does not say. The samples' `candidate` column is the chosen position.",
+    "chosen": "this candidate was chosen (argmax of J; ties go to the first).",
+    "phi_mean": "(1/T) sum_i phi_zpd(s_i) over the candidate's states: Eq. 2's first term "
+                "before w1.",
+    "reward": "R(tau) as the policy scored it (server/assist/racing_psn.py, parking_psn.py), "
+              "Eq. 2's second term before w2.",
+    "j": "J(tau) = w1 * phi_mean + w2 * reward.",
+    "alpha": "alpha' = alpha * (1 - phi_zpd(s)) at the search (the same on each row of it).",
+    "goal_x, goal_y": "the candidate's goal in world m, where the task has one.",
 }
 
 _SQL_PARTICIPANTS = """
@@ -186,6 +235,38 @@ def _events_chunks(conn: Connection, study_id: int, chunk_rows: int) -> Iterator
         df["payload"] = [None if v is None else json.dumps(_json(v), sort_keys=True)
                          for v in df["payload"]]
         yield coerce(df, EVENT_TYPES)
+
+
+_SQL_DECISIONS = """
+SELECT d.trial_id, d.tick, d.t, d.chosen, d.alpha, d.phi_mean, d.reward, d.j, d.goals, d.ids
+FROM psn_decisions d JOIN trials t ON t.id = d.trial_id
+WHERE t.study_id = :sid ORDER BY d.trial_id, d.tick"""
+
+
+def decision_chunks(conn: Connection, study_id: int, chunk_rows: int = 100_000
+                    ) -> Iterator[pd.DataFrame]:
+    """The study's PSN decisions as DECISION_TYPES frames of about `chunk_rows` rows (one per
+    candidate), in (trial_id, tick, candidate) order; one empty frame when there are none, so
+    that a streamed CSV has its header."""
+    result = conn.execution_options(stream_results=True, max_row_buffer=1000).execute(
+        text(_SQL_DECISIONS), {"sid": study_id})
+    rows: list[dict[str, Any]] = []
+    sent = False
+    for d in result.mappings():
+        phi, reward, j = _json(d["phi_mean"]), _json(d["reward"]), _json(d["j"])
+        goals, ids = _json(d["goals"]) or [], _json(d["ids"]) or []
+        for k in range(len(j)):
+            g = goals[k] if k < len(goals) else None
+            rows.append({"trial_id": d["trial_id"], "tick": d["tick"], "t": d["t"],
+                         "candidate": k, "candidate_id": ids[k] if k < len(ids) else None,
+                         "chosen": k == d["chosen"], "phi_mean": phi[k], "reward": reward[k],
+                         "j": j[k], "alpha": d["alpha"],
+                         "goal_x": g[0] if g else None, "goal_y": g[1] if g else None})
+        if len(rows) >= chunk_rows:
+            yield coerce(pd.DataFrame(rows), DECISION_TYPES)
+            rows, sent = [], True
+    if rows or not sent:
+        yield coerce(pd.DataFrame(rows, columns=list(DECISION_TYPES)), DECISION_TYPES)
 
 
 def wide_frame(participants: pd.DataFrame, trials: pd.DataFrame,
@@ -431,6 +512,7 @@ def export_study(
             "samples": (lambda: sample_chunks(conn, study_id, chunk_rows=chunk_rows),
                         SAMPLE_TYPES),
             "events": (lambda: _events_chunks(conn, study_id, chunk_rows), EVENT_TYPES),
+            "decisions": (lambda: decision_chunks(conn, study_id, chunk_rows), DECISION_TYPES),
         }
         for name, (chunks, types) in streamed.items():
             if name not in tables:
@@ -447,6 +529,7 @@ def export_study(
         "formats": list(formats),
         "counts": summary.counts,
         "metrics": list(METRIC_TYPES),
+        "codebook": {"trials": TRIAL_CODEBOOK, "decisions": DECISION_CODEBOOK},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     return summary
@@ -465,11 +548,14 @@ def stream_csv(source: str | Engine, study_id: int, table: str,
     with engine.connect() as conn:
         read_study(conn, study_id)  # a clear LookupError for a missing study
         types = {"samples": SAMPLE_TYPES, "events": EVENT_TYPES, "trials": TRIAL_TYPES,
-                 "answers": ANSWER_TYPES}.get(table, PARTICIPANT_TYPES)
+                 "answers": ANSWER_TYPES, "decisions": DECISION_TYPES}.get(table,
+                                                                           PARTICIPANT_TYPES)
         if table == "samples":
             chunks: Iterable[pd.DataFrame] = sample_chunks(conn, study_id, chunk_rows=chunk_rows)
         elif table == "events":
             chunks = _events_chunks(conn, study_id, chunk_rows)
+        elif table == "decisions":
+            chunks = decision_chunks(conn, study_id, chunk_rows)
         else:
             p, t = participants_frame(conn, study_id), trials_frame(conn, study_id)
             a = answers_frame(conn, study_id)

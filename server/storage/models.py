@@ -169,6 +169,31 @@ class Sample(Base):
 SAMPLE_COLUMNS: tuple[str, ...] = tuple(c.name for c in Sample.__table__.columns)
 
 
+class PsnDecision(Base):
+    """One PSN beam search (Eq. 2), as the runner saw it (`psn_core.BeamRecord`): per
+    candidate its mean phi_zpd, its reward R and J (JSON lists, index = position in the beam;
+    a non-finite value is null), the chosen position and the alpha' in effect. `tick` and `t`
+    are those of the sample row of the tick the search was made on. Racing searches every
+    replan (~0.5 s), parking once per trial. Written with the trial's end (`live._on_end`),
+    one row per search: a few hundred per trial, far fewer than samples, so JSON lists cost
+    nothing and leave the beam width free."""
+
+    __tablename__ = "psn_decisions"
+    trial_id: Mapped[int] = mapped_column(
+        ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True
+    )
+    tick: Mapped[int] = mapped_column(Integer, primary_key=True)
+    t: Mapped[float] = mapped_column(Float)
+    chosen: Mapped[int] = mapped_column(SmallInteger)
+    alpha: Mapped[float | None] = mapped_column(Float)
+    phi_mean: Mapped[list[float | None]] = mapped_column(JSON)
+    reward: Mapped[list[float | None]] = mapped_column(JSON)
+    j: Mapped[list[float | None]] = mapped_column(JSON)
+    goals: Mapped[list[list[float]] | None] = mapped_column(JSON)
+    ids: Mapped[list[int] | None] = mapped_column(
+        JSON, doc="Which candidate each is (racing: expert lap; parking: approach cell).")
+
+
 class Event(Base):
     """The append-only audit log: every change of a participant's state and every intervention."""
 

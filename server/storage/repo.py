@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import datetime as dt
 import secrets
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session
 
 from server.storage.models import (
@@ -17,6 +18,7 @@ from server.storage.models import (
     Event,
     Experimenter,
     Participant,
+    PsnDecision,
     Sample,
     Study,
     Trial,
@@ -134,6 +136,26 @@ def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
                 .order_by(Sample.trial_id, Sample.tick))
         frames.append(pd.read_sql(stmt, conn))
     return pd.concat(frames, ignore_index=True)
+
+
+DECISION_FIELDS = ("tick", "t", "chosen", "alpha", "phi_mean", "reward", "j", "goals", "ids")
+
+
+def add_psn_decisions(session: Session, trial_id: int,
+                      decisions: Iterable[Mapping[str, Any]]) -> int:
+    """Store a trial's PSN decisions (dicts as the runner collects them: tick, t and
+    BeamRecord.to_dict()); returns how many."""
+    rows = [{"trial_id": trial_id, **{k: d.get(k) for k in DECISION_FIELDS}} for d in decisions]
+    if rows:
+        session.execute(insert(PsnDecision), rows)
+    return len(rows)
+
+
+def psn_decisions(session: Session, trial_id: int) -> list[dict[str, Any]]:
+    """A trial's PSN decisions in tick order, as dicts of DECISION_FIELDS."""
+    out = session.scalars(select(PsnDecision).where(PsnDecision.trial_id == trial_id)
+                          .order_by(PsnDecision.tick))
+    return [{k: getattr(d, k) for k in DECISION_FIELDS} for d in out]
 
 
 def save_zpd_artifact(

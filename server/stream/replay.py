@@ -4,14 +4,15 @@ Samples are the `samples` table's columns (a pandas DataFrame or a mapping of ar
 `x`, `y`, `yaw`, and optionally `goal_x`, `goal_y` (the nudge target; NaN or None = none).
 Between two logged ticks the pose is interpolated (heading along the shorter arc), so a replay
 at any speed is smooth. Drive it with `advance(wall_dt)` from your own loop, or `start()` a
-60 Hz thread.
+60 Hz thread. `decision_at(decisions, t)` finds the PSN decision shown beside the replay.
 """
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,13 @@ import numpy as np
 from server.stream.scene import ParticipantScene
 
 MAX_SPEED = 16.0
+
+
+def decision_at(decisions: Sequence[Mapping[str, Any]], t: float) -> Mapping[str, Any] | None:
+    """The PSN decision in effect at trial time `t`: the latest made at or before it
+    (`decisions` in time order, each with a `t`); None before the first."""
+    k = bisect.bisect_right([float(d["t"]) for d in decisions], t) - 1
+    return decisions[k] if k >= 0 else None
 
 
 def _column(samples: Any, name: str, required: bool = True) -> np.ndarray | None:

@@ -24,15 +24,15 @@ from server.study.runner import LiveStatus, RunnerConfig, TrialResult, TrialRunn
 
 log = logging.getLogger(__name__)
 
-EndSummary = dict[str, Any]  # trial_id, status, end_reason, metrics
+EndSummary = dict[str, Any]  # trial_id, status, end_reason, ticks, metrics[, decisions]
 
 
 class ParticipantHost:
-    def __init__(self, task: str, task_options: dict[str, Any], with_view: bool, writer: Any,
+    def __init__(self, task: str, task_kwargs: dict[str, Any], with_view: bool, writer: Any,
                  label: str = "psnlab") -> None:
         from server.sim import Simulation, make_task
 
-        self.sim = Simulation(make_task(task, **task_options))
+        self.sim = Simulation(make_task(task, **task_kwargs))
         self.sim.rollout_open_loop(np.zeros((5, 60, 3)))  # compile the batch kernels now
         self.sim.step(np.zeros(3))
         self.sim.reset()
@@ -86,7 +86,7 @@ class ParticipantHost:
         if status == "completed" and not flushed:
             status, reason = "interrupted", "storage"
         self.on_end({"trial_id": result.trial_id, "status": status, "end_reason": reason,
-                     "ticks": result.ticks, "metrics": metrics})
+                     "ticks": result.ticks, "metrics": metrics, "decisions": result.decisions})
 
     # -- the live trial ----------------------------------------------------------------------
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
@@ -136,7 +136,7 @@ class ParticipantHost:
 # -- a ParticipantHost in a child process -----------------------------------------------------
 
 
-def _child_main(conn: Any, task: str, task_options: dict[str, Any], with_view: bool,
+def _child_main(conn: Any, task: str, task_kwargs: dict[str, Any], with_view: bool,
                 db_url: str, flush_interval: float, max_held: int, label: str) -> None:
     from server.config import get_settings
     from server.logs import setup_logging
@@ -152,7 +152,7 @@ def _child_main(conn: Any, task: str, task_options: dict[str, Any], with_view: b
             conn.send(msg)
 
     try:
-        host = ParticipantHost(task, task_options, with_view, writer, label)
+        host = ParticipantHost(task, task_kwargs, with_view, writer, label)
     except Exception as exc:
         send("failed", f"{exc.__class__.__name__}: {exc}")
         return
@@ -202,13 +202,13 @@ def _child_main(conn: Any, task: str, task_options: dict[str, Any], with_view: b
 class RemoteHost:
     """A ParticipantHost in its own process, with the same interface."""
 
-    def __init__(self, task: str, task_options: dict[str, Any], with_view: bool, db_url: str,
+    def __init__(self, task: str, task_kwargs: dict[str, Any], with_view: bool, db_url: str,
                  flush_interval: float, max_held: int, label: str = "psnlab",
                  start_timeout: float = 60.0) -> None:
         ctx = mp.get_context("spawn")  # a clean interpreter: no app threads or sockets forked
         self._conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_child_main, name=label, daemon=True,
-                                args=(child, task, task_options, with_view, db_url,
+                                args=(child, task, task_kwargs, with_view, db_url,
                                       flush_interval, max_held, label))
         self.proc.start()
         child.close()

@@ -13,8 +13,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from sqlalchemy.exc import OperationalError
+
 from server.config import Settings
-from server.storage import db
+from server.storage import db, repo
 from server.storage.models import Participant
 from server.storage.samples import SampleWriter
 from server.study import engine, plan
@@ -34,7 +36,7 @@ class TrialStartError(RuntimeError):
 class LiveSession:
     participant_id: int
     task: str
-    task_options: dict[str, Any]
+    task_kwargs: dict[str, Any]  # make_task's arguments: Protocol.task_kwargs()
     view_token: str = field(default_factory=lambda: secrets.token_urlsafe(24))
     host: ParticipantHost | RemoteHost | None = None
     trial_id: int | None = None
@@ -80,12 +82,12 @@ class Live:
         s = self._by_token.get(token)
         return s.host.port if s and s.host else None
 
-    def session(self, participant: Participant, task: str, options: dict[str, Any]
+    def session(self, participant: Participant, task: str, task_kwargs: dict[str, Any]
                 ) -> LiveSession:
         with self._lock:
             s = self.sessions.get(participant.id)
             if s is None:
-                s = LiveSession(participant.id, task, options)
+                s = LiveSession(participant.id, task, task_kwargs)
                 self.sessions[participant.id] = s
                 self._by_token[s.view_token] = s
             return s
@@ -99,10 +101,10 @@ class Live:
             label = f"psnlab-p{s.participant_id}"
             if self.processes:
                 host: ParticipantHost | RemoteHost = RemoteHost(
-                    s.task, s.task_options, self.with_view, self.url,
+                    s.task, s.task_kwargs, self.with_view, self.url,
                     self.settings.flush_interval_s, self.settings.sample_buffer_max, label)
             else:
-                host = ParticipantHost(s.task, s.task_options, self.with_view, self.writer,
+                host = ParticipantHost(s.task, s.task_kwargs, self.with_view, self.writer,
                                        label)
             host.on_end = lambda summary, s=s: self._on_end(s, summary)
             s.host = host
@@ -179,10 +181,17 @@ class Live:
     def _on_end(self, s: LiveSession, summary: EndSummary) -> None:
         """Once per trial, on the host's thread: record the end and tell everyone."""
         s.ending = True  # no new trial until this one is recorded
+        decisions = summary.get("decisions") or []
         try:
-            with db.session_scope(self.url) as session:
-                won = engine.finish_trial(session, summary["trial_id"], summary["status"],
-                                          summary["end_reason"], summary["metrics"])
+            try:
+                won = self._record_end(summary, decisions)
+            except Exception as exc:
+                # A bad decision row must not lose the trial's end; an outage would fail both.
+                if not decisions or isinstance(exc, OperationalError):
+                    raise
+                log.exception("the PSN decisions of trial %s could not be stored",
+                              summary["trial_id"])
+                won = self._record_end(summary, [])
         except Exception:
             log.exception("recording the end of trial %s failed", summary["trial_id"])
             won = False
@@ -196,6 +205,16 @@ class Live:
         if s.notify:
             s.notify(msg)
         self.broadcast({**msg, "participant_id": s.participant_id})
+
+    def _record_end(self, summary: EndSummary, decisions: list[dict[str, Any]]) -> bool:
+        """The trial's end and its PSN decisions, in one transaction. The decisions are kept
+        even when the row was ended elsewhere first: they are what the policy did, like the
+        samples."""
+        with db.session_scope(self.url) as session:
+            won = engine.finish_trial(session, summary["trial_id"], summary["status"],
+                                      summary["end_reason"], summary["metrics"])
+            repo.add_psn_decisions(session, summary["trial_id"], decisions)
+        return won
 
     # -- connection and interventions --------------------------------------------------------
     def connect(self, s: LiveSession, notify: Notify) -> int:

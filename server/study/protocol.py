@@ -11,14 +11,29 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from server.assist.params import AssistParams
+from server.sim import TRACK_NAMES
 
 Task = Literal["racing", "parking"]
 Mode = Literal["none", "blended", "psn"]
 PhaseName = Literal["baseline", "practice", "evaluation", "evaluation_ood", "calibration"]
 StartVariant = Literal["default", "in_distribution", "out_of_distribution", "candidates"]
+# The start variants each task's reset accepts (server/study/plan.py:reset_options maps them).
+TASK_STARTS: dict[str, tuple[str, ...]] = {
+    "racing": ("default",),
+    "parking": ("default", "in_distribution", "out_of_distribution", "candidates"),
+}
+MAX_PROTOCOL_BYTES = 256 * 1024  # a protocol is a page of YAML; bounds what one upload stores
 
 
 class ProtocolError(ValueError):
@@ -51,6 +66,28 @@ class TrialSettings(_Strict):
     laps: Annotated[int, Field(ge=1, le=10)] = 1
     # after a dropped connection: wait this long for the participant, then interrupt the trial
     reconnect_grace_s: Annotated[float, Field(ge=0, le=600)] = 20.0
+
+
+class RacingOptions(_Strict):
+    """What a protocol may set on the racing task (laps and time limit are in `trial`)."""
+
+    track: str = "psn_park"  # a shipped circuit by name: an upload never names a server file
+
+    @field_validator("track")
+    @classmethod
+    def _shipped(cls, v: str) -> str:
+        if v not in TRACK_NAMES:
+            raise ValueError(f"unknown track (shipped: {', '.join(TRACK_NAMES)})")
+        return v
+
+
+class ParkingOptions(_Strict):
+    """Nothing on the parking task is set here: each phase's `start` picks the start poses."""
+
+
+TASK_OPTIONS: dict[str, type[_Strict]] = {"racing": RacingOptions, "parking": ParkingOptions}
+# task arguments that the `trial` section sets, so that the runner and the task agree
+TRIAL_FIELDS = {"time_limit": "trial.time_limit_s", "laps": "trial.laps"}
 
 
 class AssistSettings(_Strict):
@@ -95,6 +132,25 @@ class Protocol(_Strict):
     assist: AssistSettings = AssistSettings()
     questionnaire: list[Item] = []
 
+    @field_validator("task_options")
+    @classmethod
+    def _task_options(cls, v: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        task = info.data.get("task")
+        if task is None:
+            return v  # the task's own error is reported
+        schema = TASK_OPTIONS[task]
+        allowed = ", ".join(schema.model_fields) or "none"
+        for key in v:
+            if key in TRIAL_FIELDS:
+                raise ValueError(f"{key!r} is not a task option: set {TRIAL_FIELDS[key]} instead")
+            if key not in schema.model_fields:
+                raise ValueError(f"unknown key {key!r} for the {task} task (allowed: {allowed})")
+        try:
+            return schema.model_validate(v).model_dump()
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            raise ValueError(f"{_where(e['loc'])}: {_msg(e['msg'])}") from None
+
     @model_validator(mode="after")
     def _consistent(self) -> Protocol:
         if len(set(self.conditions)) != len(self.conditions):
@@ -102,36 +158,73 @@ class Protocol(_Strict):
         ids = [i.id for i in self.questionnaire]
         if len(set(ids)) != len(ids):
             raise ValueError("questionnaire item ids must be unique")
-        for p in self.phases:
+        for i, p in enumerate(self.phases):
             if p.name == "calibration" and p.mix is None:
                 raise ValueError("a calibration phase needs a mix of assistance modes")
-            if p.start == "candidates" and self.task != "parking":
-                raise ValueError("start: candidates exists only for the parking task")
+            if p.start not in TASK_STARTS[self.task]:
+                raise ValueError(f"phases.{i}.start: {p.start!r} is not a start of the "
+                                 f"{self.task} task (allowed: {', '.join(TASK_STARTS[self.task])})")
+        if self.task == "parking" and self.trial.laps != 1:
+            raise ValueError("trial.laps: a parking trial is one attempt, it has no laps; "
+                             "leave trial.laps at 1")
         return self
 
     def n_trials(self) -> int:
         return sum(p.trials for p in self.phases)
+
+    def task_kwargs(self) -> dict[str, Any]:
+        """The arguments of `make_task(self.task, **kwargs)`: the one place a protocol becomes a
+        task, so the task ends at the protocol's time limit and laps, as the runner does."""
+        kwargs: dict[str, Any] = {**self.task_options, "time_limit": self.trial.time_limit_s}
+        if self.task == "racing":
+            kwargs["laps"] = self.trial.laps
+        return kwargs
 
 
 def _where(loc: tuple[Any, ...]) -> str:
     return ".".join(str(p) for p in loc) or "(top level)"
 
 
+def _msg(msg: str) -> str:
+    return msg.removeprefix("Value error, ")  # pydantic's prefix for our own checks
+
+
+class _AliasError(yaml.YAMLError):
+    def __init__(self, mark: Any) -> None:
+        super().__init__("alias")
+        self.problem_mark = mark
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """SafeLoader without aliases: `*x` could expand a small upload a million-fold."""
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            raise _AliasError(self.peek_event().start_mark)
+        return super().compose_node(parent, index)
+
+
 def parse_protocol(text: str, source: str = "<protocol>") -> Protocol:
     """Validate protocol YAML; raise ProtocolError naming the source, the field and the problem."""
+    if len(text.encode("utf-8")) > MAX_PROTOCOL_BYTES:
+        raise ProtocolError(f"{source}: the protocol is over {MAX_PROTOCOL_BYTES // 1024} KiB")
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_NoAliasLoader)  # a SafeLoader subclass
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "?"
+        if isinstance(exc, _AliasError):
+            raise ProtocolError(f"{source}: {where}: YAML aliases (&/*) are not allowed") from None
         kind = exc.__class__.__name__
         raise ProtocolError(f"{source}: {where}: not valid YAML ({kind})") from None
+    except RecursionError:
+        raise ProtocolError(f"{source}: the YAML is nested too deeply") from None
     if not isinstance(data, dict):
         raise ProtocolError(f"{source}: (top level): expected a mapping of protocol fields")
     try:
         return Protocol.model_validate(data)
     except ValidationError as exc:
-        lines = [f"{source}: {_where(e['loc'])}: {e['msg']}" for e in exc.errors()]
+        lines = [f"{source}: {_where(e['loc'])}: {_msg(e['msg'])}" for e in exc.errors()]
         raise ProtocolError("\n".join(lines)) from None
 
 

@@ -29,6 +29,9 @@ from server.sim.vehicle import STEER, VX, VY, YAW, YAW_RATE, X, Y
 log = logging.getLogger(__name__)
 
 LATE_S = 0.005  # a tick that starts more than 5 ms behind schedule is late
+# PSN decisions kept per trial: racing replans every 0.5 s, so 30 minutes (the protocol's
+# longest trial) make 3600; beyond this they are counted, not kept (bounded memory and pipe).
+MAX_DECISIONS = 4000
 SWITCH_INTERVAL_S = 0.0005  # the interpreter's thread switch interval while trials run
 
 
@@ -66,6 +69,8 @@ class TrialResult:
     arrays: dict[str, np.ndarray]  # the trial's samples, for the metrics
     late_ticks: int
     max_lateness_ms: float
+    # PSN beam searches: {tick, t, **BeamRecord.to_dict()}, JSON-safe (plain floats, None)
+    decisions: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -102,6 +107,7 @@ class LiveStatus:
     seq: int = -1
     outcome: dict[str, Any] = field(default_factory=dict)
     watchdog: bool = False
+    beam: dict[str, Any] | None = None  # the latest PSN decision (as in TrialResult.decisions)
 
 
 _MCL_ALL_ON_FAULT = 1 | 2 | 4  # MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT (Linux >= 4.4)
@@ -174,6 +180,9 @@ class TrialRunner:
         self._rec = np.zeros((n, 12), dtype=np.float64)  # t, x, y, yaw, vx, vy, steer..brake
         self._n = 0
         self._info: Any = None  # the trial's first StepInfo, from start()
+        self._decisions: list[dict[str, Any]] = []
+        self._beam: dict[str, Any] | None = None
+        self.decisions_dropped = 0
 
     # -- commands from other threads -------------------------------------------------------
     def start(self) -> None:
@@ -260,11 +269,12 @@ class TrialRunner:
                     self.scene.update(info.state, decision.goal if cfg.show_goal else None,
                                       seq=seq, tick=info.tick, dt=dt)
                 self._publish_status(info, decision, raw, "driving", tripped, seq)
+                # The task's own clock or the runner's, whichever ends first, is a time limit.
+                if info.outcome.get("timed_out") or info.t >= cfg.time_limit_s:
+                    end_reason, status = "time_limit", "completed"
+                    break
                 if info.done:
                     end_reason, status = "finished", "completed"
-                    break
-                if info.t >= cfg.time_limit_s:
-                    end_reason, status = "time_limit", "completed"
                     break
                 if self.sink.overflowed:
                     end_reason = "storage"
@@ -306,6 +316,13 @@ class TrialRunner:
             self._rec[self._n] = (info.t, s[X], s[Y], s[YAW], s[VX], s[VY], s[YAW_RATE],
                                   s[STEER], a[0], a[1], a[2], float(info.collision))
             self._n += 1
+        beam = getattr(d, "beam", None)  # only on the tick of a new PSN beam search
+        if beam is not None:
+            self._beam = {"tick": int(info.tick), "t": float(info.t), **_json_safe(beam.to_dict())}
+            if len(self._decisions) < MAX_DECISIONS:
+                self._decisions.append(self._beam)
+            else:
+                self.decisions_dropped += 1
 
     def _publish_status(self, info: Any, d: Any, raw: np.ndarray, phase: str, tripped: bool,
                         seq: int = -1) -> None:
@@ -319,13 +336,28 @@ class TrialRunner:
             alpha=float(d.alpha) if d else 0.0,
             phi_zpd=None if d is None or d.phi_zpd is None else float(d.phi_zpd),
             goal=None if d is None or d.goal is None else (float(d.goal[0]), float(d.goal[1])),
-            seq=seq, outcome=dict(info.outcome), watchdog=tripped)
+            seq=seq, outcome=dict(info.outcome), watchdog=tripped, beam=self._beam)
 
     def _result(self, info: Any, status: str, end_reason: str) -> TrialResult:
         r = self._rec[: self._n]
         names = ("t", "x", "y", "yaw", "vx", "vy", "yaw_rate", "steer_state", "steer",
                  "throttle", "brake", "collision")
         arrays = {k: r[:, i].copy() for i, k in enumerate(names)}
+        if self.decisions_dropped:
+            log.warning("trial %s: %d PSN decisions beyond the first %d were not kept",
+                        self.cfg.trial_id, self.decisions_dropped, MAX_DECISIONS)
         return TrialResult(self.cfg.trial_id, status, end_reason, int(info.tick), float(info.t),
                            dict(info.outcome), arrays, self.late_ticks,
-                           self.max_lateness * 1000.0)
+                           self.max_lateness * 1000.0, list(self._decisions))
+
+
+def _json_safe(v: Any) -> Any:
+    """Plain floats and lists, non-finite numbers as None: PostgreSQL's JSON has no NaN."""
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, bool | int | str) or v is None:
+        return v
+    f = float(v)
+    return f if math.isfinite(f) else None

@@ -86,6 +86,18 @@ def test_studies_links_and_protocol_errors(env: AdminEnv) -> None:
     assert ev[0]["payload"]["reason"] == "enough" and ev[0]["actor"] == "experimenter:eve"
 
 
+def test_an_unknown_task_option_is_refused_at_upload(env: AdminEnv) -> None:
+    """Refused with the key and the allowed ones, not a TypeError when a participant starts."""
+    text = PROTOCOL_YAML.replace("task: racing\n", "task: racing\ntask_options: {track_csv: "
+                                 "/etc/passwd}\n").encode()
+    r = env.post("eve", "/api/admin/studies", files={"protocol": ("opts.yaml", text)})
+    assert r.status_code == 422
+    errors = "\n".join(r.json()["errors"])
+    assert "opts.yaml: task_options: unknown key 'track_csv'" in errors
+    assert "(allowed: track)" in errors and "/etc/passwd" not in errors
+    assert len(rows(env, "select id from studies")) == 1  # the fixture's study only
+
+
 def test_interventions_need_a_reason_and_are_audited(env: AdminEnv) -> None:
     (p1, _), (p2, _), _ = env.participants
     assert env.post("eve", f"/api/admin/participants/{p1}/exclude", {"reason": " "}

@@ -3,6 +3,7 @@ one-time password, and that a participant's code opens nothing under /admin."""
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterator
 
@@ -10,7 +11,9 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
+from server.api import auth
 from server.config import get_settings
+from server.security import HashBusy
 from tests.integration.admin_support import PASSWORD, PROTOCOL_YAML, AdminEnv, make_env
 
 PAGES = ["/admin", "/admin/studies/1", "/admin/participants/1", "/admin/trials/1/replay",
@@ -19,6 +22,9 @@ PAGES = ["/admin", "/admin/studies/1", "/admin/participants/1", "/admin/trials/1
 
 @pytest.fixture
 def env(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[AdminEnv]:
+    # The first wait of the back-off (1 s) could pass during a slow argon2 check on a busy
+    # machine; a minute keeps the tests' waits deterministic.
+    monkeypatch.setattr(auth.limiter, "BASE_S", 60.0)
     yield from make_env(sqlite_url, monkeypatch)
 
 
@@ -153,27 +159,201 @@ def test_a_request_without_the_csrf_token_changes_nothing(env: AdminEnv) -> None
                     ).status_code == 200
 
 
-def test_login_is_rate_limited_per_username_and_per_client(env: AdminEnv) -> None:
-    c = TestClient(env.app)
-    for _ in range(5):
-        assert c.post("/api/admin/login", json={"username": "eve", "password": "nope"}
-                      ).status_code == 401
-    r = c.post("/api/admin/login", json={"username": "eve", "password": PASSWORD})
-    assert r.status_code == 429 and int(r.headers["Retry-After"]) > 0
-    assert count(env, "select count(*) from events where action = 'auth.login_failed'") == 5
-    from server.api import auth
+def login(c: TestClient, user: str, password: str = PASSWORD, **kw: object):  # noqa: ANN201
+    return c.post("/api/admin/login", json={"username": user, "password": password}, **kw)
 
-    auth.limiter.reset()
-    for user in ("u1", "u2", "u3", "u4", "u5"):  # guessing many names from one client
-        c.post("/api/admin/login", json={"username": user, "password": "nope"})
-    r = c.post("/api/admin/login", json={"username": "ana", "password": PASSWORD})
-    assert r.status_code == 429
-    # The browser's form shows the limit as a message.
-    r = c.get("/admin/login")
+
+def test_failed_logins_never_lock_the_owner_out(env: AdminEnv) -> None:
+    """An attacker failing on `eve` from one client slows down only that client: eve, from a
+    client that has not failed, logs in at once, with the right password."""
+    attacker = TestClient(env.app, client=("203.0.113.9", 40000))
+    free = auth.limiter.PAIR_FREE
+    for _ in range(free + 1):  # the free failures, then the one that starts the back-off
+        assert login(attacker, "eve", "nope").status_code == 401
+    for password in ("nope", PASSWORD):  # now even the right password waits: 429 at once
+        r = login(attacker, "eve", password)
+        assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1, r.text
+    assert count(env, "select count(*) from events where action = 'auth.login_failed'") \
+        == free + 1  # the waiting attempts were not even checked
+    owner = TestClient(env.app, client=("198.51.100.7", 40000))
+    r = login(owner, "eve")
+    assert r.status_code == 200, r.text
+    assert owner.get("/api/admin/me").json()["username"] == "eve"
+    # The attacker's client is not locked out of other accounts either (its own limit is
+    # CLIENT_FREE failures over all names).
+    assert login(attacker, "ana").status_code == 200
+    # The browser's form shows the wait as a message, with its Retry-After.
+    r = attacker.get("/admin/login")
     token = re.search(r'name="csrf_token" value="([^"]+)"', r.text).group(1)
-    r = c.post("/admin/login", data={"username": "ana", "password": PASSWORD,
-                                     "csrf_token": token})
+    r = attacker.post("/admin/login", data={"username": "eve", "password": PASSWORD,
+                                            "csrf_token": token})
     assert r.status_code == 429 and "too many failed logins" in r.text
+    assert int(r.headers["Retry-After"]) >= 1
+
+
+def test_one_client_guessing_many_names_waits(env: AdminEnv) -> None:
+    c = TestClient(env.app, client=("203.0.113.10", 40000))
+    for i in range(auth.limiter.CLIENT_FREE + 1):  # each name once: no (name, client) limit
+        assert login(c, f"u{i}", "nope").status_code == 401
+    r = login(c, "ana")
+    assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1
+
+
+def test_an_unknown_user_costs_a_hash_and_a_busy_hasher_answers_503(
+        env: AdminEnv, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+    real = auth.verify_login
+
+    def counting(password_hash: str, password: str) -> bool:
+        calls.append(password_hash)
+        return real(password_hash, password)
+
+    monkeypatch.setattr(auth, "verify_login", counting)
+    c = TestClient(env.app, client=("198.51.100.8", 40000))
+    assert login(c, "nobody", "nope").status_code == 401
+    assert login(c, "eve", "nope").status_code == 401
+    assert len(calls) == 2 and calls[0].startswith("$argon2id$")  # the same work for both
+
+    def busy(password_hash: str, password: str) -> bool:
+        raise HashBusy()
+
+    monkeypatch.setattr(auth, "verify_login", busy)
+    r = login(c, "eve")
+    assert r.status_code == 503 and r.headers["Retry-After"] == "2"
+    failed = count(env, "select count(*) from events where action = 'auth.login_failed'")
+    assert failed == 2  # a refusal for load is no failure
+
+
+def _login_ips(env: AdminEnv, action: str) -> list[str]:
+    with sa.create_engine(env.url).connect() as c:
+        rows = c.execute(sa.text("select actor, payload from events where action = :a "
+                                 "order by id"), {"a": action}).all()
+    if action == "auth.login_failed":
+        return [actor.removeprefix("ip:") for actor, _ in rows]
+    return [(p if isinstance(p, dict) else json.loads(p))["ip"] for _, p in rows]
+
+
+def test_a_forged_forwarded_for_changes_nothing_without_trusted_proxies(env: AdminEnv) -> None:
+    c = TestClient(env.app, client=("127.0.0.1", 40000))  # loopback: trusted by uvicorn
+    for i in range(auth.limiter.PAIR_FREE + 1):
+        r = login(c, "eve", "nope", headers={"X-Forwarded-For": f"192.0.2.{i}"})
+        assert r.status_code == 401
+    r = login(c, "eve", PASSWORD, headers={"X-Forwarded-For": "192.0.2.99"})
+    assert r.status_code == 429  # a new forged address is no new client
+    assert login(c, "ana", headers={"X-Forwarded-For": "192.0.2.50"}).status_code == 200
+    assert set(_login_ips(env, "auth.login_failed")) == {"127.0.0.1"}
+    assert _login_ips(env, "auth.login") == ["127.0.0.1"]
+
+
+def test_forwarded_for_is_honoured_from_a_trusted_proxy(
+        env: AdminEnv, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PSNLAB_TRUSTED_PROXIES", "10.0.0.0/8, 192.0.2.1")
+    get_settings.cache_clear()
+    proxy = TestClient(env.app, client=("10.1.2.3", 40000))
+    # The client forged "6.6.6.6"; the proxy appended the address it saw.
+    chain = {"X-Forwarded-For": "6.6.6.6, 198.51.100.20"}
+    for _ in range(auth.limiter.PAIR_FREE + 1):
+        assert login(proxy, "eve", "nope", headers=chain).status_code == 401
+    assert login(proxy, "eve", headers=chain).status_code == 429  # that client waits
+    r = login(proxy, "eve", headers={"X-Forwarded-For": "198.51.100.21"})  # another one
+    assert r.status_code == 200
+    assert set(_login_ips(env, "auth.login_failed")) == {"198.51.100.20"}
+    assert _login_ips(env, "auth.login") == ["198.51.100.21"]
+    # Not from a trusted peer: the header is ignored.
+    other = TestClient(env.app, client=("192.0.2.7", 40000))
+    assert login(other, "ana", headers={"X-Forwarded-For": "198.51.100.22"}).status_code == 200
+    assert _login_ips(env, "auth.login")[-1] == "192.0.2.7"
+
+
+def test_psnlab_serve_turns_off_uvicorns_proxy_headers(monkeypatch: pytest.MonkeyPatch) -> None:
+    import uvicorn
+
+    from server import commands
+
+    seen: dict[str, object] = {}
+    for name in ("PSNLAB_HOST", "PSNLAB_PORT"):  # serve() sets them: restored afterwards
+        monkeypatch.setenv(name, "")
+    monkeypatch.setattr(commands, "_database_ready", lambda: None)
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.update(kw))
+    commands.serve()
+    get_settings.cache_clear()
+    assert seen["proxy_headers"] is False
+
+
+def test_a_password_change_ends_the_other_sessions(env: AdminEnv) -> None:
+    laptop = env.client("eve")
+    phone = TestClient(env.app)
+    assert login(phone, "eve").status_code == 200
+    assert count(env, "select count(*) from admin_sessions") == 2
+    r = env.post("eve", "/api/admin/password", {"current": PASSWORD,
+                                                "new": "a-new-long-password"})
+    assert r.status_code == 200, r.text
+    assert phone.get("/api/admin/me").status_code == 401  # the other session is gone
+    assert laptop.get("/api/admin/me").status_code == 200  # the one that changed it stays
+    assert count(env, "select count(*) from admin_sessions") == 1
+    # The form route does the same.
+    assert login(phone, "eve", "a-new-long-password").status_code == 200
+    r = laptop.post("/admin/password", data={
+        "current": "a-new-long-password", "new": "a-third-long-password",
+        "repeat": "a-third-long-password", "csrf_token": env.csrf["eve"]},
+        follow_redirects=False)
+    assert r.status_code == 303
+    assert phone.get("/api/admin/me").status_code == 401
+    assert laptop.get("/api/admin/me").status_code == 200
+    # Deactivating an account ends its sessions: reactivation does not bring them back.
+    eve_id = next(a["id"] for a in env.client("ada").get("/api/admin/accounts").json()
+                  if a["username"] == "eve")
+    for active in (False, True):
+        assert env.post("ada", f"/api/admin/accounts/{eve_id}/active",
+                        {"active": active}).status_code == 200
+    assert laptop.get("/api/admin/me").status_code == 401
+
+
+def test_pages_carry_a_content_security_policy(env: AdminEnv) -> None:
+    from server import app as app_module
+
+    _, code = env.participants[0]
+    for path in (f"/p/{code}", "/p/not-a-code", "/admin/login", "/api/admin/me"):
+        h = env.anon.get(path).headers
+        assert h["content-security-policy"] == app_module.PAGE_CSP, path
+        assert "unsafe" not in h["content-security-policy"]
+        assert "frame-ancestors 'none'" in h["content-security-policy"]
+        assert h["x-content-type-options"] == "nosniff" and h["x-frame-options"] == "DENY"
+    assert env.client("eve").get("/admin").headers["content-security-policy"] \
+        == app_module.PAGE_CSP
+    # The proxied viser views have their own, framed by our pages only.
+    for path in ("/view/not-a-token/", "/admin/replay-view/not-a-token/"):
+        h = env.anon.get(path).headers
+        assert h["content-security-policy"] == app_module.VIEW_CSP, path
+        assert "frame-ancestors 'self'" in h["content-security-policy"]
+        assert h["x-frame-options"] == "SAMEORIGIN"
+
+
+def test_our_pages_need_no_inline_script_or_style() -> None:
+    """What PAGE_CSP forbids does not occur in our templates: an inline <script>, an on*=
+    handler, a style attribute or element, a javascript: URL."""
+    from server.config import ROOT
+
+    pages = [*(ROOT / "web" / "admin").glob("*.html"), ROOT / "web" / "participant" / "index.html"]
+    assert len(pages) >= 9
+    inline = re.compile(r"<script(?![^>]*\bsrc=)[^>]*>|\son[a-z]+\s*=|\sstyle\s*=|<style|"
+                        r"javascript:", re.I)
+    for page in pages:
+        assert not inline.findall(page.read_text(encoding="utf-8")), page
+
+
+def test_the_api_schema_and_docs_are_for_staff_only(env: AdminEnv) -> None:
+    assert env.anon.get("/openapi.json").status_code == 401
+    for path in ("/docs", "/redoc"):
+        r = env.anon.get(path, follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"] == f"/admin/login?next={path}"
+    eve = env.client("eve")
+    r = eve.get("/openapi.json")
+    assert r.status_code == 200 and "/api/admin/studies" in r.json()["paths"]
+    for path in ("/docs", "/redoc"):
+        r = eve.get(path)
+        assert r.status_code == 200 and "/openapi.json" in r.text
+        assert "cdn.jsdelivr.net" in r.headers["content-security-policy"]
 
 
 def test_session_cookie_flags_and_logout(env: AdminEnv, monkeypatch: pytest.MonkeyPatch

@@ -107,3 +107,98 @@ def test_noisy_study_tests_every_metric_and_pair(tmp_path) -> None:
     assert coll["mean_diff"].iloc[0] > 0  # self-practice collides more during practice
     summ = res.gain_summary.set_index(["metric", "condition"])
     assert np.isfinite(summ["se"]).all()
+
+
+def _fail_trials(url: str, study_id: int, picks: list[tuple[int, str, int]], key: str) -> None:
+    """Make trials (participant index, phase, k) unfinished as the server records them: the
+    trial ran to its time limit (status completed), its time metric is missing."""
+    from sqlalchemy import select, update
+
+    from server.storage.db import make_engine
+    from server.storage.models import Base
+
+    trials = Base.metadata.tables["trials"]
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            pids = sorted({r[0] for r in conn.execute(
+                select(trials.c.participant_id).where(trials.c.study_id == study_id))})
+            for i, phase, k in picks:
+                row = conn.execute(select(trials.c.id, trials.c.metrics).where(
+                    (trials.c.participant_id == pids[i]) & (trials.c.phase == phase)
+                    & (trials.c.phase_index == k))).one()
+                metrics = {**row.metrics, key: None, "task_completed": False}
+                if "success" in metrics:
+                    metrics["success"] = False
+                conn.execute(update(trials).where(trials.c.id == row.id).values(
+                    metrics=metrics, end_reason="time_limit", status="completed"))
+    finally:
+        engine.dispose()
+
+
+def test_unfinished_laps_count_at_the_time_limit_and_are_reported(tmp_path) -> None:
+    from analysis.gains import penalised_trials, time_limit_s
+    from analysis.power import power_table
+    from analysis.report import _summary_table, methods_paragraph
+
+    url = f"sqlite:///{tmp_path / 'unfinished.sqlite'}"
+    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=3, noise=0.0,
+                                           samples_per_trial=0, exclude_one_trial=False))
+    # participant 1: one of two baseline laps unfinished; participant 2: both
+    _fail_trials(url, made.study_id, [(1, "baseline", 0), (2, "baseline", 0),
+                                      (2, "baseline", 1)], "lap_time_s")
+    data = analysis.load(url, study_id=made.study_id)
+    limit = time_limit_s(data)
+    assert limit == 180.0  # study_protocols/racing.yaml: trial.time_limit_s
+    g = learning_gains(data)
+    lap = g[g["metric"] == "lap_time_s"].set_index("participant_id")
+    pids = sorted(data.participants["participant_id"])
+    one, both = lap.loc[pids[1]], lap.loc[pids[2]]
+    level = 150.0  # analysis.synth.LEVEL: every baseline lap without noise
+    g1 = GAINS["racing"][one["condition"]]["lap_time_s"]
+    g2 = GAINS["racing"][both["condition"]]["lap_time_s"]
+    # hand-computed: baseline mean = (180 + 150) / 2 = 165; eval = 150 - gain
+    assert one["gain"] == pytest.approx((limit + level) / 2 - (level - g1))
+    assert (one["n_baseline"], one["n_penalised_baseline"], one["n_penalised"]) == (2, 1, 1)
+    # without the rule this participant had no lap-time gain at all (NaN, dropped)
+    assert both["gain"] == pytest.approx(limit - (level - g2))
+    assert (both["n_baseline"], both["n_penalised"]) == (2, 2)
+    assert (lap.drop([pids[1], pids[2]])["n_penalised"] == 0).all()
+    assert g.loc[g["metric"] != "lap_time_s", "n_penalised"].eq(0).all()
+    # every non-excluded participant keeps a lap-time gain; the count is in the summary
+    res = analyse(data)
+    s = res.gain_summary[res.gain_summary["metric"] == "lap_time_s"].set_index("condition")
+    assert s["n"].sum() == (~data.participants["excluded"]).sum()
+    assert s.loc[one["condition"], "n_penalised"] >= 1
+    assert s["n_penalised"].sum() == 3
+    pen = penalised_trials(data)
+    assert len(pen) == 3 and set(pen["participant_id"]) == {pids[1], pids[2]}
+    # the report says the rule and the counts; psnlab power resamples the same gains
+    text = methods_paragraph(data)
+    assert "counts at the trial's time limit, 180 s" in text
+    assert "3 trial(s) were so penalised" in text
+    table = _summary_table(res).set_index("quantity")
+    assert table.loc["Lap time gain"].str.contains("penalised").all()
+    power = power_table(data, n_grid=(5,), sims=10)
+    lp = power[power["metric"] == "lap_time_s"]
+    assert (lp["n_a"] + lp["n_b"]).sum() == 2 * s["n"].sum()  # each condition in two pairs
+    assert (lp["n_penalised_a"] + lp["n_penalised_b"]).sum() == 2 * 3
+
+
+def test_failed_parking_attempt_counts_at_the_time_limit(tmp_path) -> None:
+    url = f"sqlite:///{tmp_path / 'failed.sqlite'}"
+    (made,) = make_database(url, SynthSpec(task="parking", n_per_condition=2, noise=0.0,
+                                           samples_per_trial=0, exclude_one_trial=False))
+    _fail_trials(url, made.study_id, [(0, "evaluation", 0)], "parking_time_s")
+    data = analysis.load(url, study_id=made.study_id)
+    g = learning_gains(data)
+    pid = sorted(data.participants["participant_id"])[0]
+    row = g[(g["participant_id"] == pid) & (g["metric"] == "parking_time_s")
+            & (g["evaluation"] == "evaluation")].iloc[0]
+    level, gain = 40.0, GAINS["parking"][row["condition"]]["parking_time_s"]
+    # evaluation mean = (180 + (40 - gain)) / 2; gain = baseline - evaluation
+    assert row["gain"] == pytest.approx(level - (180.0 + level - gain) / 2)
+    assert (row["n_evaluation"], row["n_penalised_evaluation"]) == (2, 1)
+    ood = g[(g["participant_id"] == pid) & (g["metric"] == "parking_time_s")
+            & (g["evaluation"] == "evaluation_ood")].iloc[0]
+    assert ood["n_penalised"] == 0  # the split without the failure

@@ -32,7 +32,7 @@ def test_report_is_self_contained_with_methods_and_tables(racing, tmp_path) -> N
     out = build_report(data, tmp_path)
     doc = out.html.read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', doc)
-    assert len(images) == 4  # bars, phi_zpd, paths, learning curves
+    assert len(images) == 5  # bars, phi_zpd, paths, learning curves, what PSN did
     assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
     assert "src=\"http" not in doc and "<script" not in doc  # nothing fetched from elsewhere
     # methods: n per condition after exclusions, the exclusions, the tests used

@@ -39,8 +39,9 @@ def env(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[AdminEnv]:
 def test_no_server_errors_and_schema_conformance(env: AdminEnv, artifacts: Path) -> None:
     client = env.client("ada")  # a logged-in admin: the admin API is fuzzed too
     headers = {auth.CSRF_HEADER: env.csrf["ada"]}
-    schema = schemathesis.openapi.from_asgi("/openapi.json", env.app).exclude(
-        path_regex=EXCLUDE)
+    schema = schemathesis.openapi.from_asgi(  # the schema is for logged-in staff only
+        "/openapi.json", env.app, headers={"cookie": f"{auth.COOKIE}={client.cookies[auth.COOKIE]}"}
+    ).exclude(path_regex=EXCLUDE)
     counts: dict[str, int] = {}
     operations = [r.ok() for r in schema.get_all_operations()]
     assert len(operations) >= 25

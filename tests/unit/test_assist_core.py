@@ -69,7 +69,7 @@ def test_phi_in_unit_interval_and_lowest_where_returns_are_equal(kind: str) -> N
     rng = np.random.default_rng(0)
     sa, r_sa, ua, r_ua = _racing_like_data(rng)
     est = {
-        "linear": lambda: LinearZPD(n_centres=20),
+        "linear": lambda: LinearZPD(),
         "table": lambda: TableZPD([np.linspace(0, 200, 11), np.linspace(-10, 10, 3)], (0, 1)),
         "mlp": lambda: MLPZPD(epochs=150, lr=2e-2),
     }[kind]()
@@ -88,6 +88,42 @@ def test_phi_in_unit_interval_and_lowest_where_returns_are_equal(kind: str) -> N
     # storage round trip: through JSON, same outputs
     again = from_dict(json.loads(json.dumps(est.to_dict())))
     np.testing.assert_allclose(again(probe), phi, atol=1e-9)
+
+
+def test_racing_phi_tells_lines_and_headings_apart_at_the_same_place() -> None:
+    """Track-frame features: where assistance pays only on the left half of the track and when
+    pointing into the corner, phi says so at the same position along the lap."""
+    from server.sim.track import psn_park
+
+    tr = psn_park()
+    rng = np.random.default_rng(1)
+    n = 20000
+    i = rng.integers(0, tr.n, n)
+    u = rng.uniform(-0.9, 0.9, n)
+    psi = rng.normal(0, 0.15, n)
+    s = np.zeros((n, 7))
+    s[:, :2] = tr.centerline[i] + tr.normal_left[i] * (u * 6.0)[:, None]
+    s[:, 2] = tr.heading[i] + psi
+    s[:, 3] = rng.uniform(15, 40, n)
+    zone = (tr.s[i] > 600) & (tr.s[i] < 800)
+    helps = zone & (u > 0.2) & (psi > 0)
+    half = n // 2
+    r = rng.normal(0, 0.1, n) + 5.0 * helps
+    est = LinearZPD().fit(s[:half], r[:half], s[half:], r[half:] - 5.0 * helps[half:])
+
+    def probe(uu: float, pp: float) -> float:
+        k = (tr.s > 650) & (tr.s < 750)
+        st = np.zeros((int(k.sum()), 7))
+        st[:, :2] = tr.centerline[k] + tr.normal_left[k] * uu * 6.0
+        st[:, 2] = tr.heading[k] + pp
+        st[:, 3] = 25.0
+        return float(est(st).mean())
+
+    assert probe(0.6, 0.2) > probe(-0.6, 0.2) + 0.3  # the lateral offset matters
+    assert probe(0.6, 0.2) > probe(0.6, -0.2) + 0.2  # and the heading relative to the track
+    with pytest.raises(ValueError, match="retrain"):  # an artifact of the old features
+        from_dict({"kind": "linear", "scale": 1.0, "centres": [[0, 0]], "width": 1.0,
+                   "ridge": 0.01, "v_scale": 1.0, "w_sa": [0.0], "w_ua": [0.0]})
 
 
 def test_equal_returns_give_exactly_zero_in_the_table() -> None:

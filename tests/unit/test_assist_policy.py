@@ -55,6 +55,29 @@ def test_psn_racing_uses_adaptive_alpha_and_picks_a_candidate(racing_sim: Simula
     assert d.candidate == int(np.argmax(pol.last_scores))  # Eq. 2: argmax J
 
 
+def test_psn_racing_steers_for_a_planted_learnable_line_and_else_the_shortest() -> None:
+    """Eq. 2 on the real beam: with phi = 1 only around another expert lap through one corner,
+    PSN chooses that lap on the approach; with phi = 0 everywhere, the shortest route."""
+    from server.bench.nudge import PlantedZPD, racing_region
+
+    task = RacingTask()
+    inside, s0, lap = racing_region(task)
+    sim = Simulation(task, seed=0)
+    pol = make_policy("psn", task, {})
+    for phi, expect in ((PlantedZPD(inside), "planted"), (lambda s: np.zeros(len(s)), "short")):
+        pol.phi_zpd = phi
+        sim.reset(options={"s": (s0 - 30.0) % task.track.length, "speed": 25.0})
+        pol.reset(sim)
+        beam = pol.act(sim, np.zeros(3)).beam
+        assert beam is not None and len(beam.j) == 5
+        if expect == "planted":
+            assert beam.chosen_id == lap and beam.phi_mean[lap] > max(
+                p for i, p in enumerate(beam.phi_mean) if i != lap)
+        else:
+            assert beam.chosen == int(np.argmax(beam.reward)) and max(beam.reward) == 1.0
+    sim.close()
+
+
 def test_psn_parking_goes_for_the_most_learnable_of_its_sampled_candidates() -> None:
     task = ParkingTask()
     sim = Simulation(task, seed=0)

@@ -1,4 +1,4 @@
-"""Decision rules of the five kinds of assistance on constructed Q-values (Section 5)."""
+"""Decision rules of the five kinds of assistance on constructed Q-values (Section 4)."""
 
 from __future__ import annotations
 

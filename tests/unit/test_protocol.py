@@ -107,3 +107,134 @@ def test_invalid_protocol_names_field_and_problem(override: str, expected: str) 
 def test_broken_yaml_names_the_line() -> None:
     with pytest.raises(ProtocolError, match=r"x.yaml: line 2: not valid YAML"):
         parse_protocol("name: a\n  - : [\n", "x.yaml")
+
+
+# -- every protocol field reaches the trial it governs, or is refused at load ----------------
+
+def _protocol(task: str = "racing", extra: str = "", phases: str = "[{name: baseline}]") -> str:
+    return (f"name: t\ntask: {task}\nconditions: [none]\ntexts: {{consent: a, instructions: b}}\n"
+            f"phases: {phases}\n{extra}")
+
+
+def _refused(text: str) -> str:
+    with pytest.raises(ProtocolError) as info:
+        parse_protocol(text, "x.yaml")
+    assert str(info.value).startswith("x.yaml: ")
+    return str(info.value)
+
+
+def test_a_parking_trial_runs_to_the_protocols_time_limit_when_nobody_parks() -> None:
+    """parking.yaml says 180 s (and tells participants "3 minutes"): built through
+    `task_kwargs`, the task is not done before 180 s of simulated time and ends at it."""
+    import numpy as np
+
+    from server.sim import Simulation, make_task
+
+    parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
+    assert parking.trial.time_limit_s == 180
+    sim = Simulation(make_task(parking.task, **parking.task_kwargs()))
+    info = sim.reset(seed=1, options=reset_options(trial_plan(parking, "none")[0]))
+    zero = np.zeros(3)
+    while not info.done:
+        assert info.t < 180.0, info.outcome
+        info = sim.step(zero)
+    sim.close()
+    assert info.t == pytest.approx(180.0) and info.outcome["timed_out"]
+    assert not info.outcome["parked"] and not info.outcome["left_street"]
+
+
+def test_racing_laps_in_the_protocol_make_the_task_need_that_many_laps() -> None:
+    import numpy as np
+
+    from server.sim import Simulation, make_task
+    from server.sim.driver import PathFollower
+    from server.sim.raceline import speed_profile
+
+    proto = parse_protocol(_protocol(extra="trial: {time_limit_s: 400, laps: 2}"))
+    assert proto.task_kwargs() == {"time_limit": 400.0, "laps": 2}
+    task = make_task(proto.task, **proto.task_kwargs())
+    assert (task.laps, task.time_limit) == (2, 400.0)
+    sim = Simulation(task)
+    line = task.track.offset_line(np.zeros(task.track.n))
+    driver = PathFollower(line, speed_profile(line, task.params, 0.85), task.params)
+    info = sim.reset()
+    laps_seen = []
+    while not info.done:
+        info = sim.step(driver(info.state))
+        if not laps_seen or laps_seen[-1] != info.outcome["laps"]:
+            laps_seen.append(info.outcome["laps"])
+    sim.close()
+    assert laps_seen == [0, 1, 2]  # one lap did not end the trial; the second did
+    assert not info.outcome["timed_out"] and len(info.outcome["lap_times"]) == 2
+
+
+def test_parking_refuses_laps() -> None:
+    msg = _refused(_protocol("parking", "trial: {laps: 2}"))
+    assert "trial.laps" in msg and "no laps" in msg
+    assert "laps" not in parse_protocol(_protocol("parking", "trial: {laps: 1}")).task_kwargs()
+
+
+@pytest.mark.parametrize(("task", "start"), [
+    ("parking", "default"), ("parking", "in_distribution"), ("parking", "out_of_distribution"),
+    ("parking", "candidates"), ("racing", "default")])
+def test_each_start_variant_reaches_a_reset_the_task_accepts(task: str, start: str) -> None:
+    import numpy as np
+
+    from server.sim import make_task
+
+    phases = f"[{{name: baseline, trials: 2, start: {start}}}]"
+    proto = parse_protocol(_protocol(task, phases=phases))
+    t = make_task(proto.task, **proto.task_kwargs())
+    for spec in trial_plan(proto, "none"):
+        options = reset_options(spec)
+        assert (options is None) == (start == "default")
+        state, _ = t.initial_state(np.random.default_rng(0), options)
+        assert state.shape == (7,)
+
+
+@pytest.mark.parametrize("start", ["in_distribution", "out_of_distribution", "candidates"])
+def test_racing_refuses_parking_start_variants(start: str) -> None:
+    msg = _refused(_protocol("racing", phases=f"[{{name: baseline, start: {start}}}]"))
+    assert "phases.0.start" in msg and "racing" in msg and "allowed: default" in msg
+
+
+# -- task_options: a strict per-task schema; no paths, no aliases, bounded -------------------
+
+def test_a_shipped_track_by_name_builds_the_task() -> None:
+    from server.sim import make_task
+
+    proto = parse_protocol(_protocol(extra="task_options: {track: psn_park}"))
+    assert proto.task_kwargs()["track"] == "psn_park"
+    assert make_task(proto.task, **proto.task_kwargs()).track.name == "psn_park"
+
+
+@pytest.mark.parametrize(("task", "options", "expected"), [
+    ("racing", "{foo: 1}", "unknown key 'foo' for the racing task (allowed: track)"),
+    ("parking", "{track: psn_park}", "unknown key 'track' for the parking task (allowed: none)"),
+    ("racing", "{track_csv: /etc/passwd}", "unknown key 'track_csv'"),
+    ("racing", "{track: /etc/passwd}", "unknown track (shipped: psn_park)"),
+    ("racing", "{time_limit: 90}", "set trial.time_limit_s instead"),
+    ("racing", "{laps: 3}", "set trial.laps instead"),
+    ("parking", "{time_limit: 90}", "set trial.time_limit_s instead"),
+])
+def test_hostile_task_options_are_refused_at_load(task: str, options: str, expected: str
+                                                  ) -> None:
+    msg = _refused(_protocol(task, f"task_options: {options}"))
+    assert "task_options" in msg and expected in msg
+    assert "/etc/passwd" not in msg and "root:" not in msg  # a path's name or content is not echoed
+
+
+def test_yaml_aliases_are_refused() -> None:
+    """736 bytes of nested aliases would expand to a million leaves of stored JSON."""
+    rows = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    rows += [f"a{k}: &a{k} [{', '.join([f'*a{k - 1}'] * 10)}]" for k in range(1, 6)]
+    bomb = "task_options:\n" + "".join(f"  {r}\n" for r in rows)
+    msg = _refused(_protocol(extra=bomb))
+    assert "YAML aliases (&/*) are not allowed" in msg and "line " in msg
+    assert "line 7: YAML aliases" in _refused(_protocol(extra="x: &t [1]\ny: *t\n"))
+
+
+def test_protocol_text_is_bounded() -> None:
+    msg = _refused(_protocol(extra="# " + "x" * (256 * 1024) + "\n"))
+    assert "over 256 KiB" in msg
+    assert "nested too deeply" in _refused("name: " + "[" * 1000)

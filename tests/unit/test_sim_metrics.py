@@ -39,6 +39,24 @@ def test_control_jerk_definition() -> None:
         metrics.control_jerk(t, zero[:-1], zero, zero)
 
 
+def test_control_jerk_is_the_second_derivative_of_a_cubic_by_hand() -> None:
+    # u = 3 s^2 - 2 s^3, s = t / T (a cubic from 0 to 1, flat at both ends, so the padding at
+    # the ends adds nothing): d^2u/dt^2 = (6 - 12 s) / T^2, whose |.| averages 3 / T^2 over the
+    # trial; a moving average leaves a cubic's second derivative unchanged. A d^3 definition
+    # would give 12 / T^3 instead, and d^1 1 / T: the unit is 1/s^2.
+    T = 10.0
+    t = np.arange(0, T + 1e-9, 1 / 60)
+    s = t / T
+    u = 3 * s**2 - 2 * s**3
+    zero = np.zeros_like(t)
+    assert metrics.control_jerk(t, zero, u, zero) == pytest.approx(3 / T**2, rel=0.01)
+    # summed over the three channels (the sign of a channel does not matter)
+    assert metrics.control_jerk(t, -u, u, 1 - u) == pytest.approx(9 / T**2, rel=0.01)
+    # twice as fast: four times the jerk (1/s^2)
+    t2 = t / 2
+    assert metrics.control_jerk(t2, zero, u, zero) == pytest.approx(4 * 3 / T**2, rel=0.02)
+
+
 def test_bad_samples_raise_clear_errors() -> None:
     with pytest.raises(ValueError, match="NaN"):
         metrics.lap_time([0, 1], [0, np.nan], [0, 0])

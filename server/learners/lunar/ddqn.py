@@ -1,5 +1,5 @@
 """Double DQN (van Hasselt et al. 2016) for LunarLander-v3: the expert and the students of the
-paper's Section 5 ("a 3-layer MLP with hidden-layer size 128 ... learning rate of 0.001").
+paper's Section 4 ("a 3-layer MLP with hidden-layer size 128 ... learning rate of 0.001").
 
 Reads top to bottom: hyperparameters, network, replay buffer, the agent (act, observe, update),
 then the expert's training loop and its command line. The student loop (with assistance) lives in

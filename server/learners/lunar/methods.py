@@ -1,4 +1,4 @@
-"""The five kinds of assistance of the paper's Section 5, as decision rules on Q-values.
+"""The five kinds of assistance of the paper's Section 4, as decision rules on Q-values.
 
 Each rule maps the student's proposal (its epsilon-greedy action, or for PSN its Q-values) and
 the expert's Q-values Q*(s, .) to the action that is executed; the student learns from the

@@ -1,4 +1,4 @@
-"""One Double-DQN student learning LunarLander under one kind of assistance (Section 5; for PSN,
+"""One Double-DQN student learning LunarLander under one kind of assistance (Section 4; for PSN,
 Algorithm 1: shared-control execution, evaluation rollouts, UpdateZPD, UpdatePolicy).
 
 Speed: a student runs `n_envs` episodes at once, so one batched forward pass serves them all;
@@ -32,9 +32,9 @@ PAD_HALF_WIDTH = 0.2  # the helipad spans x in [-0.2, 0.2] in observation units
 
 @dataclass(frozen=True)
 class StudentConfig:
-    episodes: int = 300  # Section 5: 300 training episodes
+    episodes: int = 300  # Section 4: 300 training episodes
     n_envs: int = 4
-    eval_every: int = 30  # Section 5: assisted and unassisted rollouts every 30 episodes
+    eval_every: int = 30  # Section 4: assisted and unassisted rollouts every 30 episodes
     eval_episodes: int = 5  # of each kind per checkpoint
     final_eval_episodes: int = 20  # of each kind at the end
     max_episode_steps: int = 1000  # LunarLander-v3's own limit
@@ -44,7 +44,7 @@ class StudentConfig:
     bragg_scale: float = methods.BRAGG_SCALE
     reddy_tolerance: float = methods.REDDY_TOLERANCE
     psn: DiscretePSNParams = DiscretePSNParams()  # B = 3, T = 3, w1 = w2 = 0.5, alpha = 0.1
-    zpd_hidden: int = 16  # Section 5: "a small 3-layer MLP, with hidden layer size 16"
+    zpd_hidden: int = 16  # Section 4: "a small 3-layer MLP, with hidden layer size 16"
     zpd_epochs: int = 400
     ddqn: DDQNConfig = DDQNConfig()
 

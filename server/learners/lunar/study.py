@@ -1,4 +1,4 @@
-"""The LunarLander simulated-student study (Section 5): `psnlab lunar --seeds --episodes
+"""The LunarLander simulated-student study (Section 4): `psnlab lunar --seeds --episodes
 --workers --out`.
 
 Every (method, seed) pair is one student; students run in `workers` processes (torch 1 thread
@@ -82,7 +82,8 @@ def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
         done = {(m, int(s)) for m, s, e in zip(prev.method, prev.seed, prev.episodes,
                                                 strict=True) if e == episodes}
     jobs = [(m, s) for s in range(seeds) for m in methods if (m, s) not in done]
-    # Longest first (PSN plans ahead at every step; Reddy trains its assistant), so that both
+    # Longest first (PSN plans ahead at every step; Reddy and Bragg consult the expert's Q* at
+    # every step, Reddy's copilot being Q* itself, nothing trained: methods.py), so that both
     # workers stay busy to the end instead of one finishing a long student alone.
     cost = {"psn": 0, "reddy": 1, "bragg": 2, "blended": 3, "none": 4}
     jobs.sort(key=lambda j: (cost.get(j[0], 5), j[1]))

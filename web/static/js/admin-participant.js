@@ -1,6 +1,6 @@
 // The participant page: details and trials, the live monitor (the participant's own 3D view
 // through PsnView, and traces of raw input, applied control, alpha and phi_zpd polled from the
-// running trial), and the interventions.
+// running trial, with its latest PSN decision), and the interventions.
 (function () {
   "use strict";
   var A = window.Admin;
@@ -27,7 +27,7 @@
       if (canRun && !t.excluded) acts += '<button class="exclude-trial" data-id="' + t.id + '">Exclude</button>';
       return '<tr id="t-' + t.id + '"><td>' + (t.seq + 1) + '</td><td>' + A.esc(t.phase) + '</td><td>' + t.attempt +
         '</td><td>' + A.esc(t.assistance) + '</td><td class="tstatus">' + A.esc(t.status) +
-        (t.end_reason ? ' <span class="note">(' + A.esc(t.end_reason) + ')</span>' : "") +
+        (t.end_reason ? ' <span class="note">(' + A.esc(t.end_reason.replace(/_/g, " ")) + ')</span>' : "") +
         (t.excluded ? ' <strong>excluded</strong>' : "") + '</td><td>' + A.esc(A.trialResult(t)) + '</td><td>' + acts + '</td></tr>';
     }).join("") : '<tr><td colspan="7" class="note">No trial yet.</td></tr>';
     if (d.view_url && d.view_url !== viewUrl && window.PsnView) {
@@ -72,6 +72,15 @@
       ctx.stroke();
     });
   }
+  // The latest PSN decision (a new one every replan): redrawn only when it changes.
+  var beamEl = document.getElementById("psn-decision"), beamKey = null;
+  function showBeam(b) {
+    var key = b ? lastTrial + ":" + b.tick : null;
+    if (key === beamKey) return;
+    beamKey = key;
+    beamEl.hidden = !b;
+    beamEl.innerHTML = A.beamTable(b);
+  }
   var lastTrial = null, wasRunning = false;
   function poll() {
     A.call("GET", "/api/admin/participants/" + pid + "/live").then(function (s) {
@@ -81,6 +90,7 @@
         phase.dataset.phase = "none";
         if (wasRunning) load();
         wasRunning = false;
+        showBeam(null);
         return;
       }
       if (!wasRunning || s.trial_id !== lastTrial) { hist = []; lastTrial = s.trial_id; load(); }
@@ -96,6 +106,7 @@
         "<dt>applied</dt><dd>steer " + A.fmt(s.applied[0]) + ", throttle " + A.fmt(s.applied[1]) + ", brake " + A.fmt(s.applied[2]) + "</dd>" +
         "<dt>α</dt><dd id=\"ro-alpha\">" + A.fmt(s.alpha, 3) + "</dd><dt>φ<sub>zpd</sub></dt><dd>" + A.fmt(s.phi_zpd, 3) + "</dd>" +
         "<dt>speed</dt><dd>" + A.fmt(s.speed, 1) + " m/s</dd><dt>collisions</dt><dd>" + s.collisions + "</dd>";
+      showBeam(s.beam);
       draw();
     }).catch(function () {}).then(function () { setTimeout(poll, 100); });
   }
@@ -105,6 +116,8 @@
     var el = document.getElementById("int-result");
     el.textContent = text; el.className = bad ? "error" : "ok";
   }
+  var intervene = document.getElementById("intervene");  // its buttons act; Enter sends nothing
+  if (intervene) intervene.addEventListener("submit", function (ev) { ev.preventDefault(); });
   document.querySelectorAll("#intervene button[data-action]").forEach(function (b) {
     b.addEventListener("click", function () {
       var reason = document.getElementById("reason").value.trim();

@@ -1,11 +1,12 @@
 // The replay page: a viser replay of a finished trial (server/stream/replay.py) with play,
-// pause, scrub and speed.
+// pause, scrub and speed, and the PSN decision in effect at the shown time.
 (function () {
   "use strict";
   var A = window.Admin;
   var tid = document.getElementById("replay").dataset.trialId;
   var token = null, scrubbing = false, statusEl = document.getElementById("replay-status");
   var scrub = document.getElementById("rp-scrub"), out = document.getElementById("rp-time");
+  var decisionEl = document.getElementById("rp-decision"), decisionKey = null;
 
   function show(s) {
     scrub.max = s.duration.toFixed(2);
@@ -14,6 +15,12 @@
     statusEl.textContent = (s.playing ? "Playing" : "Paused") + " at " + s.speed + "×" +
       (s.expert_index !== null ? " · expert trajectory " + (s.expert_index + 1) + " (nearest by DTW)" : "");
     statusEl.dataset.playing = s.playing ? "1" : "0";
+    var key = s.decision ? s.decision.tick : null;  // the PSN decision in effect at s.t
+    if (key !== decisionKey) {
+      decisionKey = key;
+      decisionEl.hidden = !s.decision;
+      decisionEl.innerHTML = A.beamTable(s.decision);
+    }
   }
   function cmd(action, value) {
     if (!token) return Promise.resolve();

@@ -70,6 +70,25 @@
     return out.join(", ");
   }
 
+  // One PSN decision (Eq. 2) as a small table: per candidate mean phi_zpd, R and J, the chosen
+  // row marked; the caption says when it was made and the alpha' in effect. Candidates are
+  // numbered from 0, as in the exports' `candidate` columns.
+  function beamTable(d) {
+    if (!d) return "";
+    var rows = d.j.map(function (j, i) {
+      var chosen = i === d.chosen;
+      var id = d.ids && d.ids[i] !== i ? " (id " + d.ids[i] + ")" : "";  // parking: approach cell
+      return "<tr" + (chosen ? ' class="chosen"' : "") + "><th scope=\"row\">" + i + id + "</th><td>" +
+        fmt(d.phi_mean[i], 3) + "</td><td>" + fmt(d.reward[i], 3) + "</td><td>" + fmt(j, 3) +
+        "</td><td>" + (chosen ? "✓ chosen" : "") + "</td></tr>";
+    }).join("");
+    return '<table class="grid beam"><caption>PSN decision at t = ' + fmt(d.t, 1) + " s (tick " + d.tick +
+      ") · α′ = " + fmt(d.alpha, 3) + "</caption><thead><tr><th scope=\"col\">cand.</th>" +
+      "<th scope=\"col\">mean φ<sub>zpd</sub></th><th scope=\"col\">R</th><th scope=\"col\">J</th>" +
+      "<th scope=\"col\"><span class=\"sr-only\">chosen</span></th></tr></thead><tbody>" + rows + "</tbody></table>";
+  }
+
   window.Admin = { call: call, toast: toast, esc: esc, ago: ago, fmt: fmt, trialResult: trialResult,
+                   beamTable: beamTable,
                    role: (document.querySelector('meta[name="staff-role"]') || {}).content };
 })();
