@@ -121,6 +121,26 @@ def _track(name: str) -> Any:
     return tracks[name]()
 
 
+COARSE = 8  # centreline samples (16 m) per sample of the coarse projection
+
+
+class _Subsampled:
+    """Every COARSE-th centreline sample, with the track's exhaustive nearest-sample search."""
+
+    def __init__(self, centerline: np.ndarray, normal_left: np.ndarray) -> None:
+        self.centerline = np.ascontiguousarray(centerline)
+        self.normal_left = np.ascontiguousarray(normal_left)
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from server.sim.track import _project_rows
+
+        p = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
+        idx, d = np.empty(len(p), dtype=np.int64), np.empty(len(p))
+        _project_rows(p, self.centerline, self.normal_left, np.zeros(len(p), np.int64), -1,
+                      idx, d)
+        return idx, d
+
+
 class LinearZPD(ZPDEstimator):
     """rho(s) = w . f(s), ridge least squares (Section 5.1: "a Linear Regression model"), on
     features of the state in the track's frame, which is what tells one racing line from
@@ -149,6 +169,8 @@ class LinearZPD(ZPDEstimator):
         super().__init__()
         self.track_name, self.spacing_m, self.ridge = track, float(spacing_m), float(ridge)
         self.track = _track(track)
+        self._coarse = _Subsampled(self.track.centerline[::COARSE],
+                                   self.track.normal_left[::COARSE])
         self.n_bumps = max(int(round(self.track.length / self.spacing_m)), 1)
         self.centres = np.arange(self.n_bumps) * (self.track.length / self.n_bumps)
         self.v_scale = 1.0
@@ -160,7 +182,10 @@ class LinearZPD(ZPDEstimator):
         """(s, u, psi, v) of states (N, 7): arc length, lateral share, relative heading, speed."""
         st = _as_2d(states)
         tr = self.track
-        idx, d = tr.project(st[:, :2])
+        # coarse to fine: the nearest of every COARSE-th centreline sample, then a window search
+        # around it (a beam's states cost a tenth of an exhaustive search)
+        coarse, _ = self._coarse.project(st[:, :2])
+        idx, d = tr.project(st[:, :2], hint=coarse * COARSE, window=COARSE)
         half = np.where(d >= 0, tr.w_left[idx], tr.w_right[idx])
         u = d / np.maximum(half, 1e-6)
         psi = (st[:, 2] - tr.heading[idx] + np.pi) % (2 * np.pi) - np.pi
