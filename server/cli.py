@@ -28,8 +28,19 @@ app.add_typer(zpd_app, name="zpd")
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object on the last line.")]
 
 
+TEST_ONLY = {"playwright": "make venv-test system-deps (Playwright and Debian chromium)"}
+
+
 def _call(module: str, func: str = "main", /, **kwargs: object) -> object:
-    return getattr(importlib.import_module(module), func)(**kwargs)
+    try:
+        return getattr(importlib.import_module(module), func)(**kwargs)
+    except ModuleNotFoundError as exc:  # a test-only package: say in one line what to install
+        top = (exc.name or "").split(".")[0]
+        if top not in TEST_ONLY:
+            raise
+        typer.echo(f"psnlab: this needs {top}, a test-only package; install it with: "
+                   f"{TEST_ONLY[top]}", err=True)
+        raise typer.Exit(2) from None
 
 
 # -- platform ----------------------------------------------------------------------------------

@@ -50,6 +50,17 @@ def test_unreachable_database_is_one_line() -> None:
     assert "Traceback" not in res.stderr and "secret" not in res.stderr
 
 
+def test_a_benchmark_without_its_test_only_package_says_what_to_install() -> None:
+    # as after `make run` alone: Playwright is a test extra
+    code = ("import sys; sys.modules['playwright'] = None; from server.cli import app; "
+            "app(['bench', 'e2e'])")
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "make venv-test" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
 def test_admin_create_and_duplicate(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path}/a.sqlite"
     first = psnlab("admin", "create", "--username", "ana", "--role", "analyst", db_url=url)
