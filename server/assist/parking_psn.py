@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from server.assist.base import AssistancePolicy, Decision, sim_state
 from server.assist.blending import blend_continuous
 from server.assist.params import AssistParams
-from server.assist.policy import AssistancePolicy, Decision, sim_state
 from server.assist.psn_core import BeamRecord, adaptive_alpha, score_j
 from server.control.parking_expert import DEFAULT_CANDIDATE, ParkingExpert
 from server.sim.vehicle import clamp_control

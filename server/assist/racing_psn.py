@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from server.assist.base import AssistancePolicy, Decision, sim_state
 from server.assist.blending import blend_continuous
 from server.assist.params import AssistParams
-from server.assist.policy import AssistancePolicy, Decision, sim_state
 from server.assist.psn_core import BeamRecord, adaptive_alpha, score_j
 from server.control.racing_expert import REJOIN_M, RouteFollower, prepared_lines
 from server.control.route_planner import Route, plan_route
