@@ -32,6 +32,7 @@ from analysis.gains import (
 from analysis.world import outline
 
 FIGURE_SAMPLE_ROWS = 400_000  # samples read for the maps and paths (a uniform subsample)
+NOT_COMPUTED = "Could not compute"  # how every sentence of the report's gaps begins
 
 
 def figure_samples(data: StudyData, max_rows: int = FIGURE_SAMPLE_ROWS) -> pd.DataFrame:
@@ -50,14 +51,16 @@ def make_figures(data: StudyData, results: Results,
     samples = figure_samples(data) if samples is None else samples
     lines = outline(task)
     figs: dict[str, Figure] = {}
-    for ev in EVALUATIONS.get(task, ("evaluation",)):
+    for ev in EVALUATIONS.get(task, ("evaluation",)) if conds else ():
         figs[f"gains_{ev}"] = plots.gain_bars(results, conds, evaluation=ev,
                                               metrics=metrics_for(task),
                                               with_safety=ev == "evaluation")
     figs["phi_zpd"] = plots.phi_zpd_map(samples, task, outline=lines)
-    figs["trajectories"] = plots.trajectories(samples, data.trials, conds, outline=lines)
+    if conds:  # a panel per condition that has participants
+        figs["trajectories"] = plots.trajectories(samples, data.trials, conds, outline=lines)
     metrics = [m for m in metrics_for(task) if m in data.trials.columns]
-    figs["learning_curves"] = plots.learning_curves(data.trials, metrics, conds)
+    if metrics and data.trials["included"].any():  # else not_computed() says why not
+        figs["learning_curves"] = plots.learning_curves(data.trials, metrics, conds)
     return figs
 
 
@@ -129,8 +132,13 @@ def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
                   f"counts at the trial's time limit, {time_limit_s(data):g} s, so that no "
                   f"participant drops out of the gain: {len(pen)} trial(s) were so penalised "
                   f"({by}); the summary table gives the count beside each gain.")
-    correction = ("p-values are Holm-corrected within the three pairwise comparisons of each "
-                  "metric" if holm_correction else "p-values are uncorrected")
+    k = len(data.participants["condition"].cat.categories)  # the protocol's conditions
+    pairs = {1: "the one pairwise comparison", 3: "the three pairwise comparisons"}.get(
+        k * (k - 1) // 2, f"the {k * (k - 1) // 2} pairwise comparisons")
+    correction = (f"p-values are Holm-corrected within {pairs} of each metric"
+                  if holm_correction else "p-values are uncorrected")
+    if k < 2:
+        correction = "with one condition there is no pairwise comparison"
     return (
         f"<p><b>Design.</b> Each participant completed {phases} trials ({data.task}); practice "
         f"trials were assisted according to the assigned condition, all other trials were "
@@ -173,6 +181,9 @@ def results_sentences(data: StudyData, results: Results) -> str:
             f"({m_hi:.3g} vs {m_lo:.3g}; difference {k * r['mean_diff']:.3g}, 95% CI "
             f"[{c_lo:.3g}, {c_hi:.3g}], t({r['df']:.1f}) = {k * r['t']:.2f}, "
             f"p {_fmt_p(p)}, g = {k * r['hedges_g']:.2f}).")
+    if not out and not np.isfinite(t["p"].astype("float64")).any():
+        return (f"<p>{NOT_COMPUTED} a pairwise test; <i>What could not be computed</i> below "
+                "says why.</p>")
     if not out:
         return "<p>No pairwise difference reached p &lt; .05.</p>"
     return "<ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in out) + "</ul>"
@@ -197,7 +208,8 @@ def _summary_table(results: Results) -> pd.DataFrame:
 
 def _test_table(results: Results) -> pd.DataFrame:
     t = results.tests.copy()
-    t["comparison"] = t["a"].map(plots._label) + " \u2212 " + t["b"].map(plots._label)
+    t["comparison"] = [f"{plots._label(str(a))} \u2212 {plots._label(str(b))}"
+                       for a, b in zip(t["a"], t["b"], strict=True)]
     t["95% CI"] = [f"[{lo:.3g}, {hi:.3g}]" if np.isfinite(lo) else ""
                    for lo, hi in zip(t["ci_low"], t["ci_high"], strict=True)]
     t["evaluation"] = t["evaluation"].map(lambda e: EVALUATION_LABEL.get(e, e))
@@ -228,6 +240,96 @@ def _questionnaire(data: StudyData) -> pd.DataFrame:
     return s
 
 
+def _labels(conditions: list[str]) -> str:
+    return ", ".join(plots._label(c) for c in conditions)
+
+
+def _with_values(results: Results) -> pd.Series:
+    """Per condition, the most participants that any gain or the safety total has a value of
+    (0: nothing computed for that condition yet)."""
+    n = pd.concat([results.gain_summary[["condition", "n"]],
+                   results.safety_summary[["condition", "n"]]])
+    return n.groupby(n["condition"].astype(str))["n"].max()
+
+
+def not_computed(data: StudyData, results: Results) -> list[str]:
+    """What the report cannot compute from this study, and why: one sentence each, each
+    beginning with NOT_COMPUTED (a study with one condition, one participant, no finished lap,
+    no PSN trial, no trial that counts yet). Empty for a complete study."""
+    notes: list[str] = []
+    conds = [str(c) for c in data.participants["condition"].cat.categories]  # the protocol's
+    trials = data.trials
+    if not trials["included"].any():
+        notes.append(
+            f"{NOT_COMPUTED} a learning gain, a safety total or a test: no trial counts yet "
+            f"({len(data.included_participants())} participant(s), {len(trials)} trial(s) "
+            "recorded; a trial counts once it has completed and is not excluded).")
+    else:
+        have = _with_values(results).reindex(conds).fillna(0).astype(int)
+        if (none := [c for c in conds if have[c] == 0]):
+            notes.append(f"{NOT_COMPUTED} any result of {_labels(none)}: no participant of "
+                         "that condition has a trial that counts (none yet, or all excluded).")
+        if (one := [c for c in conds if have[c] == 1]):
+            each = " each" if len(one) > 1 else ""
+            notes.append(f"{NOT_COMPUTED} a standard error of {_labels(one)}: one participant"
+                         f"{each} (SE needs at least 2), so the bars show the mean alone.")
+        for (ev, m), g in results.gain_summary.groupby(["evaluation", "metric"], sort=False):
+            if g["n"].sum() == 0:
+                split = f" ({EVALUATION_LABEL[ev]})" if data.task == "parking" else ""
+                notes.append(f"{NOT_COMPUTED} the {_lower(METRICS[m].label)} gain{split}: no "
+                             "participant has a baseline and an evaluation trial that count.")
+        if results.safety_summary["n"].sum() == 0:
+            notes.append(f"{NOT_COMPUTED} practice collisions: no practice trial counts.")
+        timed = trials[trials["included"] & trials["phase"].isin(
+            ["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])]
+        for m in metrics_for(data.task):
+            if m in PENALISED_METRICS and len(timed) and (
+                    m not in timed.columns or timed[m].isna().all()):
+                label = _lower(METRICS[m].label)
+                notes.append(
+                    f"{NOT_COMPUTED} a measured {label}: none of the {len(timed)} baseline and "
+                    f"evaluation trial(s) that count has one ({PENALISED_METRICS[m]}); each "
+                    f"counts at the {time_limit_s(data):g} s time limit, so the {label} gain "
+                    "says nothing yet.")
+        notes += _tests_not_computed(conds, have, results.tests)
+    if psn.psn_trials(data).empty:
+        notes.append(f"{NOT_COMPUTED} what PSN did: the study has no PSN practice trial"
+                     + (" yet." if "psn" in conds else "."))
+    elif psn.psn_decisions(data).empty:
+        notes.append(f"{NOT_COMPUTED} which beam candidate PSN chose: no PSN decisions were "
+                     "recorded.")
+    return notes
+
+
+def _tests_not_computed(conds: list[str], have: pd.Series, tests: pd.DataFrame) -> list[str]:
+    """The Welch tests that the study's data cannot give yet, and why."""
+    if len(conds) < 2:
+        return [f"{NOT_COMPUTED} a pairwise comparison: the study has one condition "
+                f"({_labels(conds)}), and Welch's t-test compares two."]
+    p = tests["p"].astype("float64")
+    if np.isfinite(p).all() and len(tests):
+        return []
+    so_far = "; ".join(f"{plots._label(c)} {have[c]}" for c in conds)
+    if not np.isfinite(p).any():
+        return [f"{NOT_COMPUTED} a pairwise comparison: Welch's t-test needs at least 2 "
+                f"participants with a value in each of two conditions (so far: {so_far})."]
+    missing = tests[~np.isfinite(p)]
+    small = missing[(missing["n_a"] < 2) | (missing["n_b"] < 2)]
+    notes = []
+    if len(small):
+        notes.append(f"{NOT_COMPUTED} {len(small)} of the {len(tests)} Welch's t-tests: each "
+                     "needs at least 2 participants with a value per condition (so far: "
+                     f"{so_far}).")
+    flat = missing.drop(small.index)
+    if len(flat):
+        what = ", ".join(dict.fromkeys(
+            "practice collisions" if m == "practice_collisions" else _lower(METRICS[m].label)
+            for m in flat["metric"]))
+        notes.append(f"{NOT_COMPUTED} {len(flat)} Welch's t-test(s) ({what}): both "
+                     "conditions' values are all equal (zero variance).")
+    return notes
+
+
 CSS = """
 body{font-family:Georgia,'Times New Roman',serif;max-width:1100px;margin:24px auto;color:#222;
 line-height:1.45;padding:0 16px}
@@ -247,6 +349,7 @@ class ReportOutput:
     csv: list[Path] = field(default_factory=list)
     figures: list[Path] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    not_computed: list[str] = field(default_factory=list)  # not_computed(): the report's gaps
 
 
 def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = True,
@@ -264,7 +367,7 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
         figs["psn"] = plots.psn_behaviour(decisions, chosen, psn.psn_samples(data),
                                           outline(data.task))
     t2 = time.perf_counter()
-    report = ReportOutput(out / "report.html")
+    report = ReportOutput(out / "report.html", not_computed=not_computed(data, results))
     tables = {"gains": results.gains, "safety": results.safety,
               "gain_summary": results.gain_summary, "safety_summary": results.safety_summary,
               "tests": results.tests, "exclusions": _exclusions(data),
@@ -286,6 +389,8 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
 
     def figure(name: str, caption: str) -> str:
         nonlocal fig_no
+        if name not in imgs:  # not drawn: not_computed() says why
+            return ""
         s = (f'<figure><img alt="{name}" src="data:image/png;base64,{imgs[name]}">'
              f"<figcaption><b>Figure {fig_no}.</b> {caption}</figcaption></figure>")
         fig_no += 1
@@ -300,6 +405,10 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
         "<h2>Methods</h2>", methods_paragraph(data, holm_correction),
         f"<h2>{title}: results</h2>", results_sentences(data, results),
     ]
+    if report.not_computed:
+        parts += ["<h3>What could not be computed</h3>",
+                  "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.not_computed)
+                  + "</ul>"]
     lower = ", ".join(_lower(METRICS[m].label) for m in metrics_for(task))
     parts.append(figure(
         "gains_evaluation",
@@ -327,7 +436,8 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
                         "the phases."))
     parts += ["<h3>Per-condition summary (mean \u00b1 SE)</h3>", _table(_summary_table(results)),
               "<h3>Pairwise Welch's t-tests (difference a \u2212 b)</h3>",
-              _table(_test_table(results)),
+              _table(_test_table(results)) if len(results.tests)
+              else f"<p>{NOT_COMPUTED} a pairwise test (see above).</p>",
               "<h3>Exclusions</h3>", _table(tables["exclusions"]) if len(tables["exclusions"])
               else "<p>None.</p>"]
     if len(tables["questionnaire"]):
@@ -362,4 +472,6 @@ def main(study_id: int, out: Path | None = None) -> Path:
         raise SystemExit(f"psnlab report: {exc}") from None
     report = build_report(data, out or Path("reports") / f"study_{study_id}")
     print(f"wrote {report.html} and {len(report.csv)} CSV tables")
+    for note in report.not_computed:
+        print(note)
     return report.html

@@ -165,6 +165,16 @@ def bench_nudge(json_out: JsonOpt = False) -> None:
     _call("server.bench.nudge", json_out=json_out)
 
 
+@bench_app.command("day")
+def bench_day(
+    json_out: JsonOpt = False,
+    participants: Annotated[int, typer.Option(help="Bot participants over the day.")] = 24,
+) -> None:
+    """A study day through one server: bots arriving over time, a worker killed, PostgreSQL
+    restarted."""
+    _call("server.bench.day", json_out=json_out, participants=participants)
+
+
 @bench_app.command("lunar")
 def bench_lunar(json_out: JsonOpt = False) -> None:
     """LunarLander students: environment steps per second."""

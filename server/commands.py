@@ -15,6 +15,10 @@ from server.storage.models import Experimenter, Participant, Study
 from server.study.protocol import ProtocolError, load_protocol
 
 DEMO_PROTOCOL = ROOT / "study_protocols" / "demo.yaml"
+# proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback peer
+# (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
+UVICORN_OPTIONS: dict[str, object] = {"log_level": "warning", "ws_max_size": 1 << 16,
+                                      "proxy_headers": False}
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -130,7 +134,4 @@ def serve(host: str = "127.0.0.1", port: int = 8000, demo: bool = False) -> None
     typer.echo(f"serving PSN Lab on http://{host}:{port}  (database "
                f"{db.describe(get_settings().database_url)})")
     sys.stdout.flush()
-    # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback
-    # peer; the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
-    uvicorn.run(create_app(), host=host, port=port, log_level="warning", ws_max_size=1 << 16,
-                proxy_headers=False)
+    uvicorn.run(create_app(), host=host, port=port, **UVICORN_OPTIONS)

@@ -23,6 +23,10 @@ class Settings(BaseSettings):
     port: int = 8000
     public_url: str = Field(default="", description="Base URL of links (default: host:port)")
     secure_cookies: bool = Field(default=False, description="Set behind HTTPS.")
+    trusted_proxies: str = Field(
+        default="", description="Comma list of IPs/CIDRs of reverse proxies whose "
+        "X-Forwarded-For is believed (the right-most untrusted address is the client); "
+        "empty: the header is ignored, whoever sends it.")
     tick_hz: float = 60.0
     flush_interval_s: float = 0.5
     watchdog_s: float = 0.25
@@ -34,6 +38,15 @@ class Settings(BaseSettings):
     process_per_participant: bool = Field(
         default=True, description="Run each participant's simulation, view and trial in a "
         "process of its own (False: threads of the app's process).")
+    max_workers: int = Field(
+        default=8, ge=0, description="Participants' workers (about 370 MB each) alive at "
+        "once; at the bound a start answers 503 with Retry-After (0: no bound).")
+    worker_idle_s: float = Field(
+        default=300.0, ge=0, description="A worker with no trial for this long ends "
+        "(0: never); the participant's next start makes a new one.")
+    heartbeat_timeout_s: float = Field(
+        default=0.8, gt=0, description="A page that sent heartbeats and then none for this "
+        "long (a frozen tab) has its trial held.")
     log_json: bool = True
     allow_bot_time_scale: bool = Field(
         default=True, description="Bot sessions may run faster than real time."

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import hashlib
 import io
 import re
 import shutil
@@ -21,15 +22,17 @@ import zipfile
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, HTTPException, Query, Request, UploadFile
+from fastapi import APIRouter, File, Form, HTTPException, Query, Request, Response, UploadFile
 from fastapi import Path as FastPath
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy import and_, delete, exists, func, select, update
 from starlette.background import BackgroundTask
+from starlette.concurrency import run_in_threadpool
 
-from server.api import errors
-from server.api.auth import AdminOnly, Reader, Runner, Staff
+from server.api import errors, idempotency
+from server.api.auth import AdminOnly, Reader, Runner, Staff, end_sessions
+from server.api.idempotency import IdempotencyKey
 from server.config import get_settings
 from server.security import hash_password, new_password
 from server.storage import db, repo
@@ -38,6 +41,7 @@ from server.storage.models import (
     Event,
     Experimenter,
     Participant,
+    PsnDecision,
     QuestionnaireResponse,
     Sample,
     Study,
@@ -46,12 +50,11 @@ from server.storage.models import (
 from server.study import engine
 from server.study.live import Live
 from server.study.plan import steps
-from server.study.protocol import ProtocolError, parse_protocol
+from server.study.protocol import MAX_PROTOCOL_BYTES, ProtocolError, parse_protocol
 
 router = APIRouter(prefix="/api/admin", tags=["admin"],
                    responses=errors(400, 401, 403, 404, 409, 413, 422))
 
-MAX_PROTOCOL_BYTES = 256 * 1024
 MAX_LINKS = 500
 MAX_ID = 2**31 - 1  # ids are 32-bit integers on PostgreSQL: larger ones cannot exist
 RowId = Annotated[int, FastPath(ge=1, le=MAX_ID)]
@@ -142,19 +145,38 @@ def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str
         return st.id
 
 
+def upload_fingerprint(filename: str, data: bytes, name: str | None) -> str:
+    """What makes two study uploads the same request (server/api/idempotency.py)."""
+    return f"study:{hashlib.sha256(data).hexdigest()}:{filename}:{name or ''}"
+
+
+def _replayed(response: Response, replayed: bool) -> None:
+    if replayed:
+        response.headers[idempotency.REPLAYED_HEADER] = "true"
+
+
 @router.post("/studies", status_code=201)
 async def create_study(
-    staff: Runner, protocol: Annotated[UploadFile, File(description="protocol YAML")],
+    staff: Runner, request: Request,
+    protocol: Annotated[UploadFile, File(description="protocol YAML")],
     name: Annotated[str | None, Form(max_length=200)] = None,
+    key: IdempotencyKey = None,
 ) -> JSONResponse:
-    """Create a study from a protocol file; 422 with the validation errors if it is invalid."""
+    """Create a study from a protocol file; 422 with the validation errors if it is invalid.
+    With an `Idempotency-Key`, a repeat creates nothing and answers the first study's id."""
     data = await protocol.read(MAX_PROTOCOL_BYTES + 1)
+    filename = protocol.filename or "protocol.yaml"
     try:
-        sid = create_study_from_upload(staff, protocol.filename or "protocol.yaml", data, name)
+        sid, replayed = await run_in_threadpool(
+            idempotency.store(request).run, staff.id, key,
+            upload_fingerprint(filename, data, name),
+            lambda: create_study_from_upload(staff, filename, data, name))
     except ProtocolError as exc:
         return JSONResponse({"detail": "invalid protocol", "errors": str(exc).splitlines()},
                             status_code=422)
-    return JSONResponse({"id": sid}, status_code=201)
+    res = JSONResponse({"id": sid}, status_code=201)
+    _replayed(res, replayed)
+    return res
 
 
 @router.get("/studies/{study_id}")
@@ -187,15 +209,23 @@ class LinksBody(BaseModel):
 
 
 @router.post("/studies/{study_id}/links")
-def create_links(study_id: RowId, body: LinksBody, staff: Runner) -> list[dict[str, Any]]:
-    """Generate `n` single-use participant links; conditions follow the permuted blocks."""
-    with db.session_scope() as s:
-        st = _study(s, study_id)
-        if st.status != "open":
-            raise HTTPException(409, "recruitment is closed: open the study first")
-        parts = repo.create_participants(s, st, body.n, actor=staff.actor)
-        return [{"id": p.id, "code": p.code, "condition": p.condition, "link": link(p.code)}
-                for p in parts]
+def create_links(study_id: RowId, body: LinksBody, staff: Runner, request: Request,
+                 response: Response, key: IdempotencyKey = None) -> list[dict[str, Any]]:
+    """Generate `n` single-use participant links; conditions follow the permuted blocks. With
+    an `Idempotency-Key`, a repeat creates nothing and answers the first batch."""
+    def make() -> list[dict[str, Any]]:
+        with db.session_scope() as s:
+            st = _study(s, study_id)
+            if st.status != "open":
+                raise HTTPException(409, "recruitment is closed: open the study first")
+            parts = repo.create_participants(s, st, body.n, actor=staff.actor)
+            return [{"id": p.id, "code": p.code, "condition": p.condition, "link": link(p.code)}
+                    for p in parts]
+
+    links, replayed = idempotency.store(request).run(
+        staff.id, key, f"links:{study_id}:{body.n}", make)
+    _replayed(response, replayed)
+    return links
 
 
 @router.get("/studies/{study_id}/links.csv", response_class=StreamingResponse,
@@ -247,7 +277,7 @@ def participant_rows(session: Any, live: Live, study_id: int,
     out = []
     for p in session.scalars(stmt.order_by(Participant.id)):
         ls = live.sessions.get(p.id)
-        r = ls.runner if ls else None
+        r = ls.trial_host if ls else None
         running = r is not None and r.alive
         out.append({
             "id": p.id, "code": p.code, "condition": p.condition, "status": p.status,
@@ -294,18 +324,21 @@ def get_participant(pid: RowId, request: Request, staff: Reader) -> dict[str, An
 
 @router.get("/participants/{pid}/live")
 def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
-    """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose)."""
-    ls = _live(request).sessions.get(pid)
-    r = ls.runner if ls else None
+    """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose) and
+    its latest PSN decision (`beam`: tick, t, phi_mean, reward, j, chosen, alpha, goals);
+    `workers` / `max_workers`: the study server's live participant workers and their bound."""
+    live = _live(request)
+    ls = live.sessions.get(pid)
+    r = ls.trial_host if ls else None
     if r is None or not r.alive:
-        return {"running": False}
+        return {"running": False, **live.worker_counts()}
     st = r.status
-    return {"running": True, "trial_id": r.trial_id,
-            "phase": "paused" if r.paused else st.phase, "tick": st.tick, "t": st.t,
+    return {"running": True, **live.worker_counts(), "trial_id": r.trial_id,
+            "phase": st.phase, "holds": list(st.holds), "tick": st.tick, "t": st.t,
             "speed": st.speed, "x": st.x, "y": st.y, "yaw": st.yaw, "collisions": st.collisions,
             "raw": list(st.raw), "applied": list(st.applied), "alpha": st.alpha,
             "phi_zpd": st.phi_zpd, "goal": list(st.goal) if st.goal else None,
-            "watchdog": st.watchdog,
+            "watchdog": st.watchdog, "beam": st.beam,
             "view_url": _view_url(ls)}
 
 
@@ -496,6 +529,7 @@ def delete_participant(pid: RowId, body: DeleteBody, request: Request, staff: Ru
         # Explicit deletes (not only ON DELETE CASCADE): the same on every database.
         if tids:
             s.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
+            s.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
         s.execute(delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid))
         s.execute(update(Event).where(Event.participant_id == pid).values(participant_id=None,
                                                                             trial_id=None))
@@ -617,16 +651,26 @@ class AccountBody(BaseModel):
 
 
 @router.post("/accounts", status_code=201)
-def create_account(body: AccountBody, staff: AdminOnly) -> dict[str, Any]:
-    """A new account with a one-time password (shown once; its owner must change it)."""
-    pw = new_password()
-    with db.session_scope() as s:
-        if s.scalar(select(Experimenter.id).where(Experimenter.username == body.username)):
-            raise HTTPException(409, f"an account named {body.username!r} exists already")
-        e = repo.create_experimenter(s, body.username, hash_password(pw), body.role)
-        repo.log_event(s, staff.actor, "account.created",
-                       payload={"username": body.username, "role": body.role})
-        return {"id": e.id, "username": e.username, "role": e.role, "one_time_password": pw}
+def create_account(body: AccountBody, staff: AdminOnly, request: Request, response: Response,
+                   key: IdempotencyKey = None) -> dict[str, Any]:
+    """A new account with a one-time password (shown once to its creator; its owner must change
+    it). With an `Idempotency-Key`, a repeat creates nothing and answers the first account (to
+    the same admin only)."""
+    def make() -> dict[str, Any]:
+        pw = new_password()
+        with db.session_scope() as s:
+            if s.scalar(select(Experimenter.id).where(Experimenter.username == body.username)):
+                raise HTTPException(409, f"an account named {body.username!r} exists already")
+            e = repo.create_experimenter(s, body.username, hash_password(pw), body.role)
+            repo.log_event(s, staff.actor, "account.created",
+                           payload={"username": body.username, "role": body.role})
+            return {"id": e.id, "username": e.username, "role": e.role, "active": e.active,
+                    "one_time_password": pw}
+
+    account, replayed = idempotency.store(request).run(
+        staff.id, key, f"account:{body.username}:{body.role}", make)
+    _replayed(response, replayed)
+    return account
 
 
 class ActiveBody(BaseModel):
@@ -642,6 +686,8 @@ def set_account_active(account_id: RowId, body: ActiveBody, staff: AdminOnly) ->
         if e.id == staff.id and not body.active:
             raise HTTPException(409, "you cannot deactivate your own account")
         e.active = body.active
+        if not body.active:  # its sessions end now (they must not come back on reactivation)
+            end_sessions(s, e.id)
         repo.log_event(s, staff.actor, "account." + ("activated" if body.active
                                                      else "deactivated"),
                        payload={"username": e.username})

@@ -12,19 +12,19 @@ from urllib.parse import quote
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
-from fastapi.templating import Jinja2Templates
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from server.api import admin as api
+from server.api import idempotency
 from server.api.admin import RowId
 from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
-from server.config import ROOT
+from server.api.templates import templates
 from server.storage import db, repo
 from server.storage.models import Experimenter, Participant, Study, Trial
 from server.study.plan import steps
 from server.study.protocol import ProtocolError
 
-templates = Jinja2Templates(directory=ROOT / "web" / "admin")
 router = APIRouter(include_in_schema=False)
 
 
@@ -82,25 +82,34 @@ def studies_page(request: Request) -> Response:
     with db.session_scope() as s:
         studies = [api.study_summary(s, st)
                    for st in s.scalars(select(Study).order_by(Study.id.desc()))]
-    return _render(request, "studies.html", staff, studies=studies, errors=None)
+    return _render(request, "studies.html", staff, studies=studies, errors=None,
+                   idempotency_key=idempotency.new_key())
 
 
 @router.post("/admin/studies", response_class=HTMLResponse)
 @page
-async def create_study_form(request: Request, protocol: Annotated[UploadFile, File()],
-                            name: Annotated[str, Form(max_length=200)] = "") -> Response:
+async def create_study_form(
+    request: Request, protocol: Annotated[UploadFile, File()],
+    name: Annotated[str, Form(max_length=200)] = "",
+    idempotency_key: Annotated[str | None, Form(pattern=idempotency.KEY_PATTERN)] = None,
+) -> Response:
+    """The form's key (one per rendering of the page) makes a double submit one study."""
     staff = _staff(request, RUN_ROLES)
     await _check_csrf(request, staff)
     data = await protocol.read(api.MAX_PROTOCOL_BYTES + 1)
+    filename = protocol.filename or "protocol.yaml"
     try:
-        sid = api.create_study_from_upload(staff, protocol.filename or "protocol.yaml", data,
-                                           name)
+        sid, _ = await run_in_threadpool(
+            idempotency.store(request).run, staff.id, idempotency_key,
+            api.upload_fingerprint(filename, data, name),
+            lambda: api.create_study_from_upload(staff, filename, data, name))
     except ProtocolError as exc:
         with db.session_scope() as s:
             studies = [api.study_summary(s, st)
                        for st in s.scalars(select(Study).order_by(Study.id.desc()))]
         return _render(request, "studies.html", staff, status=422, studies=studies,
-                       errors=str(exc).splitlines(), filename=protocol.filename, name=name)
+                       errors=str(exc).splitlines(), filename=protocol.filename, name=name,
+                       idempotency_key=idempotency.new_key())
     return RedirectResponse(f"/admin/studies/{sid}", status_code=303)
 
 

@@ -8,10 +8,12 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
 from server.api import errors
@@ -19,11 +21,56 @@ from server.config import ROOT
 from server.storage import db, repo
 from server.storage.models import Participant
 from server.study import engine
-from server.study.live import Live, TrialStartError
+from server.study.live import Live, TrialStartError, WorkersBusy
 
 log = logging.getLogger(__name__)
-router = APIRouter(tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503))
 PAGE = ROOT / "web" / "participant" / "index.html"
+RETRY_AFTER_S = 2
+SAVING = "The study server cannot save right now. Please wait: this page tries again by itself."
+SAVING_PAGE = ('<!doctype html><html lang="en"><head><meta charset="utf-8">'
+               f'<meta http-equiv="refresh" content="{RETRY_AFTER_S * 2}">'
+               '<title>Saving…</title><link rel="stylesheet" href="/static/css/site.css">'
+               '</head><body><main class="card"><h1>Saving… reconnecting to the study server'
+               f'</h1><p>{SAVING}</p></main></body></html>')
+
+
+def _store_unavailable(request: Request, route: str, exc: BaseException | None) -> Response:
+    if exc is not None:
+        log.warning("store unavailable", extra={"fields": {"route": route,
+                                                           "error": db.reason(exc)}})
+    headers = {"Retry-After": str(RETRY_AFTER_S)}
+    if not request.url.path.startswith("/api/"):
+        return HTMLResponse(SAVING_PAGE, status_code=503, headers=headers)
+    return JSONResponse({"detail": SAVING}, status_code=503, headers=headers)
+
+
+class StoreRoute(APIRoute):
+    """A store that cannot read or write (`db.unavailable`), or a write of this participant
+    still held (a trial's end, `live.outbox`), answers 503 with Retry-After, never 500: the
+    page says it is saving and asks again."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def route(request: Request) -> Response:
+            code = request.path_params.get("code")
+            live = getattr(request.app.state, "live", None)
+            if code and live is not None and request.url.path.startswith("/api/") \
+                    and live.outbox.held(code):
+                if not await asyncio.to_thread(live.outbox.wait_idle, code, 1.0):
+                    return _store_unavailable(request, self.path, None)
+            try:
+                return await handler(request)
+            except Exception as exc:
+                if not db.unavailable(exc):
+                    raise
+                return _store_unavailable(request, self.path, exc)
+
+        return route
+
+
+router = APIRouter(tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503),
+                   route_class=StoreRoute)
 
 
 def _plain_page(heading: str, text: str) -> str:
@@ -70,7 +117,7 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
-    running = s.runner is not None
+    running = s.trial_host is not None
     out = engine.view(session, ctx, live=running)
     if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
         live.warm(s)
@@ -146,6 +193,9 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
         pid = p.id
     try:
         live.start_trial(pid)
+    except WorkersBusy as exc:  # the page says so and asks again after Retry-After
+        return JSONResponse({"detail": str(exc), "busy": True, "retry_after": exc.retry_after},
+                            status_code=503, headers={"Retry-After": str(exc.retry_after)})
     except TrialStartError as exc:
         raise HTTPException(503, f"The trial could not start: {exc}. Please tell the "
                             "researcher.") from None
@@ -166,6 +216,15 @@ def parse_control(raw: str | bytes) -> dict[str, Any]:
     kind = msg.get("type", "control")
     if kind == "ping":
         return {"type": "ping", "id": msg.get("id") if isinstance(msg.get("id"), int) else None}
+    if kind == "heartbeat":  # the page, every 250 ms and at once when its tab changes
+        flags = {k: msg.get(k, d) for k, d in (("visible", True), ("focused", True),
+                                                ("responsive", True), ("view", None))}
+        if not all(isinstance(v, bool) or (k == "view" and v is None)
+                   for k, v in flags.items()):
+            raise ValueError("visible, focused, responsive (and view, if given) must be "
+                             "true or false")
+        return {"type": "heartbeat", "visible": flags["visible"] and flags["focused"],
+                "responsive": flags["responsive"], "view": flags["view"]}
     if kind != "control":
         raise ValueError(f"unknown message type {str(kind)[:20]!r}")
     seq = msg.get("seq")
@@ -182,7 +241,9 @@ def parse_control(raw: str | bytes) -> dict[str, Any]:
 
 @router.websocket("/ws/p/{code}")
 async def control_socket(websocket: WebSocket, code: str) -> None:
-    """Controls in ({seq, t, steer, throttle, brake} at 60 Hz); status and events out."""
+    """Controls in ({seq, t, steer, throttle, brake} at 60 Hz), the page's heartbeat
+    ({visible, focused, responsive, view}); status and events out. `?view=1`: this page shows
+    the 3D view, so a held trial resumes only once its heartbeat says the view shows poses."""
     live = _live(websocket)
     with db.session_scope() as session:
         p = repo.participant_by_code(session, code)
@@ -201,7 +262,8 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
                 outbox.put_nowait(message)
         loop.call_soon_threadsafe(put)
 
-    connection = live.connect(s, notify)
+    connection = live.connect(s, notify, websocket.query_params.get("view") == "1"
+                              and live.with_view)
     sender = asyncio.create_task(_send_loop(websocket, s, outbox))
     window, count, dropped, rejected = time.monotonic(), 0, 0, 0
     try:
@@ -229,9 +291,15 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
             if msg["type"] == "ping":
                 notify({"type": "pong", "id": msg["id"], "server_time": time.time()})
                 continue
-            r = s.runner
+            if msg["type"] == "heartbeat":
+                live.page_state(s, connection, msg["visible"], msg["view"], msg["responsive"])
+                continue
+            r = s.trial_host
             if r is not None and s.connection == connection:
-                r.set_control(msg["seq"], msg["steer"], msg["throttle"], msg["brake"])
+                try:  # a host never raises here; a bug in one must not close the socket
+                    r.set_control(msg["seq"], msg["steer"], msg["throttle"], msg["brake"])
+                except Exception:
+                    log.exception("control not delivered")
     except WebSocketDisconnect:
         pass
     finally:
@@ -252,13 +320,13 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
                 continue
             except TimeoutError:
                 pass
-            r = s.runner
+            r = s.trial_host
             if r is not None:
                 st = r.status
                 await ws.send_json({
-                    "type": "status", "trial_id": r.trial_id,
-                    "phase": "paused" if r.paused else st.phase,
-                    "countdown": round(st.countdown, 2), "t": round(st.t, 3),
+                    "type": "status", "trial_id": r.trial_id, "phase": st.phase,
+                    "holds": list(st.holds), "countdown": round(st.countdown, 2),
+                    "t": round(st.t, 3),
                     "speed": round(st.speed, 2), "collisions": st.collisions,
                     "x": round(st.x, 3), "y": round(st.y, 3), "yaw": round(st.yaw, 4),
                     "seq": st.seq, "tick": st.tick, "watchdog": st.watchdog,

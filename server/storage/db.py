@@ -8,7 +8,8 @@ from functools import lru_cache
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event, make_url, text
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.config import ROOT, get_settings
@@ -18,6 +19,37 @@ MIGRATIONS = ROOT / "migrations"
 
 class DatabaseUnavailable(RuntimeError):
     """The database cannot be reached; the message is one clear line for people."""
+
+
+class StoreUnavailable(RuntimeError):
+    """The database cannot take a write now (away, read-only, full, or a held write of the
+    same participant not yet written): worth retrying later."""
+
+
+# PostgreSQL SQLSTATEs worth a retry: connection, transaction rollback (deadlock,
+# serialization), insufficient resources (disk full), operator intervention, system error,
+# read-only transaction (a standby or default_transaction_read_only)
+_RETRY_SQLSTATES = ("08", "40", "53", "57", "58", "25006")
+
+
+def unavailable(exc: BaseException) -> bool:
+    """True when `exc` means the store is away or cannot write now (retry later), False for a
+    write it will never accept (a constraint, bad data)."""
+    if isinstance(exc, OperationalError | InterfaceError | PoolTimeout | OSError
+                  | DatabaseUnavailable | StoreUnavailable):
+        return True
+    if not isinstance(exc, DBAPIError):
+        return False
+    sqlstate = getattr(exc.orig, "sqlstate", None)
+    return exc.connection_invalidated or (
+        isinstance(sqlstate, str) and sqlstate.startswith(_RETRY_SQLSTATES))
+
+
+def reason(exc: BaseException) -> str:
+    """One line for people: the driver's message without SQL or parameters."""
+    orig = getattr(exc, "orig", None) or exc
+    lines = str(orig).strip().splitlines()
+    return (lines[0] if lines else type(exc).__name__)[:300]
 
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001 - DB-API connection
@@ -84,8 +116,35 @@ def check_connection(url: str | None = None) -> None:
     except OSError as exc:  # e.g. the SQLite file's folder cannot be made
         raise DatabaseUnavailable(f"cannot reach the database {describe(url)}: {exc}") from None
     except OperationalError as exc:
-        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        raise DatabaseUnavailable(f"cannot reach the database {describe(url)}: {reason}") from None
+        raise DatabaseUnavailable(
+            f"cannot reach the database {describe(url)}: {reason(exc)}") from None
+
+
+def check_writable(url: str | None = None) -> None:
+    """Raise StoreUnavailable unless the database takes a write now: a committed no-op update
+    of alembic's one row (a read-only or full SQLite file, a read-only PostgreSQL fail here).
+    Waits at most ~2 s for a lock."""
+    url = url or get_settings().database_url
+    eng = engine_for(url)
+    sqlite = eng.dialect.name == "sqlite"
+    try:
+        with eng.connect() as conn:
+            if sqlite:
+                conn.exec_driver_sql("PRAGMA busy_timeout=2000")
+            try:
+                if not sqlite:
+                    conn.exec_driver_sql("SET LOCAL lock_timeout = '2s'")
+                conn.execute(text("UPDATE alembic_version SET version_num = version_num"))
+                conn.commit()
+            finally:
+                if sqlite:  # the pooled connection gets its usual wait back
+                    try:
+                        conn.rollback()
+                        conn.exec_driver_sql("PRAGMA busy_timeout=30000")
+                    except Exception:
+                        conn.invalidate()
+    except Exception as exc:  # whatever fails a no-op write means the store cannot write
+        raise StoreUnavailable(reason(exc)) from None
 
 
 def _alembic_config(url: str):  # noqa: ANN202 - alembic.config.Config

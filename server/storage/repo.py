@@ -43,9 +43,10 @@ def log_event(
     participant_id: int | None = None,
     trial_id: int | None = None,
     payload: dict[str, Any] | None = None,
+    at: dt.datetime | None = None,
 ) -> Event:
     ev = Event(actor=actor, action=action, study_id=study_id, participant_id=participant_id,
-               trial_id=trial_id, payload=payload, at=utcnow())
+               trial_id=trial_id, payload=payload, at=at or utcnow())
     session.add(ev)
     return ev
 
@@ -149,6 +150,11 @@ def add_psn_decisions(session: Session, trial_id: int,
     if rows:
         session.execute(insert(PsnDecision), rows)
     return len(rows)
+
+
+def has_psn_decisions(session: Session, trial_id: int) -> bool:
+    return session.scalar(select(PsnDecision.tick).where(PsnDecision.trial_id == trial_id)
+                          .limit(1)) is not None
 
 
 def psn_decisions(session: Session, trial_id: int) -> list[dict[str, Any]]:

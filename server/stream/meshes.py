@@ -1,7 +1,11 @@
 """Triangle meshes for the static world, built once per scene from 2-D geometry (z up).
 
 Pure numpy, no viser: ribbons along polylines (lane lines, kerbs), walls (barriers), flat
-polygons (road surface, ground) and the boxes a car is made of.
+polygons and strips (road surface), a tiled rectangle (ground) and the boxes a car is made of.
+
+Large flat surfaces are cut into pieces of bounded size (`grid`, `strip(max_len=)`): a triangle
+kilometres wide that passes under the camera gets its depth interpolated so coarsely by a
+software rasterizer (SwiftShader) that the grass 5 cm below the road came out in front of it.
 """
 
 from __future__ import annotations
@@ -60,15 +64,17 @@ def ribbon(points: object, width: float, z: float = 0.0) -> Mesh:
     return v, faces
 
 
-def wall(points: object, height: float, thickness: float, shift: float = 0.0) -> Mesh:
+def wall(points: object, height: float, thickness: float, shift: float = 0.0,
+         bottom: float = 0.0) -> Mesh:
     """A wall of `height` and `thickness` standing on a polyline (both sides and the top),
-    its middle `shift` metres to the polyline's left (negative: right)."""
+    its middle `shift` metres to the polyline's left (negative: right), its sides reaching
+    down to `bottom` (the ground, below the road)."""
     p = as_polyline(points)
     unit = _normals(p, is_closed(p))
     n = unit * (thickness / 2.0)
     p = p + unit * shift
     m = len(p)
-    corners = [(p + n, 0.0), (p + n, height), (p - n, height), (p - n, 0.0)]
+    corners = [(p + n, bottom), (p + n, height), (p - n, height), (p - n, bottom)]
     v = np.empty((4 * m, 3), dtype=np.float32)
     for k, (xy, z) in enumerate(corners):
         v[k::4, :2], v[k::4, 2] = xy, z
@@ -99,18 +105,55 @@ def striped_ribbon(points: object, width: float, stripe: float, z: float) -> tup
     return (v, f[even]), (v, f[~even])
 
 
-def strip(left: object, right: object, z: float = 0.0) -> Mesh:
+def strip(left: object, right: object, z: float = 0.0, max_len: float | None = None) -> Mesh:
     """The surface between two edge polylines sampled at the same stations (a road given by
-    its left and right edges; a closed circuit when the edges are closed)."""
+    its left and right edges; a closed circuit when the edges are closed), stations added so
+    that no piece is longer than `max_len` metres along either edge."""
     lft, rgt = np.asarray(left, dtype=np.float64)[:, :2], np.asarray(right, dtype=np.float64)[:, :2]
     if lft.shape != rgt.shape or len(lft) < 2:
         raise ValueError(f"edges must have the same shape (N>=2, 2): {lft.shape} vs {rgt.shape}")
+    if max_len is not None:
+        lft, rgt = _subdivide(lft, rgt, max_len)
     m = len(lft)
     v = np.empty((2 * m, 3), dtype=np.float32)
     v[0::2, :2], v[1::2, :2] = lft, rgt
     v[:, 2] = z
     i = np.arange(m - 1, dtype=np.uint32) * 2
     faces = np.concatenate([np.stack([i, i + 1, i + 2], 1), np.stack([i + 1, i + 3, i + 2], 1)])
+    return v, faces
+
+
+def _subdivide(left: np.ndarray, right: np.ndarray,
+               max_len: float) -> tuple[np.ndarray, np.ndarray]:
+    """Both edges with evenly spaced stations inserted into every segment longer than
+    `max_len` on either edge (the stations stay paired)."""
+    seg = np.maximum(np.linalg.norm(np.diff(left, axis=0), axis=1),
+                     np.linalg.norm(np.diff(right, axis=0), axis=1))
+    pieces = np.maximum(np.ceil(seg / max_len), 1).astype(int)
+    start = np.repeat(np.arange(len(seg)), pieces)  # the segment each new station lies on
+    frac = (np.arange(len(start)) - np.repeat(np.cumsum(pieces) - pieces, pieces)) / np.repeat(
+        pieces, pieces)
+
+    def along(p: np.ndarray) -> np.ndarray:
+        inner = p[start] + frac[:, None] * (p[start + 1] - p[start])
+        return np.vstack((inner, p[-1:]))
+
+    return along(left), along(right)
+
+
+def grid(lo: object, hi: object, cell: float, z: float = 0.0) -> Mesh:
+    """The flat rectangle from corner `lo` (x, y) to corner `hi` at height `z`, cut into
+    squares of at most `cell` metres."""
+    (x0, y0), (x1, y1) = np.asarray(lo, dtype=np.float64)[:2], np.asarray(hi, dtype=np.float64)[:2]
+    xs = np.linspace(x0, x1, max(int(np.ceil((x1 - x0) / cell)), 1) + 1)
+    ys = np.linspace(y0, y1, max(int(np.ceil((y1 - y0) / cell)), 1) + 1)
+    gx, gy = np.meshgrid(xs, ys)
+    v = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], axis=1).astype(np.float32)
+    nx = len(xs)
+    i = (np.arange(len(ys) - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
+    i = i.astype(np.uint32)
+    faces = np.concatenate([np.stack([i, i + 1, i + nx + 1], 1),
+                            np.stack([i, i + nx + 1, i + nx], 1)])
     return v, faces
 
 
@@ -164,14 +207,13 @@ def polygon(points: object, z: float = 0.0) -> Mesh:
     return v, np.asarray(tris, dtype=np.uint32).reshape(-1, 3)
 
 
-def box(center: object, size: object, yaw: float) -> Mesh:
+def box(center: object, size: object, yaw: float, bottom: float = 0.0) -> Mesh:
     """A box (length, width, height) standing on the ground at `center` (x, y), rotated by
-    `yaw` about z."""
+    `yaw` about z, its sides reaching down to `bottom` (its top stays at the height)."""
     cx, cy = np.asarray(center, dtype=np.float64)[:2]
     lx, ly, lz = np.asarray(size, dtype=np.float64)
-    corners = np.array(
-        [[sx * lx / 2, sy * ly / 2, sz * lz] for sz in (0, 1) for sy in (-1, 1) for sx in (-1, 1)]
-    )
+    corners = np.array([[sx * lx / 2, sy * ly / 2, z] for z in (bottom, lz)
+                        for sy in (-1, 1) for sx in (-1, 1)])
     c, s = np.cos(yaw), np.sin(yaw)
     x = cx + c * corners[:, 0] - s * corners[:, 1]
     y = cy + s * corners[:, 0] + c * corners[:, 1]

@@ -9,6 +9,12 @@ changed visibly), the nudge target (only when it moved) and two hidden nodes: `/
 that produced this pose, the tick, and the server's wall-clock time of publication in epoch
 seconds). The browser reads both from the same batch as the pose it draws, so
 `web/static/js/view.js` can time input-to-pose latency without a second channel.
+
+Flat layers (ground, road, markings, kerbs, start line) are stacked at heights that a depth
+buffer tells apart wherever the view shows them (`depth_gap`), and no flat triangle is large:
+the ground was two triangles kilometres wide, and software WebGL (SwiftShader) interpolated
+their depth under the camera so badly at some canvas sizes that the grass, 5 cm down, covered
+the whole road (10 of 80 frames of a sweep over poses and canvas sizes).
 """
 
 from __future__ import annotations
@@ -47,6 +53,57 @@ GOAL = (40, 220, 120)
 MARKING_COLOURS = {"white": LINE_WHITE, "yellow": LINE_YELLOW, "grey": (150, 152, 156)}
 BLOCK_COLOURS = {"curb": (190, 188, 180), "barrier": (170, 172, 178), "building": (176, 150, 130)}
 PARKED_COLOURS = ((40, 90, 200), (230, 230, 235), (30, 30, 34), (200, 170, 40), (120, 130, 140))
+
+
+# The clients' camera planes [m]. Nothing comes nearer the chase camera than half a metre;
+# viser's default 0.01 m near plane wasted the depth buffer's precision on the first centimetres.
+NEAR_M = 0.5
+FAR_M = 2000.0
+# Heights of the flat layers above the road surface (z = 0) [m]: one DECAL_STEP apart, which
+# a 24-bit depth buffer resolves out to the fog's end (`depth_gap`, tested).
+DECAL_STEP = 0.01
+MARKING_Z = 1 * DECAL_STEP  # lane lines
+SPOT_Z = 2 * DECAL_STEP  # the parking spot's outline, over lane lines
+START_Z = 3 * DECAL_STEP  # the chequered start line, over lane lines
+KERB_Z = 4 * DECAL_STEP
+# Flat surfaces come in pieces no larger than these [m]: the road along its length, the ground
+# in squares (a 50 m grid held with the grass 1 cm under the road where one 2.8 km quad lost it
+# at 5 cm).
+ROAD_PIECE_M = 10.0
+GROUND_CELL_M = 50.0
+
+
+def depth_gap(distance: float, *, height: float, bits: int, near: float = NEAR_M,
+              far: float = FAR_M, steps: float = 2.0) -> float:
+    """The vertical gap [m] between two horizontal layers, seen from a camera `height` metres
+    above the upper one, that a fixed-point depth buffer of `bits` bits resolves by `steps`
+    steps out to view depth `distance`.
+
+    The stored depth (standard or reversed) of view depth z changes at f n / ((f - n) z^2) per
+    metre, so one step of 2^-bits spans 2^-bits (f - n) z^2 / (f n) metres there; along one
+    pixel's ray the two layers lie at view depths z and z (height + gap) / height, z gap / height
+    apart (view depth scales with the drop below the camera). Growing with z, it is largest at
+    the farthest visible point."""
+    return steps * 2.0**-bits * (far - near) * distance * height / (far * near)
+
+
+def _extent(geometry: WorldGeometry) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) of the world; from the road when the bounds are not filled in."""
+    xmin, ymin, xmax, ymax = geometry.bounds
+    if xmax <= xmin or ymax <= ymin:
+        pts = np.concatenate([np.concatenate(s) for s in geometry.road_strips])
+        (xmin, ymin), (xmax, ymax) = pts.min(axis=0), pts.max(axis=0)
+    return float(xmin), float(ymin), float(xmax), float(ymax)
+
+
+def _span(geometry: WorldGeometry) -> float:
+    xmin, ymin, xmax, ymax = _extent(geometry)
+    return max(xmax - xmin, ymax - ymin, 50.0)
+
+
+def fog_far(geometry: WorldGeometry) -> float:
+    """Where the fog hides everything [m]: past it, layers need not be told apart."""
+    return max(600.0, 1.2 * _span(geometry))
 
 
 def _yaw_wxyz(yaw: float) -> np.ndarray:
@@ -92,11 +149,11 @@ class ParticipantScene:
         server.initial_camera.look_at = p.camera_look_at()
         server.initial_camera.up = (0.0, 0.0, 1.0)
         server.initial_camera.fov = p.fov_rad
-        server.initial_camera.far = 2000.0
-        # Nothing comes nearer the chase camera than half a metre; viser's default 0.01 m near
-        # plane left so little depth precision that the grass 5 cm under the road won through it
-        # a few tens of metres ahead (software WebGL, screenshot looked at).
-        server.initial_camera.near = 0.5
+        server.initial_camera.far = FAR_M
+        server.initial_camera.near = NEAR_M
+        # The grass lies this far under the road: resolved by a 16-bit depth buffer (WebGL's
+        # minimum) out to the fog's end, about 0.23 m on the circuit. Nothing else lies between.
+        self.ground_z = -depth_gap(fog_far(geometry), height=p.height_m, bits=16)
         with server.atomic():
             self.world = server.scene.add_frame(WORLD_NODE, show_axes=False)
             self._build_world()
@@ -119,26 +176,22 @@ class ParticipantScene:
         scene.configure_environment_map(hdri=None)
         scene.add_light_hemisphere("/fill", sky_color=(235, 242, 255),
                                    ground_color=(150, 145, 130), intensity=1.6)
-        xmin, ymin, xmax, ymax = g.bounds
-        if xmax <= xmin or ymax <= ymin:  # bounds not filled in: take them from the road
-            pts = np.concatenate([np.concatenate(s) for s in g.road_strips])
-            (xmin, ymin), (xmax, ymax) = pts.min(axis=0), pts.max(axis=0)
-        span = max(xmax - xmin, ymax - ymin, 50.0)
-        scene.configure_fog(near=120.0, far=max(600.0, 1.2 * span), color=SKY_HORIZON)
-        # Ground: grass well past the world, just below the road so that they never z-fight.
-        m = max(400.0, span)
-        ground = np.array([[xmin - m, ymin - m], [xmax + m, ymin - m], [xmax + m, ymax + m],
-                           [xmin - m, ymax + m]])
-        self._add_mesh("/world/ground", meshes.polygon(ground, z=-0.05), GRASS)
+        scene.configure_fog(near=120.0, far=fog_far(g), color=SKY_HORIZON)
+        # Ground: grass well past the world, in squares.
+        xmin, ymin, xmax, ymax = _extent(g)
+        m = max(400.0, _span(g))
+        ground = meshes.grid((xmin - m, ymin - m), (xmax + m, ymax + m), GROUND_CELL_M,
+                             z=self.ground_z)
+        self._add_mesh("/world/ground", ground, GRASS)
 
-        road = [meshes.strip(_closed(left, g.road_closed), _closed(right, g.road_closed))
-                for left, right in g.road_strips]
+        road = [meshes.strip(_closed(left, g.road_closed), _closed(right, g.road_closed),
+                             max_len=ROAD_PIECE_M) for left, right in g.road_strips]
         self._add_mesh("/world/road", meshes.merge(road), ASPHALT)
         if g.road_closed:  # a circuit: red-and-white kerbs along both edges
             reds, whites = [], []
             for left, right in g.road_strips:
                 for edge in (left, right):
-                    red, white = meshes.striped_ribbon(_closed(edge, True), 0.8, 2.0, z=0.02)
+                    red, white = meshes.striped_ribbon(_closed(edge, True), 0.8, 2.0, z=KERB_Z)
                     reds.append(red)
                     whites.append(white)
             self._add_mesh("/world/kerbs_red", meshes.merge(reds), KERB_RED)
@@ -148,9 +201,9 @@ class ParticipantScene:
         for mk in g.markings:
             colour = MARKING_COLOURS.get(mk.color, LINE_WHITE)
             if mk.dashed:
-                line, _gap = meshes.striped_ribbon(mk.points, mk.width, 3.0, z=0.012)
+                line, _gap = meshes.striped_ribbon(mk.points, mk.width, 3.0, z=MARKING_Z)
             else:
-                line = meshes.ribbon(mk.points, mk.width, z=0.012)
+                line = meshes.ribbon(mk.points, mk.width, z=MARKING_Z)
             by_colour.setdefault(colour, []).append(line)
         for i, (colour, lines) in enumerate(by_colour.items()):
             self._add_mesh(f"/world/markings{i}", meshes.merge(lines), colour)
@@ -159,8 +212,10 @@ class ParticipantScene:
         for b in g.barriers:
             p = _closed(b.points, b.closed)
             # The inner face follows the polyline; the wall's body lies on the outward side.
-            walls.append(meshes.wall(p, b.height, b.thickness, shift=b.outward * b.thickness / 2))
-            tops.append(meshes.ribbon(p, 0.3, z=b.height + 0.005))  # a coloured rail on top
+            walls.append(meshes.wall(p, b.height, b.thickness, shift=b.outward * b.thickness / 2,
+                                     bottom=self.ground_z))
+            # A coloured rail on the wall's top face (the camera is ~2 m above it: in reach).
+            tops.append(meshes.ribbon(p, 0.3, z=b.height + DECAL_STEP))
         self._add_mesh("/world/barriers", meshes.merge(walls), BARRIER)
         self._add_mesh("/world/barrier_tops", meshes.merge(tops), BARRIER_TOP)
 
@@ -170,7 +225,7 @@ class ParticipantScene:
         if g.target is not None:  # the parking spot: painted outline on the road
             c = g.target.corners()
             outline = np.vstack((c, c[:1]))
-            self._add_mesh("/world/spot", meshes.ribbon(outline, 0.15, z=0.014), LINE_WHITE)
+            self._add_mesh("/world/spot", meshes.ribbon(outline, 0.15, z=SPOT_Z), LINE_WHITE)
 
     def _build_boxes(self) -> None:
         """Parked cars look like cars; curbs, barriers and buildings are plain blocks."""
@@ -184,7 +239,8 @@ class ParticipantScene:
             else:
                 colour = BLOCK_COLOURS.get(b.kind, BARRIER)
                 blocks.setdefault(colour, []).append(
-                    meshes.box((b.x, b.y), (b.length, b.width, b.height), b.yaw))
+                    meshes.box((b.x, b.y), (b.length, b.width, b.height), b.yaw,
+                               bottom=self.ground_z))
         for i, (colour, parts) in enumerate(blocks.items()):
             self._add_mesh(f"/world/blocks{i}", meshes.merge(parts), colour)
 
@@ -203,7 +259,7 @@ class ParticipantScene:
             for row in (-1, 0):
                 c0 = a + u * (i * step) + n * (row * 0.75)
                 quad = np.array([c0, c0 + u * step, c0 + u * step + n * 0.75, c0 + n * 0.75])
-                (black if (i + row) % 2 else white).append(meshes.polygon(quad, z=0.016))
+                (black if (i + row) % 2 else white).append(meshes.polygon(quad, z=START_Z))
         self._add_mesh("/world/start_black", meshes.merge(black), (20, 20, 20))
         self._add_mesh("/world/start_white", meshes.merge(white), LINE_WHITE)
 
@@ -258,7 +314,7 @@ class ParticipantScene:
     def _build_goal(self) -> None:
         self.goal = self.server.scene.add_frame("/world/goal", show_axes=False, visible=False)
         self.server.scene.add_cylinder("/world/goal/disc", radius=1.2, height=0.04, color=GOAL,
-                                       opacity=0.55, position=(0.0, 0.0, 0.03),
+                                       opacity=0.55, position=(0.0, 0.0, KERB_Z + 0.03),
                                        cast_shadow=False, receive_shadow=False)
         self.server.scene.add_cylinder("/world/goal/beam", radius=0.12, height=3.0, color=GOAL,
                                        opacity=0.7, position=(0.0, 0.0, 1.5),

@@ -7,6 +7,7 @@ double clicks, stale tabs and replays are harmless. Every change of state is an 
 
 from __future__ import annotations
 
+import datetime as dt
 import secrets
 from dataclasses import dataclass
 from typing import Any
@@ -194,12 +195,16 @@ def _interrupt(session: Session, ctx: Context, trial: Trial, reason: str) -> Non
 
 
 def finish_trial(session: Session, trial_id: int, status: str, end_reason: str,
-                 metrics: dict[str, Any], actor_name: str = "system") -> bool:
+                 metrics: dict[str, Any], actor_name: str = "system",
+                 ended_at: dt.datetime | None = None) -> bool:
     """Record a trial's end. Only a running trial can end, once: returns False (and changes
-    nothing) when something else (an abort, a second end) got there first."""
+    nothing) when something else (an abort, a second end, this end's earlier attempt) got
+    there first, so a repeated write is harmless. `ended_at`: when it ended, if it is
+    recorded later (a held write)."""
+    ended_at = ended_at or utcnow()
     res = session.execute(
         update(Trial).where(Trial.id == trial_id, Trial.status == "running")
-        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=utcnow()))
+        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=ended_at))
     if res.rowcount != 1:
         return False
     trial = session.get(Trial, trial_id)
@@ -210,7 +215,7 @@ def finish_trial(session: Session, trial_id: int, status: str, end_reason: str,
         p.current_step += 1
     repo.log_event(session, actor_name, f"trial.{status}", study_id=trial.study_id,
                    participant_id=p.id, trial_id=trial.id,
-                   payload={"end_reason": end_reason, "metrics": metrics})
+                   payload={"end_reason": end_reason, "metrics": metrics}, at=ended_at)
     return True
 
 

@@ -1,30 +1,149 @@
 """One participant's live parts: the simulation, the viser view and, during a trial, the
 TrialRunner. `ParticipantHost` runs them in this process; `RemoteHost` runs a ParticipantHost
-in a child process of its own and forwards to it over a pipe, so that each participant's 60 Hz
+in a worker process of its own and forwards to it over a pipe, so that each participant's 60 Hz
 tick has its own interpreter (its own GIL) and the app's process only routes messages.
 
-Both offer the same small interface to `server.study.live`: `port`, `start_trial(cfg, mode,
-params)`, `set_control`, `pause`, `resume`, `stop(reason)`, `alive`, `paused`, `status`,
-`trial_id`, `close()`, and call `on_end(summary)` once per trial with its recorded outcome."""
+Both are a `Host` (the interface `server.study.live` uses). A host calls `on_end(summary)` once
+per trial with its recorded outcome, `on_event(event)` when the trial's clock pauses, counts
+down or resumes, and (RemoteHost) `on_exit()` once when its process is gone, whatever the cause;
+a trial it was running then ends `interrupted` / `worker_lost`. The pipe carries the small
+dataclasses below, one class per message."""
 
 from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import multiprocessing.connection as mpc
 import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, NotRequired, Protocol, TypedDict
 
 import numpy as np
 
-from server.study.runner import LiveStatus, RunnerConfig, TrialResult, TrialRunner
+from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent, TrialResult, TrialRunner
 
 log = logging.getLogger(__name__)
 
-EndSummary = dict[str, Any]  # trial_id, status, end_reason, ticks, metrics[, decisions]
+
+class EndSummary(TypedDict):
+    trial_id: int
+    status: str  # completed | interrupted
+    end_reason: str
+    ticks: int
+    metrics: dict[str, Any]
+    decisions: NotRequired[list[dict[str, Any]]]  # PSN beam searches (TrialResult.decisions)
+
+
+class Host(Protocol):
+    """What `server.study.live` needs of a participant's host, in process or not."""
+
+    port: int | None  # the viser view's port (None without a view)
+    on_end: Callable[[EndSummary], None]
+    on_event: Callable[[RunnerEvent], None]
+    on_exit: Callable[[], None]
+
+    def start_trial(self, cfg: RunnerConfig, mode: str, params: dict[str, Any] | None
+                    ) -> None: ...
+
+    def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None: ...
+
+    def hold(self, reason: str, on: bool) -> None: ...
+
+    def stop(self, reason: str) -> None: ...
+
+    @property
+    def alive(self) -> bool:
+        """A trial is running (started and its end not yet reported)."""
+        ...
+
+    @property
+    def paused(self) -> bool: ...
+
+    @property
+    def status(self) -> LiveStatus: ...
+
+    @property
+    def trial_id(self) -> int | None: ...
+
+    @property
+    def exited(self) -> bool:
+        """The host can run nothing more (closed, or its process is gone)."""
+        ...
+
+    def join(self, timeout: float | None = None) -> None: ...
+
+    def close(self) -> None: ...
+
+
+# -- messages on the pipe: app -> worker ----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StartTrial:
+    cfg: RunnerConfig
+    mode: str
+    params: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class SetControl:
+    seq: int
+    steer: float
+    throttle: float
+    brake: float
+
+
+@dataclass(frozen=True)
+class Hold:
+    reason: str
+    on: bool
+
+
+@dataclass(frozen=True)
+class Stop:
+    reason: str
+
+
+@dataclass(frozen=True)
+class Close:
+    pass
+
+
+# -- worker -> app ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ready:
+    port: int | None
+
+
+@dataclass(frozen=True)
+class Failed:
+    error: str
+
+
+@dataclass(frozen=True)
+class Started:
+    error: str | None  # None: the trial runs
+
+
+@dataclass(frozen=True)
+class Status:
+    trial_id: int | None
+    status: LiveStatus
+
+
+@dataclass(frozen=True)
+class Ended:
+    summary: EndSummary
+
+
+@dataclass(frozen=True)
+class TrialEvent:
+    event: RunnerEvent
 
 
 class ParticipantHost:
@@ -48,12 +167,18 @@ class ParticipantHost:
             self.scene.place(self.sim.state)
             self.port = self.view.port
         self.runner: TrialRunner | None = None
+        self._running = False
+        self._closed = False
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
+        self.on_event: Callable[[RunnerEvent], None] = lambda event: None
+        self.on_exit: Callable[[], None] = lambda: None
 
     def start_trial(self, cfg: RunnerConfig, mode: str, params: dict[str, Any] | None) -> None:
         """Build the policy (raises if it cannot start) and start the runner."""
         from server.assist.policy import make_policy
 
+        if self._closed:
+            raise RuntimeError("the participant's host is closed")
         if cfg.time_scale > 1:
             # Faster than real time (bot sessions only) a solve's wall-clock time is k times
             # longer in simulated time than the parking expert is built for, and its plans go
@@ -61,13 +186,15 @@ class ParticipantHost:
             # simulated clock then waits for the plan.
             params = {**(params or {}), "nmpc_sync": True}
         policy = make_policy(mode, self.sim.task, params)
-        runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene)
+        runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene,
+                             lambda event: self.on_event(event))
+        self.runner, self._running = runner, True
         try:
             runner.start()  # warms the policy up first (runner.warm_up): may raise
         except Exception:
+            self._running = False
             policy.close()
             raise
-        self.runner = runner
 
     def _ended(self, result: TrialResult) -> None:
         """On the runner's thread: flush the samples, compute the metrics, report."""
@@ -85,6 +212,7 @@ class ParticipantHost:
         status, reason = result.status, result.end_reason
         if status == "completed" and not flushed:
             status, reason = "interrupted", "storage"
+        self._running = False  # ended: a new trial may start once the end is recorded
         self.on_end({"trial_id": result.trial_id, "status": status, "end_reason": reason,
                      "ticks": result.ticks, "metrics": metrics, "decisions": result.decisions})
 
@@ -93,13 +221,9 @@ class ParticipantHost:
         if self.runner is not None:
             self.runner.set_control(seq, steer, throttle, brake)
 
-    def pause(self) -> None:
+    def hold(self, reason: str, on: bool) -> None:
         if self.runner is not None:
-            self.runner.pause()
-
-    def resume(self) -> None:
-        if self.runner is not None:
-            self.runner.resume()
+            self.runner.hold(reason, on)
 
     def stop(self, reason: str) -> None:
         if self.runner is not None:
@@ -107,7 +231,7 @@ class ParticipantHost:
 
     @property
     def alive(self) -> bool:
-        return self.runner is not None and self.runner.alive
+        return self._running
 
     @property
     def paused(self) -> bool:
@@ -121,19 +245,27 @@ class ParticipantHost:
     def trial_id(self) -> int | None:
         return self.runner.cfg.trial_id if self.runner is not None else None
 
+    @property
+    def exited(self) -> bool:
+        return self._closed
+
     def join(self, timeout: float | None = None) -> None:
         if self.runner is not None:
             self.runner.join(timeout)
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         if self.alive:
             self.stop("server_stopped")
             self.join(5.0)
         if self.view is not None:
             self.view.stop()
+        self.sim.close()  # pybullet's world: most of a host's memory
 
 
-# -- a ParticipantHost in a child process -----------------------------------------------------
+# -- a ParticipantHost in a worker process ----------------------------------------------------
 
 
 def _child_main(conn: Any, task: str, task_kwargs: dict[str, Any], with_view: bool,
@@ -147,49 +279,47 @@ def _child_main(conn: Any, task: str, task_kwargs: dict[str, Any], with_view: bo
     writer = SampleWriter(db.make_engine(db_url), flush_interval, max_held)
     send_lock = threading.Lock()
 
-    def send(*msg: Any) -> None:
-        with send_lock:
-            conn.send(msg)
+    def send(msg: Any) -> bool:
+        try:
+            with send_lock:
+                conn.send(msg)
+            return True
+        except (OSError, ValueError):  # the app is gone: the main loop sees it too
+            return False
 
     try:
         host = ParticipantHost(task, task_kwargs, with_view, writer, label)
     except Exception as exc:
-        send("failed", f"{exc.__class__.__name__}: {exc}")
+        send(Failed(f"{exc.__class__.__name__}: {exc}"))
         return
-    host.on_end = lambda summary: send("end", summary)
-    send("ready", host.port)
+    host.on_end = lambda summary: send(Ended(summary))
+    host.on_event = lambda event: send(TrialEvent(event))
+    send(Ready(host.port))
 
     def status_loop() -> None:  # the app's sockets and dashboards read this at 20 Hz
         while True:
             time.sleep(0.05)
-            if host.alive:
-                st = host.status
-                try:
-                    send("status", host.trial_id, asdict(st), host.paused)
-                except (OSError, ValueError):
-                    return
+            if host.alive and not send(Status(host.trial_id, host.status)):
+                return
 
     threading.Thread(target=status_loop, daemon=True, name="status").start()
     try:
         while True:
             msg = conn.recv()
-            kind = msg[0]
-            if kind == "control":
-                host.set_control(*msg[1:])
-            elif kind == "start":
+            if isinstance(msg, SetControl):
+                host.set_control(msg.seq, msg.steer, msg.throttle, msg.brake)
+            elif isinstance(msg, Hold):
+                host.hold(msg.reason, msg.on)
+            elif isinstance(msg, StartTrial):
                 try:
-                    host.start_trial(RunnerConfig(**msg[1]), msg[2], msg[3])
-                    send("started", None)
+                    host.start_trial(msg.cfg, msg.mode, msg.params)
+                    send(Started(None))
                 except Exception as exc:
                     log.exception("trial could not start")
-                    send("started", f"{exc.__class__.__name__}: {exc}")
-            elif kind == "pause":
-                host.pause()
-            elif kind == "resume":
-                host.resume()
-            elif kind == "stop":
-                host.stop(msg[1])
-            elif kind == "close":
+                    send(Started(f"{exc.__class__.__name__}: {exc}"))
+            elif isinstance(msg, Stop):
+                host.stop(msg.reason)
+            elif isinstance(msg, Close):
                 break
     except (EOFError, OSError):
         # The app is gone (a crash or kill -9): stop at once; what is buffered is written.
@@ -200,7 +330,9 @@ def _child_main(conn: Any, task: str, task_kwargs: dict[str, Any], with_view: bo
 
 
 class RemoteHost:
-    """A ParticipantHost in its own process, with the same interface."""
+    """A ParticipantHost in its own process, with the same interface. A thread waits on the
+    pipe and on the process's sentinel: a worker that dies (kill -9, out of memory) is noticed
+    at once, its running trial ends `worker_lost`, and nothing sent to it afterwards raises."""
 
     def __init__(self, task: str, task_kwargs: dict[str, Any], with_view: bool, db_url: str,
                  flush_interval: float, max_held: int, label: str = "psnlab",
@@ -214,10 +346,13 @@ class RemoteHost:
         child.close()
         self._send_lock = threading.Lock()
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
+        self.on_event: Callable[[RunnerEvent], None] = lambda event: None
+        self.on_exit: Callable[[], None] = lambda: None
         self._status = LiveStatus(phase="idle")
-        self._paused = False
         self._trial_id: int | None = None
         self._alive = False
+        self._exited = False
+        self._closing = False
         self._started = threading.Event()
         self._start_error: str | None = None
         self._ready = threading.Event()
@@ -226,67 +361,87 @@ class RemoteHost:
         self._receiver = threading.Thread(target=self._receive, daemon=True,
                                           name=f"{label}-recv")
         self._receiver.start()
-        if not self._ready.wait(start_timeout) or self._fail:
+        if not self._ready.wait(start_timeout) or self._fail or self._exited:
             self.close()
-            raise RuntimeError(f"the participant's process did not start: {self._fail}")
+            raise RuntimeError(f"the participant's process did not start: "
+                               f"{self._fail or 'it exited'}")
 
-    def _send(self, *msg: Any) -> None:
-        with self._send_lock:
-            self._conn.send(msg)
+    def _send(self, msg: Any) -> bool:
+        """Send, or say that the worker is gone (the receiver then reports it): never raises."""
+        try:
+            with self._send_lock:
+                self._conn.send(msg)
+            return True
+        except (OSError, ValueError, EOFError):
+            return False
 
     def _receive(self) -> None:
         while True:
             try:
+                ready = mpc.wait([self._conn, self.proc.sentinel])
+                if self._conn not in ready:
+                    break  # the process is gone and nothing is left to read
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 break
-            kind = msg[0]
-            if kind == "status":
-                if msg[1] == self._trial_id:
-                    self._status, self._paused = LiveStatus(**msg[2]), msg[3]
-            elif kind == "end":
+            if isinstance(msg, Status):
+                if msg.trial_id == self._trial_id and self._alive:
+                    self._status = msg.status
+            elif isinstance(msg, Ended):
                 self._alive = False
-                self._status = LiveStatus(**{**asdict(self._status), "phase": "ended"})
-                self.on_end(msg[1])
-            elif kind == "started":
-                self._start_error = msg[1]
+                self._status = replace(self._status, phase="ended")
+                self.on_end(msg.summary)
+            elif isinstance(msg, TrialEvent):
+                self.on_event(msg.event)
+            elif isinstance(msg, Started):
+                self._start_error = msg.error
                 self._started.set()
-            elif kind == "ready":
-                self.port = msg[1]
+            elif isinstance(msg, Ready):
+                self.port = msg.port
                 self._ready.set()
-            elif kind == "failed":
-                self._fail = msg[1]
+            elif isinstance(msg, Failed):
+                self._fail = msg.error
                 self._ready.set()
-        # the child is gone: a trial it was running is over, and nothing more will come
+        self._exited = True
         self._ready.set()
-        if self._alive and self._trial_id is not None:
+        starting = not self._started.is_set()
+        self._started.set()  # a start waiting for its answer fails now
+        if self._closing:
+            return
+        log.warning("participant worker exited", extra={"fields": {
+            "pid": self.proc.pid, "exitcode": self.proc.exitcode, "trial_id": self._trial_id,
+            "running": self._alive}})
+        if self._alive and self._trial_id is not None and not starting:
+            # Its samples are in the database up to its last flush; the rest died with it.
             self._alive = False
+            self._status = replace(self._status, phase="ended")
             self.on_end({"trial_id": self._trial_id, "status": "interrupted",
                          "end_reason": "worker_lost", "ticks": self._status.tick,
-                         "metrics": {}})
+                         "metrics": {"samples_flushed": False}})
+        self._alive = False
+        self.on_exit()
 
     def start_trial(self, cfg: RunnerConfig, mode: str, params: dict[str, Any] | None) -> None:
+        if self._exited:
+            raise RuntimeError("the participant's process has stopped")
         self._started.clear()
-        self._trial_id, self._alive, self._paused = cfg.trial_id, True, False
-        self._status = LiveStatus(phase="countdown", countdown=cfg.countdown_s)
-        self._send("start", asdict(cfg), mode, params)
-        if not self._started.wait(60.0) or self._start_error:
+        self._start_error = None
+        self._trial_id, self._alive = cfg.trial_id, True
+        self._status = LiveStatus(phase="paused" if cfg.holds else "countdown",
+                                  countdown=cfg.countdown_s, holds=tuple(sorted(cfg.holds)))
+        sent = self._send(StartTrial(cfg, mode, params))
+        if not sent or not self._started.wait(60.0) or self._start_error or self._exited:
             self._alive = False
             raise RuntimeError(self._start_error or "the participant's process did not answer")
 
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
-        self._send("control", seq, steer, throttle, brake)
+        self._send(SetControl(seq, steer, throttle, brake))
 
-    def pause(self) -> None:
-        self._paused = True
-        self._send("pause")
-
-    def resume(self) -> None:
-        self._paused = False
-        self._send("resume")
+    def hold(self, reason: str, on: bool) -> None:
+        self._send(Hold(reason, on))
 
     def stop(self, reason: str) -> None:
-        self._send("stop", reason)
+        self._send(Stop(reason))
 
     @property
     def alive(self) -> bool:
@@ -294,7 +449,7 @@ class RemoteHost:
 
     @property
     def paused(self) -> bool:
-        return self._paused
+        return self._status.phase == "paused"
 
     @property
     def status(self) -> LiveStatus:
@@ -304,19 +459,23 @@ class RemoteHost:
     def trial_id(self) -> int | None:
         return self._trial_id
 
+    @property
+    def exited(self) -> bool:
+        return self._exited
+
     def join(self, timeout: float | None = None) -> None:
         deadline = time.monotonic() + (timeout or 1e9)
         while self._alive and time.monotonic() < deadline:
             time.sleep(0.02)
 
     def close(self) -> None:
-        try:
-            if self._alive:
-                self.stop("server_stopped")
-                self.join(5.0)
-            self._send("close")
-        except (OSError, ValueError):
-            pass
+        """End the worker (its trial first, if one runs) and wait for its process."""
+        self._closing = True
+        if self._alive:
+            self.stop("server_stopped")
+            self.join(5.0)
+        self._send(Close())
         self.proc.join(10.0)
         if self.proc.is_alive():
             self.proc.kill()
+            self.proc.join(5.0)

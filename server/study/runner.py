@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -84,6 +84,7 @@ class RunnerConfig:
     show_goal: bool = False
     reset_options: dict[str, Any] | None = None  # the task's start variant
     reconnect_grace_s: float = 20.0
+    holds: tuple[str, ...] = ()  # hold reasons in force at the start (e.g. "view")
 
 
 @dataclass
@@ -108,6 +109,31 @@ class LiveStatus:
     outcome: dict[str, Any] = field(default_factory=dict)
     watchdog: bool = False
     beam: dict[str, Any] | None = None  # the latest PSN decision (as in TrialResult.decisions)
+    holds: tuple[str, ...] = ()  # why the trial is paused (phase "paused")
+
+
+@dataclass(frozen=True)
+class RunnerEvent:
+    """A change of the trial's clock that analysts need: `paused` (reasons), `countdown`
+    (seconds) and `resumed` (reasons, paused_s), at the tick and simulated time it held."""
+
+    trial_id: int
+    kind: str
+    tick: int
+    t: float
+    payload: dict[str, Any] = field(default_factory=dict)
+
+
+def stop_control(steer: float, vx: float) -> np.ndarray:
+    """The watchdog's control: brake to a standstill and hold there, never reverse. Under the
+    vehicle's reverse rule brake drives backwards once stopped and throttle brakes while rolling
+    backwards, so: brake while moving forward, throttle while moving backward (a bounce), and
+    no pedal at rest (the car then stays put)."""
+    if vx > vehicle.V_GEAR:
+        return np.array([steer, 0.0, 1.0])
+    if vx < -vehicle.V_GEAR:
+        return np.array([steer, 1.0, 0.0])
+    return np.array([steer, 0.0, 0.0])
 
 
 _MCL_ALL_ON_FAULT = 1 | 2 | 4  # MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT (Linux >= 4.4)
@@ -161,15 +187,24 @@ def warm_up(sim: Any, policy: Any, seed: int | None, options: dict[str, Any] | N
 
 
 class TrialRunner:
-    """Ticks `sim` under `policy` in its own thread until the trial ends."""
+    """Ticks `sim` under `policy` in its own thread until the trial ends.
+
+    Holds pause it: while any hold reason is set (the experimenter, a closed socket, a hidden
+    tab, a view that is not showing poses yet) no tick runs, so the trial's clock stops. When the
+    last one clears, it counts down `countdown_s` with the car frozen, then ticks on from the
+    same state: a resume is never a jump in time or speed."""
 
     def __init__(self, sim: Any, policy: Any, cfg: RunnerConfig, sink: SampleSink,
-                 on_end: Callable[[TrialResult], None], scene: Scene | None = None) -> None:
+                 on_end: Callable[[TrialResult], None], scene: Scene | None = None,
+                 on_event: Callable[[RunnerEvent], None] | None = None) -> None:
         self.sim, self.policy, self.cfg, self.sink, self.scene = sim, policy, cfg, sink, scene
         self.on_end = on_end
+        self.on_event = on_event or (lambda event: None)
         self.control = Control(received=time.monotonic())
-        self.status = LiveStatus(countdown=cfg.countdown_s)
-        self._paused = threading.Event()
+        self.status = LiveStatus(phase="paused" if cfg.holds else "countdown",
+                                 countdown=cfg.countdown_s, holds=tuple(sorted(cfg.holds)))
+        self._holds: set[str] = set(cfg.holds)
+        self._holds_lock = threading.Lock()
         self._stop_reason: str | None = None
         self._thread = threading.Thread(target=self._run, name=f"trial-{cfg.trial_id}",
                                         daemon=True)
@@ -200,15 +235,22 @@ class TrialRunner:
         """Replace the latest control (values already validated and clamped by the API)."""
         self.control = Control(seq, steer, throttle, brake, time.monotonic())
 
-    def pause(self) -> None:
-        self._paused.set()
+    def hold(self, reason: str, on: bool = True) -> None:
+        """Set (or clear) one reason to hold the trial; it ticks only when none is set."""
+        with self._holds_lock:
+            if on:
+                self._holds.add(reason)
+            else:
+                self._holds.discard(reason)
 
-    def resume(self) -> None:
-        self._paused.clear()
+    @property
+    def holds(self) -> tuple[str, ...]:
+        with self._holds_lock:
+            return tuple(sorted(self._holds))
 
     @property
     def paused(self) -> bool:
-        return self._paused.is_set()
+        return bool(self.holds)
 
     def stop(self, reason: str) -> None:
         """End the trial early (aborted, disconnected, ...); the trial counts as interrupted."""
@@ -222,11 +264,11 @@ class TrialRunner:
         return self._thread.is_alive()
 
     # -- the tick loop ----------------------------------------------------------------------
-    def _raw_control(self, now: float) -> tuple[np.ndarray, bool]:
+    def _raw_control(self, now: float, vx: float) -> tuple[np.ndarray, bool]:
         c = self.control
         if now - c.received > self.cfg.watchdog_s:
-            # Watchdog: no input for 250 ms -> release throttle and brake, keep steering.
-            return np.array([c.steer, 0.0, 1.0]), True
+            # Watchdog: no input for 250 ms -> stop the car (and hold it), steering kept.
+            return stop_control(c.steer, vx), True
         return np.array([c.steer, c.throttle, c.brake]), False
 
     def _run(self) -> None:
@@ -236,15 +278,14 @@ class TrialRunner:
         info = self._info
         end_reason, status = "error", "interrupted"
         try:
-            self._countdown(info.state, period)
+            self._hold_and_count_down(info, period)
             next_t = time.monotonic()
             while True:
                 if self._stop_reason:
                     end_reason = self._stop_reason
                     break
-                if self._paused.is_set():
-                    self._publish_status(info, None, np.zeros(3), "paused", False)
-                    time.sleep(0.05)
+                if self._holds:  # (unlocked: a length read, once a tick)
+                    self._hold_and_count_down(info, period)
                     next_t = time.monotonic()
                     continue
                 now = time.monotonic()
@@ -259,10 +300,12 @@ class TrialRunner:
                     next_t = now
                 next_t += period
 
-                raw, tripped = self._raw_control(now)
+                raw, tripped = self._raw_control(now, float(info.state[VX]))
                 self.watchdog_trips += tripped
                 seq = self.control.seq
                 decision = self.policy.act(self.sim, raw)
+                if tripped:  # nobody is driving: no assistance drives on for them either
+                    decision = replace(decision, applied=raw)
                 info = self.sim.step(decision.applied)
                 self._record(info, raw, decision)
                 if self.scene is not None:
@@ -289,14 +332,57 @@ class TrialRunner:
         self.status = LiveStatus(**{**self.status.__dict__, "phase": "ended"})
         self.on_end(self._result(info, status, end_reason))
 
-    def _countdown(self, state: np.ndarray, period: float) -> None:
+    def _hold_and_count_down(self, info: Any, period: float) -> None:
+        """Wait while any hold is set, then count down with the car frozen; a hold during the
+        countdown waits again. No tick runs here. Returns at once when the trial is stopped."""
+        paused_at, reasons = time.monotonic(), set()
+        shown = 0.0
+        while not self._stop_reason:
+            if holds := self.holds:
+                if not reasons:
+                    self._event("paused", info, reasons=list(holds))
+                reasons.update(holds)
+                now = time.monotonic()
+                if now - shown > 0.2:  # the view keeps receiving the (held) pose: it is live
+                    shown = now
+                    self._show(info, "paused", 0.0, holds)
+                time.sleep(0.02)
+                continue
+            if reasons:
+                self._event("countdown", info, seconds=self.cfg.countdown_s)
+            if self._countdown(info, period):
+                if reasons:
+                    self._event("resumed", info, reasons=sorted(reasons),
+                                paused_s=round(time.monotonic() - paused_at, 3))
+                return
+
+    def _countdown(self, info: Any, period: float) -> bool:
+        """True when it ran to its end; False when a hold (or a stop) cut it short."""
         end = time.monotonic() + self.cfg.countdown_s / self.cfg.time_scale
-        while (left := end - time.monotonic()) > 0 and not self._stop_reason:
-            self.status = LiveStatus(phase="countdown", countdown=left * self.cfg.time_scale,
-                                     x=float(state[X]), y=float(state[Y]), yaw=float(state[YAW]))
-            if self.scene is not None:
-                self.scene.update(state, None, seq=self.control.seq, tick=0)
+        while (left := end - time.monotonic()) > 0:
+            if self._stop_reason or self.holds:
+                return False
+            self._show(info, "countdown", left * self.cfg.time_scale, ())
             time.sleep(min(period * 4, left))
+        return True
+
+    def _show(self, info: Any, phase: str, countdown: float, holds: tuple[str, ...]) -> None:
+        """Status and scene of the frozen car (countdown or paused)."""
+        s = info.state
+        self.status = LiveStatus(
+            tick=int(info.tick), t=float(info.t), phase=phase, countdown=countdown,
+            speed=float(math.hypot(s[VX], s[VY])), x=float(s[X]), y=float(s[Y]),
+            yaw=float(s[YAW]), collisions=int(info.collisions), seq=self.control.seq,
+            outcome=dict(info.outcome), beam=self._beam, holds=holds)
+        if self.scene is not None:
+            self.scene.update(s, None, seq=self.control.seq, tick=int(info.tick))
+
+    def _event(self, kind: str, info: Any, **payload: Any) -> None:
+        try:
+            self.on_event(RunnerEvent(self.cfg.trial_id, kind, int(info.tick), float(info.t),
+                                      payload))
+        except Exception:  # a lost event must not stop the trial
+            log.exception("trial %s: event %s not delivered", self.cfg.trial_id, kind)
 
     def _record(self, info: Any, raw: np.ndarray, d: Any) -> None:
         s = info.state

@@ -18,6 +18,7 @@ from playwright.sync_api import Browser, Page, expect
 
 from server.security import hash_password
 from server.storage import db, repo
+from tests.browser.support import wait_until
 from tests.support.live_server import LiveServer
 from tests.support.scripted import Scripted
 
@@ -138,7 +139,7 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     intervene(page, "#btn-resume", "question answered")
     expect(page.locator("#int-result")).to_have_text("Trial resumed.", timeout=T)
     expect(page.locator("#live-phase")).to_have_attribute("data-phase", "driving", timeout=T)
-    page.wait_for_function("document.querySelector('#view iframe') !== null", timeout=T)
+    wait_until(page, "document.querySelector('#view iframe') !== null", timeout=T)
     page.wait_for_timeout(2000)  # let the traces fill a little for the screenshot
     expect(page.locator("#ro-alpha")).to_be_visible()
     shot(page, artifacts, "5-live-monitor")
@@ -169,14 +170,13 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     # -- replay of the completed attempt ----------------------------------------------------------
     second.get_by_role("link", name="Replay").click()
     expect(page.locator("#replay-status")).to_contain_text("expert trajectory", timeout=T)
-    page.wait_for_function("document.querySelector('#view iframe') !== null", timeout=T)
+    wait_until(page, "document.querySelector('#view iframe') !== null", timeout=T)
     # The 3D view renders in software (swiftshader) in this page's renderer: on a loaded
     # machine frames are slow, so press the controls without waiting for a frame to hit-test.
     page.locator("#rp-speed").select_option("4")
     page.get_by_role("button", name="Play").dispatch_event("click")
     expect(page.locator("#replay-status")).to_have_attribute("data-playing", "1", timeout=T)
-    page.wait_for_function(
-        "parseFloat(document.querySelector('#rp-scrub').value) > 2", timeout=T)
+    wait_until(page, "parseFloat(document.querySelector('#rp-scrub').value) > 2", timeout=T)
     page.get_by_role("button", name="Pause").dispatch_event("click")
     expect(page.locator("#replay-status")).to_have_attribute("data-playing", "0", timeout=T)
     page.locator("#rp-scrub").fill("7")

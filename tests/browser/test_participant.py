@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import datetime as dt
+import json
+import os
 import re
+import signal
 import time
 from pathlib import Path
 
@@ -10,6 +14,8 @@ import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, expect
 
 from server.bench.harness import LiveServer
+from tests.browser.support import wait_until
+from tests.support.workers import worker_pids
 
 PROTOCOL = "tests/data/short_racing.yaml"
 
@@ -117,7 +123,8 @@ def test_unknown_link_gets_a_plain_404(browser: Browser, live_server: LiveServer
 def test_reload_in_the_middle_of_a_trial_resumes(browser: Browser, live_server: LiveServer,
                                                  artifacts: Path) -> None:
     """A reload pauses the trial while nobody drives; the page comes back to the same trial,
-    which resumes where it was: nothing completed is lost or repeated."""
+    which resumes where it was, once the view shows it again and after a countdown with the car
+    frozen: nothing completed is lost or repeated."""
     code = live_server.create_study(PROTOCOL, 1)[0]
     live_server.start()
     page = browser.new_page(viewport={"width": 960, "height": 600})
@@ -126,14 +133,25 @@ def test_reload_in_the_middle_of_a_trial_resumes(browser: Browser, live_server: 
     page.locator("#trial-start").click()
     expect(page.locator("#drive")).to_be_visible(timeout=20000)
     page.keyboard.down("ArrowUp")
-    page.wait_for_function("window.psn.status && window.psn.status.t > 2", timeout=20000)
+    wait_until(page, "window.psn.status && window.psn.status.t > 2", timeout=20000)
     t_before = page.evaluate("window.psn.status.t")
     page.reload()
     expect(page.locator("#drive")).to_be_visible(timeout=20000)  # back in the same trial
-    page.wait_for_function("window.psn.status && window.psn.status.phase === 'driving'",
-                           timeout=20000)
+    wait_until(page, "window.psn.status && window.psn.status.phase === 'countdown'",
+               timeout=30000)
+    shot(page, artifacts, "8-after-reload-countdown")
+    wait_until(page, "window.psn.status && window.psn.status.phase === 'driving'",
+               timeout=20000)
+    phases = page.evaluate("window.psn.phases")
     t_after = page.evaluate("window.psn.status.t")
     assert t_after >= t_before - 0.5  # resumed, not restarted
+    # after the reload: held (until the view shows poses), 3-2-1 frozen, then driving on
+    names = [p["phase"] for p in phases]
+    first = names.index("driving")
+    assert names[first - 1] == "countdown", phases
+    held = phases[:first]
+    assert len({p["tick"] for p in held}) == 1 and held[0]["tick"] > 0, phases
+    assert abs(held[0]["t"] - t_before) < 2.0  # the trial stopped when the page left
     shot(page, artifacts, "8-after-reload")
     page.keyboard.down("ArrowUp")
     drive_until_trial_ends(page)
@@ -148,3 +166,102 @@ def test_reload_in_the_middle_of_a_trial_resumes(browser: Browser, live_server: 
         assert ticks == list(range(1, 361))  # every tick once, none lost, none twice
         actions = c.execute(sa.text("select action from events order by id")).scalars().all()
         assert actions.count("trial.started") == 1 and "trial.completed" in actions
+        assert actions.count("trial.countdown") == actions.count("trial.resumed") >= 2
+
+
+VISIBILITY = """(state) => {
+  Object.defineProperty(document, "visibilityState", {configurable: true, get: () => state});
+  document.dispatchEvent(new Event("visibilitychange"));
+}"""
+
+
+def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
+        browser: Browser, live_server: LiveServer, artifacts: Path) -> None:
+    """The tab is hidden (the page says so at once), then its thread hangs for 3 s (a frozen
+    tab: its keys may be stuck, the control worker still sends them): both hold the trial,
+    and each resume counts down with the car frozen."""
+    code = live_server.create_study(PROTOCOL, 1)[0]
+    live_server.start()
+    page = browser.new_page(viewport={"width": 960, "height": 600})
+    # a quarter of the pixels: software WebGL must not stall the page's thread for long here
+    page.goto(f"{live_server.base}/p/{code}?dpr=0.5")
+    consent_to_controls(page, artifacts)
+    page.locator("#trial-start").click()
+    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    page.keyboard.down("ArrowUp")
+    wait_until(page, "window.psn.status && window.psn.status.t > 1.5", timeout=30000)
+
+    page.evaluate(VISIBILITY, "hidden")
+    hidden_t = page.evaluate("window.psn.status.t")
+    wait_until(page, "window.psn.status.phase === 'paused'", timeout=2000)
+    expect(page.locator("#countdown")).to_have_text("Paused")
+    shot(page, artifacts, "9-hidden-paused")
+    paused = page.evaluate("window.psn.status")
+    assert "hidden" in paused["holds"] and paused["t"] - hidden_t < 1.0
+    page.evaluate(VISIBILITY, "visible")
+    wait_until(page, "window.psn.status.phase === 'countdown'", timeout=10000)
+    counting = page.evaluate("window.psn.status")
+    assert counting["tick"] == paused["tick"]  # frozen: the clock did not move
+    wait_until(page, "window.psn.status.phase === 'driving'", timeout=10000)
+
+    wait_until(page, "window.psn.status.t > 3", timeout=30000)
+    t_freeze = page.evaluate("window.psn.status.t")
+    # (CDP's Page.setWebLifecycleState freezes nothing in headless chromium: timers go on)
+    page.evaluate("setTimeout(() => { window.hungAt = Date.now(); const end = Date.now() + 3000;"
+                  " while (Date.now() < end); })")
+    wait_until(page, "window.psn.status.phase === 'driving' && "
+               "window.psn.phases.some((p) => p.holds.includes('unresponsive'))", timeout=20000)
+    hung_at = page.evaluate("window.hungAt") / 1000
+    drive_until_trial_ends(page)
+    expect(page.locator("#h-trial")).to_contain_text("Trial 2 of 2", timeout=15000)
+
+    eng = sa.create_engine(live_server.db_url)
+    with eng.connect() as c:
+        tid = c.execute(sa.text("select id from trials")).scalar()
+        ticks = c.execute(sa.text("select tick from samples where trial_id=:i order by tick"),
+                          {"i": tid}).scalars().all()
+        events = c.execute(sa.text("select at, payload from events where trial_id=:i "
+                                   "and action = 'trial.paused' order by id"), {"i": tid}).all()
+    assert ticks == list(range(1, 361))
+    paused = [((dt.datetime.fromisoformat(at) if isinstance(at, str) else at)
+               .replace(tzinfo=dt.UTC).timestamp(),
+               json.loads(p) if isinstance(p, str) else p) for at, p in events]
+    reasons = [p["reasons"] for _, p in paused]
+    assert ["hidden"] in reasons and ["unresponsive"] in reasons, reasons
+    at, hung = next((at, p) for at, p in paused
+                    if p["reasons"] == ["unresponsive"] and p["t"] >= t_freeze)
+    # held (and logged) once its thread was silent for 2 s (+ one 250 ms heartbeat): a page
+    # thread busy rendering in software here can miss a second (a whole frozen tab: 0.8 s)
+    assert at - hung_at < 2.5
+
+
+def test_a_lost_worker_is_told_kindly_and_the_trial_continues(
+        browser: Browser, live_server: LiveServer, artifacts: Path) -> None:
+    """The participant's simulation process dies mid-trial (kill -9): the page says so and
+    offers to continue; Continue runs the trial again in a new process."""
+    code = live_server.create_study(PROTOCOL, 1)[0]
+    live_server.start()
+    page = browser.new_page(viewport={"width": 960, "height": 600})
+    page.goto(f"{live_server.base}/p/{code}?dpr=0.5")
+    consent_to_controls(page, artifacts)
+    page.locator("#trial-start").click()
+    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    page.keyboard.down("ArrowUp")
+    wait_until(page, "window.psn.status && window.psn.status.phase === 'driving'", timeout=30000)
+    (victim,) = worker_pids(live_server)
+    os.kill(victim, signal.SIGKILL)
+    expect(page.locator("#trial-note")).to_contain_text("stopped unexpectedly", timeout=10000)
+    expect(page.locator("#trial-start")).to_have_text("Continue")
+    shot(page, artifacts, "10-worker-lost")
+    page.keyboard.up("ArrowUp")
+    page.locator("#trial-start").click()
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)
+    page.keyboard.down("ArrowUp")
+    drive_until_trial_ends(page)
+    expect(page.locator("#h-trial")).to_contain_text("Trial 2 of 2", timeout=15000)
+    assert victim not in worker_pids(live_server)
+    with sa.create_engine(live_server.db_url).connect() as c:
+        rows = c.execute(sa.text("select attempt, status, end_reason from trials order by id")
+                         ).all()
+    assert [tuple(r) for r in rows] == [(1, "interrupted", "worker_lost"),
+                                        (2, "completed", "time_limit")]

@@ -22,6 +22,7 @@ from server.control.pure_pursuit import pure_pursuit_steer
 from server.sim import Simulation, make_task
 from server.stream.probe import LiveApp
 from server.stream.proxy import INJECT_JS, make_view_router
+from server.stream.replay import Replay
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
 
@@ -30,14 +31,21 @@ pytestmark = pytest.mark.browser
 WEB = Path(__file__).resolve().parents[2] / "web"
 CAMERA_KEYS = ["ArrowUp", "ArrowLeft", "ArrowDown", "ArrowRight", "KeyW", "KeyA", "KeyS", "KeyD",
                "KeyQ", "KeyE"]
+# Page sizes the road test's frames cycle through. Whether the grass covered the road depended
+# on the canvas size (viser's adaptive resolution changes it during a session), so frames at
+# one size could all miss it.
+ROAD_SIZES = [(960 - 16 * k, 540 - 9 * k) for k in range(15)]
 
 
 class Driver:
     """One participant's live loop, reduced to what the view needs: a real simulation stepped
     at 60 Hz, steered along the centreline by pure pursuit at a gentle throttle, each tick
-    published to the scene with its seq and a nudge target 25 m ahead."""
+    published to the scene with its seq and a nudge target 25 m ahead. With `cruise` (m/s) the
+    throttle and brake hold that speed (the car stays near the centreline; at a fixed throttle
+    it speeds up until it leaves the road, about a minute in)."""
 
-    def __init__(self) -> None:
+    def __init__(self, cruise: float | None = None) -> None:
+        self.cruise = cruise
         self.task = make_task("racing")
         self.geometry = self.task.geometry()
         self.host = ViserHost()
@@ -65,8 +73,7 @@ class Driver:
             i, _ = track.project(info.state[:2])
             ahead = track.centerline[(int(i) + 8) % track.n]
             goal = track.centerline[(int(i) + 13) % track.n]
-            steer = float(np.clip(pure_pursuit_steer(info.state, ahead), -1.0, 1.0))
-            info = sim.step(np.array([steer, 0.35, 0.0]))
+            info = sim.step(_controls(info.state, ahead, self.cruise))
             with self.lock:
                 self.scene.update(info.state, goal=goal, seq=seq, tick=info.tick)
 
@@ -82,6 +89,16 @@ class Driver:
         self._stop.set()
         self._thread.join(5.0)
         self.host.stop()
+
+
+def _controls(state: np.ndarray, ahead: np.ndarray, cruise: float | None) -> np.ndarray:
+    """(steer, throttle, brake): pure pursuit of `ahead`; a fixed throttle, or one holding
+    `cruise` m/s."""
+    steer = float(np.clip(pure_pursuit_steer(state, ahead), -1.0, 1.0))
+    if cruise is None:
+        return np.array([steer, 0.35, 0.0])
+    error = 0.2 * (cruise - float(state[3]))
+    return np.array([steer, float(np.clip(error, 0.0, 1.0)), float(np.clip(-error, 0.0, 1.0))])
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +136,10 @@ def context(browser: Browser) -> Iterator[BrowserContext]:
     ctx.close()
 
 
-def _open_view(context: BrowserContext, live: LiveApp, query: str = "") -> Page:
+def _open_view(context: BrowserContext, live: LiveApp, query: str = "",
+               token: str = "tok") -> Page:
     page = context.new_page()
-    page.goto(f"{live.url}/view-test?token=tok{query}")
+    page.goto(f"{live.url}/view-test?token={token}{query}")
     page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
     assert page.evaluate("window.psnView.reloads()") == 0  # it connected the first time
     return page
@@ -316,3 +334,99 @@ def test_the_hooked_worker_gets_its_first_message(stack: tuple[Driver, LiveApp],
         assert reply["psnAt"] > page.evaluate("performance.timeOrigin")  # stamped in the worker
     finally:
         page.close()
+
+
+def _road_share(frame: np.ndarray) -> float:
+    """The share of asphalt pixels (dark grey; grass is green, kerbs red and white) in the
+    patch just below the car: x 430..530, y 445..535 of a 960 x 540 frame (the car's box is
+    410..550, 295..430), scaled to the frame's size."""
+    h, w = frame.shape[:2]
+    patch = frame[int(445 * h / 540):int(535 * h / 540), int(430 * w / 960):int(530 * w / 960)]
+    patch = patch.astype(np.int16)
+    grey = (patch.max(axis=2) - patch.min(axis=2) < 20) & (patch.max(axis=2) < 110)
+    return float(grey.mean())
+
+
+def _frames_without_road(page: Page, artifacts: Path, name: str,
+                         count: int = 30) -> list[tuple[int, float]]:
+    """`count` consecutive screenshots, each at the next of ROAD_SIZES: (index, road share) of
+    those without road below the car. Kept in artifacts: the first and every one without road."""
+    for old in artifacts.glob(f"{name}_*.png"):
+        old.unlink()
+    missing = []
+    for i in range(count):
+        w, h = ROAD_SIZES[i % len(ROAD_SIZES)]
+        page.set_viewport_size({"width": w, "height": h})
+        page.wait_for_timeout(250)  # a frame drawn at the new size
+        path = artifacts / f"{name}_{i:02d}.png"
+        page.screenshot(path=str(path))
+        share = _road_share(np.asarray(Image.open(path).convert("RGB")))
+        if share < 0.8:
+            missing.append((i, round(share, 2)))
+        elif i > 0:
+            path.unlink()
+    return missing
+
+
+def _drive(seconds: float) -> dict[str, np.ndarray]:
+    """A logged racing trial: the Driver's pure pursuit at 12 m/s for `seconds`, as replay
+    samples."""
+    task = make_task("racing")
+    sim = Simulation(task, seed=0)
+    info = sim.reset()
+    rows = [(0.0, *info.state[:3])]
+    for k in range(1, int(seconds * 60) + 1):
+        i, _ = task.track.project(info.state[:2])
+        ahead = task.track.centerline[(int(i) + 8) % task.track.n]
+        info = sim.step(_controls(info.state, ahead, cruise=12.0))
+        rows.append((k / 60, *info.state[:3]))
+    t, x, y, yaw = np.asarray(rows).T
+    return {"t": t, "x": x, "y": y, "yaw": yaw}
+
+
+def test_road_stays_under_the_live_car(stack: tuple[Driver, LiveApp], context: BrowserContext,
+                                       artifacts: Path) -> None:
+    """The road (not the grass under it) shows below the car in every one of 30 consecutive
+    frames of a live view, from the moment a freshly opened view has its first poses: a trial
+    of its own, the car held at 12 m/s on the centreline."""
+    driver, live = stack
+    trial = Driver(cruise=12.0)
+    driver.ports["road"] = trial.host.port
+    try:
+        page = _open_view(context, live, token="road")
+        missing = _frames_without_road(page, artifacts, "road_live")
+        page.close()
+        assert missing == [], f"frames without road below the car (index, share): {missing}"
+    finally:
+        driver.ports.pop("road", None)
+        trial.stop()
+
+
+def test_road_stays_under_the_car_after_a_replay_seek(
+        stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path) -> None:
+    """A paused replay, seeked to 0 s and then to 5 s: 30 consecutive frames after each seek
+    all show the road below the car."""
+    driver, live = stack
+    host = ViserHost()
+    try:
+        scene = ParticipantScene(host.server, make_task("racing").geometry())
+        replay = Replay(scene, _drive(8.0))
+        driver.ports["replay"] = host.port
+        page = context.new_page()
+        page.goto(f"{live.url}/view-test?token=replay")
+        page.wait_for_function("window.psnView && window.psnView.isConnected()", timeout=60_000)
+        missing = {}
+        for t in (0.0, 5.0):
+            replay.seek(t)
+            x = float(replay.pose_at(t)[0][0])
+            # The view has the car's new pose. (Not latestPose(): a replay's tag, seq and tick
+            # -1, is not re-sent; viser skips a value within 1e-5 of the last one.)
+            page.wait_for_function(
+                "Math.abs(document.querySelector('iframe').contentWindow.__psnView.pose.x"
+                f" - {x}) < 1e-3", timeout=30_000)
+            missing[t] = _frames_without_road(page, artifacts, f"road_replay_{t:.0f}s")
+        page.close()
+        assert missing == {0.0: [], 5.0: []}, f"frames without road (index, share): {missing}"
+    finally:
+        driver.ports.pop("replay", None)
+        host.stop()

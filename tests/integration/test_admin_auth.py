@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import re
+import threading
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -243,6 +245,29 @@ def test_a_forged_forwarded_for_changes_nothing_without_trusted_proxies(env: Adm
     assert login(c, "ana", headers={"X-Forwarded-For": "192.0.2.50"}).status_code == 200
     assert set(_login_ips(env, "auth.login_failed")) == {"127.0.0.1"}
     assert _login_ips(env, "auth.login") == ["127.0.0.1"]
+    # The same through uvicorn as `psnlab serve` runs it, from a real loopback socket.
+    import httpx
+    import uvicorn
+
+    from server.commands import UVICORN_OPTIONS
+
+    server = uvicorn.Server(uvicorn.Config(env.app, host="127.0.0.1", port=0, lifespan="off",
+                                           **UVICORN_OPTIONS))  # type: ignore[arg-type]
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = server.servers[0].sockets[0].getsockname()[1]
+        r = httpx.post(f"http://127.0.0.1:{port}/api/admin/login", timeout=60,
+                       json={"username": "eli", "password": PASSWORD},
+                       headers={"X-Forwarded-For": "192.0.2.77"})
+        assert r.status_code == 200, r.text
+    finally:
+        server.should_exit = True
+        thread.join(10)
+    assert _login_ips(env, "auth.login")[-1] == "127.0.0.1"
 
 
 def test_forwarded_for_is_honoured_from_a_trusted_proxy(

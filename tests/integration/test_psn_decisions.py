@@ -110,6 +110,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
 
     url, live, pid = live_trial
     tid = live.start_trial(pid)
+    host = live.sessions[pid].host  # released once this, the last trial, has ended
     # the live monitor's endpoint shows the latest decision while the trial runs
     request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(live=live)))
 
@@ -145,7 +146,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
         assert by_tick.loc[r["tick"], "t"] == pytest.approx(r["t"])
     assert rows[-1]["j"][1] == pytest.approx(0.7 + len(rows) - 1)  # the last, not a copy
     # the last decision stays on the status the monitor reads after the end
-    assert live.sessions[pid].host.status.beam["tick"] == rows[-1]["tick"]
+    assert host.status.beam["tick"] == rows[-1]["tick"]
 
     # the replay shows the decision in effect at its time: the latest at or before it
     replays = Replays()

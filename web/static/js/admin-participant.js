@@ -17,7 +17,7 @@
       A.esc(d.condition) + "</strong> · step <strong id=\"p-step\">" + A.esc(d.step) + "</strong> (" +
       Math.min(d.step_index + 1, d.n_steps) + "/" + d.n_steps + ") · <span id=\"p-live\">" + live + "</span>" +
       (d.excluded ? " · <strong class=\"error\">excluded</strong>: " + A.esc(d.exclusion_reason) : "") +
-      " · last seen " + A.esc(A.ago(d.last_seen_at));
+      " · last seen " + A.esc(A.lastSeen(d));
     var sel = document.getElementById("condition");
     if (sel) { sel.value = d.condition; document.getElementById("btn-condition").disabled = !d.can_change_condition; }
     var tb = document.querySelector("#trials tbody");
@@ -85,8 +85,9 @@
   function poll() {
     A.call("GET", "/api/admin/participants/" + pid + "/live").then(function (s) {
       var phase = document.getElementById("live-phase");
+      var workers = s.max_workers ? " · workers " + s.workers + " of " + s.max_workers : "";
       if (!s.running) {
-        phase.textContent = "No trial running.";
+        phase.textContent = "No trial running." + workers;
         phase.dataset.phase = "none";
         if (wasRunning) load();
         wasRunning = false;
@@ -96,7 +97,9 @@
       if (!wasRunning || s.trial_id !== lastTrial) { hist = []; lastTrial = s.trial_id; load(); }
       wasRunning = true;
       phase.dataset.phase = s.phase;
-      phase.textContent = "Trial " + s.trial_id + ": " + s.phase + " · t = " + s.t.toFixed(1) + " s";
+      phase.textContent = "Trial " + s.trial_id + ": " + s.phase +
+        (s.holds && s.holds.length ? " (" + s.holds.join(", ").replace(/_/g, " ") + ")" : "") +
+        " · t = " + s.t.toFixed(1) + " s" + workers;
       if (s.phase === "driving" || s.phase === "paused") {
         if (!hist.length || s.t > hist[hist.length - 1].t) hist.push(s);
         while (hist.length && hist[0].t < s.t - WINDOW) hist.shift();

@@ -31,7 +31,7 @@
       '…</code></a></td><td>' + A.esc(r.condition) + '</td><td class="st"><span class="pill ' + A.esc(r.status) + '">' +
       A.esc(status(r)) + '</span></td><td class="step">' + A.esc(r.step) + ' <span class="note">(' +
       (Math.min(r.step_index + 1, r.n_steps)) + "/" + r.n_steps + ')</span></td><td class="trials">' + trialsCell(r) +
-      '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.ago(r.last_seen_at)) + "</td>";
+      '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.lastSeen(r)) + "</td>";
   }
 
   function visible(r) {
@@ -85,7 +85,8 @@
   });
   setInterval(function () {  // keep "last seen" honest without a reload
     document.querySelectorAll("#participants td.seen").forEach(function (td) {
-      td.textContent = A.ago(td.dataset.iso || null);
+      var r = rows.get(parseInt(td.parentElement.id.slice(2), 10));
+      if (r) td.textContent = A.lastSeen(r);
     });
   }, 5000);
 
@@ -104,11 +105,19 @@
   }
   load().then(connect, function (e) { A.toast(e.message, true); });
 
+  // One key per batch: a double click (or a retry of a lost answer) makes one batch; the key is
+  // renewed once the batch has arrived.
   var form = document.getElementById("links-form");
+  var linksKey = A.newKey();
   if (form) form.addEventListener("submit", function (ev) {
     ev.preventDefault();
+    var button = form.querySelector("button[type=submit]");
+    if (button.disabled) return;
     var n = parseInt(document.getElementById("links-n").value, 10);
-    A.call("POST", "/api/admin/studies/" + sid + "/links", { n: n }).then(function (links) {
+    A.busy(button, function () {
+      return A.call("POST", "/api/admin/studies/" + sid + "/links", { n: n }, linksKey);
+    }).then(function (links) {
+      linksKey = A.newKey();
       var box = document.getElementById("new-links");
       box.innerHTML = "<p>" + links.length + " new links:</p><ul class=\"links\">" + links.map(function (l) {
         return "<li><code>" + A.esc(l.link) + "</code> <span class=\"note\">" + A.esc(l.condition) + "</span></li>";

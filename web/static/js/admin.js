@@ -1,12 +1,16 @@
-// Shared helpers of the dashboard pages: JSON calls with the session's CSRF token, a status
-// toast for screen readers, and HTML escaping.
+// Shared helpers of the dashboard pages: JSON calls with the session's CSRF token (and, for the
+// actions that create things, a request key: server/api/idempotency.py), buttons disabled while
+// their request runs, a status toast for screen readers, and HTML escaping.
 (function () {
   "use strict";
   var meta = document.querySelector('meta[name="csrf-token"]');
   var csrf = meta ? meta.content : "";
 
-  function call(method, url, body) {
+  // `key` (optional): the Idempotency-Key of a creating action; a repeat with the same key gets
+  // the first answer and creates nothing.
+  function call(method, url, body, key) {
     var init = { method: method, headers: { "X-CSRF-Token": csrf }, credentials: "same-origin" };
+    if (key) init.headers["Idempotency-Key"] = key;
     if (body !== undefined) {
       init.headers["Content-Type"] = "application/json";
       init.body = JSON.stringify(body);
@@ -26,6 +30,42 @@
       });
     });
   }
+
+  // A key for one intended action (crypto.getRandomValues also works on plain http).
+  function newKey() {
+    var b = new Uint8Array(16);
+    crypto.getRandomValues(b);
+    return Array.from(b, function (x) { return ("0" + x.toString(16)).slice(-2); }).join("");
+  }
+
+  // Run `start()` (a promise) with `button` disabled until it settles; a click meanwhile does
+  // nothing. Returns the promise.
+  function busy(button, start) {
+    if (button) { button.disabled = true; button.setAttribute("aria-busy", "true"); }
+    var done = function () {
+      if (button) { button.disabled = false; button.removeAttribute("aria-busy"); }
+    };
+    var p = start();
+    p.then(done, done);
+    return p;
+  }
+
+  // Server-submitted forms marked data-submit-once: their buttons stay disabled until the next
+  // page arrives (and come back if the browser shows this page again from its cache).
+  document.querySelectorAll("form[data-submit-once]").forEach(function (f) {
+    f.addEventListener("submit", function () {
+      f.querySelectorAll("button[type=submit]").forEach(function (b) {
+        b.disabled = true;
+        b.setAttribute("aria-busy", "true");
+      });
+    });
+  });
+  window.addEventListener("pageshow", function () {
+    document.querySelectorAll("form[data-submit-once] button[type=submit]").forEach(function (b) {
+      b.disabled = false;
+      b.removeAttribute("aria-busy");
+    });
+  });
 
   function toast(text, bad) {
     var el = document.getElementById("toast");
@@ -50,6 +90,16 @@
     if (s < 90) return Math.round(s) + " s ago";
     if (s < 5400) return Math.round(s / 60) + " min ago";
     return iso.slice(0, 16).replace("T", " ");
+  }
+
+  // "Last seen" of a participant row: the stored last_seen_at is written at steps and trial
+  // starts and ends, not while a trial runs, so a participant whose live trial is running is
+  // "driving now" (paused by the experimenter: still in the trial); else how long ago.
+  function lastSeen(r) {
+    var live = r.live || {};
+    if (live.running && !live.paused) return "driving now";
+    if (live.running && live.paused_by_experimenter) return "in a trial (paused)";
+    return ago(r.last_seen_at);
   }
 
   function fmt(v, digits) {
@@ -89,6 +139,6 @@
   }
 
   window.Admin = { call: call, toast: toast, esc: esc, ago: ago, fmt: fmt, trialResult: trialResult,
-                   beamTable: beamTable,
+                   beamTable: beamTable, newKey: newKey, busy: busy, lastSeen: lastSeen,
                    role: (document.querySelector('meta[name="staff-role"]') || {}).content };
 })();

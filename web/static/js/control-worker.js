@@ -1,7 +1,8 @@
 // The control loop, in a Web Worker so that its 60 Hz cadence never waits for the page's main
 // thread (which also runs the 3D view). The page posts key and gamepad states as they change;
 // this worker turns them into {steer, throttle, brake}, owns the control WebSocket, and sends
-// {type: "control", seq, t, steer, throttle, brake} every tick while driving.
+// {type: "control", seq, t, steer, throttle, brake} every tick while driving, and the page's
+// heartbeat {type: "heartbeat", visible, focused, responsive, view} every 250 ms.
 "use strict";
 const HZ = 60;
 const STEER_RATE = 2.5;   // keyboard: full lock in 0.4 s
@@ -45,12 +46,26 @@ function send(c) {
   postMessage({ type: "sent", seq: msg.seq, t: msg.t, c });
 }
 
+// The heartbeat goes from here, not the page's thread, so that a page busy rendering (or
+// loading the view) is not taken for a frozen tab; a frozen tab freezes this worker too. The
+// page posts its state every 250 ms and on changes; a page thread silent for PAGE_STALL_MS
+// (frozen or hung: its keys may be stuck) is reported unresponsive, which holds the trial.
+const PAGE_STALL_MS = 2000;
+let page = null, pageAt = 0;
+function heartbeat() {
+  if (!page || !ws || ws.readyState !== WebSocket.OPEN) return;
+  ws.send(JSON.stringify({ type: "heartbeat", visible: page.visible, focused: page.focused,
+                           responsive: performance.now() - pageAt < PAGE_STALL_MS,
+                           view: page.view }));
+}
+
 const live = () => driving && ws && ws.readyState === WebSocket.OPEN;
 let tick = 0;
 setInterval(() => {
   const c = control();
   if (live()) send(c);
-  else if (++tick % 2 === 0) postMessage({ type: "preview", c });  // the controls check's readout
+  else if (tick % 2 === 0) postMessage({ type: "preview", c });  // the controls check's readout
+  if (++tick % (HZ / 4) === 0) heartbeat();
 }, 1000 / HZ);
 
 onmessage = (e) => {
@@ -61,6 +76,12 @@ onmessage = (e) => {
   else if (m.type === "keys") { keys = m.keys; keyAt = m.at; if (live()) send(control()); }
   else if (m.type === "pad") { pad = m.pad; padAt = m.at; }
   else if (m.type === "drive") { driving = !!m.on; }
+  else if (m.type === "page") {  // the page's state: a change goes out at once
+    const changed = !page || page.visible !== m.visible || page.focused !== m.focused ||
+      page.view !== m.view;
+    page = { visible: m.visible, focused: m.focused, view: m.view }; pageAt = performance.now();
+    if (changed) heartbeat();
+  }
   else if (m.type === "send" && ws && ws.readyState === WebSocket.OPEN) { ws.send(m.data); }
   else if (m.type === "close" && ws) { closedByPage = true; driving = false; ws.close(1000, "page left"); }
 };

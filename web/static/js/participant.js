@@ -6,17 +6,44 @@
   const api = `/api/p/${code}`;
   const $ = (id) => document.getElementById(id);
   let state = null, view = null, driving = false, lastStatus = null, current = null;
+  let lost = false;  // the last attempt ended because the simulation's process died
   const worker = new Worker("/static/js/control-worker.js");
   PsnInput.attach(worker);
-  window.psn = { sent: [], poses: [], get state() { return state; }, get status() { return lastStatus; } };
+  window.psn = { sent: [], poses: [], phases: [],  // phases: each change of the trial's phase
+                  get state() { return state; }, get status() { return lastStatus; } };
+
+  const SAVING = "Saving… reconnecting to the study server";
+  function saving(on, text) {  // the server cannot save (or is busy): say so, never an error
+    if (driving) { $("banner").hidden = !on; $("banner").textContent = text || SAVING; return; }
+    $("loading").textContent = on ? text || SAVING : "Loading…";
+    if (on) show("loading");
+  }
 
   async function call(path, body) {
-    const r = await fetch(api + path, body === undefined ? {} : {
-      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
-    const data = await r.json().catch(() => ({}));
-    if (r.status === 409 && data.state) return data.state;   // another tab moved on: follow it
-    if (!r.ok) throw new Error(typeof data.detail === "string" ? data.detail : `error ${r.status}`);
-    return data;
+    for (let waited = false; ; waited = true) {
+      const r = await fetch(api + path, body === undefined ? {} : {
+        method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      const data = await r.json().catch(() => ({}));
+      const retry = r.status === 503 && Number(r.headers.get("Retry-After"));
+      if (retry) {  // wait and ask again; a start only while the state has not moved on
+        // busy: every worker runs a trial (the server's max_workers); the place is kept
+        for (let left = Math.min(retry, 30); left > 0; left--) {
+          saving(true, data.busy ? `The study is busy; your place is kept — retrying in ${left} s`
+                                 : SAVING);
+          await new Promise((ok) => setTimeout(ok, 1000));
+        }
+        if (path === "/trial") {
+          const was = state && state.trial ? `${state.step}/${state.trial.attempt}` : "";
+          const s = await call("");
+          if (!s.trial || s.trial.running || `${s.step}/${s.trial.attempt}` !== was) return s;
+        }
+        continue;
+      }
+      if (waited) saving(false);
+      if (r.status === 409 && data.state) return data.state;   // another tab moved on: follow it
+      if (!r.ok) throw new Error(typeof data.detail === "string" ? data.detail : `error ${r.status}`);
+      return data;
+    }
   }
 
   function show(id) {
@@ -115,7 +142,11 @@
     const fb = feedbackText(s.last_trial);
     $("feedback").hidden = !fb; $("feedback").textContent = fb;
     $("trial-note").hidden = !t.interrupted_before;
-    $("trial-note").textContent = "The last attempt at this trial was interrupted; it starts again.";
+    $("trial-note").textContent = lost
+      ? "Sorry — the simulation stopped unexpectedly. Your driving so far is saved. " +
+        "Press Continue to drive this trial again."
+      : "The last attempt at this trial was interrupted; it starts again.";
+    $("trial-start").textContent = lost ? "Continue" : "Start";
     $("hud-trial").textContent = `Trial ${t.k} of ${t.n} · ${phase}`;
     $("hud-assist").hidden = !t.assistance || t.assistance === "none";
     $("hud-sector-row").hidden = state.task !== "racing";
@@ -159,11 +190,25 @@
     document.querySelector("main").hidden = false;
   }
 
+  // Why a trial is held (server/study/live.py HOLDS), as the participant reads it.
+  function pausedText(holds) {
+    if (holds.includes("experimenter")) return "Paused by the experimenter";
+    if (holds.includes("hidden") || holds.includes("unresponsive")) return "Paused";
+    if (holds.includes("view")) return "Loading the view…";
+    return "Paused";
+  }
+
   function onStatus(m) {
     lastStatus = m;
+    const ph = window.psn.phases, prev = ph[ph.length - 1];
+    if (!prev || prev.phase !== m.phase || prev.trial_id !== m.trial_id) {
+      ph.push({ trial_id: m.trial_id, phase: m.phase, tick: m.tick, t: m.t, holds: m.holds || [],
+                at: Date.now() });
+      if (ph.length > 200) ph.splice(0, 100);
+    }
     const cd = $("countdown");
     if (m.phase === "countdown") cd.textContent = Math.ceil(m.countdown);
-    else if (m.phase === "paused") cd.textContent = "Paused";
+    else if (m.phase === "paused") cd.textContent = pausedText(m.holds || []);
     else cd.textContent = m.t < 1 ? "Go!" : "";
     $("hud-speed").textContent = Math.round(m.speed * 3.6);
     $("hud-time").textContent = fmtTime(m.t);
@@ -231,7 +276,10 @@
       if (state.trial && m.trial_id === state.trial.id) onStatus(m);
       else if (driving) render(await call(""));  // another trial is live: catch up
     }
-    else if (m.type === "trial_end") render(await call(""));  // the server says what is next
+    else if (m.type === "trial_end") {  // the server says what is next
+      lost = m.end_reason === "worker_lost";
+      render(await call(""));
+    }
     else if (m.type === "taken_over") showMessage(`${m.message} Close this one and continue there.`);
     else if (m.type === "paused") banner(m.message);
     else if (m.type === "resumed") $("banner").hidden = true;
@@ -256,9 +304,28 @@
   // pauses the trial now rather than when the browser gets round to ending the worker.
   window.addEventListener("pagehide", () => worker.postMessage({ type: "close" }));
 
+  // The page's state for the heartbeat (sent by the control worker every 250 ms): a hidden or
+  // unfocused tab holds the trial at once, a frozen one within a second (no heartbeat).
+  // `view`: the 3D view shows poses (every resume waits for it). Posted every 250 ms and at
+  // once when the tab's visibility or focus changes.
+  function viewLive() {
+    if (!state || !state.view_url) return null;
+    const p = view && view.isConnected() ? view.latestPose() : null;
+    return !!p && PsnView.now() - p.receivedAt < 2000;
+  }
+  function pageState() {
+    worker.postMessage({ type: "page", visible: document.visibilityState === "visible",
+                         focused: document.hasFocus(), view: viewLive() });
+  }
+  setInterval(pageState, 250);
+  document.addEventListener("visibilitychange", pageState);
+  // after the focus has moved (into the view's iframe counts as focused)
+  for (const ev of ["blur", "focus"]) window.addEventListener(ev, () => setTimeout(pageState, 0));
+
   function connect() {
     const proto = location.protocol === "https:" ? "wss" : "ws";
-    worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}` });
+    const q = state && state.view_url ? "?view=1" : "";
+    worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}${q}` });
   }
 
   async function boot() {
