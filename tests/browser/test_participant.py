@@ -204,8 +204,7 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
     assert counting["tick"] == paused["tick"]  # frozen: the clock did not move
     wait_until(page, "window.psn.status.phase === 'driving'", timeout=10000)
 
-    wait_until(page, "window.psn.status.t > 3", timeout=30000)
-    t_freeze = page.evaluate("window.psn.status.t")
+    t_freeze = page.evaluate("window.psn.status.t")  # at once: 2 s of hang must fit in 6 s
     # (CDP's Page.setWebLifecycleState freezes nothing in headless chromium: timers go on)
     page.evaluate("setTimeout(() => { window.hungAt = Date.now(); const end = Date.now() + 3000;"
                   " while (Date.now() < end); })")
