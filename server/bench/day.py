@@ -96,7 +96,7 @@ def _cpu_ticks(pid: int) -> int:
 def _is_worker(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return b"multiprocessing" in f.read()
+            return b"spawn_main" in f.read()  # a spawned worker, not the resource tracker
     except OSError:
         return False
 
@@ -153,6 +153,20 @@ class Day:
             time.sleep(0.25)
 
 
+def _bot_study(url: str, protocol: Path, n: int) -> list[str]:
+    """The study and its participants, marked as bots (only they may run faster than real)."""
+    from server.storage import db, repo
+    from server.study.protocol import load_protocol
+
+    model, text = load_protocol(protocol)
+    db.upgrade(url)
+    with db.session_scope(url) as s:
+        study = repo.create_study(s, model, text, name="Study day (bench)", seed=0,
+                                  actor="bench")
+        return [p.code for p in repo.create_participants(s, study, n, is_bot=True,
+                                                         actor="bench")]
+
+
 async def _bots(base: str, codes: list[str]) -> list[Any]:
     from server.learners.bot import run_bot
 
@@ -177,8 +191,9 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
         url = pg.create_database("day")
         proto = Path(tmp) / "day.yaml"
         proto.write_text(PROTOCOL)
-        server = LiveServer(url, Path(tmp) / "server.log")
-        codes = server.create_study(str(proto), participants)
+        codes = _bot_study(url, proto, participants)
+        # no 3D views: bots do not watch (as `psnlab simulate`)
+        server = LiveServer(url, Path(tmp) / "server.log", {"PSNLAB_VIEWS": "false"})
         server.start()
         day = Day(server, url, pg)
         watcher = threading.Thread(target=day.watch, daemon=True)
@@ -201,15 +216,16 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
                     "select t.participant_id, t.end_reason, t.metrics, p.current_step, "
                     "(select count(*) from samples s where s.trial_id = t.id) "
                     "from trials t join participants p on p.id = t.participant_id")).all()
-                steps = dict(c.execute(sa.text("select code, current_step from participants")
-                                       ).all())
+                ids = dict(c.execute(sa.text("select code, id from participants")).all())
             day.eng.dispose()
             log_tail = (Path(tmp) / "server.log").read_text()[-2000:]
             server.stop()
     failed = [r for r in results if isinstance(r, Exception)]
-    completed = sum(1 for c in codes if str(steps.get(c, "")) == "debrief")
+    # a bot returns only once it has reached the debrief
+    finished = {int(ids[c]) for c, r in zip(codes, results, strict=True)
+                if not isinstance(r, Exception)}
+    completed = len(finished)
     lost = {int(pid) for pid, reason, *_ in trials if reason == "worker_lost"}
-    finished = {int(pid) for pid, _, _, step, _ in trials if step == "debrief"}
     metrics = [json.loads(m) if isinstance(m, str) else (m or {}) for m in (t[2] for t in trials)]
     late = sum(int(m.get("late_ticks") or 0) for m in metrics)
     ticks = sum(int(t[4]) for t in trials)

@@ -144,14 +144,22 @@ class Bot:
         return res
 
     async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
-        r = await http.get(f"/api/p/{self.code}")
+        for _ in range(60):  # 503: the store is away or the study busy; retry as the page does
+            r = await http.get(f"/api/p/{self.code}")
+            if r.status_code != 503:
+                break
+            await asyncio.sleep(float(r.headers.get("Retry-After", "1")))
         if r.status_code != 200:
             raise BotError(f"{self.code}: GET state -> {r.status_code} {r.text[:200]}")
         return r.json()
 
     async def _step(self, http: httpx.AsyncClient, step: str, payload: dict[str, Any]
                     ) -> dict[str, Any]:
-        r = await http.post(f"/api/p/{self.code}/steps/{step}", json={"payload": payload})
+        for _ in range(60):
+            r = await http.post(f"/api/p/{self.code}/steps/{step}", json={"payload": payload})
+            if r.status_code != 503:
+                break
+            await asyncio.sleep(float(r.headers.get("Retry-After", "1")))
         if r.status_code == 409:  # the server is elsewhere: follow it, as the page does
             return r.json()["state"]
         if r.status_code != 200:
