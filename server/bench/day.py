@@ -93,6 +93,14 @@ def _cpu_ticks(pid: int) -> int:
         return 0
 
 
+def _start_time(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return 1 << 62
+
+
 def _is_worker(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -136,10 +144,12 @@ class Day:
             if self.killed is None or not self.outage_done:
                 driving = [t for t in self._driving_trials() if t not in seen]
                 if driving and self.killed is None and workers:
-                    # the busiest worker is the one driving
+                    # the driving worker: busy now, and the oldest such (a worker that is
+                    # starting up is busy too, importing, but younger)
                     before = {p: _cpu_ticks(p) for p in workers}
                     time.sleep(0.3)
-                    busiest = max(workers, key=lambda p: _cpu_ticks(p) - before[p])
+                    busy = [p for p in workers if _cpu_ticks(p) > before[p]] or workers
+                    busiest = min(busy, key=_start_time)
                     os.kill(busiest, signal.SIGKILL)
                     self.killed = busiest
                     seen += driving
