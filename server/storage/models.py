@@ -101,6 +101,8 @@ class Participant(Base):
     is_bot: Mapped[bool] = mapped_column(Boolean, default=False)
     completion_code: Mapped[str | None] = mapped_column(String(32))
     last_seen_at: Mapped[dt.datetime | None] = mapped_column()
+    host: Mapped[str | None] = mapped_column(
+        String(128), doc="The app host that last served them (PSNLAB_HOST_NAME).")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column()
     study: Mapped[Study] = relationship(back_populates="participants")
@@ -127,6 +129,8 @@ class Trial(Base):
     exclusion_reason: Mapped[str | None] = mapped_column(Text)
     end_reason: Mapped[str | None] = mapped_column(String(64))
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    host: Mapped[str | None] = mapped_column(
+        String(128), index=True, doc="The app host that ran it (PSNLAB_HOST_NAME).")
     participant: Mapped[Participant] = relationship(back_populates="trials")
 
 
@@ -208,6 +212,19 @@ class Event(Base):
     )
     trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id", ondelete="SET NULL"))
     payload: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+
+
+class AppHost(Base):
+    """An app host's lease (server/study/hosts.py): renewed by its heartbeat; a host whose
+    lease has expired is dead to the others, which interrupt its running trials."""
+
+    __tablename__ = "app_hosts"
+    name: Mapped[str] = mapped_column(String(128), primary_key=True)
+    started_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    heartbeat_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    lease_until: Mapped[dt.datetime] = mapped_column(index=True)
+    pid: Mapped[int | None] = mapped_column(Integer)
+    version: Mapped[str | None] = mapped_column(String(32))
 
 
 class QuestionnaireResponse(Base):
