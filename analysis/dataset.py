@@ -22,10 +22,16 @@ trials        one row per trial (attempts included), the stored metrics expanded
     TRIAL_CODEBOOK (also in an export's manifest.json). Added here: condition category (the
     participant's), participant_excluded boolean, and `included` boolean = status completed,
     neither the trial nor its participant excluded, and the last attempt at its protocol
-    position.
+    position. Client conditions (the participant's page, server/storage/export.py
+    CLIENT_CODEBOOK): client_fps_median, client_fps_p5, client_latency_ms_median, ...
+    (NA where the page sent none); trials meeting the protocol's `exclude_trials_if` are
+    excluded (`client_excluded` true, the reason in exclusion_reason: analysis/client.py).
 answers       one row per questionnaire answer
     response_id, participant_id int64, item_id string, value_num float64, value_text string,
-    answered_at datetime64[UTC], plus condition and participant_excluded.
+    answered_at datetime64[UTC], plus condition and participant_excluded. A NASA-TLX item
+    (`{id: tlx, type: nasa_tlx}`) is six rows, tlx_mental ... tlx_frustration (0-100); the
+    participants frame then has those six and `tlx_raw_tlx`, their mean (the raw TLX score;
+    NaN unless all six were answered): analysis/questionnaires.py.
 events        the audit log of the study (event_id, at, actor, action, participant_id,
     trial_id, payload as JSON text).
 decisions     PSN beam searches, one row per candidate (server/storage/export.py
@@ -50,6 +56,7 @@ from typing import Any
 import pandas as pd
 from sqlalchemy import Engine, text
 
+from analysis import client, questionnaires
 from server.storage import export as ex
 from server.storage.models import ASSISTANCE, PHASES, SAMPLE_COLUMNS
 
@@ -177,6 +184,15 @@ class StudyData:
         return self.participants[~self.participants["excluded"].fillna(False)]
 
 
+def included_mask(trials: pd.DataFrame) -> pd.Series:
+    """`included`: completed, neither the trial nor its participant excluded, and the last
+    attempt at its protocol position."""
+    last = trials.groupby(["participant_id", "seq"])["attempt"].transform("max")
+    return ((trials["status"] == "completed").fillna(False)
+            & ~trials["excluded"] & ~trials["participant_excluded"]
+            & (trials["attempt"] == last).fillna(False)).astype(bool)
+
+
 def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:
     extra = sorted(set(s.dropna().astype(str)) - set(order))
     return pd.Categorical(s.astype("object").where(s.notna(), None),
@@ -200,14 +216,16 @@ def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFr
     trials["participant_excluded"] = trials["participant_id"].map(info["excluded"]).astype(
         "boolean").fillna(False)
     trials["excluded"] = trials["excluded"].fillna(False)
-    last = trials.groupby(["participant_id", "seq"])["attempt"].transform("max")
-    trials["included"] = ((trials["status"] == "completed").fillna(False)
-                          & ~trials["excluded"] & ~trials["participant_excluded"]
-                          & (trials["attempt"] == last).fillna(False)).astype(bool)
+    # the protocol's exclusions by client conditions count as exclusions (analysis/client.py)
+    trials = client.flag(trials, client.criteria((study.get("protocol") or {})
+                                                 .get("exclude_trials_if")))
+    trials["included"] = included_mask(trials)
     answers = answers.copy()
     answers["condition"] = _categorical(answers["participant_id"].map(info["condition"]), order)
     answers["participant_excluded"] = answers["participant_id"].map(info["excluded"]).astype(
         "boolean").fillna(False)
+    # NASA-TLX items: the subscales and the raw TLX score per participant
+    participants = questionnaires.add_tlx(participants, answers, study.get("protocol"))
     if decisions is None:
         decisions = ex.coerce(pd.DataFrame(), ex.DECISION_TYPES)
     return StudyData(study, participants.reset_index(drop=True), trials.reset_index(drop=True),

@@ -11,12 +11,13 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from analysis import plots, psn
+from analysis import client, plots, psn
 from analysis.dataset import StudyData, load
 from analysis.gains import (
     EVALUATION_LABEL,
@@ -353,8 +354,13 @@ class ReportOutput:
 
 
 def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = True,
-                 samples: pd.DataFrame | None = None) -> ReportOutput:
-    """Write report.html, the tables as CSV and the figures as PNG into `out`."""
+                 samples: pd.DataFrame | None = None,
+                 exclude_trials_if: dict[str, Any] | None = None) -> ReportOutput:
+    """Write report.html, the tables as CSV and the figures as PNG into `out`.
+    `exclude_trials_if`: criteria on the trials' client conditions (analysis/client.py) in
+    place of the protocol's `exclude_trials_if`."""
+    if exclude_trials_if is not None:
+        data = client.with_criteria(data, exclude_trials_if)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -462,7 +468,8 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
     return report
 
 
-def main(study_id: int, out: Path | None = None) -> Path:
+def main(study_id: int, out: Path | None = None,
+         exclude_trials_if: dict[str, Any] | None = None) -> Path:
     """Report on study `study_id` of the configured database (server.config)."""
     from server.config import get_settings
 
@@ -470,7 +477,8 @@ def main(study_id: int, out: Path | None = None) -> Path:
         data = load(get_settings().database_url, study_id=study_id)
     except LookupError as exc:  # one clear line, not a traceback
         raise SystemExit(f"psnlab report: {exc}") from None
-    report = build_report(data, out or Path("reports") / f"study_{study_id}")
+    report = build_report(data, out or Path("reports") / f"study_{study_id}",
+                          exclude_trials_if=exclude_trials_if)
     print(f"wrote {report.html} and {len(report.csv)} CSV tables")
     for note in report.not_computed:
         print(note)

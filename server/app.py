@@ -11,11 +11,10 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from server import __version__
-from server.api import health, participant
+from server.api import health, participant, recruitment
 from server.config import ROOT, get_settings
 from server.logs import setup_logging
-from server.storage import db
-from server.study import engine
+from server.study.hosts import HostLease
 from server.study.live import Live
 from server.study.runner import lock_memory
 
@@ -69,19 +68,24 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     (API-only tests, headless bot studies)."""
     settings = get_settings()
     with_view = settings.views if with_view is None else with_view
+    host_name = settings.app_host_name()
     setup_logging(settings.log_json)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        # A trial still "running" in the database was cut short by a crash or a stop.
-        with db.session_scope() as session:
-            n = engine.interrupt_running(session, reason="server_restart")
+        # This host's trials still "running" in the database were cut short by a crash or a
+        # stop; those of other hosts are theirs (reaped only once their lease expires).
+        lease = HostLease(settings.database_url, settings.app_host_name(),
+                          settings.host_lease_s)
+        n = lease.start()
         if n:
             log.warning("marked %d trials interrupted after a restart", n)
         app.state.live = Live(settings, with_view=with_view)
+        app.state.lease = lease
         lock_memory()  # the app relays every control and view frame: no page-fault stalls
         yield
         app.state.live.shutdown()
+        lease.stop()
 
     # /docs, /redoc and /openapi.json are server/api/auth.py's: staff only.
     app = FastAPI(title="PSN Lab", version=__version__, lifespan=lifespan,
@@ -91,6 +95,7 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     @app.middleware("http")
     async def security_headers(request: Request, call_next) -> Response:  # noqa: ANN001
         response = await call_next(request)
+        response.headers["X-PSNLab-Host"] = host_name  # which host answered (behind a proxy)
         for k, v in page_headers(request.url.path).items():
             response.headers.setdefault(k, v)
         if settings.secure_cookies:
@@ -99,6 +104,7 @@ def create_app(with_view: bool | None = None) -> FastAPI:
 
     app.include_router(health.router)
     app.include_router(participant.router)
+    app.include_router(recruitment.router)  # /s/{token} open links, withdrawal
     from server.api import admin, admin_live, admin_pages, auth
 
     app.include_router(auth.router)

@@ -57,9 +57,13 @@ def serve(
 
 
 @db_app.command("upgrade")
-def db_upgrade(revision: str = "head") -> None:
+def db_upgrade(
+    revision: str = "head",
+    demo: Annotated[bool, typer.Option(help="Then create the demo study and an admin if "
+                                       "none (as `serve --demo` does).")] = False,
+) -> None:
     """Apply migrations up to REVISION (default: head)."""
-    _call("server.commands", "db_upgrade", revision=revision)
+    _call("server.commands", "db_upgrade", revision=revision, demo=demo)
 
 
 @db_app.command("downgrade")
@@ -175,6 +179,16 @@ def bench_day(
     _call("server.bench.day", json_out=json_out, participants=participants)
 
 
+@bench_app.command("cluster")
+def bench_cluster(
+    json_out: JsonOpt = False,
+    hosts: Annotated[int, typer.Option(help="App hosts behind nginx (one is killed).")] = 3,
+    participants: Annotated[int, typer.Option(help="Bot participants.")] = 6,
+) -> None:
+    """Several app hosts behind nginx with one PostgreSQL; one host killed with SIGKILL."""
+    _call("server.bench.cluster", json_out=json_out, hosts=hosts, participants=participants)
+
+
 @bench_app.command("lunar")
 def bench_lunar(json_out: JsonOpt = False) -> None:
     """LunarLander students: environment steps per second."""
@@ -221,9 +235,20 @@ def zpd_train(
 def report(
     study: Annotated[int, typer.Option(help="Study id.")],
     out: Annotated[Path | None, typer.Option(help="Output folder.")] = None,
+    exclude_trials_if: Annotated[str | None, typer.Option(
+        help="Criteria on the trials' client conditions, e.g. 'fps_p5_below=20,"
+             "latency_ms_above=200', in place of the protocol's exclude_trials_if.")] = None,
 ) -> None:
     """Write a self-contained HTML report and its tables as CSV."""
-    _call("analysis.report", "main", study_id=study, out=out)
+    crit = None
+    if exclude_trials_if is not None:
+        from analysis.client import parse_option
+
+        try:
+            crit = parse_option(exclude_trials_if)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--exclude-trials-if") from None
+    _call("analysis.report", "main", study_id=study, out=out, exclude_trials_if=crit)
 
 
 @app.command()

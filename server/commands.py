@@ -33,13 +33,16 @@ def _database_ready() -> None:
         fail(str(exc))
 
 
-def db_upgrade(revision: str = "head") -> None:
+def db_upgrade(revision: str = "head", demo: bool = False) -> None:
     try:
         db.upgrade(revision=revision)
     except db.DatabaseUnavailable as exc:
         fail(str(exc))
     typer.echo(f"database {db.describe(get_settings().database_url)} at revision "
                f"{db.current_revision()}")
+    if demo:  # once, before several hosts start (docker-compose.yml's `migrate`)
+        for line in ensure_demo():
+            typer.echo(line)
 
 
 def db_downgrade(revision: str = "base") -> None:

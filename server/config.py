@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from functools import lru_cache
 from pathlib import Path
 
@@ -47,10 +48,19 @@ class Settings(BaseSettings):
     heartbeat_timeout_s: float = Field(
         default=0.8, gt=0, description="A page that sent heartbeats and then none for this "
         "long (a frozen tab) has its trial held.")
+    host_name: str = Field(
+        default="", description="This app host's name among several sharing a database "
+        "(recorded on its trials; default: the machine's host name and the port).")
+    host_lease_s: float = Field(
+        default=15.0, gt=0, description="A host silent this long is taken for dead by the "
+        "others, which interrupt its running trials (renewed every third of it).")
     log_json: bool = True
     allow_bot_time_scale: bool = Field(
         default=True, description="Bot sessions may run faster than real time."
     )
+
+    def app_host_name(self) -> str:
+        return self.host_name or f"{socket.gethostname()}:{self.port}"
 
     def base_url(self) -> str:
         return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"

@@ -33,3 +33,11 @@ questionnaire:
   - {id: confidence, type: likert, prompt: "I feel confident driving this track.", scale: 7}
   - {id: assist_helpful, type: likert, prompt: "The practice laps helped me improve.", scale: 7}
   - {id: learned, type: text, prompt: "What did you learn during the practice laps?"}
+  - {id: tlx, type: nasa_tlx}  # raw NASA-TLX: six scales, 0-100 (docs/protocols.md)
+withdrawal: {data: keep}  # "Withdraw from the study" keeps what was recorded (or: delete)
+# Recruiting through Prolific? One open link for the study (shown on its dashboard page):
+# recruitment:
+#   panel: prolific
+#   completion_url: "https://app.prolific.com/submissions/complete?cc=YOURCODE"
+#   screen_out_url: "https://app.prolific.com/submissions/complete?cc=SCREENCODE"
+#   return_url: "https://app.prolific.com/submissions/complete?cc=RETURNCODE"

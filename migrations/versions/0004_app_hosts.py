@@ -39,10 +39,14 @@ def upgrade() -> None:
         batch.create_index(batch.f("ix_trials_host"), ["host"])
     with op.batch_alter_table("participants") as batch:
         batch.add_column(sa.Column("host", sa.String(length=128), nullable=True))
+        # several hosts may add participants at once: each position of the assignment once
+        batch.create_unique_constraint(batch.f("uq_participants_assignment_index"),
+                                       ["assignment_index", "study_id"])
 
 
 def downgrade() -> None:
     with op.batch_alter_table("participants") as batch:
+        batch.drop_constraint(batch.f("uq_participants_assignment_index"), type_="unique")
         batch.drop_column("host")
     with op.batch_alter_table("trials") as batch:
         batch.drop_index(batch.f("ix_trials_host"))

@@ -48,6 +48,7 @@ from server.storage.models import (
     Trial,
 )
 from server.study import engine
+from server.study.hosts import route_key
 from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import MAX_PROTOCOL_BYTES, ProtocolError, parse_protocol
@@ -109,6 +110,17 @@ def iso(t: dt.datetime | None) -> str | None:
 
 def link(code: str) -> str:
     return f"{get_settings().base_url()}/p/{code}"
+
+
+def open_link(st: Study) -> dict[str, Any] | None:
+    """The study's open link for its recruitment panel (server/api/recruitment.py) and the
+    query parameters the panel must append (Prolific and MTurk add theirs themselves; a SONA
+    link is written with `?id=%SURVEY_CODE%`)."""
+    rec = (st.protocol or {}).get("recruitment")
+    if not rec or not st.link_token:
+        return None
+    return {"url": f"{get_settings().base_url()}/s/{st.link_token}", "panel": rec["panel"],
+            "params": rec.get("params") or [], "id_param": rec.get("id_param")}
 
 
 # -- studies -----------------------------------------------------------------------------------
@@ -184,7 +196,7 @@ def get_study(study_id: RowId, staff: Reader) -> dict[str, Any]:
     with db.session_scope() as s:
         st = _study(s, study_id)
         return {**study_summary(s, st), "protocol": st.protocol, "protocol_yaml": st.protocol_yaml,
-                "seed": st.seed}
+                "seed": st.seed, "open_link": open_link(st)}
 
 
 class StatusBody(BaseModel):
@@ -258,7 +270,8 @@ def _trial_summary(t: Trial) -> dict[str, Any]:
             "end_reason": t.end_reason, "excluded": t.excluded,
             "exclusion_reason": t.exclusion_reason,
             "started_at": iso(t.started_at), "ended_at": iso(t.ended_at),
-            "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m}}
+            "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m},
+            "client": t.client}  # the page's client conditions (client_conditions.py)
 
 
 def participant_rows(session: Any, live: Live, study_id: int,
@@ -279,16 +292,26 @@ def participant_rows(session: Any, live: Live, study_id: int,
         ls = live.sessions.get(p.id)
         r = ls.trial_host if ls else None
         running = r is not None and r.alive
+        # A trial running on another app host is known from the database only.
+        elsewhere = None if running else next(
+            (t for t in reversed(trials.get(p.id, [])) if t.status == "running"
+             and t.host not in (None, live.host_name)), None)
         out.append({
             "id": p.id, "code": p.code, "condition": p.condition, "status": p.status,
             "excluded": p.excluded, "exclusion_reason": p.exclusion_reason, "is_bot": p.is_bot,
             "step_index": p.current_step,
             "step": names[min(p.current_step, len(names) - 1)], "n_steps": len(names),
             "last_seen_at": iso(p.last_seen_at),
+            "system_check": p.system_check,  # before consent: measurements and outcome
             "trials": [_trial_summary(t) for t in trials.get(p.id, [])],
-            "live": {"running": running, "paused": bool(running and r.paused),
+            "host": p.host, "route": route_key(p.code),  # the app host that last served them
+            "live": {"running": running or elsewhere is not None,
+                     "paused": bool(running and r.paused),
                      "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
-                     "trial_id": ls.trial_id if running else None},
+                     "trial_id": ls.trial_id if running else (elsewhere.id if elsewhere
+                                                              else None),
+                     "host": live.host_name if running else (elsewhere.host if elsewhere
+                                                             else None)},
         })
     return out
 
@@ -319,6 +342,10 @@ def get_participant(pid: RowId, request: Request, staff: Reader) -> dict[str, An
         row["steps"] = steps(repo.study_protocol(st))
         row["view_url"] = _view_url(ls)
         row["can_change_condition"] = not _started_practice(s, pid)
+        # staff only (never in the participant table's rows, which stream to every dashboard)
+        row["panel"] = {"name": p.panel, "pid": p.panel_pid, "params": p.panel_params or {},
+                        "withdrawn_at": iso(p.withdrawn_at)} if p.panel or p.withdrawn_at \
+            else None
         return row
 
 

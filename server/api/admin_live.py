@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import secrets
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -31,6 +30,7 @@ from server.api.admin import RowId, participant_rows
 from server.api.auth import READ_ROLES, Reader, require_connection
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
+from server.study.hosts import routed_token
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api/admin", tags=["admin"],
@@ -169,6 +169,7 @@ class Replays:
             if t.status == "running":
                 raise HTTPException(409, "this trial is still running: watch it live instead")
             st = s.get(Study, t.study_id)
+            code = s.get(Participant, t.participant_id).code
             task_kwargs = repo.study_protocol(st).task_kwargs()
             samples = repo.samples_frame(s, [trial_id])
             decisions = repo.psn_decisions(s, trial_id)
@@ -187,7 +188,8 @@ class Replays:
             host.stop()
             raise
         t = samples["t"].to_numpy(float)
-        r = ReplaySession(secrets.token_urlsafe(24), trial_id, host, replay, expert,
+        # the token routes like the participant's requests (behind a proxy: to one host)
+        r = ReplaySession(routed_token(code), trial_id, host, replay, expert,
                           float(t[0]), float(t[-1]), decisions=decisions)
         with self._lock:
             self._by_token[r.token] = r

@@ -22,6 +22,7 @@ from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_cs
 from server.api.templates import templates
 from server.storage import db, repo
 from server.storage.models import Experimenter, Participant, Study, Trial
+from server.study.hosts import route_key
 from server.study.plan import steps
 from server.study.protocol import ProtocolError
 
@@ -123,7 +124,7 @@ def study_page(study_id: RowId, request: Request) -> Response:
             return _render(request, "error.html", staff, status=404,
                            message=f"There is no study {study_id}.")
         study = {**api.study_summary(s, st), "protocol_yaml": st.protocol_yaml, "seed": st.seed,
-                 "steps": steps(repo.study_protocol(st))}
+                 "steps": steps(repo.study_protocol(st)), "open_link": api.open_link(st)}
     from server.storage.export import TABLES
 
     return _render(request, "study.html", staff, study=study, tables=TABLES)
@@ -140,7 +141,8 @@ def participant_page(pid: RowId, request: Request) -> Response:
                            message=f"There is no participant {pid}.")
         st = s.get(Study, p.study_id)
         info = {"id": p.id, "code": p.code, "study_id": st.id, "study_name": st.name,
-                "task": st.task, "conditions": st.protocol.get("conditions", [])}
+                "task": st.task, "conditions": st.protocol.get("conditions", []),
+                "route": route_key(p.code)}  # the proxy's key to the participant's host
     return _render(request, "participant.html", staff, p=info)
 
 
@@ -156,7 +158,7 @@ def replay_page(trial_id: RowId, request: Request) -> Response:
         p = s.get(Participant, t.participant_id)
         info = {"id": t.id, "seq": t.seq, "attempt": t.attempt, "phase": t.phase,
                 "status": t.status, "assistance": t.assistance, "participant_id": p.id,
-                "code": p.code, "study_id": t.study_id}
+                "code": p.code, "study_id": t.study_id, "route": route_key(p.code)}
     return _render(request, "replay.html", staff, trial=info)
 
 

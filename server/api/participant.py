@@ -4,6 +4,7 @@ WebSocket. A participant's code reaches only that participant; an unknown code g
 from __future__ import annotations
 
 import asyncio
+import html
 import json
 import logging
 import math
@@ -12,15 +13,17 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
 from server.api import errors
 from server.config import ROOT
 from server.storage import db, repo
-from server.storage.models import Participant
-from server.study import engine
+from server.storage.models import Participant, Trial
+from server.study import client_conditions as cc
+from server.study import client_record, engine, panel, recruitment, withdrawal
+from server.study.hosts import RunningElsewhere
 from server.study.live import Live, TrialStartError, WorkersBusy
 
 log = logging.getLogger(__name__)
@@ -97,7 +100,7 @@ def _live(request: Request | WebSocket) -> Live:
 def _usable(session: Any, code: str) -> tuple[Participant | None, str | None]:
     """The participant of a link, or why the link cannot be used."""
     p = repo.participant_by_code(session, code)
-    if p is None or p.status == "withdrawn":
+    if p is None:
         return None, "unknown"
     if p.status == "invited" and p.study.status == "closed":
         return None, "closed"  # unused links stop working when recruitment closes
@@ -116,6 +119,9 @@ def _lookup(session: Any, code: str) -> Participant:
 def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
+    if p.status == "withdrawn":  # the session is over: the final message, no worker
+        return withdrawal.final_view(p, ctx.protocol.withdrawal.message,
+                                     recruitment.final_urls(ctx.protocol.recruitment, p))
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
     running = s.trial_host is not None
     out = engine.view(session, ctx, live=running)
@@ -124,16 +130,28 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     out["view_url"] = f"/view/{s.view_token}/" if live.with_view else None
     out["paused_by_experimenter"] = s.paused_by_experimenter
     out["excluded"] = p.excluded
+    out.update(client_record.participant_view(ctx.protocol.system_check, p))
+    out["show_nudge_target"] = ctx.protocol.show_nudge_target  # the page explains the pole
+    out.update(recruitment.final_urls(ctx.protocol.recruitment, p))  # the panel's end URLs
+    out["withdrawal_data"] = ctx.protocol.withdrawal.data  # what withdrawing does (the dialog)
     return out
 
 
 @router.get("/p/{code}", response_class=HTMLResponse, include_in_schema=False)
-def participant_page(code: str) -> Any:
+def participant_page(code: str, request: Request) -> Any:
     with db.session_scope() as session:
         p, why = _usable(session, code)
         if p is None:
             return HTMLResponse(CLOSED if why == "closed" else NOT_FOUND,
                                 status_code=410 if why == "closed" else 404)
+        try:  # a per-participant link with a panel's parameters: kept, then a plain address
+            moved = panel.take_link_ids(session, p, request.url.path,
+                                        request.query_params.multi_items())
+        except recruitment.RecruitmentError as exc:
+            return HTMLResponse(_plain_page("This link is not complete",
+                                            html.escape(str(exc))), status_code=400)
+    if moved is not None:
+        return RedirectResponse(moved, status_code=303)
     return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
 
 
@@ -142,7 +160,7 @@ def get_state(code: str, request: Request) -> dict[str, Any]:
     """Where the participant is, and what the page shows."""
     with db.session_scope() as session:
         p = _lookup(session, code)
-        repo.touch(p)
+        repo.touch(p, _live(request).host_name)
         return _view(request, session, p)
 
 
@@ -170,6 +188,47 @@ def complete_step(code: str, step: str, body: StepBody, request: Request) -> Any
     return out
 
 
+@router.post("/api/p/{code}/system-check")
+def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
+    """The page's system check (web/static/js/system-check.js), during consent: stored with the
+    participant and held to the protocol's `system_check` thresholds; below them the protocol
+    either screens the participant out or lets them go on, flagged. Answers with the view."""
+    with db.session_scope() as session:
+        p = _lookup(session, code)
+        ctx = engine.context(session, p)
+        if ctx.step != "consent":
+            return JSONResponse({"detail": f"the current step is {ctx.step}",
+                                 "state": _view(request, session, p)}, status_code=409)
+        try:
+            client_record.record_system_check(session, p, ctx.protocol.system_check, body)
+        except client_record.CheckConflict as exc:
+            raise HTTPException(409, str(exc)) from None
+        except cc.BadReport as exc:
+            raise HTTPException(422, f"system check: {exc}") from None
+        session.flush()
+        out = _view(request, session, p)
+    _live(request).broadcast({"type": "participant", "participant_id": p.id,
+                              "step": out["step"], "status": out["status"]})
+    return out
+
+
+@router.post("/api/p/{code}/trials/{trial_id}/client")
+def trial_client(code: str, trial_id: int, body: dict[str, Any]) -> dict[str, Any]:
+    """A trial's client conditions (web/static/js/client-conditions.js), sent by the page at
+    the trial's end, or what it had measured when it left (a reload). A complete report is
+    never replaced by a partial one; `stored` says whether this one was kept."""
+    with db.session_scope() as session:
+        p = _lookup(session, code)
+        trial = session.get(Trial, trial_id)
+        if trial is None or trial.participant_id != p.id:
+            raise HTTPException(404, "no such trial of this participant")
+        try:
+            stored = client_record.record_client(session, trial, body)
+        except cc.BadReport as exc:
+            raise HTTPException(422, f"client conditions: {exc}") from None
+        return {"trial_id": trial_id, "stored": stored is not None}
+
+
 class TrialBody(BaseModel):
     time_scale: float = Field(1.0, ge=1.0, le=50.0, description="bots only: faster than real")
 
@@ -183,7 +242,7 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
         ctx = engine.context(session, p)
         if ctx.trial_spec() is None:
             raise HTTPException(409, f"the current step is {ctx.step}, not a trial")
-        if p.excluded:
+        if p.excluded or p.status == "withdrawn":
             raise HTTPException(409, "this participation has been ended by the experimenter")
         s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
         scale = body.time_scale if body else 1.0
@@ -193,7 +252,7 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
         pid = p.id
     try:
         live.start_trial(pid)
-    except WorkersBusy as exc:  # the page says so and asks again after Retry-After
+    except (WorkersBusy, RunningElsewhere) as exc:  # the page says so, asks again later
         return JSONResponse({"detail": str(exc), "busy": True, "retry_after": exc.retry_after},
                             status_code=503, headers={"Retry-After": str(exc.retry_after)})
     except TrialStartError as exc:

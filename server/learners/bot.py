@@ -20,6 +20,7 @@ from typing import Any
 import httpx
 import numpy as np
 from websockets.asyncio.client import connect
+from websockets.exceptions import WebSocketException
 
 from server.learners.driver import ExpertReference, ParkingDriver, RacingDriver, make_driver
 
@@ -27,6 +28,8 @@ MAX_SEND_HZ = 200.0  # wall messages per second (the server drops beyond 240)
 TICK_HZ = 60.0
 MAX_SERVER_ERRORS = 3  # 5xx answers to "start trial" retried per trial before giving up
 SILENCE_S = 30.0  # wall seconds without any message from the server: the trial has failed
+MAX_LOST = 5  # trials cut by a lost server (its socket closed) that are run again
+RETRY = (502, 503, 504)  # the server is saving or busy, or a proxy found no host: ask again
 
 
 class BotError(RuntimeError):
@@ -44,6 +47,7 @@ class BotResult:
     # delay the machine adds on top of the driver's own reaction delay
     loop_latency_s: dict[str, float] = field(default_factory=dict)
     server_errors: list[str] = field(default_factory=list)  # retried 5xx answers
+    lost_trials: int = 0  # trials whose server went away mid-trial (run again, as a reload)
 
 
 _TASKS: dict[str, tuple[Any, ExpertReference | None]] = {}
@@ -65,7 +69,12 @@ def answers(items: list[dict[str, Any]], driver: RacingDriver | ParkingDriver,
     out: dict[str, Any] = {}
     racing = isinstance(driver, RacingDriver)
     for it in items:
-        if it["type"] == "likert":
+        if it["type"] == "nasa_tlx":  # workload: lower with help and after improving
+            base = 55 - (10 if improved else 0) - (10 if mean_alpha > 0.3 else 0)
+            for sub in it["subscales"]:
+                v = 5 * round((base + rng.normal(0.0, 15.0)) / 5)
+                out[sub["id"]] = int(min(max(v, it["min"]), it["max"]))
+        elif it["type"] == "likert":
             scale = int(it.get("scale", 7))
             base = 0.45 + (0.2 if improved else -0.05) + (0.1 if mean_alpha > 0.3 else 0.0)
             v = round(1 + (scale - 1) * base + rng.normal(0.0, 0.8))
@@ -126,6 +135,12 @@ class Bot:
                     state = await self._step(http, step, {"answers": a})
                 elif step.startswith("trial:"):
                     end = await self._trial(http, state)
+                    if end.get("status") == "lost":  # the page reloads and starts again
+                        res.lost_trials += 1
+                        if res.lost_trials > MAX_LOST:
+                            raise BotError(f"{self.code}: lost the server {MAX_LOST} times")
+                        state = await self._get(http)
+                        continue
                     res.trials.append(end)
                     if self.on_trial:
                         self.on_trial(self.code, end)
@@ -145,8 +160,12 @@ class Bot:
 
     async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
         for _ in range(60):  # 503: the store is away or the study busy; retry as the page does
-            r = await http.get(f"/api/p/{self.code}")
-            if r.status_code != 503:
+            try:
+                r = await http.get(f"/api/p/{self.code}")
+            except httpx.TransportError:  # the server went away: as a reload, a moment later
+                await asyncio.sleep(1.0)
+                continue
+            if r.status_code not in RETRY:
                 break
             await asyncio.sleep(float(r.headers.get("Retry-After", "1")))
         if r.status_code != 200:
@@ -172,8 +191,13 @@ class Bot:
             r = await http.post(f"/api/p/{self.code}/trial", json={"time_scale": self.time_scale})
             if r.status_code == 200:
                 return r.json()
-            if r.status_code == 503 and attempt < 39:  # the last trial is still being saved
-                await asyncio.sleep(0.25)
+            if r.status_code == 503 and attempt < 39:  # the last trial is still being saved,
+                # or busy / still open on another host (its lease has not expired): then wait
+                # as long as the server says
+                busy = r.headers.get("content-type", "").startswith("application/json") \
+                    and r.json().get("busy")
+                await asyncio.sleep(min(float(r.headers.get("Retry-After", 1)), 5.0)
+                                    if busy else 0.25)
                 continue
             if r.status_code >= 500 and errors < MAX_SERVER_ERRORS:
                 # as a person clicks Start again after an error page; counted and reported
@@ -193,6 +217,18 @@ class Bot:
         k = self.time_scale
         rate = min(TICK_HZ * k, MAX_SEND_HZ)
         dt_sim = k / rate
+        try:
+            return await self._drive(http, ws_url, rate, dt_sim)
+        except (WebSocketException, OSError, httpx.TransportError):
+            # the server (or its host) went away: the trial is cut; a new attempt follows
+            return {"type": "trial_end", "status": "lost"}
+        finally:
+            driver.end_trial()
+
+    async def _drive(self, http: httpx.AsyncClient, ws_url: str, rate: float, dt_sim: float
+                     ) -> dict[str, Any]:
+        driver = self.driver
+        assert driver is not None
         async with connect(ws_url, max_size=1 << 20, open_timeout=20) as ws:
             started = await self._start(http)
             trial_id = started["trial"]["id"]
@@ -249,7 +285,6 @@ class Bot:
                 await receive()
             finally:
                 sender.cancel()
-        driver.end_trial()
         return done
 
 

@@ -29,6 +29,13 @@ import pandas as pd
 from sqlalchemy import Connection, Engine, text
 
 from server.storage.models import SAMPLE_COLUMNS
+from server.study.client_conditions import (
+    CLIENT_CODEBOOK,
+    CLIENT_TYPES,
+    SYSTEM_CHECK_TYPES,
+    client_columns,
+    system_check_columns,
+)
 
 TABLES = ("participants", "participants_wide", "trials", "samples", "answers", "events",
           "decisions")
@@ -55,11 +62,14 @@ TRIAL_CODEBOOK: dict[str, str] = {
     "end_reason": "why the trial ended. finished: the task ended by itself (racing: the "
                   "protocol's laps driven; parking: parked, or the car left the street); "
                   "time_limit: trial.time_limit_s of simulated time reached first (status "
-                  "completed); aborted (experimenter), disconnected (participant away past the "
+                  "completed); aborted (experimenter), withdrawn (the participant withdrew "
+                  "from the study during it), disconnected (participant away past the "
                   "reconnect grace), storage (samples could not be written), error (server "
                   "fault), worker_lost (the participant's simulation process died), "
                   "server_restart / server_lost / server_stopped (the server went down or "
-                  "stopped): all of these are status interrupted.",
+                  "stopped), host_lost (its app host died: another host interrupted it once "
+                  "the dead host's lease expired): all of these are status interrupted.",
+    "host": "the app host that ran the trial (PSNLAB_HOST_NAME; docs/scaling.md).",
     "task_completed": "the participant did the task: every lap of trial.laps driven (racing), "
                       "or the car parked (parking). False for a trial that ran out of time, "
                       "even though its status is completed. (Trials recorded before this "
@@ -73,14 +83,17 @@ PARTICIPANT_TYPES: dict[str, str] = {
     "assignment_index": "Int64", "status": "string", "consent_at": "datetime",
     "current_step": "Int64", "excluded": "boolean", "exclusion_reason": "string",
     "is_bot": "boolean", "completion_code": "string", "last_seen_at": "datetime",
-    "created_at": "datetime", "finished_at": "datetime",
+    "created_at": "datetime", "finished_at": "datetime", **SYSTEM_CHECK_TYPES,
+    **{"withdrawn_at": "datetime", "panel": "string", "panel_pid": "string",
+       "panel_params": "string"},  # recruitment panels (server/study/recruitment.py)
 }
 TRIAL_TYPES: dict[str, str] = {
     "trial_id": "int64", "participant_id": "int64", "study_id": "int64", "task": "string",
     "phase": "string", "phase_index": "Int64", "seq": "Int64", "attempt": "Int64",
     "assistance": "string", "start_variant": "string", "status": "string",
     "started_at": "datetime", "ended_at": "datetime", "excluded": "boolean",
-    "exclusion_reason": "string", "end_reason": "string", **METRIC_TYPES,
+    "exclusion_reason": "string", "end_reason": "string", "host": "string", **METRIC_TYPES,
+    **CLIENT_TYPES,
 }
 ANSWER_TYPES: dict[str, str] = {
     "response_id": "int64", "participant_id": "int64", "item_id": "string",
@@ -124,12 +137,13 @@ DECISION_CODEBOOK: dict[str, str] = {
 _SQL_PARTICIPANTS = """
 SELECT p.id AS participant_id, p.study_id, p.code, p.condition, p.assignment_index, p.status,
        p.consent_at, p.current_step, p.excluded, p.exclusion_reason, p.is_bot,
-       p.completion_code, p.last_seen_at, p.created_at, p.finished_at
+       p.completion_code, p.last_seen_at, p.created_at, p.finished_at, p.system_check,
+       p.withdrawn_at, p.panel, p.panel_pid, p.panel_params
 FROM participants p WHERE p.study_id = :sid ORDER BY p.id"""
 _SQL_TRIALS = """
 SELECT t.id AS trial_id, t.participant_id, t.study_id, t.task, t.phase, t.phase_index, t.seq,
        t.attempt, t.assistance, t.start_variant, t.status, t.started_at, t.ended_at,
-       t.excluded, t.exclusion_reason, t.end_reason, t.metrics
+       t.excluded, t.exclusion_reason, t.end_reason, t.host, t.metrics, t.client
 FROM trials t WHERE t.study_id = :sid ORDER BY t.participant_id, t.seq, t.attempt, t.id"""
 _SQL_ANSWERS = """
 SELECT q.id AS response_id, q.participant_id, q.item_id, q.value_num, q.value_text, q.answered_at
@@ -158,6 +172,8 @@ def coerce(df: pd.DataFrame, types: dict[str, str]) -> pd.DataFrame:
         if kind == "datetime":
             out[col] = pd.to_datetime(s, utc=True, format="mixed") if len(s) else \
                 pd.Series(pd.NaT, index=df.index, dtype="datetime64[ns, UTC]")
+            if len(s) and out[col].isna().all():  # all empty (e.g. withdrawn_at): one unit
+                out[col] = out[col].astype("datetime64[us, UTC]")  # from database, CSV, Parquet
         elif kind == "boolean":
             out[col] = _to_boolean(s)
         elif kind in ("Int64", "Int16"):
@@ -211,7 +227,13 @@ def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
 
 def participants_frame(conn: Connection, study_id: int) -> pd.DataFrame:
     df = pd.read_sql(text(_SQL_PARTICIPANTS), conn, params={"sid": study_id})
-    return coerce(df, PARTICIPANT_TYPES)
+    # the panel link's kept parameters, by name, as JSON text (one column whatever the panel)
+    df["panel_params"] = [None if v is None else json.dumps(_json(v), sort_keys=True)
+                          for v in df["panel_params"]]
+    # a NULL JSON column may come back as NaN (pandas), not None
+    checks = pd.DataFrame([system_check_columns(_json(c) if isinstance(c, str | dict) else None)
+                           for c in df.pop("system_check")], index=df.index)
+    return coerce(pd.concat([df, checks], axis=1), PARTICIPANT_TYPES)
 
 
 def trials_frame(conn: Connection, study_id: int) -> pd.DataFrame:
@@ -219,7 +241,9 @@ def trials_frame(conn: Connection, study_id: int) -> pd.DataFrame:
     df = pd.read_sql(text(_SQL_TRIALS), conn, params={"sid": study_id})
     metrics = pd.DataFrame([_json(m) or {} for m in df.pop("metrics")], index=df.index)
     metrics = metrics.reindex(columns=[*METRIC_TYPES, *sorted(set(metrics) - set(METRIC_TYPES))])
-    return coerce(pd.concat([df, metrics], axis=1), TRIAL_TYPES)
+    client = pd.DataFrame([client_columns(_json(c) if isinstance(c, str | dict) else None)
+                           for c in df.pop("client")], index=df.index)
+    return coerce(pd.concat([df, metrics, client], axis=1), TRIAL_TYPES)
 
 
 def answers_frame(conn: Connection, study_id: int) -> pd.DataFrame:
@@ -529,7 +553,8 @@ def export_study(
         "formats": list(formats),
         "counts": summary.counts,
         "metrics": list(METRIC_TYPES),
-        "codebook": {"trials": TRIAL_CODEBOOK, "decisions": DECISION_CODEBOOK},
+        "codebook": {"trials": TRIAL_CODEBOOK, "decisions": DECISION_CODEBOOK,
+                     "client_conditions": CLIENT_CODEBOOK},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     return summary

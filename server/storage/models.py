@@ -59,6 +59,8 @@ class Study(Base):
     protocol_hash: Mapped[str] = mapped_column(String(64), doc="sha256 of protocol_yaml.")
     status: Mapped[str] = mapped_column(String(16), default="open")  # open | closed
     seed: Mapped[int] = mapped_column(BigInteger, doc="Seed of the condition assignment.")
+    link_token: Mapped[str | None] = mapped_column(
+        String(64), unique=True, doc="The open link /s/{token} (a protocol with recruitment).")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     participants: Mapped[list[Participant]] = relationship(back_populates="study")
 
@@ -88,6 +90,10 @@ class AdminSession(Base):
 
 class Participant(Base):
     __tablename__ = "participants"
+    # one place per panel participant in a study (server/study/recruitment.py); NULLs repeat.
+    # One participant per position of the assignment: hosts creating at once cannot share one.
+    __table_args__ = (UniqueConstraint("study_id", "panel_pid"),
+                      UniqueConstraint("assignment_index", "study_id"))
     id: Mapped[int] = mapped_column(primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     code: Mapped[str] = mapped_column(String(64), unique=True, doc="Pseudonymous link code.")
@@ -103,8 +109,16 @@ class Participant(Base):
     last_seen_at: Mapped[dt.datetime | None] = mapped_column()
     host: Mapped[str | None] = mapped_column(
         String(128), doc="The app host that last served them (PSNLAB_HOST_NAME).")
+    system_check: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, doc="The page's system check before consent (server/study/client_conditions.py).")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column()
+    panel: Mapped[str | None] = mapped_column(String(16), doc="Recruitment panel, if any.")
+    panel_pid: Mapped[str | None] = mapped_column(
+        String(128), doc="The panel's participant identifier (e.g. PROLIFIC_PID).")
+    panel_params: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, doc="The panel link's kept query parameters, by name.")
+    withdrawn_at: Mapped[dt.datetime | None] = mapped_column()
     study: Mapped[Study] = relationship(back_populates="participants")
     trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.id")
 
@@ -131,6 +145,8 @@ class Trial(Base):
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     host: Mapped[str | None] = mapped_column(
         String(128), index=True, doc="The app host that ran it (PSNLAB_HOST_NAME).")
+    client: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, doc="Client conditions the page measured (server/study/client_conditions.py).")
     participant: Mapped[Participant] = relationship(back_populates="trials")
 
 

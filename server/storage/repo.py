@@ -11,6 +11,7 @@ from typing import Any
 
 import pandas as pd
 from sqlalchemy import func, insert, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.storage.models import (
@@ -63,6 +64,8 @@ def create_study(
         protocol_hash=protocol_hash(protocol_yaml),
         status="open",
         seed=secrets.randbits(31) if seed is None else seed,
+        # the open link of a panel study (server/api/recruitment.py); 192 random bits
+        link_token=new_code() if protocol.recruitment is not None else None,
     )
     session.add(study)
     session.flush()
@@ -76,23 +79,36 @@ def study_protocol(study: Study) -> Protocol:
     return Protocol.model_validate(study.protocol)
 
 
+ASSIGN_TRIES = 5  # concurrent creations of one study's participants (several app hosts)
+
+
 def create_participants(
     session: Session, study: Study, n: int, *, is_bot: bool = False, actor: str = "system"
 ) -> list[Participant]:
-    """Add n participants with fresh codes; conditions follow the study's permuted blocks."""
+    """Add n participants with fresh codes; conditions follow the study's permuted blocks.
+    The next positions of the assignment are taken in a savepoint: when another app host took
+    them first (the unique assignment_index), they are taken again after its."""
     protocol = study_protocol(study)
-    start = session.scalar(
-        select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
-            Participant.study_id == study.id)
-    ) + 1
-    out = []
-    for i in range(start, start + n):
-        cond = condition_for(protocol.conditions, i, study.seed, protocol.assignment.blocks_of)
-        p = Participant(study_id=study.id, code=new_code(), condition=cond, assignment_index=i,
-                        is_bot=is_bot, status="invited", current_step=0)
-        session.add(p)
-        out.append(p)
-    session.flush()
+    for attempt in range(ASSIGN_TRIES):
+        start = session.scalar(
+            select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
+                Participant.study_id == study.id)
+        ) + 1
+        out = []
+        try:
+            with session.begin_nested():
+                for i in range(start, start + n):
+                    cond = condition_for(protocol.conditions, i, study.seed,
+                                         protocol.assignment.blocks_of)
+                    p = Participant(study_id=study.id, code=new_code(), condition=cond,
+                                    assignment_index=i, is_bot=is_bot, status="invited",
+                                    current_step=0)
+                    session.add(p)
+                    out.append(p)
+            break
+        except IntegrityError:
+            if attempt == ASSIGN_TRIES - 1:
+                raise
     for p in out:
         log_event(session, actor, "participant.created", study_id=study.id, participant_id=p.id,
                   payload={"condition": p.condition, "assignment_index": p.assignment_index,
@@ -188,5 +204,8 @@ def load_zpd_artifact(session: Session, task: str, version: int | None = None
     return session.scalar(stmt.order_by(ZpdArtifact.version.desc()).limit(1))
 
 
-def touch(participant: Participant) -> None:
+def touch(participant: Participant, host: str | None = None) -> None:
+    """The participant was seen now (by app host `host`, if named)."""
     participant.last_seen_at = dt.datetime.now(dt.UTC)
+    if host is not None:
+        participant.host = host

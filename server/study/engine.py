@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from server.storage import repo
 from server.storage.models import Participant, QuestionnaireResponse, Study, Trial, utcnow
+from server.study import instruments
 from server.study.plan import TrialSpec, steps, trial_plan
 from server.study.protocol import Protocol
 
@@ -91,7 +92,7 @@ def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any
     elif ctx.step == "controls":
         out["text"] = "Check your controls: the bars must follow your keys, pad or wheel."
     elif ctx.step == "questionnaire":
-        out["items"] = [i.model_dump() for i in proto.questionnaire]
+        out["items"] = [instruments.item_view(i) for i in proto.questionnaire]
     elif ctx.step == "debrief":
         out["text"] = proto.texts.debrief
         out["completion_code"] = p.completion_code
@@ -121,7 +122,8 @@ def complete_step(session: Session, ctx: Context, step: str,
                   payload: dict[str, Any] | None = None) -> None:
     """Complete the current non-trial step; trials end through `finish_trial`."""
     p = ctx.participant
-    if step != ctx.step or step.startswith("trial:") or step == "debrief":
+    if step != ctx.step or step.startswith("trial:") or step == "debrief" \
+            or p.status == "withdrawn":  # a withdrawal ends the way through
         raise StepConflict(ctx.step)
     if step == "consent":
         if not (payload or {}).get("agree"):
@@ -141,35 +143,50 @@ def complete_step(session: Session, ctx: Context, step: str,
     _event(session, ctx, f"step.{step}.done", payload if step != "questionnaire" else None)
 
 
+def _named(item: Any) -> str:
+    """An item as the participant knows it: by its prompt (as shown), not its id."""
+    prompt = " ".join(item.prompt.split()) or item.id
+    return f"“{prompt[:77] + '…' if len(prompt) > 80 else prompt}”"
+
+
 def _store_answers(session: Session, ctx: Context, answers: dict[str, Any]) -> None:
     if not isinstance(answers, dict):
         raise BadAnswer("answers must be an object of item id to value")
     rows = []
     for item in ctx.protocol.questionnaire:
+        if item.type == "nasa_tlx":  # six answers, one per subscale (instruments.py)
+            try:
+                rows += [QuestionnaireResponse(participant_id=ctx.participant.id, item_id=i,
+                                               value_num=v)
+                         for i, v in instruments.tlx_values(item, answers)]
+            except ValueError as exc:
+                raise BadAnswer(str(exc)) from None
+            continue
         v = answers.get(item.id)
         if v is None or v == "":
             if item.required:
-                raise BadAnswer(f"{item.id}: an answer is required")
+                raise BadAnswer(f"{_named(item)}: an answer is required")
             continue
         if item.type == "likert":
             if isinstance(v, bool) or not isinstance(v, int | float) or not float(v).is_integer() \
                     or not 1 <= v <= item.scale:
-                raise BadAnswer(f"{item.id}: choose a value from 1 to {item.scale}")
+                raise BadAnswer(f"{_named(item)}: choose a value from 1 to {item.scale}")
             rows.append(QuestionnaireResponse(participant_id=ctx.participant.id, item_id=item.id,
                                               value_num=float(v)))
         else:
             if not isinstance(v, str) or len(v) > 5000:
-                raise BadAnswer(f"{item.id}: text of at most 5000 characters")
+                raise BadAnswer(f"{_named(item)}: text of at most 5000 characters")
             rows.append(QuestionnaireResponse(participant_id=ctx.participant.id, item_id=item.id,
                                               value_text=v))
-    unknown = set(answers) - {i.id for i in ctx.protocol.questionnaire}
+    unknown = set(answers) - {a for i in ctx.protocol.questionnaire
+                              for a in instruments.answer_ids(i)}
     if unknown:
         raise BadAnswer(f"unknown items: {', '.join(sorted(map(str, unknown)))[:200]}")
     session.add_all(rows)
 
 
-def start_trial(session: Session, ctx: Context) -> Trial:
-    """Create the next attempt of the current trial step, running."""
+def start_trial(session: Session, ctx: Context, host: str | None = None) -> Trial:
+    """Create the next attempt of the current trial step, running on app host `host`."""
     spec = ctx.trial_spec()
     if spec is None:
         raise StepConflict(ctx.step)
@@ -180,10 +197,11 @@ def start_trial(session: Session, ctx: Context) -> Trial:
     trial = Trial(participant_id=ctx.participant.id, study_id=ctx.study.id,
                   task=ctx.protocol.task, phase=spec.phase, phase_index=spec.phase_index,
                   seq=spec.seq, attempt=attempt, assistance=spec.assistance,
-                  start_variant=spec.start_variant, status="running", started_at=utcnow())
+                  start_variant=spec.start_variant, status="running", started_at=utcnow(),
+                  host=host)
     session.add(trial)
     session.flush()
-    repo.touch(ctx.participant)
+    repo.touch(ctx.participant, host)
     _event(session, ctx, "trial.started", {"seq": spec.seq, "attempt": attempt,
                                            "assistance": spec.assistance}, trial.id)
     return trial
@@ -217,15 +235,3 @@ def finish_trial(session: Session, trial_id: int, status: str, end_reason: str,
                    participant_id=p.id, trial_id=trial.id,
                    payload={"end_reason": end_reason, "metrics": metrics}, at=ended_at)
     return True
-
-
-def interrupt_running(session: Session, participant_id: int | None = None,
-                      reason: str = "server_restart") -> int:
-    """Mark running trials interrupted (all of them at start-up: a crash left them behind)."""
-    stmt = select(Trial).where(Trial.status == "running")
-    if participant_id is not None:
-        stmt = stmt.where(Trial.participant_id == participant_id)
-    n = 0
-    for t in session.scalars(stmt):
-        n += finish_trial(session, t.id, "interrupted", reason, t.metrics or {})
-    return n

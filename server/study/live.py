@@ -30,7 +30,7 @@ from server.storage import db, repo
 from server.storage.models import Participant, utcnow
 from server.storage.outbox import Outbox
 from server.storage.samples import SampleWriter
-from server.study import engine, plan
+from server.study import engine, hosts, plan
 from server.study.host import EndSummary, Host, ParticipantHost, RemoteHost
 from server.study.runner import RunnerConfig, RunnerEvent
 
@@ -69,7 +69,7 @@ class LiveSession:
     task: str
     task_kwargs: dict[str, Any]  # make_task's arguments: Protocol.task_kwargs()
     study_id: int | None = None
-    view_token: str = field(default_factory=lambda: secrets.token_urlsafe(24))
+    view_token: str = field(default_factory=lambda: secrets.token_urlsafe(24))  # hosts.routed_token
     host: Host | None = None
     trial_id: int | None = None
     connection: int = 0  # id of the WebSocket that owns the session (a new tab takes over)
@@ -113,6 +113,7 @@ class Live:
         self.settings = settings
         self.url = settings.database_url
         self.with_view = with_view
+        self.host_name = settings.app_host_name()  # written on the trials this host runs
         self.processes = settings.process_per_participant
         self.writer = None if self.processes else SampleWriter(
             db.engine_for(self.url), settings.flush_interval_s, settings.sample_buffer_max)
@@ -140,7 +141,8 @@ class Live:
         with self._lock:
             s = self.sessions.get(participant.id)
             if s is None:
-                s = LiveSession(participant.id, task, task_kwargs, participant.study_id)
+                s = LiveSession(participant.id, task, task_kwargs, participant.study_id,
+                                view_token=hosts.routed_token(participant.code))
                 self.sessions[participant.id] = s
                 self._by_token[s.view_token] = s
             return s
@@ -374,7 +376,8 @@ class Live:
         # and an outage here starts nothing (the request answers 503 and is repeated).
         with db.session_scope(self.url) as session:
             ctx = engine.context(session, session.get(Participant, participant_id))
-            trial_id = engine.start_trial(session, ctx).id
+            hosts.claim(session, participant_id, self.host_name, self.settings.host_lease_s)
+            trial_id = engine.start_trial(session, ctx, self.host_name).id
         options = plan.reset_options(spec)
         cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
                            countdown_s=proto.trial.countdown_s,

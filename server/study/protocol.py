@@ -23,6 +23,10 @@ from pydantic import (
 
 from server.assist.params import AssistParams
 from server.sim import TRACK_NAMES
+from server.study.client_conditions import ExcludeTrialsIf, SystemCheckSettings
+from server.study.instruments import MAX_ID as INSTRUMENT_MAX_ID
+from server.study.instruments import answer_ids
+from server.study.recruitment import Recruitment
 
 Task = Literal["racing", "parking"]
 Mode = Literal["none", "blended", "psn"]
@@ -104,11 +108,28 @@ class Assignment(_Strict):
 
 class Item(_Strict):
     id: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
-    type: Literal["likert", "text"]
-    prompt: str
+    type: Literal["likert", "text", "nasa_tlx"]  # nasa_tlx: server/study/instruments.py
+    prompt: str = ""  # required for likert and text; an instrument has its own
     scale: Annotated[int, Field(ge=2, le=11)] = 7
     labels: tuple[str, str] = ("Strongly disagree", "Strongly agree")
     required: bool = True
+
+    @model_validator(mode="after")
+    def _prompt(self) -> Item:
+        if self.type == "nasa_tlx":
+            if len(self.id) > INSTRUMENT_MAX_ID:  # its stored ids get a subscale suffix
+                raise ValueError(f"id: at most {INSTRUMENT_MAX_ID} characters for nasa_tlx")
+        elif not self.prompt.strip():
+            raise ValueError(f"a {self.type} item needs a prompt")
+        return self
+
+
+class WithdrawalSettings(_Strict):
+    """What a participant's withdrawal does to their data (server/study/withdrawal.py)."""
+
+    data: Literal["keep", "delete"] = "keep"  # delete: trials, samples and answers go
+    message: str = ("You have withdrawn from the study. Thank you for the time you gave it; "
+                    "you do not need to do anything else.")
 
 
 class Texts(_Strict):
@@ -131,6 +152,12 @@ class Protocol(_Strict):
     trial: TrialSettings = TrialSettings()
     assist: AssistSettings = AssistSettings()
     questionnaire: list[Item] = []
+    recruitment: Recruitment | None = None  # a panel's link parameters and end URLs
+    withdrawal: WithdrawalSettings = WithdrawalSettings()
+    # the page's check of the participant's machine before consent ends (client_conditions.py)
+    system_check: SystemCheckSettings = SystemCheckSettings()
+    # trials the analysis excludes by their recorded client conditions (analysis/client.py)
+    exclude_trials_if: ExcludeTrialsIf | None = None
 
     @field_validator("task_options")
     @classmethod
@@ -155,7 +182,7 @@ class Protocol(_Strict):
     def _consistent(self) -> Protocol:
         if len(set(self.conditions)) != len(self.conditions):
             raise ValueError("conditions must not repeat")
-        ids = [i.id for i in self.questionnaire]
+        ids = [a for i in self.questionnaire for a in answer_ids(i)]  # an instrument's too
         if len(set(ids)) != len(ids):
             raise ValueError("questionnaire item ids must be unique")
         for i, p in enumerate(self.phases):

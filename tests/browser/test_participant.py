@@ -38,6 +38,9 @@ def drive_until_trial_ends(page: Page, seconds: float = 40) -> None:
 
 def consent_to_controls(page: Page, artifacts: Path) -> None:
     expect(page.locator("#h-consent")).to_be_visible()
+    # the system check has run (default thresholds: a software renderer is only flagged)
+    expect(page.locator("#check-status")).to_have_text(re.compile("ready|recommends"),
+                                                       timeout=60_000)
     shot(page, artifacts, "1-consent")
     page.get_by_label("I have read this and agree").check()
     page.get_by_role("button", name="Continue").click()
@@ -78,7 +81,8 @@ def test_participant_completes_the_study(browser: Browser, live_server: LiveServ
     expect(page.locator("#last-feedback")).to_contain_text("collision")
     shot(page, artifacts, "6-questionnaire")
     page.locator("#q-submit").click()  # nothing answered: the server says what is missing
-    expect(page.locator("#q-error")).to_contain_text("confidence")
+    # the error names the question as shown, not its id
+    expect(page.locator("#q-error")).to_contain_text("“I feel confident.”: an answer is required")
     page.locator("input[name=confidence][value='4']").check()
     page.locator("textarea[name=learned]").fill("Brake before the corner.")
     page.locator("#q-submit").click()

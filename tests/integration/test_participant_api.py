@@ -63,7 +63,8 @@ def test_questionnaire_answers_are_validated(client) -> None:
         p = repo.participant_by_code(s, code)
         p.current_step = 5
     assert c.get(f"/api/p/{code}").json()["step"] == "questionnaire"
-    for answers, problem in (({}, "confidence: an answer is required"),
+    # errors name the question as the participant reads it, not its id
+    for answers, problem in (({}, "“I feel confident.”: an answer is required"),
                              ({"confidence": 9, "learned": "x"}, "from 1 to 5"),
                              ({"confidence": 2.5, "learned": "x"}, "from 1 to 5"),
                              ({"confidence": True, "learned": "x"}, "from 1 to 5"),

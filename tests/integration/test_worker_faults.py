@@ -27,19 +27,11 @@ from server.security import hash_password
 from server.storage import db, repo
 from tests.support.page_client import PageClient
 from tests.support.scripted import Scripted
+from tests.support.waiting import wait_until
 from tests.support.workers import worker_pids
 
 PROTOCOL = "tests/data/short_grace.yaml"  # 6 s trials, countdown 1 s, no assistance
 PASSWORD = "a long test password"
-
-
-def wait_until(check: Any, timeout: float = 30.0, what: str = "") -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if (v := check()) is not None and v is not False:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out: {what}")
 
 
 def stored(eng: sa.Engine, trial_id: int) -> int:

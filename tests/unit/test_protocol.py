@@ -238,3 +238,22 @@ def test_protocol_text_is_bounded() -> None:
     msg = _refused(_protocol(extra="# " + "x" * (256 * 1024) + "\n"))
     assert "over 256 KiB" in msg
     assert "nested too deeply" in _refused("name: " + "[" * 1000)
+
+
+def test_system_check_and_trial_exclusions_are_protocol_fields() -> None:
+    base = ("name: x\ntask: racing\nconditions: [none]\ntexts: {consent: c, instructions: i}\n"
+            "phases: [{name: baseline}]\n")
+    p = parse_protocol(base)
+    # defaults: the thresholds, and only a flag below them (the demo runs anywhere)
+    assert (p.system_check.min_fps, p.system_check.max_rtt_ms) == (30.0, 150.0)
+    assert p.system_check.below == "allow" and p.exclude_trials_if is None
+    p = parse_protocol(base + "system_check: {min_fps: 20, below: exclude}\n"
+                       "exclude_trials_if: {fps_p5_below: 20, latency_ms_above: 250}\n")
+    assert p.system_check.below == "exclude" and p.exclude_trials_if.fps_p5_below == 20
+    for extra, problem in (("system_check: {below: maybe}", "system_check.below"),
+                           ("system_check: {min_fps: -1}", "system_check.min_fps"),
+                           ("exclude_trials_if: {fps_below: 3}", "exclude_trials_if.fps_below"),
+                           ("exclude_trials_if: {focus_losses_above: -1}",
+                            "exclude_trials_if.focus_losses_above")):
+        with pytest.raises(ProtocolError, match=problem.replace(".", r"\.")):
+            parse_protocol(base + extra + "\n", "t.yaml")

@@ -6,8 +6,22 @@
   var A = window.Admin;
   var root = document.getElementById("participant");
   var pid = root.dataset.pid, sid = root.dataset.studyId;
+  // Every call about this participant carries their routing key: behind a proxy with several
+  // app hosts it reaches the host running their trial (deploy/nginx/, docs/scaling.md).
+  var route = "?route=" + encodeURIComponent(root.dataset.route || "");
   var detail = null, view = null, viewUrl = null;
   var canRun = Admin.role === "admin" || Admin.role === "experimenter";
+
+  // The recruitment panel's identifiers (staff only) and when the participant withdrew.
+  function panelHtml(p) {
+    if (!p) return "";
+    var ids = Object.keys(p.params || {}).sort().map(function (k) {
+      return A.esc(k) + " <code>" + A.esc(p.params[k]) + "</code>";
+    }).join(", ");
+    return '<br><span id="p-panel">' + (p.name ? "Panel <strong>" + A.esc(p.name) + "</strong>" +
+      (ids ? ": " + ids : "") : "No panel") + (p.withdrawn_at ? " · withdrew " +
+      A.esc(new Date(p.withdrawn_at).toLocaleString()) : "") + "</span>";
+  }
 
   function renderDetail(d) {
     detail = d;
@@ -17,7 +31,9 @@
       A.esc(d.condition) + "</strong> · step <strong id=\"p-step\">" + A.esc(d.step) + "</strong> (" +
       Math.min(d.step_index + 1, d.n_steps) + "/" + d.n_steps + ") · <span id=\"p-live\">" + live + "</span>" +
       (d.excluded ? " · <strong class=\"error\">excluded</strong>: " + A.esc(d.exclusion_reason) : "") +
-      " · last seen " + A.esc(A.lastSeen(d));
+      " · last seen " + A.esc(A.lastSeen(d)) +
+      ((d.live.host || d.host) ? " · host <span id=\"p-host\">" + A.esc(d.live.host || d.host) + "</span>" : "") +
+      panelHtml(d.panel) + systemCheck(d.system_check);
     var sel = document.getElementById("condition");
     if (sel) { sel.value = d.condition; document.getElementById("btn-condition").disabled = !d.can_change_condition; }
     var tb = document.querySelector("#trials tbody");
@@ -28,8 +44,9 @@
       return '<tr id="t-' + t.id + '"><td>' + (t.seq + 1) + '</td><td>' + A.esc(t.phase) + '</td><td>' + t.attempt +
         '</td><td>' + A.esc(t.assistance) + '</td><td class="tstatus">' + A.esc(t.status) +
         (t.end_reason ? ' <span class="note">(' + A.esc(t.end_reason.replace(/_/g, " ")) + ')</span>' : "") +
-        (t.excluded ? ' <strong>excluded</strong>' : "") + '</td><td>' + A.esc(A.trialResult(t)) + '</td><td>' + acts + '</td></tr>';
-    }).join("") : '<tr><td colspan="7" class="note">No trial yet.</td></tr>';
+        (t.excluded ? ' <strong>excluded</strong>' : "") + '</td><td>' + A.esc(A.trialResult(t)) + '</td>' +
+        clientCell(t.client) + '<td>' + acts + '</td></tr>';
+    }).join("") : '<tr><td colspan="8" class="note">No trial yet.</td></tr>';
     if (d.view_url && d.view_url !== viewUrl && window.PsnView) {
       if (view) view.destroy();
       viewUrl = d.view_url;
@@ -37,8 +54,30 @@
     }
   }
 
+  // The page's client conditions of a trial (server/study/client_conditions.py): frame rate,
+  // input-to-pose latency, controls not delivered, focus / visibility losses, window.
+  function num(v, digits) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits || 0); }
+  function clientCell(c) {
+    if (!c) return '<td class="client note">not reported</td>';
+    var parts = ["fps " + num(c.fps_median) + " (p5 " + num(c.fps_p5) + ")",
+                 "latency " + num(c.latency_ms_median) + " ms",
+                 "dropped " + ((c.controls_unsent || 0) + (c.controls_dropped || 0)),
+                 "focus lost " + c.focus_losses, "hidden " + c.visibility_losses,
+                 c.window_w + "×" + c.window_h];
+    return '<td class="client" title="' + A.esc(c.user_agent || "") + '">' + A.esc(parts.join(" · ")) +
+      (c.complete ? "" : ' <span class="note">(partial)</span>') + '</td>';
+  }
+  // The system check before consent: its outcome and what it measured.
+  function systemCheck(sc) {
+    if (!sc) return "";
+    var r = sc.report || {};
+    return '<br>System check <strong id="p-syscheck" class="' + (sc.passed ? "" : "error") + '">' + A.esc(sc.action) +
+      "</strong> (" + A.esc("fps " + num(r.fps_median) + ", RTT " + num(r.rtt_ms) + " ms, window " + r.window_w + "×" + r.window_h) +
+      (sc.failures && sc.failures.length ? "; below: " + A.esc(sc.failures.map(function (f) { return f.check; }).join(", ")) : "") + ")";
+  }
+
   function load() {
-    return A.call("GET", "/api/admin/participants/" + pid).then(renderDetail, function (e) {
+    return A.call("GET", "/api/admin/participants/" + pid + route).then(renderDetail, function (e) {
       document.getElementById("summary").textContent = e.status === 404 ? "This participant's data was deleted." : e.message;
     });
   }
@@ -83,7 +122,7 @@
   }
   var lastTrial = null, wasRunning = false;
   function poll() {
-    A.call("GET", "/api/admin/participants/" + pid + "/live").then(function (s) {
+    A.call("GET", "/api/admin/participants/" + pid + "/live" + route).then(function (s) {
       var phase = document.getElementById("live-phase");
       var workers = s.max_workers ? " · workers " + s.workers + " of " + s.max_workers : "";
       if (!s.running) {
@@ -126,7 +165,7 @@
       var reason = document.getElementById("reason").value.trim();
       var action = b.dataset.action;
       if (!reason) { result("Give a reason first.", true); document.getElementById("reason").focus(); return; }
-      var url = "/api/admin/participants/" + pid + "/" + action, body = { reason: reason };
+      var url = "/api/admin/participants/" + pid + "/" + action + route, body = { reason: reason };
       if (action === "condition") body.condition = document.getElementById("condition").value;
       if (action === "delete") body.confirm = document.getElementById("confirm-code").value;
       if (action === "exclude" && !confirm("Exclude this participant?")) return;
@@ -146,7 +185,7 @@
     if (!b) return;
     var reason = (document.getElementById("reason") || {}).value;
     if (!reason || !reason.trim()) { result("Give a reason first (above).", true); return; }
-    A.call("POST", "/api/admin/trials/" + b.dataset.id + "/exclude", { reason: reason.trim() })
+    A.call("POST", "/api/admin/trials/" + b.dataset.id + "/exclude" + route, { reason: reason.trim() })
       .then(function () { result("Trial excluded.", false); load(); }, function (e) { result(e.message, true); });
   });
 

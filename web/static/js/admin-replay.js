@@ -3,7 +3,7 @@
 (function () {
   "use strict";
   var A = window.Admin;
-  var tid = document.getElementById("replay").dataset.trialId;
+  var root = document.getElementById("replay"), tid = root.dataset.trialId;
   var token = null, scrubbing = false, statusEl = document.getElementById("replay-status");
   var scrub = document.getElementById("rp-scrub"), out = document.getElementById("rp-time");
   var decisionEl = document.getElementById("rp-decision"), decisionKey = null;
@@ -32,7 +32,7 @@
     if (!token) return;
     A.call("GET", "/api/admin/replays/" + token).then(show).catch(function () {}).then(function () { setTimeout(poll, 250); });
   }
-  A.call("POST", "/api/admin/trials/" + tid + "/replay").then(function (s) {
+  A.call("POST", "/api/admin/trials/" + tid + "/replay?route=" + encodeURIComponent(root.dataset.route || "")).then(function (s) {
     token = s.token;
     PsnView.mount(document.getElementById("view"), s.url, {});
     show(s);

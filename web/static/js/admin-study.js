@@ -26,10 +26,17 @@
     return s;
   }
 
+  // With several app hosts (docs/scaling.md) each row says which host serves the participant.
+  var manyHosts = false;
+  function hostNote(r) {
+    var h = r.live.host || r.host;
+    return manyHosts && h ? ' <span class="note host">on ' + A.esc(h) + "</span>" : "";
+  }
+
   function rowHtml(r) {
     return '<td>' + r.id + '</td><td><a href="/admin/participants/' + r.id + '"><code>' + A.esc(r.code.slice(0, 10)) +
       '…</code></a></td><td>' + A.esc(r.condition) + '</td><td class="st"><span class="pill ' + A.esc(r.status) + '">' +
-      A.esc(status(r)) + '</span></td><td class="step">' + A.esc(r.step) + ' <span class="note">(' +
+      A.esc(status(r)) + '</span>' + hostNote(r) + '</td><td class="step">' + A.esc(r.step) + ' <span class="note">(' +
       (Math.min(r.step_index + 1, r.n_steps)) + "/" + r.n_steps + ')</span></td><td class="trials">' + trialsCell(r) +
       '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.lastSeen(r)) + "</td>";
   }
@@ -42,6 +49,8 @@
   }
 
   function render() {
+    manyHosts = new Set(Array.from(rows.values()).map(function (r) { return r.host; })
+      .filter(Boolean)).size > 1;
     var list = Array.from(rows.values()).filter(visible);
     list.sort(function (a, b) {
       var x = a[sortKey], y = b[sortKey];
@@ -88,6 +97,9 @@
       var r = rows.get(parseInt(td.parentElement.id.slice(2), 10));
       if (r) td.textContent = A.lastSeen(r);
     });
+    // The event stream carries the changes seen by the host it is connected to; those of
+    // the other hosts' participants arrive with a reload of the table.
+    if (manyHosts) load();
   }, 5000);
 
   // Live rows: the server sends a participant's row whenever it changes.

@@ -64,7 +64,11 @@ let tick = 0;
 setInterval(() => {
   const c = control();
   if (live()) send(c);
-  else if (tick % 2 === 0) postMessage({ type: "preview", c });  // the controls check's readout
+  else {
+    // driving with the connection down: a control the server never gets (client conditions)
+    if (driving) postMessage({ type: "unsent" });
+    if (tick % 2 === 0) postMessage({ type: "preview", c });  // the controls check's readout
+  }
   if (++tick % (HZ / 4) === 0) heartbeat();
 }, 1000 / HZ);
 

@@ -94,5 +94,12 @@
     finishCalibration,
     resetCalibration() { calib = null; localStorage.removeItem("psn-calibration"); },
     rawAxes() { const p = gamepad(); return p ? p.axes.map((v) => v.toFixed(2)) : []; },
+    // while calibrating: the range each axis has covered so far (shown, so that a participant
+    // sees the wheel and pedals register), else null
+    calibrationRanges() {
+      return calibrating && Object.entries(calibrating).map(([i, r]) =>
+        ({ axis: +i, min: r.min, max: r.max, rest: r.rest }));
+    },
+    calibration: () => calib,
   };
 })();

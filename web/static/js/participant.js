@@ -75,27 +75,118 @@
 
   function render(s) {
     state = s;
+    if (PsnEnd.render(s)) return;  // withdrawn: the final message (withdraw.js); panel redirects
     $("study-name").textContent = s.study;
     $("progress").textContent = `Step ${Math.min(s.step_index + 1, s.n_steps)} of ${s.n_steps}`;
+    const check = s.system_check_result;
+    if (check && check.action === "excluded") { showScreenOut(check); return; }
     if (s.excluded) { showMessage("Your participation has been ended by the researcher. Thank you."); return; }
     const step = s.step.startsWith("trial:") ? "trial" : s.step;
-    if (step === "consent") { $("consent-text").textContent = s.text; }
-    if (step === "instructions") { $("instructions-text").textContent = s.text; }
+    conditionsShown(s);
+    if (step === "consent") { PsnMarkdown.into($("consent-text"), s.text); systemCheck(s); }
+    if (step === "instructions") { PsnMarkdown.into($("instructions-text"), s.text);
+      $("nudge-note").hidden = !s.show_nudge_target; }
     if (step === "controls") { $("controls-text").textContent = s.text; startControlsCheck(); }
     if (step === "trial") renderTrial(s);
     if (step === "questionnaire") renderQuestionnaire(s);
-    if (step === "debrief") { $("debrief-text").textContent = s.text;
+    if (step === "debrief") { PsnMarkdown.into($("debrief-text"), s.text);
       $("completion-code").textContent = s.completion_code || ""; }
     if (step !== "trial" || !s.trial.running) { stopDriving(); show(`step-${step}`); }
   }
 
-  function showMessage(text) {
-    stopDriving(); show("step-debrief"); $("h-debrief").textContent = "Study ended";
+  function showMessage(text, heading) {
+    stopDriving(); show("step-debrief"); $("h-debrief").textContent = heading || "Study ended";
     $("debrief-text").textContent = text; $("completion-code").parentElement.hidden = true;
   }
 
+  // Screened out by the system check (the protocol's system_check.below: exclude): kindly,
+  // with what fell short and the screen-out code a recruitment panel asks for.
+  function showScreenOut(check) {
+    stopDriving(); show("step-screenout");
+    const ul = $("screenout-reasons"); ul.replaceChildren();
+    for (const f of check.failures || []) {
+      const li = document.createElement("li"); li.textContent = f; ul.appendChild(li);
+    }
+    $("screenout-code").textContent = check.screen_out_code || "";
+  }
+
+  // -- system check (web/static/js/system-check.js), while the consent is read ----------------
+  let checkDone = false, checkRunning = false, socketOpen = false, pingId = 0;
+  const pongs = new Map(), openWaiters = [];
+  function updateConsent() {
+    $("consent-next").disabled = !($("consent-agree").checked && checkDone);
+  }
+  function checkResultText(r) {
+    if (!r) return "";
+    if (r.action === "passed") return "Your computer is ready for this study.";
+    return "Your computer is a little below what this study recommends (" +
+      r.failures.join("; ") + "). You can still take part; the study may feel less smooth.";
+  }
+  function whenOpen(ms) {  // the control socket (owned by the worker) is open, or `ms` passed
+    if (socketOpen) return Promise.resolve(true);
+    return new Promise((ok) => { openWaiters.push(ok); setTimeout(() => ok(socketOpen), ms); });
+  }
+  async function wsPing() {  // one WebSocket round trip, ms (null: no answer within 3 s)
+    if (!(await whenOpen(10000))) return null;
+    const id = ++pingId, t0 = performance.now();
+    return new Promise((ok) => {
+      const timer = setTimeout(() => { pongs.delete(id); ok(null); }, 3000);
+      pongs.set(id, () => { clearTimeout(timer); ok(performance.now() - t0); });
+      worker.postMessage({ type: "send", data: JSON.stringify({ type: "ping", id }) });
+    });
+  }
+  async function systemCheck(s) {
+    const cfg = s.system_check;
+    if (!cfg || s.system_check_result) {  // none in this study, or done (before a reload)
+      checkDone = true; checkRunning = false; $("check-overlay").hidden = true;
+      $("check-status").textContent = checkResultText(s.system_check_result);
+      $("check-status").className = s.system_check_result &&
+        s.system_check_result.action !== "passed" ? "note warn" : "note";
+      updateConsent(); return;
+    }
+    if (checkRunning) return;
+    checkRunning = true; updateConsent();
+    $("check-status").textContent = "Checking that your computer can show the study…";
+    $("check-overlay").hidden = false;
+    const dpr = Number(new URLSearchParams(location.search).get("dpr")) || null;
+    const report = await PsnSystemCheck.run({ renderS: cfg.render_s, dpr, ping: wsPing });
+    $("check-overlay").hidden = true;
+    window.psn.systemCheck = report;
+    try { render(await call("/system-check", report)); }
+    catch (e) {  // not recorded: say so, and let the participant go on (the server decides)
+      checkRunning = false; checkDone = true; updateConsent();
+      $("check-status").textContent = `The system check could not be saved (${e.message}).`;
+    }
+  }
+
+  // -- client conditions of each trial (web/static/js/client-conditions.js) -------------------
+  function sendConditions(r, tries) {
+    if (!r) return;
+    fetch(`${api}/trials/${r.trialId}/client`, {
+      method: "POST", keepalive: true, headers: { "Content-Type": "application/json" },
+      body: JSON.stringify(r.body) }).then((resp) => {
+      if (!resp.ok && resp.status >= 500 && (tries || 0) < 3) {
+        setTimeout(() => sendConditions(r, (tries || 0) + 1), 2000);
+      }
+    }, () => { if ((tries || 0) < 3) setTimeout(() => sendConditions(r, (tries || 0) + 1), 2000); });
+  }
+  function conditionsShown(s) {  // a trial no longer shown: send what was measured of it
+    const running = s.trial && s.trial.running ? s.trial.id : null;
+    const active = PsnConditions.active;
+    if (active !== null && active !== running) {
+      const r = { trialId: active, body: PsnConditions.report(false) };
+      PsnConditions.end(active); sendConditions(r);
+    }
+    sendConditions(PsnConditions.leftover(running));
+  }
+  window.addEventListener("pagehide", () => {  // leaving mid-trial: what was measured so far
+    if (PsnConditions.active === null) return;
+    PsnConditions.save();
+    sendConditions({ trialId: PsnConditions.active, body: PsnConditions.report(false) }, 3);
+  });
+
   // -- consent, instructions ------------------------------------------------------------------
-  $("consent-agree").addEventListener("change", (e) => { $("consent-next").disabled = !e.target.checked; });
+  $("consent-agree").addEventListener("change", updateConsent);
   $("consent-next").addEventListener("click", async () =>
     render(await call("/steps/consent", { payload: { agree: true } })));
   $("instructions-next").addEventListener("click", async () =>
@@ -119,7 +210,10 @@
     if (c.brake > 0.5) seen.brake = true;
     for (const k of Object.keys(seen)) $(`c-${k}`).classList.toggle("done", seen[k]);
     $("controls-next").disabled = !Object.values(seen).every(Boolean);
-    $("axes").textContent = PsnInput.rawAxes().join("  ");
+    const ranges = PsnInput.calibrationRanges();
+    $("axes").textContent = ranges
+      ? ranges.map((r) => `axis ${r.axis}: ${r.min.toFixed(2)} … ${r.max.toFixed(2)}`).join("\n")
+      : PsnInput.rawAxes().join("  ");
   }
   $("calibrate").addEventListener("click", () => PsnInput.startCalibration());
   $("calibrate-done").addEventListener("click", () => PsnInput.finishCalibration());
@@ -149,6 +243,8 @@
     $("trial-start").textContent = lost ? "Continue" : "Start";
     $("hud-trial").textContent = `Trial ${t.k} of ${t.n} · ${phase}`;
     $("hud-assist").hidden = !t.assistance || t.assistance === "none";
+    // the pole's legend; where the assistance is not shown, in every trial (no hint of it)
+    $("hud-target").hidden = !s.show_nudge_target || t.assistance === "none";
     $("hud-sector-row").hidden = state.task !== "racing";
     if (t.running) startDriving();
   }
@@ -173,9 +269,15 @@
       view = PsnView.mount($("view"), state.view_url, { dpr, onPose: (p) => {
         const poses = window.psn.poses;  // tagged with the control seq that produced them
         poses.push(p); if (poses.length > 4000) poses.splice(0, 1000);
+        PsnConditions.pose(p.seq, p.receivedAt, "pose");
       } });
       window.psn.view = view;
+      // a (re)loaded view document: count its animation frames (client conditions)
+      view.iframe.addEventListener("load", () => {
+        if (driving && state.trial) PsnConditions.begin(state.trial.id, view.iframe.contentWindow);
+      });
     }
+    PsnConditions.begin(state.trial.id, view ? view.iframe.contentWindow : window);
     if (view) view.setLive(true);
     window.focus();
     worker.postMessage({ type: "drive", on: true });
@@ -200,6 +302,8 @@
 
   function onStatus(m) {
     lastStatus = m;
+    PsnConditions.phase(m.phase);
+    if (!state.view_url) PsnConditions.pose(m.seq, PsnView.now(), "status");  // no view
     const ph = window.psn.phases, prev = ph[ph.length - 1];
     if (!prev || prev.phase !== m.phase || prev.trial_id !== m.trial_id) {
       ph.push({ trial_id: m.trial_id, phase: m.phase, tick: m.tick, t: m.t, holds: m.holds || [],
@@ -230,6 +334,7 @@
     if (form.dataset.built) return;
     form.dataset.built = "1";
     for (const item of s.items) {
+      if (item.type === "nasa_tlx") { form.appendChild(PsnTlx.build(item)); continue; }  // tlx.js
       const fs = document.createElement("fieldset");
       const lg = document.createElement("legend");
       lg.textContent = item.prompt + (item.required ? "" : " (optional)");
@@ -261,6 +366,7 @@
   $("q-submit").addEventListener("click", async () => {
     const answers = {};
     for (const item of state.items) {
+      if (item.type === "nasa_tlx") { Object.assign(answers, PsnTlx.answers(item)); continue; }
       const el = $("questionnaire").elements[item.id];
       if (item.type === "likert") { const v = [...document.getElementsByName(item.id)].find((r) => r.checked);
         if (v) answers[item.id] = Number(v.value); }
@@ -277,25 +383,42 @@
       else if (driving) render(await call(""));  // another trial is live: catch up
     }
     else if (m.type === "trial_end") {  // the server says what is next
+      sendConditions(PsnConditions.end(m.trial_id));
       lost = m.end_reason === "worker_lost";
       render(await call(""));
     }
-    else if (m.type === "taken_over") showMessage(`${m.message} Close this one and continue there.`);
+    else if (m.type === "taken_over") {
+      PsnConditions.stop();  // the other tab measures from here on
+      showMessage("You opened this study in another tab or window, and it goes on there: " +
+                  "nothing is lost. You can close this tab.", "The study continues in your other tab");
+    }
+    else if (m.type === "pong") { const done = pongs.get(m.id); if (done) { pongs.delete(m.id); done(); } }
     else if (m.type === "paused") banner(m.message);
     else if (m.type === "resumed") $("banner").hidden = true;
-    else if (m.type === "error") console.warn(m.message);
+    else if (m.type === "error") {
+      console.warn(m.message);
+      const n = /(\d+) dropped/.exec(m.message);  // the server refused controls
+      if (n) PsnConditions.dropped(Number(n[1]));
+      else if (m.message.startsWith("control rejected")) PsnConditions.dropped(1);
+    }
   }
   worker.onmessage = (e) => {
     const m = e.data;
     if (m.type === "sent") {
       onControl(m.c);
+      PsnConditions.sent(m.seq, m.t, m.c);
       const sent = window.psn.sent;
       sent.push([m.seq, m.t, m.c.steer, m.c.throttle, m.c.brake]);
       if (sent.length > 4000) sent.splice(0, 1000);
     } else if (m.type === "preview") onControl(m.c);
+    else if (m.type === "unsent") PsnConditions.unsent(1);
     else if (m.type === "message") onSocketMessage(JSON.parse(m.data));
-    else if (m.type === "open") $("banner").hidden = true;
+    else if (m.type === "open") {
+      $("banner").hidden = true;
+      socketOpen = true; openWaiters.splice(0).forEach((ok) => ok(true));
+    }
     else if (m.type === "close") {
+      socketOpen = false;
       if (m.code === 4404) showMessage("This link is not valid.");
       else if (driving && m.code !== 4409) banner("Connection lost — reconnecting…");
     }
@@ -315,7 +438,8 @@
   }
   function pageState() {
     worker.postMessage({ type: "page", visible: document.visibilityState === "visible",
-                         focused: document.hasFocus(), view: viewLive() });
+                         // the withdrawal's confirmation holds the trial like a lost focus
+                         focused: document.hasFocus() && !PsnEnd.end.open, view: viewLive() });
   }
   setInterval(pageState, 250);
   document.addEventListener("visibilitychange", pageState);
@@ -328,9 +452,11 @@
     worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}${q}` });
   }
 
+  PsnEnd.init({ call, render, stopDriving, show, pageState, state: () => state,
+                disconnect: () => worker.postMessage({ type: "close" }) });
   async function boot() {
     try { render(await call("")); } catch (e) { showMessage(e.message); return; }
-    connect();
+    if (!state.withdrawn) connect();
   }
   boot();
 })();
