@@ -1,10 +1,11 @@
-# PSN Lab: `make run` installs and starts the platform; `make test` installs and runs every test.
+# PSN Lab: `make run` installs and starts the platform; `make test` installs and runs every test;
+# `make check` is the quick check before a commit (lint, format, types, fast tests).
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: venv venv-test run test lint bench system-deps clean
+.PHONY: venv venv-test run test test-fast check lint format format-check typecheck bench system-deps clean
 
 venv: $(VENV)/.installed  ## create .venv and install the project (idempotent)
 
@@ -30,8 +31,32 @@ test: venv-test system-deps  ## the whole suite
 	$(BIN)/ruff check .
 	$(BIN)/pytest
 
+# Unit tests and the quick integration tests: no browser, no PostgreSQL server, nothing marked
+# slow (tests/conftest.py applies the markers by folder, fixture and tests/slow.txt). Under 2
+# minutes on 2 cores: 74 s wall on 2026-12-14 with the machine shared (load average 4-5).
+FAST := not browser and not postgres and not slow
+
+test-fast: venv-test  ## the fast tests (make test runs them all)
+	$(BIN)/pytest -q -m "$(FAST)"
+
+check: lint format-check typecheck test-fast  ## ruff, ruff format --check, mypy, the fast tests
+
 lint: venv-test
 	$(BIN)/ruff check .
+
+format-check: venv-test
+	$(BIN)/ruff format --check .
+
+format: venv-test  ## ruff format (line length 100; the excluded files are in pyproject.toml)
+	$(BIN)/ruff format .
+
+# mypy with the pydantic plugin on pyproject's [tool.mypy] files: server/sim, control, stream,
+# assist, learners, analysis, and the clean modules of server/ and server/storage. Not yet
+# covered (errors with mypy 2.4.1 on 2026-12-14): server/study 38, server/api 34,
+# server/commands.py 19, server/bench 18, server/storage/repo.py and samples.py 12; add each
+# to that list once it is clean.
+typecheck: venv-test
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) .pytest_cache tests/artifacts

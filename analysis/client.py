@@ -47,16 +47,23 @@ def flag(trials: pd.DataFrame, crit: ExcludeTrialsIf | None) -> pd.DataFrame:
             continue
         column, op, label = _RULES[name]
         if column == "dropped":
-            value = (trials.get("client_controls_unsent", pd.Series(pd.NA, index=trials.index))
-                     .astype("Float64")
-                     + trials.get("client_controls_dropped", pd.Series(pd.NA, index=trials.index))
-                     .astype("Float64"))
+            value = trials.get(
+                "client_controls_unsent", pd.Series(pd.NA, index=trials.index)
+            ).astype("Float64") + trials.get(
+                "client_controls_dropped", pd.Series(pd.NA, index=trials.index)
+            ).astype("Float64")
         else:
             value = trials.get(column, pd.Series(pd.NA, index=trials.index)).astype("Float64")
         met = (value < threshold) if op == "<" else (value > threshold)
         met = met.fillna(False).astype(bool)
-        why = why.where(~met, why + [f"; {label} {v:g} {op} {threshold:g}" if m else ""
-                                     for v, m in zip(value.fillna(0), met, strict=True)])
+        why = why.where(
+            ~met,
+            why
+            + [
+                f"; {label} {v:g} {op} {threshold:g}" if m else ""
+                for v, m in zip(value.fillna(0), met, strict=True)
+            ],
+        )
         hit |= met
     new = hit & ~trials["excluded"].fillna(False).astype(bool)
     trials["client_excluded"] = new

@@ -67,8 +67,13 @@ PHASE_ORDER = (*PHASES, "calibration")
 class _Samples:
     """Where the samples are; reads subsets or chunks on demand."""
 
-    def iter(self, chunk_rows: int, columns: Sequence[str] | None,
-             trial_ids: Iterable[int] | None, every: int) -> Iterator[pd.DataFrame]:
+    def iter(
+        self,
+        chunk_rows: int,
+        columns: Sequence[str] | None,
+        trial_ids: Iterable[int] | None,
+        every: int,
+    ) -> Iterator[pd.DataFrame]:
         raise NotImplementedError
 
     def count(self) -> int:
@@ -79,16 +84,28 @@ class _DbSamples(_Samples):
     def __init__(self, engine: Engine, study_id: int) -> None:
         self.engine, self.study_id = engine, study_id
 
-    def iter(self, chunk_rows, columns, trial_ids, every):  # noqa: ANN001, ANN202
+    def iter(self, chunk_rows, columns, trial_ids, every):
         with self.engine.connect() as conn:
-            yield from ex.sample_chunks(conn, self.study_id, chunk_rows=chunk_rows,
-                                        columns=columns, trial_ids=trial_ids, every=every)
+            yield from ex.sample_chunks(
+                conn,
+                self.study_id,
+                chunk_rows=chunk_rows,
+                columns=columns,
+                trial_ids=trial_ids,
+                every=every,
+            )
 
     def count(self) -> int:
         with self.engine.connect() as conn:
-            return int(conn.execute(text(
-                "SELECT COUNT(*) FROM samples WHERE trial_id IN "
-                "(SELECT id FROM trials WHERE study_id = :sid)"), {"sid": self.study_id}).scalar())
+            return int(
+                conn.execute(
+                    text(
+                        "SELECT COUNT(*) FROM samples WHERE trial_id IN "
+                        "(SELECT id FROM trials WHERE study_id = :sid)"
+                    ),
+                    {"sid": self.study_id},
+                ).scalar_one()
+            )
 
 
 class _FileSamples(_Samples):
@@ -98,9 +115,12 @@ class _FileSamples(_Samples):
         if not self.parquet.exists() and not self.csv.exists():
             raise FileNotFoundError(f"{folder}: no samples.parquet or samples.csv")
 
-    def iter(self, chunk_rows, columns, trial_ids, every):  # noqa: ANN001, ANN202
-        cols = list(SAMPLE_COLUMNS) if columns is None else \
-            ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+    def iter(self, chunk_rows, columns, trial_ids, every):
+        cols = (
+            list(SAMPLE_COLUMNS)
+            if columns is None
+            else ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+        )
         unknown = set(cols) - set(SAMPLE_COLUMNS)
         if unknown:
             raise ValueError(f"unknown sample columns {sorted(unknown)}")
@@ -141,7 +161,8 @@ class StudyData:
     source: str
     _samples: _Samples = field(repr=False)
     decisions: pd.DataFrame = field(
-        default_factory=lambda: ex.coerce(pd.DataFrame(), ex.DECISION_TYPES))
+        default_factory=lambda: ex.coerce(pd.DataFrame(), ex.DECISION_TYPES)
+    )
 
     @property
     def task(self) -> str:
@@ -153,19 +174,30 @@ class StudyData:
         present = set(self.participants["condition"].dropna().astype(str))
         return [c for c in self.participants["condition"].cat.categories if c in present]
 
-    def iter_samples(self, chunk_rows: int = 200_000, columns: Sequence[str] | None = None,
-                     trial_ids: Iterable[int] | None = None, every: int = 1
-                     ) -> Iterator[pd.DataFrame]:
+    def iter_samples(
+        self,
+        chunk_rows: int = 200_000,
+        columns: Sequence[str] | None = None,
+        trial_ids: Iterable[int] | None = None,
+        every: int = 1,
+    ) -> Iterator[pd.DataFrame]:
         """Samples in chunks of at most `chunk_rows` rows, in (trial_id, tick) order."""
         return self._samples.iter(chunk_rows, columns, trial_ids, every)
 
-    def load_samples(self, columns: Sequence[str] | None = None,
-                     trial_ids: Iterable[int] | None = None, every: int = 1) -> pd.DataFrame:
+    def load_samples(
+        self,
+        columns: Sequence[str] | None = None,
+        trial_ids: Iterable[int] | None = None,
+        every: int = 1,
+    ) -> pd.DataFrame:
         """A subset of the samples in memory (trial_id and tick are always included)."""
         chunks = list(self.iter_samples(500_000, columns, trial_ids, every))
         if not chunks:
-            cols = list(SAMPLE_COLUMNS) if columns is None else \
-                ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+            cols = (
+                list(SAMPLE_COLUMNS)
+                if columns is None
+                else ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+            )
             return ex.coerce(pd.DataFrame(columns=cols), {c: ex.SAMPLE_TYPES[c] for c in cols})
         return pd.concat(chunks, ignore_index=True)
 
@@ -188,20 +220,31 @@ def included_mask(trials: pd.DataFrame) -> pd.Series:
     """`included`: completed, neither the trial nor its participant excluded, and the last
     attempt at its protocol position."""
     last = trials.groupby(["participant_id", "seq"])["attempt"].transform("max")
-    return ((trials["status"] == "completed").fillna(False)
-            & ~trials["excluded"] & ~trials["participant_excluded"]
-            & (trials["attempt"] == last).fillna(False)).astype(bool)
+    return (
+        (trials["status"] == "completed").fillna(False)
+        & ~trials["excluded"]
+        & ~trials["participant_excluded"]
+        & (trials["attempt"] == last).fillna(False)
+    ).astype(bool)
 
 
 def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:
     extra = sorted(set(s.dropna().astype(str)) - set(order))
-    return pd.Categorical(s.astype("object").where(s.notna(), None),
-                          categories=[*order, *extra], ordered=True)
+    return pd.Categorical(
+        s.astype("object").where(s.notna(), None), categories=[*order, *extra], ordered=True
+    )
 
 
-def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFrame,
-            answers: pd.DataFrame, events: pd.DataFrame, source: str,
-            samples: _Samples, decisions: pd.DataFrame | None = None) -> StudyData:
+def _finish(
+    study: dict[str, Any],
+    participants: pd.DataFrame,
+    trials: pd.DataFrame,
+    answers: pd.DataFrame,
+    events: pd.DataFrame,
+    source: str,
+    samples: _Samples,
+    decisions: pd.DataFrame | None = None,
+) -> StudyData:
     proto_conditions = list((study.get("protocol") or {}).get("conditions") or [])
     order = [c for c in CONDITION_ORDER if c in proto_conditions or not proto_conditions]
     order += [c for c in proto_conditions if c not in order]
@@ -213,24 +256,34 @@ def _finish(study: dict[str, Any], participants: pd.DataFrame, trials: pd.DataFr
     trials["phase"] = _categorical(trials["phase"], PHASE_ORDER)
     trials["assistance"] = _categorical(trials["assistance"], ASSISTANCE)
     trials["condition"] = _categorical(trials["participant_id"].map(info["condition"]), order)
-    trials["participant_excluded"] = trials["participant_id"].map(info["excluded"]).astype(
-        "boolean").fillna(False)
+    trials["participant_excluded"] = (
+        trials["participant_id"].map(info["excluded"]).astype("boolean").fillna(False)
+    )
     trials["excluded"] = trials["excluded"].fillna(False)
     # the protocol's exclusions by client conditions count as exclusions (analysis/client.py)
-    trials = client.flag(trials, client.criteria((study.get("protocol") or {})
-                                                 .get("exclude_trials_if")))
+    trials = client.flag(
+        trials, client.criteria((study.get("protocol") or {}).get("exclude_trials_if"))
+    )
     trials["included"] = included_mask(trials)
     answers = answers.copy()
     answers["condition"] = _categorical(answers["participant_id"].map(info["condition"]), order)
-    answers["participant_excluded"] = answers["participant_id"].map(info["excluded"]).astype(
-        "boolean").fillna(False)
+    answers["participant_excluded"] = (
+        answers["participant_id"].map(info["excluded"]).astype("boolean").fillna(False)
+    )
     # NASA-TLX items: the subscales and the raw TLX score per participant
     participants = questionnaires.add_tlx(participants, answers, study.get("protocol"))
     if decisions is None:
         decisions = ex.coerce(pd.DataFrame(), ex.DECISION_TYPES)
-    return StudyData(study, participants.reset_index(drop=True), trials.reset_index(drop=True),
-                     answers.reset_index(drop=True), events.reset_index(drop=True), source,
-                     samples, decisions.reset_index(drop=True))
+    return StudyData(
+        study,
+        participants.reset_index(drop=True),
+        trials.reset_index(drop=True),
+        answers.reset_index(drop=True),
+        events.reset_index(drop=True),
+        source,
+        samples,
+        decisions.reset_index(drop=True),
+    )
 
 
 def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
@@ -250,12 +303,22 @@ def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
         participants = ex.participants_frame(conn, study_id)
         trials = ex.trials_frame(conn, study_id)
         answers = ex.answers_frame(conn, study_id)
-        events = pd.concat(list(ex._events_chunks(conn, study_id, 100_000)) or
-                           [ex.coerce(pd.DataFrame(), ex.EVENT_TYPES)], ignore_index=True)
+        events = pd.concat(
+            list(ex._events_chunks(conn, study_id, 100_000))
+            or [ex.coerce(pd.DataFrame(), ex.EVENT_TYPES)],
+            ignore_index=True,
+        )
         decisions = pd.concat(list(ex.decision_chunks(conn, study_id)), ignore_index=True)
-    return _finish(study, participants, trials, answers, events,
-                   engine.url.render_as_string(hide_password=True), _DbSamples(engine, study_id),
-                   decisions)
+    return _finish(
+        study,
+        participants,
+        trials,
+        answers,
+        events,
+        engine.url.render_as_string(hide_password=True),
+        _DbSamples(engine, study_id),
+        decisions,
+    )
 
 
 def _read_table(folder: Path, name: str, types: dict[str, str]) -> pd.DataFrame:
@@ -274,12 +337,16 @@ def _load_folder(folder: Path) -> StudyData:
     if not manifest_path.exists():
         raise FileNotFoundError(f"{folder}: not an export folder (no manifest.json)")
     manifest = json.loads(manifest_path.read_text())
-    return _finish(manifest["study"],
-                   _read_table(folder, "participants", ex.PARTICIPANT_TYPES),
-                   _read_table(folder, "trials", ex.TRIAL_TYPES),
-                   _read_table(folder, "answers", ex.ANSWER_TYPES),
-                   _read_table(folder, "events", ex.EVENT_TYPES),
-                   str(folder), _FileSamples(folder), _read_decisions(folder))
+    return _finish(
+        manifest["study"],
+        _read_table(folder, "participants", ex.PARTICIPANT_TYPES),
+        _read_table(folder, "trials", ex.TRIAL_TYPES),
+        _read_table(folder, "answers", ex.ANSWER_TYPES),
+        _read_table(folder, "events", ex.EVENT_TYPES),
+        str(folder),
+        _FileSamples(folder),
+        _read_decisions(folder),
+    )
 
 
 def _read_decisions(folder: Path) -> pd.DataFrame | None:

@@ -71,8 +71,10 @@ EVALUATIONS: dict[str, tuple[str, ...]] = {
 }
 EVALUATION_LABEL = {"evaluation": "in-distribution", "evaluation_ood": "out-of-distribution"}
 # Time metrics that an unfinished trial lacks; they count at the trial's time limit (module doc).
-PENALISED_METRICS: dict[str, str] = {"lap_time_s": "lap not finished",
-                                     "parking_time_s": "not parked"}
+PENALISED_METRICS: dict[str, str] = {
+    "lap_time_s": "lap not finished",
+    "parking_time_s": "not parked",
+}
 
 
 def metrics_for(task: str) -> tuple[str, ...]:
@@ -89,8 +91,9 @@ def time_limit_s(data: StudyData) -> float:
     return float(limit) if limit is not None else float(TrialSettings().time_limit_s)
 
 
-def penalised_values(trials: pd.DataFrame, metrics: list[str], limit: float
-                     ) -> tuple[pd.DataFrame, pd.DataFrame]:
+def penalised_values(
+    trials: pd.DataFrame, metrics: list[str], limit: float
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(metric values as float64 with the time metric of every included unfinished trial set to
     `limit`, the boolean frame of the cells so penalised); same index as `trials`."""
     values = trials[metrics].astype("float64")
@@ -106,24 +109,41 @@ def penalised_values(trials: pd.DataFrame, metrics: list[str], limit: float
 def penalised_trials(data: StudyData) -> pd.DataFrame:
     """The included trials of the baseline and evaluation phases counted at the time limit:
     trial_id, participant_id, condition, phase, metric (one row per trial and metric)."""
-    metrics = [m for m in metrics_for(data.task)
-               if m in PENALISED_METRICS and m in data.trials.columns]
-    trials = data.trials[data.trials["phase"].isin(
-        ["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])]
+    metrics = [
+        m for m in metrics_for(data.task) if m in PENALISED_METRICS and m in data.trials.columns
+    ]
+    trials = data.trials[
+        data.trials["phase"].isin(["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])
+    ]
     _, penalised = penalised_values(trials, metrics, time_limit_s(data))
-    rows = [trials.loc[penalised[m], ["trial_id", "participant_id", "condition", "phase"]]
-            .assign(metric=m) for m in metrics]
+    rows = [
+        trials.loc[penalised[m], ["trial_id", "participant_id", "condition", "phase"]].assign(
+            metric=m
+        )
+        for m in metrics
+    ]
     cols = ["trial_id", "participant_id", "condition", "phase", "metric"]
     return pd.concat(rows, ignore_index=True)[cols] if rows else pd.DataFrame(columns=cols)
 
 
-def _per_participant_means(trials: pd.DataFrame, values: pd.DataFrame, penalised: pd.DataFrame,
-                           phase: str, metrics: list[str]) -> pd.DataFrame:
+def _per_participant_means(
+    trials: pd.DataFrame,
+    values: pd.DataFrame,
+    penalised: pd.DataFrame,
+    phase: str,
+    metrics: list[str],
+) -> pd.DataFrame:
     sel = (trials["phase"] == phase) & trials["included"]
     who = trials.loc[sel, "participant_id"]
     v, pen = values.loc[sel, metrics], penalised.loc[sel, metrics].astype(int)
-    return pd.concat({"mean": v.groupby(who).mean(), "n": v.groupby(who).count(),
-                      "penalised": pen.groupby(who).sum()}, axis=1)
+    return pd.concat(
+        {
+            "mean": v.groupby(who).mean(),
+            "n": v.groupby(who).count(),
+            "penalised": pen.groupby(who).sum(),
+        },
+        axis=1,
+    )
 
 
 def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
@@ -153,10 +173,10 @@ def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFra
             df = pd.DataFrame(index=people.index)
             df["baseline_mean"] = base["mean"][m] if len(base) else np.nan
             df["evaluation_mean"] = evm["mean"][m] if len(evm) else np.nan
-            df["n_baseline"] = (base["n"][m] if len(base) else 0)
-            df["n_evaluation"] = (evm["n"][m] if len(evm) else 0)
-            df["n_penalised_baseline"] = (base["penalised"][m] if len(base) else 0)
-            df["n_penalised_evaluation"] = (evm["penalised"][m] if len(evm) else 0)
+            df["n_baseline"] = base["n"][m] if len(base) else 0
+            df["n_evaluation"] = evm["n"][m] if len(evm) else 0
+            df["n_penalised_baseline"] = base["penalised"][m] if len(base) else 0
+            df["n_penalised_evaluation"] = evm["penalised"][m] if len(evm) else 0
             df["gain"] = sign * (df["baseline_mean"] - df["evaluation_mean"])
             df["metric"], df["evaluation"] = m, ev
             frames.append(df)
@@ -164,19 +184,38 @@ def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFra
     counts = ["n_baseline", "n_evaluation", "n_penalised_baseline", "n_penalised_evaluation"]
     out[counts] = out[counts].fillna(0).astype(int)
     out["n_penalised"] = out["n_penalised_baseline"] + out["n_penalised_evaluation"]
-    cols = ["participant_id", "condition", "excluded", "metric", "evaluation", "baseline_mean",
-            "evaluation_mean", "n_baseline", "n_evaluation", "n_penalised_baseline",
-            "n_penalised_evaluation", "n_penalised", "gain"]
-    return out[cols].sort_values(["evaluation", "metric", "participant_id"],
-                                 kind="stable").reset_index(drop=True)
+    cols = [
+        "participant_id",
+        "condition",
+        "excluded",
+        "metric",
+        "evaluation",
+        "baseline_mean",
+        "evaluation_mean",
+        "n_baseline",
+        "n_evaluation",
+        "n_penalised_baseline",
+        "n_penalised_evaluation",
+        "n_penalised",
+        "gain",
+    ]
+    return (
+        out[cols]
+        .sort_values(["evaluation", "metric", "participant_id"], kind="stable")
+        .reset_index(drop=True)
+    )
 
 
 def safety(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
     """One row per participant: practice_collisions (sum over included practice trials),
     n_practice, condition, excluded."""
     trials = data.trials
-    ok = trials["included"] | (keep_excluded & trials["participant_excluded"]
-                               & ~trials["excluded"] & (trials["status"] == "completed"))
+    ok = trials["included"] | (
+        keep_excluded
+        & trials["participant_excluded"]
+        & ~trials["excluded"]
+        & (trials["status"] == "completed")
+    )
     sel = trials[(trials["phase"] == "practice") & ok]
     people = data.participants.set_index("participant_id")[["condition", "excluded"]]
     if not keep_excluded:
@@ -187,8 +226,9 @@ def safety(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
     out = people.copy()
     out["practice_collisions"] = total
     out["n_practice"] = n.reindex(out.index).fillna(0).astype(int)
-    return out.reset_index()[["participant_id", "condition", "excluded", "practice_collisions",
-                              "n_practice"]]
+    return out.reset_index()[
+        ["participant_id", "condition", "excluded", "practice_collisions", "n_practice"]
+    ]
 
 
 def summary(values: pd.DataFrame, value: str, by: list[str]) -> pd.DataFrame:
@@ -220,15 +260,29 @@ def analyse(data: StudyData, *, holm_correction: bool = True) -> Results:
     saf = safety(data)
     conds = data.conditions
     incl = gains[~gains["excluded"].astype(bool)]
-    tests = pairwise_welch(incl.rename(columns={"gain": "value"}), groups=conds,
-                           holm_correction=holm_correction, by=["evaluation"])
-    s = saf[~saf["excluded"].astype(bool)].assign(metric="practice_collisions",
-                                                   evaluation="practice")
-    safety_tests = pairwise_welch(s.rename(columns={"practice_collisions": "value"}),
-                                  groups=conds, holm_correction=holm_correction,
-                                  by=["evaluation"])
+    tests = pairwise_welch(
+        incl.rename(columns={"gain": "value"}),
+        groups=conds,
+        holm_correction=holm_correction,
+        by=["evaluation"],
+    )
+    s = saf[~saf["excluded"].astype(bool)].assign(
+        metric="practice_collisions", evaluation="practice"
+    )
+    safety_tests = pairwise_welch(
+        s.rename(columns={"practice_collisions": "value"}),
+        groups=conds,
+        holm_correction=holm_correction,
+        by=["evaluation"],
+    )
     tests = pd.concat([tests, safety_tests], ignore_index=True)
-    tests.insert(0, "quantity", np.where(tests["metric"] == "practice_collisions",
-                                         "safety", "learning gain"))
-    return Results(gains, saf, summary(gains, "gain", ["evaluation", "metric", "condition"]),
-                   summary(saf, "practice_collisions", ["condition"]), tests)
+    tests.insert(
+        0, "quantity", np.where(tests["metric"] == "practice_collisions", "safety", "learning gain")
+    )
+    return Results(
+        gains,
+        saf,
+        summary(gains, "gain", ["evaluation", "metric", "condition"]),
+        summary(saf, "practice_collisions", ["condition"]),
+        tests,
+    )

@@ -32,8 +32,9 @@ N_GRID = (5, 10, 15, 20, 30, 40, 60, 80, 100, 150, 200, 300)
 SIMS = 400
 
 
-def _power(a: np.ndarray, b: np.ndarray, n: int, sims: int, level: float,
-           rng: np.random.Generator) -> float:
+def _power(
+    a: np.ndarray, b: np.ndarray, n: int, sims: int, level: float, rng: np.random.Generator
+) -> float:
     """Share of `sims` bootstrap studies with n per condition where Welch's p < level."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     hits = 0
@@ -43,9 +44,15 @@ def _power(a: np.ndarray, b: np.ndarray, n: int, sims: int, level: float,
     return hits / sims
 
 
-def n_for_power(a: np.ndarray, b: np.ndarray, rng: np.random.Generator,
-                n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS, power: float = POWER,
-                level: float = LEVEL) -> tuple[float, dict[int, float]]:
+def n_for_power(
+    a: np.ndarray,
+    b: np.ndarray,
+    rng: np.random.Generator,
+    n_grid: tuple[int, ...] = N_GRID,
+    sims: int = SIMS,
+    power: float = POWER,
+    level: float = LEVEL,
+) -> tuple[float, dict[int, float]]:
     """(smallest n per condition with power >= `power`, NaN if the grid's largest does not
     reach it; power at each grid n). Between the first grid n that reaches the power and the one
     before it, n is refined by bisection (power grows with n)."""
@@ -69,17 +76,23 @@ def _values(data: StudyData) -> pd.DataFrame:
     limit; included participants only)."""
     g = learning_gains(data, keep_excluded=False)
     g = g[["participant_id", "condition", "metric", "evaluation", "gain", "n_penalised"]].rename(
-        columns={"gain": "value"})
+        columns={"gain": "value"}
+    )
     s = safety(data, keep_excluded=False)
-    s = s.assign(metric="practice_collisions", evaluation="practice",
-                 value=s["practice_collisions"], n_penalised=0)[g.columns]
+    s = s.assign(
+        metric="practice_collisions",
+        evaluation="practice",
+        value=s["practice_collisions"],
+        n_penalised=0,
+    )[g.columns]
     out = pd.concat([g, s], ignore_index=True)
     out["value"] = out["value"].astype("float64")
     return out[np.isfinite(out["value"])]
 
 
-def power_table(data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS,
-                seed: int = 0) -> pd.DataFrame:
+def power_table(
+    data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = SIMS, seed: int = 0
+) -> pd.DataFrame:
     """One row per (metric, evaluation, condition pair a < b in the protocol's order):
     n_a, n_b, n_penalised_a, n_penalised_b (trials counted at the time limit), mean_a, mean_b,
     hedges_g, p_observed, n_for_80 (NaN: not within the grid) and power_n<N> for every grid N."""
@@ -90,22 +103,38 @@ def power_table(data: StudyData, n_grid: tuple[int, ...] = N_GRID, sims: int = S
     rows = []
     for (metric, ev), grp in vals.groupby(["metric", "evaluation"], sort=False):
         by = {c: grp.loc[grp["condition"].astype(str) == c, "value"].to_numpy() for c in conds}
-        pen = {c: int(grp.loc[grp["condition"].astype(str) == c, "n_penalised"].sum())
-               for c in conds}
+        pen = {
+            c: int(grp.loc[grp["condition"].astype(str) == c, "n_penalised"].sum()) for c in conds
+        }
         for i, ca in enumerate(conds):
-            for cb in conds[i + 1:]:
+            for cb in conds[i + 1 :]:
                 a, b = by[ca], by[cb]
-                row: dict[str, object] = {"metric": metric, "evaluation": ev, "a": ca, "b": cb,
-                                          "n_a": len(a), "n_b": len(b),
-                                          "n_penalised_a": pen[ca], "n_penalised_b": pen[cb]}
+                row: dict[str, object] = {
+                    "metric": metric,
+                    "evaluation": ev,
+                    "a": ca,
+                    "b": cb,
+                    "n_a": len(a),
+                    "n_b": len(b),
+                    "n_penalised_a": pen[ca],
+                    "n_penalised_b": pen[cb],
+                }
                 if len(a) < 2 or len(b) < 2:
                     rows.append({**row, "n_for_80": float("nan")})
                     continue
                 obs = welch_ttest(a, b)
                 n, at = n_for_power(a, b, rng, n_grid, sims)
-                rows.append({**row, "mean_a": obs.mean_a, "mean_b": obs.mean_b,
-                             "hedges_g": obs.hedges_g, "p_observed": obs.p, "n_for_80": n,
-                             **{f"power_n{k}": v for k, v in at.items()}})
+                rows.append(
+                    {
+                        **row,
+                        "mean_a": obs.mean_a,
+                        "mean_b": obs.mean_b,
+                        "hedges_g": obs.hedges_g,
+                        "p_observed": obs.p,
+                        "n_for_80": n,
+                        **{f"power_n{k}": v for k, v in at.items()},
+                    }
+                )
     return pd.DataFrame(rows)
 
 
@@ -131,17 +160,37 @@ def main(study_id: int, out: Path | None = None, sims: int = SIMS) -> pd.DataFra
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "power.csv", index=False)
     enough = (table["n_a"] >= 2) & (table["n_b"] >= 2)
-    table = table.assign(n_per_condition=[
-        "-" if not ok else f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
-        for v, ok in zip(table["n_for_80"], enough, strict=True)])
-    cols = ["metric", "evaluation", "a", "b", "n_a", "n_b", "n_penalised_a", "n_penalised_b",
-            "mean_a", "mean_b", "hedges_g", "p_observed", "n_per_condition"]
+    table = table.assign(
+        n_per_condition=[
+            "-" if not ok else f">{N_GRID[-1]}" if math.isnan(v) else str(int(v))
+            for v, ok in zip(table["n_for_80"], enough, strict=True)
+        ]
+    )
+    cols = [
+        "metric",
+        "evaluation",
+        "a",
+        "b",
+        "n_a",
+        "n_b",
+        "n_penalised_a",
+        "n_penalised_b",
+        "mean_a",
+        "mean_b",
+        "hedges_g",
+        "p_observed",
+        "n_per_condition",
+    ]
     cols = [c for c in cols if c in table.columns]
     widths = {c: max(len(c), *(len(_fmt(v)) for v in table[c])) for c in cols}
-    print(f"Participants per condition for {POWER:.0%} power (Welch, alpha = {LEVEL}), "
-          f"{sims} bootstrap resamples per n; study {study_id}")
-    print(f"Unfinished laps / failed parking attempts count at the time limit, "
-          f"{time_limit_s(data):g} s (n_penalised_a, n_penalised_b: trials so counted)")
+    print(
+        f"Participants per condition for {POWER:.0%} power (Welch, alpha = {LEVEL}), "
+        f"{sims} bootstrap resamples per n; study {study_id}"
+    )
+    print(
+        f"Unfinished laps / failed parking attempts count at the time limit, "
+        f"{time_limit_s(data):g} s (n_penalised_a, n_penalised_b: trials so counted)"
+    )
     print("  ".join(c.ljust(widths[c]) for c in cols))
     for _, r in table.iterrows():
         print("  ".join(_fmt(r[c]).ljust(widths[c]) for c in cols))

@@ -18,8 +18,12 @@ def psn_trials(data: StudyData) -> pd.DataFrame:
     """The PSN practice trials whose data count (neither they nor their participant excluded;
     interrupted attempts included: PSN acted in them too)."""
     t = data.trials
-    return t[(t["assistance"] == "psn") & (t["phase"] == "practice") & ~t["excluded"]
-             & ~t["participant_excluded"]]
+    return t[
+        (t["assistance"] == "psn")
+        & (t["phase"] == "practice")
+        & ~t["excluded"]
+        & ~t["participant_excluded"]
+    ]
 
 
 def psn_decisions(data: StudyData) -> pd.DataFrame:
@@ -57,17 +61,21 @@ def summary_html(data: StudyData, decisions: pd.DataFrame, counts: pd.DataFrame)
         return f"<p>{NO_DECISIONS}: this study has no PSN practice trial.</p>"
     n_trials = len(trials)
     if decisions.empty:
-        return (f"<p>{NO_DECISIONS} for the {n_trials} PSN practice trial(s) (recorded by a "
-                "server without the decisions table, or PSN never searched): the chosen-"
-                "candidate histogram cannot be computed. \u03b1\u2032 and \u03c6<sub>zpd</sub> "
-                "below come from the logged samples.</p>")
+        return (
+            f"<p>{NO_DECISIONS} for the {n_trials} PSN practice trial(s) (recorded by a "
+            "server without the decisions table, or PSN never searched): the chosen-"
+            "candidate histogram cannot be computed. \u03b1\u2032 and \u03c6<sub>zpd</sub> "
+            "below come from the logged samples.</p>"
+        )
     searches = decisions.drop_duplicates(["trial_id", "tick"])
     per_trial = searches.groupby("trial_id").size()
     top = counts.sort_values("decisions", ascending=False).iloc[0]
-    return (f"<p>PSN made {len(searches)} beam searches over {per_trial.size} of the "
-            f"{n_trials} PSN practice trial(s) (median {per_trial.median():.0f} per trial, "
-            f"{decisions.groupby(['trial_id', 'tick']).size().median():.0f} candidates each). "
-            f"The most chosen candidate was {int(top['candidate'])} "
-            f"({top['share']:.0%} of the searches); the mean \u03b1\u2032 at a search was "
-            f"{searches['alpha'].mean():.2f}. Candidates are named by their id where the "
-            f"policy gives one (racing: the expert lap; parking: the approach cell).</p>")
+    return (
+        f"<p>PSN made {len(searches)} beam searches over {per_trial.size} of the "
+        f"{n_trials} PSN practice trial(s) (median {per_trial.median():.0f} per trial, "
+        f"{decisions.groupby(['trial_id', 'tick']).size().median():.0f} candidates each). "
+        f"The most chosen candidate was {int(top['candidate'])} "
+        f"({top['share']:.0%} of the searches); the mean \u03b1\u2032 at a search was "
+        f"{searches['alpha'].mean():.2f}. Candidates are named by their id where the "
+        f"policy gives one (racing: the expert lap; parking: the approach cell).</p>"
+    )

@@ -18,8 +18,11 @@ from server.study.instruments import tlx_ids
 
 def tlx_items(protocol: dict[str, Any] | None) -> list[str]:
     """The ids of the protocol's NASA-TLX items, in questionnaire order."""
-    return [str(i["id"]) for i in (protocol or {}).get("questionnaire") or []
-            if isinstance(i, dict) and i.get("type") == "nasa_tlx"]
+    return [
+        str(i["id"])
+        for i in (protocol or {}).get("questionnaire") or []
+        if isinstance(i, dict) and i.get("type") == "nasa_tlx"
+    ]
 
 
 def tlx_scores(answers: pd.DataFrame, item_ids: list[str]) -> pd.DataFrame:
@@ -28,16 +31,18 @@ def tlx_scores(answers: pd.DataFrame, item_ids: list[str]) -> pd.DataFrame:
     for item_id in item_ids:
         ids = tlx_ids(item_id)
         sub = answers[answers["item_id"].isin(ids)]
-        wide = sub.pivot_table(index="participant_id", columns="item_id", values="value_num",
-                               aggfunc="last").reindex(columns=ids)
+        wide = sub.pivot_table(
+            index="participant_id", columns="item_id", values="value_num", aggfunc="last"
+        ).reindex(columns=ids)
         for c in ids:
             cols[c] = wide[c].astype("float64")
         cols[f"{item_id}_raw_tlx"] = wide[ids].mean(axis=1, skipna=False).astype("float64")
     return pd.DataFrame(cols)
 
 
-def add_tlx(participants: pd.DataFrame, answers: pd.DataFrame,
-            protocol: dict[str, Any] | None) -> pd.DataFrame:
+def add_tlx(
+    participants: pd.DataFrame, answers: pd.DataFrame, protocol: dict[str, Any] | None
+) -> pd.DataFrame:
     """`participants` with the NASA-TLX columns joined (NaN for those who did not answer)."""
     items = tlx_items(protocol)
     if not items:

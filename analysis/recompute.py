@@ -76,6 +76,7 @@ def compare(data: StudyData, trial_ids: Iterable[int] | None = None) -> pd.DataF
             sv = stored.at[tid, m] if m in stored.columns else None
             a = np.nan if v is None else float(v)
             b = np.nan if sv is None or sv is pd.NA else float(sv)
-            rows.append({"trial_id": tid, "metric": m, "stored": b, "recomputed": a,
-                         "difference": a - b})
+            rows.append(
+                {"trial_id": tid, "metric": m, "stored": b, "recomputed": a, "difference": a - b}
+            )
     return pd.DataFrame(rows)

@@ -44,8 +44,9 @@ def figure_samples(data: StudyData, max_rows: int = FIGURE_SAMPLE_ROWS) -> pd.Da
     return data.load_samples(columns=["x", "y", "vx", "vy", "phi_zpd"], every=every)
 
 
-def make_figures(data: StudyData, results: Results,
-                 samples: pd.DataFrame | None = None) -> dict[str, Figure]:
+def make_figures(
+    data: StudyData, results: Results, samples: pd.DataFrame | None = None
+) -> dict[str, Figure]:
     """The report's figures, by name."""
     conds = data.conditions
     task = data.task
@@ -53,9 +54,9 @@ def make_figures(data: StudyData, results: Results,
     lines = outline(task)
     figs: dict[str, Figure] = {}
     for ev in EVALUATIONS.get(task, ("evaluation",)) if conds else ():
-        figs[f"gains_{ev}"] = plots.gain_bars(results, conds, evaluation=ev,
-                                              metrics=metrics_for(task),
-                                              with_safety=ev == "evaluation")
+        figs[f"gains_{ev}"] = plots.gain_bars(
+            results, conds, evaluation=ev, metrics=metrics_for(task), with_safety=ev == "evaluation"
+        )
     figs["phi_zpd"] = plots.phi_zpd_map(samples, task, outline=lines)
     if conds:  # a panel per condition that has participants
         figs["trajectories"] = plots.trajectories(samples, data.trials, conds, outline=lines)
@@ -91,8 +92,10 @@ def _table(df: pd.DataFrame, floatfmt: str = "{:.3g}") -> str:
         return html.escape("" if v is None or v is pd.NA else str(v))
 
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
-    body = "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
-                   for row in df.itertuples(index=False))
+    body = "".join(
+        "<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
+        for row in df.itertuples(index=False)
+    )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
@@ -108,36 +111,54 @@ def _n_per_condition(data: StudyData) -> dict[str, tuple[int, int]]:
 def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
     """The methods paragraph: design, n per condition, exclusions, metrics and tests."""
     proto = data.study.get("protocol") or {}
-    phases = ", ".join(f"{ph.get('trials', 1)} {ph.get('name', '?').replace('_', ' ')}"
-                       for ph in proto.get("phases", []))
+    phases = ", ".join(
+        f"{ph.get('trials', 1)} {ph.get('name', '?').replace('_', ' ')}"
+        for ph in proto.get("phases", [])
+    )
     n = _n_per_condition(data)
     total = sum(v[0] for v in n.values())
     per = "; ".join(f"{plots._label(c)} n = {v[0]}" for c, v in n.items())
     excl_p = data.participants[data.participants["excluded"]]
     excl_t = data.trials[data.trials["excluded"] & ~data.trials["participant_excluded"]]
-    incomplete = data.trials[(data.trials["status"] != "completed")
-                             & ~data.trials["excluded"] & ~data.trials["participant_excluded"]]
+    incomplete = data.trials[
+        (data.trials["status"] != "completed")
+        & ~data.trials["excluded"]
+        & ~data.trials["participant_excluded"]
+    ]
     reasons = ", ".join(sorted({str(r) for r in excl_p["exclusion_reason"].dropna()})) or "none"
     direction = {True: "baseline \u2212 evaluation", False: "evaluation \u2212 baseline"}
-    metric_text = ", ".join(f"{_lower(METRICS[m].label)} ({direction[METRICS[m].lower_is_better]})"
-                            for m in metrics_for(data.task))
-    split = (" Parking gains are computed separately for the in-distribution and the "
-             "out-of-distribution evaluation trials." if data.task == "parking" else "")
+    metric_text = ", ".join(
+        f"{_lower(METRICS[m].label)} ({direction[METRICS[m].lower_is_better]})"
+        for m in metrics_for(data.task)
+    )
+    split = (
+        " Parking gains are computed separately for the in-distribution and the "
+        "out-of-distribution evaluation trials."
+        if data.task == "parking"
+        else ""
+    )
     timed = [m for m in metrics_for(data.task) if m in PENALISED_METRICS]
     if timed:  # the unfinished-trial rule of analysis.gains, and how often it applied
         pen = penalised_trials(data)
-        by = "; ".join(f"{plots._label(c)} {int((pen['condition'] == c).sum())}"
-                       for c in data.conditions)
+        by = "; ".join(
+            f"{plots._label(c)} {int((pen['condition'] == c).sum())}" for c in data.conditions
+        )
         what = ", ".join(f"{_lower(METRICS[m].label)}: {PENALISED_METRICS[m]}" for m in timed)
-        split += (f" A baseline or evaluation trial that ran to its end unfinished ({what}) "
-                  f"counts at the trial's time limit, {time_limit_s(data):g} s, so that no "
-                  f"participant drops out of the gain: {len(pen)} trial(s) were so penalised "
-                  f"({by}); the summary table gives the count beside each gain.")
+        split += (
+            f" A baseline or evaluation trial that ran to its end unfinished ({what}) "
+            f"counts at the trial's time limit, {time_limit_s(data):g} s, so that no "
+            f"participant drops out of the gain: {len(pen)} trial(s) were so penalised "
+            f"({by}); the summary table gives the count beside each gain."
+        )
     k = len(data.participants["condition"].cat.categories)  # the protocol's conditions
     pairs = {1: "the one pairwise comparison", 3: "the three pairwise comparisons"}.get(
-        k * (k - 1) // 2, f"the {k * (k - 1) // 2} pairwise comparisons")
-    correction = (f"p-values are Holm-corrected within {pairs} of each metric"
-                  if holm_correction else "p-values are uncorrected")
+        k * (k - 1) // 2, f"the {k * (k - 1) // 2} pairwise comparisons"
+    )
+    correction = (
+        f"p-values are Holm-corrected within {pairs} of each metric"
+        if holm_correction
+        else "p-values are uncorrected"
+    )
     if k < 2:
         correction = "with one condition there is no pairwise comparison"
     return (
@@ -156,7 +177,8 @@ def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
         f"Welch's t-tests (unequal variances, Welch\u2013Satterthwaite degrees of freedom); we "
         f"report the difference of means with its 95% confidence interval and Hedges' g "
         f"(pooled SD, small-sample corrected); {correction}. Bars show mean \u00b1 standard "
-        f"error; * p &lt; .05, ** p &lt; .01, *** p &lt; .001.</p>")
+        f"error; * p &lt; .05, ** p &lt; .01, *** p &lt; .001.</p>"
+    )
 
 
 def results_sentences(data: StudyData, results: Results) -> str:
@@ -167,8 +189,11 @@ def results_sentences(data: StudyData, results: Results) -> str:
         p = r["p_holm"] if np.isfinite(r["p_holm"]) else r["p"]
         if not np.isfinite(p) or p >= 0.05:
             continue
-        what = ("practice collisions" if r["metric"] == "practice_collisions"
-                else f"{_lower(METRICS[r['metric']].label)} gain")
+        what = (
+            "practice collisions"
+            if r["metric"] == "practice_collisions"
+            else f"{_lower(METRICS[r['metric']].label)} gain"
+        )
         if r["evaluation"] == "evaluation_ood":
             what += " (out-of-distribution)"
         # say it from the larger group's side: its mean first, a positive difference
@@ -181,10 +206,13 @@ def results_sentences(data: StudyData, results: Results) -> str:
             f"{plots._label(hi)} had {word} {what} than {plots._label(lo)} "
             f"({m_hi:.3g} vs {m_lo:.3g}; difference {k * r['mean_diff']:.3g}, 95% CI "
             f"[{c_lo:.3g}, {c_hi:.3g}], t({r['df']:.1f}) = {k * r['t']:.2f}, "
-            f"p {_fmt_p(p)}, g = {k * r['hedges_g']:.2f}).")
+            f"p {_fmt_p(p)}, g = {k * r['hedges_g']:.2f})."
+        )
     if not out and not np.isfinite(t["p"].astype("float64")).any():
-        return (f"<p>{NOT_COMPUTED} a pairwise test; <i>What could not be computed</i> below "
-                "says why.</p>")
+        return (
+            f"<p>{NOT_COMPUTED} a pairwise test; <i>What could not be computed</i> below "
+            "says why.</p>"
+        )
     if not out:
         return "<p>No pairwise difference reached p &lt; .05.</p>"
     return "<ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in out) + "</ul>"
@@ -192,43 +220,81 @@ def results_sentences(data: StudyData, results: Results) -> str:
 
 def _summary_table(results: Results) -> pd.DataFrame:
     g = results.gain_summary.copy()
-    g["quantity"] = [f"{METRICS[m].label} gain" + (" (OOD)" if e == "evaluation_ood" else "")
-                     for m, e in zip(g["metric"], g["evaluation"], strict=True)]
+    g["quantity"] = [
+        f"{METRICS[m].label} gain" + (" (OOD)" if e == "evaluation_ood" else "")
+        for m, e in zip(g["metric"], g["evaluation"], strict=True)
+    ]
     s = results.safety_summary.assign(quantity="Practice collisions")
     both = pd.concat([g, s], ignore_index=True)
     both["condition"] = both["condition"].map(plots._label)
-    both["mean \u00b1 SE"] = [f"{m:.3g} \u00b1 {e:.2g}" if np.isfinite(e) else f"{m:.3g}"
-                               for m, e in zip(both["mean"], both["se"], strict=True)]
+    both["mean \u00b1 SE"] = [
+        f"{m:.3g} \u00b1 {e:.2g}" if np.isfinite(e) else f"{m:.3g}"
+        for m, e in zip(both["mean"], both["se"], strict=True)
+    ]
     timed = both["metric"].isin(list(PENALISED_METRICS))  # unfinished trials at the time limit
-    both.loc[timed, "mean \u00b1 SE"] += [f" ({int(k)} penalised)"
-                                           for k in both.loc[timed, "n_penalised"]]
-    wide = both.pivot_table(index="quantity", columns="condition", values="mean \u00b1 SE",
-                            aggfunc="first", sort=False)
+    both.loc[timed, "mean \u00b1 SE"] += [
+        f" ({int(k)} penalised)" for k in both.loc[timed, "n_penalised"]
+    ]
+    wide = both.pivot_table(
+        index="quantity", columns="condition", values="mean \u00b1 SE", aggfunc="first", sort=False
+    )
     return wide.reset_index()
 
 
 def _test_table(results: Results) -> pd.DataFrame:
     t = results.tests.copy()
-    t["comparison"] = [f"{plots._label(str(a))} \u2212 {plots._label(str(b))}"
-                       for a, b in zip(t["a"], t["b"], strict=True)]
-    t["95% CI"] = [f"[{lo:.3g}, {hi:.3g}]" if np.isfinite(lo) else ""
-                   for lo, hi in zip(t["ci_low"], t["ci_high"], strict=True)]
+    t["comparison"] = [
+        f"{plots._label(str(a))} \u2212 {plots._label(str(b))}"
+        for a, b in zip(t["a"], t["b"], strict=True)
+    ]
+    t["95% CI"] = [
+        f"[{lo:.3g}, {hi:.3g}]" if np.isfinite(lo) else ""
+        for lo, hi in zip(t["ci_low"], t["ci_high"], strict=True)
+    ]
     t["evaluation"] = t["evaluation"].map(lambda e: EVALUATION_LABEL.get(e, e))
-    return t[["metric", "evaluation", "comparison", "n_a", "n_b", "mean_diff", "95% CI", "t",
-              "df", "p", "p_holm", "hedges_g", "stars"]]
+    return t[
+        [
+            "metric",
+            "evaluation",
+            "comparison",
+            "n_a",
+            "n_b",
+            "mean_diff",
+            "95% CI",
+            "t",
+            "df",
+            "p",
+            "p_holm",
+            "hedges_g",
+            "stars",
+        ]
+    ]
 
 
 def _exclusions(data: StudyData) -> pd.DataFrame:
     p = data.participants[data.participants["excluded"]]
-    rows = [{"what": "participant", "participant_id": int(r.participant_id), "trial_id": "",
-             "condition": plots._label(str(r.condition)), "reason": r.exclusion_reason}
-            for r in p.itertuples()]
+    rows = [
+        {
+            "what": "participant",
+            "participant_id": int(r.participant_id),
+            "trial_id": "",
+            "condition": plots._label(str(r.condition)),
+            "reason": r.exclusion_reason,
+        }
+        for r in p.itertuples()
+    ]
     t = data.trials[data.trials["excluded"] & ~data.trials["participant_excluded"]]
-    rows += [{"what": "trial", "participant_id": int(r.participant_id), "trial_id": int(r.trial_id),
-              "condition": plots._label(str(r.condition)), "reason": r.exclusion_reason}
-             for r in t.itertuples()]
-    return pd.DataFrame(rows, columns=["what", "participant_id", "trial_id", "condition",
-                                       "reason"])
+    rows += [
+        {
+            "what": "trial",
+            "participant_id": int(r.participant_id),
+            "trial_id": int(r.trial_id),
+            "condition": plots._label(str(r.condition)),
+            "reason": r.exclusion_reason,
+        }
+        for r in t.itertuples()
+    ]
+    return pd.DataFrame(rows, columns=["what", "participant_id", "trial_id", "condition", "reason"])
 
 
 def _questionnaire(data: StudyData) -> pd.DataFrame:
@@ -248,8 +314,9 @@ def _labels(conditions: list[str]) -> str:
 def _with_values(results: Results) -> pd.Series:
     """Per condition, the most participants that any gain or the safety total has a value of
     (0: nothing computed for that condition yet)."""
-    n = pd.concat([results.gain_summary[["condition", "n"]],
-                   results.safety_summary[["condition", "n"]]])
+    n = pd.concat(
+        [results.gain_summary[["condition", "n"]], results.safety_summary[["condition", "n"]]]
+    )
     return n.groupby(n["condition"].astype(str))["n"].max()
 
 
@@ -264,70 +331,97 @@ def not_computed(data: StudyData, results: Results) -> list[str]:
         notes.append(
             f"{NOT_COMPUTED} a learning gain, a safety total or a test: no trial counts yet "
             f"({len(data.included_participants())} participant(s), {len(trials)} trial(s) "
-            "recorded; a trial counts once it has completed and is not excluded).")
+            "recorded; a trial counts once it has completed and is not excluded)."
+        )
     else:
         have = _with_values(results).reindex(conds).fillna(0).astype(int)
-        if (none := [c for c in conds if have[c] == 0]):
-            notes.append(f"{NOT_COMPUTED} any result of {_labels(none)}: no participant of "
-                         "that condition has a trial that counts (none yet, or all excluded).")
-        if (one := [c for c in conds if have[c] == 1]):
+        if none := [c for c in conds if have[c] == 0]:
+            notes.append(
+                f"{NOT_COMPUTED} any result of {_labels(none)}: no participant of "
+                "that condition has a trial that counts (none yet, or all excluded)."
+            )
+        if one := [c for c in conds if have[c] == 1]:
             each = " each" if len(one) > 1 else ""
-            notes.append(f"{NOT_COMPUTED} a standard error of {_labels(one)}: one participant"
-                         f"{each} (SE needs at least 2), so the bars show the mean alone.")
+            notes.append(
+                f"{NOT_COMPUTED} a standard error of {_labels(one)}: one participant"
+                f"{each} (SE needs at least 2), so the bars show the mean alone."
+            )
         for (ev, m), g in results.gain_summary.groupby(["evaluation", "metric"], sort=False):
             if g["n"].sum() == 0:
                 split = f" ({EVALUATION_LABEL[ev]})" if data.task == "parking" else ""
-                notes.append(f"{NOT_COMPUTED} the {_lower(METRICS[m].label)} gain{split}: no "
-                             "participant has a baseline and an evaluation trial that count.")
+                notes.append(
+                    f"{NOT_COMPUTED} the {_lower(METRICS[m].label)} gain{split}: no "
+                    "participant has a baseline and an evaluation trial that count."
+                )
         if results.safety_summary["n"].sum() == 0:
             notes.append(f"{NOT_COMPUTED} practice collisions: no practice trial counts.")
-        timed = trials[trials["included"] & trials["phase"].isin(
-            ["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])]
+        timed = trials[
+            trials["included"]
+            & trials["phase"].isin(["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])
+        ]
         for m in metrics_for(data.task):
-            if m in PENALISED_METRICS and len(timed) and (
-                    m not in timed.columns or timed[m].isna().all()):
+            if (
+                m in PENALISED_METRICS
+                and len(timed)
+                and (m not in timed.columns or timed[m].isna().all())
+            ):
                 label = _lower(METRICS[m].label)
                 notes.append(
                     f"{NOT_COMPUTED} a measured {label}: none of the {len(timed)} baseline and "
                     f"evaluation trial(s) that count has one ({PENALISED_METRICS[m]}); each "
                     f"counts at the {time_limit_s(data):g} s time limit, so the {label} gain "
-                    "says nothing yet.")
+                    "says nothing yet."
+                )
         notes += _tests_not_computed(conds, have, results.tests)
     if psn.psn_trials(data).empty:
-        notes.append(f"{NOT_COMPUTED} what PSN did: the study has no PSN practice trial"
-                     + (" yet." if "psn" in conds else "."))
+        notes.append(
+            f"{NOT_COMPUTED} what PSN did: the study has no PSN practice trial"
+            + (" yet." if "psn" in conds else ".")
+        )
     elif psn.psn_decisions(data).empty:
-        notes.append(f"{NOT_COMPUTED} which beam candidate PSN chose: no PSN decisions were "
-                     "recorded.")
+        notes.append(
+            f"{NOT_COMPUTED} which beam candidate PSN chose: no PSN decisions were recorded."
+        )
     return notes
 
 
 def _tests_not_computed(conds: list[str], have: pd.Series, tests: pd.DataFrame) -> list[str]:
     """The Welch tests that the study's data cannot give yet, and why."""
     if len(conds) < 2:
-        return [f"{NOT_COMPUTED} a pairwise comparison: the study has one condition "
-                f"({_labels(conds)}), and Welch's t-test compares two."]
+        return [
+            f"{NOT_COMPUTED} a pairwise comparison: the study has one condition "
+            f"({_labels(conds)}), and Welch's t-test compares two."
+        ]
     p = tests["p"].astype("float64")
     if np.isfinite(p).all() and len(tests):
         return []
     so_far = "; ".join(f"{plots._label(c)} {have[c]}" for c in conds)
     if not np.isfinite(p).any():
-        return [f"{NOT_COMPUTED} a pairwise comparison: Welch's t-test needs at least 2 "
-                f"participants with a value in each of two conditions (so far: {so_far})."]
+        return [
+            f"{NOT_COMPUTED} a pairwise comparison: Welch's t-test needs at least 2 "
+            f"participants with a value in each of two conditions (so far: {so_far})."
+        ]
     missing = tests[~np.isfinite(p)]
     small = missing[(missing["n_a"] < 2) | (missing["n_b"] < 2)]
     notes = []
     if len(small):
-        notes.append(f"{NOT_COMPUTED} {len(small)} of the {len(tests)} Welch's t-tests: each "
-                     "needs at least 2 participants with a value per condition (so far: "
-                     f"{so_far}).")
+        notes.append(
+            f"{NOT_COMPUTED} {len(small)} of the {len(tests)} Welch's t-tests: each "
+            "needs at least 2 participants with a value per condition (so far: "
+            f"{so_far})."
+        )
     flat = missing.drop(small.index)
     if len(flat):
-        what = ", ".join(dict.fromkeys(
-            "practice collisions" if m == "practice_collisions" else _lower(METRICS[m].label)
-            for m in flat["metric"]))
-        notes.append(f"{NOT_COMPUTED} {len(flat)} Welch's t-test(s) ({what}): both "
-                     "conditions' values are all equal (zero variance).")
+        what = ", ".join(
+            dict.fromkeys(
+                "practice collisions" if m == "practice_collisions" else _lower(METRICS[m].label)
+                for m in flat["metric"]
+            )
+        )
+        notes.append(
+            f"{NOT_COMPUTED} {len(flat)} Welch's t-test(s) ({what}): both "
+            "conditions' values are all equal (zero variance)."
+        )
     return notes
 
 
@@ -353,9 +447,14 @@ class ReportOutput:
     not_computed: list[str] = field(default_factory=list)  # not_computed(): the report's gaps
 
 
-def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = True,
-                 samples: pd.DataFrame | None = None,
-                 exclude_trials_if: dict[str, Any] | None = None) -> ReportOutput:
+def build_report(
+    data: StudyData,
+    out: str | Path,
+    *,
+    holm_correction: bool = True,
+    samples: pd.DataFrame | None = None,
+    exclude_trials_if: dict[str, Any] | None = None,
+) -> ReportOutput:
     """Write report.html, the tables as CSV and the figures as PNG into `out`.
     `exclude_trials_if`: criteria on the trials' client conditions (analysis/client.py) in
     place of the protocol's `exclude_trials_if`."""
@@ -370,14 +469,21 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
     decisions = psn.psn_decisions(data)
     chosen = psn.chosen_counts(decisions)
     if not psn.psn_trials(data).empty:  # else the section says there is nothing to show
-        figs["psn"] = plots.psn_behaviour(decisions, chosen, psn.psn_samples(data),
-                                          outline(data.task))
+        figs["psn"] = plots.psn_behaviour(
+            decisions, chosen, psn.psn_samples(data), outline(data.task)
+        )
     t2 = time.perf_counter()
     report = ReportOutput(out / "report.html", not_computed=not_computed(data, results))
-    tables = {"gains": results.gains, "safety": results.safety,
-              "gain_summary": results.gain_summary, "safety_summary": results.safety_summary,
-              "tests": results.tests, "exclusions": _exclusions(data),
-              "questionnaire": _questionnaire(data), "psn_chosen": chosen}
+    tables = {
+        "gains": results.gains,
+        "safety": results.safety,
+        "gain_summary": results.gain_summary,
+        "safety_summary": results.safety_summary,
+        "tests": results.tests,
+        "exclusions": _exclusions(data),
+        "questionnaire": _questionnaire(data),
+        "psn_chosen": chosen,
+    }
     for name, df in tables.items():
         path = out / f"{name}.csv"
         df.to_csv(path, index=False)
@@ -397,8 +503,10 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
         nonlocal fig_no
         if name not in imgs:  # not drawn: not_computed() says why
             return ""
-        s = (f'<figure><img alt="{name}" src="data:image/png;base64,{imgs[name]}">'
-             f"<figcaption><b>Figure {fig_no}.</b> {caption}</figcaption></figure>")
+        s = (
+            f'<figure><img alt="{name}" src="data:image/png;base64,{imgs[name]}">'
+            f"<figcaption><b>Figure {fig_no}.</b> {caption}</figcaption></figure>"
+        )
         fig_no += 1
         return s
 
@@ -408,68 +516,100 @@ def build_report(data: StudyData, out: str | Path, *, holm_correction: bool = Tr
         f"<div class='meta'>Study {study.get('id')} \u00b7 task {task} \u00b7 protocol "
         f"sha256 {str(study.get('protocol_hash', ''))[:12]}\u2026 \u00b7 conditions {conds} "
         f"\u00b7 source {html.escape(data.source)}</div>",
-        "<h2>Methods</h2>", methods_paragraph(data, holm_correction),
-        f"<h2>{title}: results</h2>", results_sentences(data, results),
+        "<h2>Methods</h2>",
+        methods_paragraph(data, holm_correction),
+        f"<h2>{title}: results</h2>",
+        results_sentences(data, results),
     ]
     if report.not_computed:
-        parts += ["<h3>What could not be computed</h3>",
-                  "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.not_computed)
-                  + "</ul>"]
+        parts += [
+            "<h3>What could not be computed</h3>",
+            "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.not_computed) + "</ul>",
+        ]
     lower = ", ".join(_lower(METRICS[m].label) for m in metrics_for(task))
-    parts.append(figure(
-        "gains_evaluation",
-        f"<b>{title} results.</b> Learning gains ({lower}; larger is stronger learning) and "
-        "safety (total collisions during practice; lower is safer) per condition. Bars report "
-        "mean \u00b1 standard error; brackets mark pairs that differ (two-sample Welch's "
-        "t-test" + (", Holm-corrected" if holm_correction else "") + ")."))
+    parts.append(
+        figure(
+            "gains_evaluation",
+            f"<b>{title} results.</b> Learning gains ({lower}; larger is stronger learning) and "
+            "safety (total collisions during practice; lower is safer) per condition. Bars report "
+            "mean \u00b1 standard error; brackets mark pairs that differ (two-sample Welch's "
+            "t-test" + (", Holm-corrected" if holm_correction else "") + ").",
+        )
+    )
     if "gains_evaluation_ood" in imgs:
-        parts.append(figure(
-            "gains_evaluation_ood",
-            "Learning gains on the out-of-distribution evaluation trials (starting angles not "
-            "seen during the baseline trials)."))
-    where = ("across the track" if task == "racing"
-             else "over the approach states near the target spot")
-    parts.append(figure(
-        "phi_zpd",
-        f"(Left) Mean logged \u03c6<sub>zpd</sub> {where}: green is higher predicted "
-        "learnability. (Right) \u03c6<sub>zpd</sub> against speed: learnability depends on "
-        "velocity as well as on place."))
-    parts.append(figure("trajectories",
-                        "Paths driven in the evaluation trials, per condition, over the region "
-                        "driven in the study (grey)."))
-    parts.append(figure("learning_curves",
-                        "Per-trial metrics (mean \u00b1 SE) in protocol order; shading marks "
-                        "the phases."))
-    parts += ["<h3>Per-condition summary (mean \u00b1 SE)</h3>", _table(_summary_table(results)),
-              "<h3>Pairwise Welch's t-tests (difference a \u2212 b)</h3>",
-              _table(_test_table(results)) if len(results.tests)
-              else f"<p>{NOT_COMPUTED} a pairwise test (see above).</p>",
-              "<h3>Exclusions</h3>", _table(tables["exclusions"]) if len(tables["exclusions"])
-              else "<p>None.</p>"]
+        parts.append(
+            figure(
+                "gains_evaluation_ood",
+                "Learning gains on the out-of-distribution evaluation trials (starting angles not "
+                "seen during the baseline trials).",
+            )
+        )
+    where = (
+        "across the track" if task == "racing" else "over the approach states near the target spot"
+    )
+    parts.append(
+        figure(
+            "phi_zpd",
+            f"(Left) Mean logged \u03c6<sub>zpd</sub> {where}: green is higher predicted "
+            "learnability. (Right) \u03c6<sub>zpd</sub> against speed: learnability depends on "
+            "velocity as well as on place.",
+        )
+    )
+    parts.append(
+        figure(
+            "trajectories",
+            "Paths driven in the evaluation trials, per condition, over the region "
+            "driven in the study (grey).",
+        )
+    )
+    parts.append(
+        figure(
+            "learning_curves",
+            "Per-trial metrics (mean \u00b1 SE) in protocol order; shading marks the phases.",
+        )
+    )
+    parts += [
+        "<h3>Per-condition summary (mean \u00b1 SE)</h3>",
+        _table(_summary_table(results)),
+        "<h3>Pairwise Welch's t-tests (difference a \u2212 b)</h3>",
+        _table(_test_table(results))
+        if len(results.tests)
+        else f"<p>{NOT_COMPUTED} a pairwise test (see above).</p>",
+        "<h3>Exclusions</h3>",
+        _table(tables["exclusions"]) if len(tables["exclusions"]) else "<p>None.</p>",
+    ]
     if len(tables["questionnaire"]):
         parts += ["<h3>Questionnaire (numeric items)</h3>", _table(tables["questionnaire"])]
-    parts += ["<h2>What PSN did (practice trials)</h2>",
-              psn.summary_html(data, decisions, chosen)]
+    parts += ["<h2>What PSN did (practice trials)</h2>", psn.summary_html(data, decisions, chosen)]
     if "psn" in imgs:
-        parts.append(figure(
-            "psn", "(Left) How often each candidate of PSN's beam was chosen (Eq. 2: argmax "
-            "of J = w<sub>1</sub> mean \u03c6<sub>zpd</sub> + w<sub>2</sub> R). (Middle) The "
-            "assistance \u03b1\u2032 = \u03b1(1 \u2212 \u03c6<sub>zpd</sub>(s)) applied over "
-            "the PSN practice trials. (Right) \u03c6<sub>zpd</sub> of the states the "
-            "participants visited in them."))
-    parts.append("<p class='meta'>Tables as CSV next to this file: "
-                 + ", ".join(p.name for p in report.csv) + ".</p>")
-    doc = ("<!doctype html><html><head><meta charset='utf-8'><title>"
-           f"{html.escape(str(study.get('name')))} \u2014 report</title><style>{CSS}</style>"
-           "</head><body>" + "\n".join(parts) + "</body></html>")
+        parts.append(
+            figure(
+                "psn",
+                "(Left) How often each candidate of PSN's beam was chosen (Eq. 2: argmax "
+                "of J = w<sub>1</sub> mean \u03c6<sub>zpd</sub> + w<sub>2</sub> R). (Middle) The "
+                "assistance \u03b1\u2032 = \u03b1(1 \u2212 \u03c6<sub>zpd</sub>(s)) applied over "
+                "the PSN practice trials. (Right) \u03c6<sub>zpd</sub> of the states the "
+                "participants visited in them.",
+            )
+        )
+    parts.append(
+        "<p class='meta'>Tables as CSV next to this file: "
+        + ", ".join(p.name for p in report.csv)
+        + ".</p>"
+    )
+    doc = (
+        "<!doctype html><html><head><meta charset='utf-8'><title>"
+        f"{html.escape(str(study.get('name')))} \u2014 report</title><style>{CSS}</style>"
+        "</head><body>" + "\n".join(parts) + "</body></html>"
+    )
     report.html.write_text(doc, encoding="utf-8")
-    report.seconds = {"analyse": t1 - t0, "figures": t2 - t1,
-                      "write": time.perf_counter() - t2}
+    report.seconds = {"analyse": t1 - t0, "figures": t2 - t1, "write": time.perf_counter() - t2}
     return report
 
 
-def main(study_id: int, out: Path | None = None,
-         exclude_trials_if: dict[str, Any] | None = None) -> Path:
+def main(
+    study_id: int, out: Path | None = None, exclude_trials_if: dict[str, Any] | None = None
+) -> Path:
     """Report on study `study_id` of the configured database (server.config)."""
     from server.config import get_settings
 
@@ -477,8 +617,9 @@ def main(study_id: int, out: Path | None = None,
         data = load(get_settings().database_url, study_id=study_id)
     except LookupError as exc:  # one clear line, not a traceback
         raise SystemExit(f"psnlab report: {exc}") from None
-    report = build_report(data, out or Path("reports") / f"study_{study_id}",
-                          exclude_trials_if=exclude_trials_if)
+    report = build_report(
+        data, out or Path("reports") / f"study_{study_id}", exclude_trials_if=exclude_trials_if
+    )
     print(f"wrote {report.html} and {len(report.csv)} CSV tables")
     for note in report.not_computed:
         print(note)

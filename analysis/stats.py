@@ -35,13 +35,19 @@ def _clean(x: Sequence[float] | np.ndarray | pd.Series, name: str) -> np.ndarray
     arr = arr[np.isfinite(arr)]
     if arr.size < 2:
         raise ValueError(
-            f"welch_ttest: group {name} needs at least 2 finite values, has {arr.size}")
+            f"welch_ttest: group {name} needs at least 2 finite values, has {arr.size}"
+        )
     return arr
 
 
-def welch_t_df_p(mean_a: np.ndarray | float, var_a: np.ndarray | float, n_a: np.ndarray | int,
-                 mean_b: np.ndarray | float, var_b: np.ndarray | float, n_b: np.ndarray | int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def welch_t_df_p(
+    mean_a: np.ndarray | float,
+    var_a: np.ndarray | float,
+    n_a: np.ndarray | int,
+    mean_b: np.ndarray | float,
+    var_b: np.ndarray | float,
+    n_b: np.ndarray | int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Welch's t, Welch-Satterthwaite df and two-sided p from group summaries (vectorised; the
     one implementation of the formula, used by welch_ttest and by the power resampling)."""
     qa, qb = np.asarray(var_a, float) / n_a, np.asarray(var_b, float) / n_b
@@ -52,8 +58,9 @@ def welch_t_df_p(mean_a: np.ndarray | float, var_a: np.ndarray | float, n_a: np.
     return t, df, p
 
 
-def welch_ttest(a: Sequence[float] | np.ndarray | pd.Series,
-                b: Sequence[float] | np.ndarray | pd.Series) -> WelchResult:
+def welch_ttest(
+    a: Sequence[float] | np.ndarray | pd.Series, b: Sequence[float] | np.ndarray | pd.Series
+) -> WelchResult:
     """Welch's unequal-variance t-test; NaN/inf values are dropped first.
 
     t = (mean_a - mean_b) / sqrt(v_a/n_a + v_b/n_b), df by Welch-Satterthwaite:
@@ -77,8 +84,9 @@ def welch_ttest(a: Sequence[float] | np.ndarray | pd.Series,
     s_pooled = math.sqrt(((na - 1) * va + (nb - 1) * vb) / m)
     j = math.exp(special.gammaln(m / 2) - special.gammaln((m - 1) / 2)) / math.sqrt(m / 2)
     g = j * diff / s_pooled if s_pooled > 0 else float("nan")
-    return WelchResult(float(t), float(df), p, diff, (diff - half, diff + half), float(g),
-                       na, nb, ma, mb, se)
+    return WelchResult(
+        float(t), float(df), p, diff, (diff - half, diff + half), float(g), na, nb, ma, mb, se
+    )
 
 
 def holm(pvalues: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -102,8 +110,24 @@ def stars(p: float) -> str:
     return "***" if p < 0.001 else "**" if p < 0.01 else "*" if p < 0.05 else "ns"
 
 
-TEST_COLUMNS = ["metric", "a", "b", "n_a", "n_b", "mean_a", "mean_b", "mean_diff", "ci_low",
-                "ci_high", "t", "df", "p", "p_holm", "hedges_g", "stars"]
+TEST_COLUMNS = [
+    "metric",
+    "a",
+    "b",
+    "n_a",
+    "n_b",
+    "mean_a",
+    "mean_b",
+    "mean_diff",
+    "ci_low",
+    "ci_high",
+    "t",
+    "df",
+    "p",
+    "p_holm",
+    "hedges_g",
+    "stars",
+]
 
 
 def pairwise_welch(
@@ -137,21 +161,24 @@ def pairwise_welch(
             row = dict(zip(keys, key, strict=True))
             row.update(a=a, b=b)
             try:
-                r = welch_ttest(cell.loc[cell[group] == a, value],
-                                cell.loc[cell[group] == b, value])
+                r = welch_ttest(
+                    cell.loc[cell[group] == a, value], cell.loc[cell[group] == b, value]
+                )
                 d = asdict(r)
                 d["ci_low"], d["ci_high"] = d.pop("ci95")
                 d.pop("se_diff")
                 row.update(d)
             except ValueError:
-                row.update(n_a=int(cell.loc[cell[group] == a, value].notna().sum()),
-                           n_b=int(cell.loc[cell[group] == b, value].notna().sum()))
+                row.update(
+                    n_a=int(cell.loc[cell[group] == a, value].notna().sum()),
+                    n_b=int(cell.loc[cell[group] == b, value].notna().sum()),
+                )
             family.append(row)
         p = np.array([r.get("p", np.nan) for r in family], dtype=float)
         adj = holm(p)
-        for r, pa in zip(family, adj, strict=True):
-            r["p_holm"] = float(pa) if holm_correction else np.nan
-            r["stars"] = stars(r["p_holm"] if holm_correction else r.get("p", np.nan))
+        for entry, pa in zip(family, adj, strict=True):
+            entry["p_holm"] = float(pa) if holm_correction else np.nan
+            entry["stars"] = stars(entry["p_holm"] if holm_correction else entry.get("p", np.nan))
         rows.extend(family)
     cols = [*by, *TEST_COLUMNS]
     out = pd.DataFrame(rows).reindex(columns=cols)

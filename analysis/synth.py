@@ -21,6 +21,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, func, insert, select
@@ -51,15 +52,35 @@ GAINS_OOD: dict[str, dict[str, float]] = {  # parking, out-of-distribution evalu
     "blended": {"parking_time_s": 0.5, "collisions": 0.0, "success": 0.0},
     "psn": {"parking_time_s": 8.0, "collisions": 1.0, "success": 0.5},
 }
-PRACTICE_COLLISIONS = {"racing": {"none": 4.0, "blended": 1.0, "psn": 2.0},
-                       "parking": {"none": 2.0, "blended": 0.5, "psn": 1.0}}
-LEVEL = {"lap_time_s": 150.0, "dtw": 40.0, "jerk": 5.0, "collisions": 3.0,
-         "parking_time_s": 40.0, "success": 0.5}
-LEVEL_SD = {"lap_time_s": 12.0, "dtw": 5.0, "jerk": 0.8, "collisions": 0.0,
-            "parking_time_s": 6.0, "success": 0.0}
+PRACTICE_COLLISIONS = {
+    "racing": {"none": 4.0, "blended": 1.0, "psn": 2.0},
+    "parking": {"none": 2.0, "blended": 0.5, "psn": 1.0},
+}
+LEVEL = {
+    "lap_time_s": 150.0,
+    "dtw": 40.0,
+    "jerk": 5.0,
+    "collisions": 3.0,
+    "parking_time_s": 40.0,
+    "success": 0.5,
+}
+LEVEL_SD = {
+    "lap_time_s": 12.0,
+    "dtw": 5.0,
+    "jerk": 0.8,
+    "collisions": 0.0,
+    "parking_time_s": 6.0,
+    "success": 0.0,
+}
 TRIAL_SD = {"lap_time_s": 4.0, "dtw": 2.0, "jerk": 0.3, "parking_time_s": 3.0}
-GAIN_SD = {"lap_time_s": 3.0, "dtw": 1.5, "jerk": 0.3, "collisions": 0.5,
-           "parking_time_s": 1.5, "success": 0.1}
+GAIN_SD = {
+    "lap_time_s": 3.0,
+    "dtw": 1.5,
+    "jerk": 0.3,
+    "collisions": 0.5,
+    "parking_time_s": 1.5,
+    "success": 0.1,
+}
 TRACK_LENGTH_M = 1200.0
 T0 = dt.datetime(2026, 3, 2, 9, 0, tzinfo=dt.UTC)
 
@@ -87,13 +108,16 @@ class SynthSpec:
     def resolved(self) -> SynthSpec:
         if self.task not in GAINS:
             raise ValueError(f"task must be one of {sorted(GAINS)}, got {self.task!r}")
-        return SynthSpec(**{**self.__dict__,
-                            "gains": self.gains or GAINS[self.task],
-                            "gains_ood": self.gains_ood or GAINS_OOD,
-                            "practice_collisions": self.practice_collisions
-                            or PRACTICE_COLLISIONS[self.task],
-                            "protocol_path": self.protocol_path
-                            or ROOT / "study_protocols" / f"{self.task}.yaml"})
+        return SynthSpec(
+            **{
+                **self.__dict__,
+                "gains": self.gains or GAINS[self.task],
+                "gains_ood": self.gains_ood or GAINS_OOD,
+                "practice_collisions": self.practice_collisions or PRACTICE_COLLISIONS[self.task],
+                "protocol_path": self.protocol_path
+                or ROOT / "study_protocols" / f"{self.task}.yaml",
+            }
+        )
 
 
 @dataclass
@@ -107,30 +131,47 @@ class SynthResult:
 
 
 def _metrics_for(task: str) -> tuple[str, ...]:
-    return ("lap_time_s", "dtw", "jerk", "collisions") if task == "racing" else \
-        ("parking_time_s", "collisions", "success")
+    return (
+        ("lap_time_s", "dtw", "jerk", "collisions")
+        if task == "racing"
+        else ("parking_time_s", "collisions", "success")
+    )
 
 
 def write_study(engine: Engine, spec: SynthSpec | None = None) -> SynthResult:
     """Generate the study described by `spec` into `engine`'s (migrated) database."""
     spec = (spec or SynthSpec()).resolved()
+    # resolved() fills these in
+    assert spec.protocol_path is not None and spec.gains is not None and spec.gains_ood is not None
     protocol, yaml_text = load_protocol(spec.protocol_path)
     if protocol.task != spec.task:
         raise ValueError(f"protocol {spec.protocol_path} is for {protocol.task}, not {spec.task}")
     rng = np.random.default_rng(spec.seed)
     t = Base.metadata.tables
-    conditions = list(protocol.conditions)
+    conditions: list[str] = list(protocol.conditions)
     metrics = _metrics_for(spec.task)
     with engine.begin() as conn:
-        study_id = conn.execute(insert(t["studies"]).values(
-            name=spec.name or f"{protocol.name} (generated)", task=protocol.task,
-            protocol_yaml=yaml_text, protocol=protocol.model_dump(mode="json"),
-            protocol_hash=protocol_hash(yaml_text), status="closed", seed=spec.seed,
-            created_at=T0)).inserted_primary_key[0]
-        pid0 = conn.execute(select(func.coalesce(func.max(t["participants"].c.id), 0))).scalar()
-        tid0 = conn.execute(select(func.coalesce(func.max(t["trials"].c.id), 0))).scalar()
+        study_key = conn.execute(
+            insert(t["studies"]).values(
+                name=spec.name or f"{protocol.name} (generated)",
+                task=protocol.task,
+                protocol_yaml=yaml_text,
+                protocol=protocol.model_dump(mode="json"),
+                protocol_hash=protocol_hash(yaml_text),
+                status="closed",
+                seed=spec.seed,
+                created_at=T0,
+            )
+        ).inserted_primary_key
+        assert study_key is not None  # a single-row insert
+        study_id = study_key[0]
+        pid0 = conn.execute(select(func.coalesce(func.max(t["participants"].c.id), 0))).scalar_one()
+        tid0 = conn.execute(select(func.coalesce(func.max(t["trials"].c.id), 0))).scalar_one()
     plan = [(ph.name, k, ph.start) for ph in protocol.phases for k in range(ph.trials)]
-    participants, trials, answers, events = [], [], [], []
+    participants: list[dict[str, Any]] = []
+    trials: list[dict[str, Any]] = []
+    answers: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
     result = SynthResult(study_id, 0, 0, 0)
     order = [c for _ in range(spec.n_per_condition) for c in conditions]
     for i, cond in enumerate(order):
@@ -138,47 +179,92 @@ def write_study(engine: Engine, spec: SynthSpec | None = None) -> SynthResult:
         start = T0 + dt.timedelta(minutes=40 * i)
         level = {m: LEVEL[m] + rng.normal(0, LEVEL_SD[m] * spec.noise) for m in metrics}
         gain = {m: spec.gains[cond][m] + rng.normal(0, GAIN_SD[m] * spec.noise) for m in metrics}
-        gain_ood = {m: spec.gains_ood[cond].get(m, 0.0) + rng.normal(0, GAIN_SD[m] * spec.noise)
-                    for m in metrics}
+        gain_ood = {
+            m: spec.gains_ood[cond].get(m, 0.0) + rng.normal(0, GAIN_SD[m] * spec.noise)
+            for m in metrics
+        }
         excluded = spec.exclude_one_participant and i == len(order) - 1
-        participants.append(dict(
-            id=pid, study_id=study_id, code=f"synth-{study_id}-{pid}", condition=cond,
-            assignment_index=i, status="completed", consent_at=start, current_step=len(plan) + 4,
-            excluded=excluded, exclusion_reason="did not follow the instructions" if excluded
-            else None, is_bot=True, completion_code=f"C{pid:05d}", last_seen_at=start,
-            created_at=start, finished_at=start + dt.timedelta(minutes=35)))
+        participants.append(
+            dict(
+                id=pid,
+                study_id=study_id,
+                code=f"synth-{study_id}-{pid}",
+                condition=cond,
+                assignment_index=i,
+                status="completed",
+                consent_at=start,
+                current_step=len(plan) + 4,
+                excluded=excluded,
+                exclusion_reason="did not follow the instructions" if excluded else None,
+                is_bot=True,
+                completion_code=f"C{pid:05d}",
+                last_seen_at=start,
+                created_at=start,
+                finished_at=start + dt.timedelta(minutes=35),
+            )
+        )
         by_phase: dict[str, list[int]] = {}
         for seq, (phase, _k, _variant) in enumerate(plan):
             by_phase.setdefault(phase, []).append(seq)
         for seq, (phase, k, variant) in enumerate(plan):
             tid = tid0 + len(trials) + 1
             assistance = cond if phase == "practice" else "none"
-            values = _trial_metrics(spec, metrics, phase, k, len(by_phase[phase]), level,
-                                    gain, gain_ood, cond, rng)
+            values = _trial_metrics(
+                spec, metrics, phase, k, len(by_phase[phase]), level, gain, gain_ood, cond, rng
+            )
             trial_excluded = spec.exclude_one_trial and phase == "baseline" and k == 0 and i == 0
             if excluded or trial_excluded:  # absurd outliers: only right if they are dropped
-                values = {m: (v * 10 + 100 if isinstance(v, float) else v)
-                          for m, v in values.items()}
+                values = {
+                    m: (v * 10 + 100 if isinstance(v, float) else v) for m, v in values.items()
+                }
             began = start + dt.timedelta(minutes=3 * seq + 5)
-            trials.append(dict(
-                id=tid, participant_id=pid, study_id=study_id, task=spec.task, phase=phase,
-                phase_index=k, seq=seq, attempt=1, assistance=assistance, start_variant=variant,
-                status="completed", started_at=began,
-                ended_at=began + dt.timedelta(seconds=spec.samples_per_trial / spec.hz),
-                excluded=trial_excluded, exclusion_reason="controller disconnected"
-                if trial_excluded else None, end_reason="finished", metrics=values))
+            trials.append(
+                dict(
+                    id=tid,
+                    participant_id=pid,
+                    study_id=study_id,
+                    task=spec.task,
+                    phase=phase,
+                    phase_index=k,
+                    seq=seq,
+                    attempt=1,
+                    assistance=assistance,
+                    start_variant=variant,
+                    status="completed",
+                    started_at=began,
+                    ended_at=began + dt.timedelta(seconds=spec.samples_per_trial / spec.hz),
+                    excluded=trial_excluded,
+                    exclusion_reason="controller disconnected" if trial_excluded else None,
+                    end_reason="finished",
+                    metrics=values,
+                )
+            )
             if trial_excluded:
                 result.excluded_trials.append(tid)
-            events.append(dict(at=began, actor=f"participant:{pid}", action="trial_started",
-                               study_id=study_id, participant_id=pid, trial_id=tid,
-                               payload={"phase": phase, "k": k}))
+            events.append(
+                dict(
+                    at=began,
+                    actor=f"participant:{pid}",
+                    action="trial_started",
+                    study_id=study_id,
+                    participant_id=pid,
+                    trial_id=tid,
+                    payload={"phase": phase, "k": k},
+                )
+            )
         if excluded:
             result.excluded_participants.append(pid)
         for item in protocol.questionnaire:
             num = float(rng.integers(1, item.scale + 1)) if item.type == "likert" else None
-            answers.append(dict(participant_id=pid, item_id=item.id, value_num=num,
-                                value_text=None if num is not None else f"answer of {pid}",
-                                answered_at=start + dt.timedelta(minutes=34)))
+            answers.append(
+                dict(
+                    participant_id=pid,
+                    item_id=item.id,
+                    value_num=num,
+                    value_text=None if num is not None else f"answer of {pid}",
+                    answered_at=start + dt.timedelta(minutes=34),
+                )
+            )
     with engine.begin() as conn:
         conn.execute(insert(t["participants"]), participants)
         conn.execute(insert(t["trials"]), trials)
@@ -210,25 +296,44 @@ def _write_decisions(engine: Engine, spec: SynthSpec, trials: list[dict]) -> int
         for tick in ticks:
             phi, reward = rng.uniform(0, 1, beam), rng.uniform(0, 1, beam)
             j = 0.5 * phi + 0.5 * reward
-            rows.append(dict(trial_id=tr["id"], tick=tick, t=tick / spec.hz,
-                             chosen=int(np.argmax(j)), alpha=float(0.8 * (1 - rng.uniform())),
-                             phi_mean=phi.tolist(), reward=reward.tolist(), j=j.tolist(),
-                             goals=None, ids=list(range(beam))))
+            rows.append(
+                dict(
+                    trial_id=tr["id"],
+                    tick=tick,
+                    t=tick / spec.hz,
+                    chosen=int(np.argmax(j)),
+                    alpha=float(0.8 * (1 - rng.uniform())),
+                    phi_mean=phi.tolist(),
+                    reward=reward.tolist(),
+                    j=j.tolist(),
+                    goals=None,
+                    ids=list(range(beam)),
+                )
+            )
     if rows:
         with engine.begin() as conn:
             conn.execute(insert(Base.metadata.tables["psn_decisions"]), rows)
     return len(rows)
 
 
-def _trial_metrics(spec: SynthSpec, metrics: Sequence[str], phase: str, k: int, n_phase: int,
-                   level: Mapping[str, float], gain: Mapping[str, float],
-                   gain_ood: Mapping[str, float], cond: str,
-                   rng: np.random.Generator) -> dict[str, object]:
+def _trial_metrics(
+    spec: SynthSpec,
+    metrics: Sequence[str],
+    phase: str,
+    k: int,
+    n_phase: int,
+    level: Mapping[str, float],
+    gain: Mapping[str, float],
+    gain_ood: Mapping[str, float],
+    cond: str,
+    rng: np.random.Generator,
+) -> dict[str, object]:
     out: dict[str, object] = {}
     g = {"baseline": None, "evaluation": gain, "evaluation_ood": gain_ood}.get(phase)
     for m in metrics:
         if m == "collisions":
             if phase == "practice":
+                assert spec.practice_collisions is not None  # resolved() fills it in
                 mean = spec.practice_collisions[cond]
             else:
                 mean = level[m] - (g[m] if g is not None else 0.0)
@@ -307,9 +412,13 @@ def _parking_trial(n: int, hz: float, rng: np.random.Generator, skill: float) ->
     sb = 0.5 - 0.5 * np.cos(np.pi * b)
     spot_y = 1.2
     x = np.where(u < 0.55, x0 + (xe - x0) * sa, xe * (1 - sb))
-    y = np.where(u < 0.55, y0 + (ye - y0) * sa,
-                 spot_y + (ye - spot_y) * (1 - sb) ** 2 * (3 - 2 * (1 - sb))
-                 + rng.normal(0, 0.15 * (1 - skill)) * np.sin(np.pi * sb))
+    y = np.where(
+        u < 0.55,
+        y0 + (ye - y0) * sa,
+        spot_y
+        + (ye - spot_y) * (1 - sb) ** 2 * (3 - 2 * (1 - sb))
+        + rng.normal(0, 0.15 * (1 - skill)) * np.sin(np.pi * sb),
+    )
     yaw = np.arctan2(np.gradient(y), np.gradient(x) + 1e-9)
     yaw = np.where(u < 0.55, yaw, yaw + np.pi)  # reversing: the car faces +x
     speed = np.hypot(np.gradient(x), np.gradient(y)) * hz
@@ -318,9 +427,17 @@ def _parking_trial(n: int, hz: float, rng: np.random.Generator, skill: float) ->
     return dict(t=t, x=x, y=y, yaw=yaw, speed=speed, phi=phi)
 
 
-def trial_samples(trial_id: int, task: str, n: int, hz: float, assistance: str,
-                  rng: np.random.Generator, skill: float, psn_alpha: float = 0.8,
-                  collisions: int = 0) -> list[tuple]:
+def trial_samples(
+    trial_id: int,
+    task: str,
+    n: int,
+    hz: float,
+    assistance: str,
+    rng: np.random.Generator,
+    skill: float,
+    psn_alpha: float = 0.8,
+    collisions: int = 0,
+) -> list[tuple]:
     """Rows in SAMPLE_COLUMNS order for one trial."""
     g = (_racing_trial if task == "racing" else _parking_trial)(n, hz, rng, skill)
     yaw, speed = g["yaw"], g["speed"]
@@ -330,40 +447,77 @@ def trial_samples(trial_id: int, task: str, n: int, hz: float, assistance: str,
     throttle_raw = np.clip(0.6 + rng.normal(0, 0.15, n), 0, 1)
     brake_raw = np.clip(rng.normal(0, 0.1, n), 0, 1)
     phi = g["phi"]
-    alpha = {"none": np.zeros(n), "blended": np.full(n, 0.8),
-             "psn": psn_alpha * (1 - phi)}[assistance]  # Algorithm 1, line 13
+    alpha = {"none": np.zeros(n), "blended": np.full(n, 0.8), "psn": psn_alpha * (1 - phi)}[
+        assistance
+    ]  # Algorithm 1, line 13
     steer = (1 - alpha) * steer_raw + alpha * np.clip(yaw_rate / 2, -1, 1)
     collision = np.zeros(n, dtype=bool)
     if collisions:
         collision[rng.choice(n, size=min(collisions, n), replace=False)] = True
     zeros = np.zeros(n)
     cand = rng.integers(0, 5, n) if assistance == "psn" else None
-    cols = dict(trial_id=[trial_id] * n, tick=range(n), t=g["t"], x=g["x"], y=g["y"], z=zeros,
-                yaw=yaw, pitch=zeros, roll=zeros, vx=vx, vy=vy, vz=zeros, yaw_rate=yaw_rate,
-                steer_raw=steer_raw, throttle_raw=throttle_raw, brake_raw=brake_raw,
-                steer=steer, throttle=throttle_raw, brake=brake_raw, alpha=alpha,
-                phi_zpd=phi, collision=collision,
-                candidate=cand if cand is not None else [None] * n,
-                goal_x=g["x"] + 5 if assistance == "psn" else [None] * n,
-                goal_y=g["y"] if assistance == "psn" else [None] * n)
-    lists = [v.tolist() if isinstance(v, np.ndarray) else list(v)
-             for v in (cols[c] for c in SAMPLE_COLUMNS)]
+    cols = dict(
+        trial_id=[trial_id] * n,
+        tick=range(n),
+        t=g["t"],
+        x=g["x"],
+        y=g["y"],
+        z=zeros,
+        yaw=yaw,
+        pitch=zeros,
+        roll=zeros,
+        vx=vx,
+        vy=vy,
+        vz=zeros,
+        yaw_rate=yaw_rate,
+        steer_raw=steer_raw,
+        throttle_raw=throttle_raw,
+        brake_raw=brake_raw,
+        steer=steer,
+        throttle=throttle_raw,
+        brake=brake_raw,
+        alpha=alpha,
+        phi_zpd=phi,
+        collision=collision,
+        candidate=cand if cand is not None else [None] * n,
+        goal_x=g["x"] + 5 if assistance == "psn" else [None] * n,
+        goal_y=g["y"] if assistance == "psn" else [None] * n,
+    )
+    lists = [
+        v.tolist() if isinstance(v, np.ndarray) else list(v)
+        for v in (cols[c] for c in SAMPLE_COLUMNS)
+    ]
     return list(zip(*lists, strict=True))
 
 
-def _write_samples(engine: Engine, spec: SynthSpec, trials: list[dict], order: list[str],
-                   pid0: int, rng: np.random.Generator, batch: int = 200_000) -> int:
+def _write_samples(
+    engine: Engine,
+    spec: SynthSpec,
+    trials: list[dict],
+    order: list[str],
+    pid0: int,
+    rng: np.random.Generator,
+    batch: int = 200_000,
+) -> int:
     if spec.samples_per_trial <= 0:
         return 0
     rows: list[tuple] = []
     written = 0
     for tr in trials:
         phase_skill = {"baseline": 0.0, "practice": 0.5}.get(tr["phase"], 1.0)
-        skill = min(1.0, phase_skill * (1.0 if order[tr["participant_id"] - pid0 - 1] == "psn"
-                                        else 0.7))
-        rows += trial_samples(tr["id"], spec.task, spec.samples_per_trial, spec.hz,
-                              tr["assistance"], rng, skill,
-                              collisions=int(tr["metrics"].get("collisions", 0) or 0))
+        skill = min(
+            1.0, phase_skill * (1.0 if order[tr["participant_id"] - pid0 - 1] == "psn" else 0.7)
+        )
+        rows += trial_samples(
+            tr["id"],
+            spec.task,
+            spec.samples_per_trial,
+            spec.hz,
+            tr["assistance"],
+            rng,
+            skill,
+            collisions=int(tr["metrics"].get("collisions", 0) or 0),
+        )
         if len(rows) >= batch:
             written += write_rows(engine, rows)
             rows = []

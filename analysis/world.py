@@ -29,7 +29,7 @@ def outline(task: str) -> list[np.ndarray] | None:
         left, right = track.edges()
         return [np.vstack((left, left[:1])), np.vstack((right, right[:1]))]
     try:
-        from server.sim import make_task  # type: ignore[attr-defined]
+        from server.sim import make_task
 
         geometry = make_task(task).geometry()
     except (ImportError, AttributeError, TypeError, ValueError):

@@ -30,9 +30,11 @@ SECURITY_HEADERS = {
 # workers from /static only, no inline script or style attribute; they talk to our origin
 # only (fetch, the control WebSocket: 'self' covers ws(s) of the same host) and embed only our
 # own views. Nothing may frame them.
-PAGE_CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self'; "
-            "connect-src 'self'; worker-src 'self'; frame-src 'self'; object-src 'none'; "
-            "base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
+PAGE_CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self'; "
+    "connect-src 'self'; worker-src 'self'; frame-src 'self'; object-src 'none'; "
+    "base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
 # viser's page (proxied at /view/{token}/ and /admin/replay-view/{token}/): one HTML file
 # whose inline script decompresses its bundle with WebAssembly and runs it as inline module
 # and style elements, plus the script and style server/stream/proxy.py injects; three.js
@@ -40,25 +42,32 @@ PAGE_CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 's
 # environment map and WebAssembly from data: URLs, loads data: images and starts a blob:
 # worker (each seen refused in chromium under a stricter policy). Its content is fixed
 # (nothing of the request is reflected in it). Framed by our own pages only.
-VIEW_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval'; "
-            "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
-            "connect-src 'self' data: blob:; worker-src 'self' blob:; object-src 'none'; "
-            "base-uri 'self'; form-action 'none'; frame-ancestors 'self'")
+VIEW_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval'; "
+    "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
+    "connect-src 'self' data: blob:; worker-src 'self' blob:; object-src 'none'; "
+    "base-uri 'self'; form-action 'none'; frame-ancestors 'self'"
+)
 VIEW_PREFIXES = ("/view/", "/admin/replay-view/")
 # FastAPI's /docs and /redoc (staff only): an inline start-up script and the UI from jsDelivr.
-DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
-            "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net "
-            "https://fonts.googleapis.com; font-src https://fonts.gstatic.com; "
-            "img-src 'self' data: https://fastapi.tiangolo.com https://cdn.redoc.ly; "
-            "worker-src blob:; connect-src 'self'; object-src 'none'; "
-            "base-uri 'self'; frame-ancestors 'none'")
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+    "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net "
+    "https://fonts.googleapis.com; font-src https://fonts.gstatic.com; "
+    "img-src 'self' data: https://fastapi.tiangolo.com https://cdn.redoc.ly; "
+    "worker-src blob:; connect-src 'self'; object-src 'none'; "
+    "base-uri 'self'; frame-ancestors 'none'"
+)
 
 
 def page_headers(path: str) -> dict[str, str]:
     """The security headers of an answer at `path` (every answer: JSON with a CSP is fine)."""
     if path.startswith(VIEW_PREFIXES):
-        return {**SECURITY_HEADERS, "Content-Security-Policy": VIEW_CSP,
-                "X-Frame-Options": "SAMEORIGIN"}
+        return {
+            **SECURITY_HEADERS,
+            "Content-Security-Policy": VIEW_CSP,
+            "X-Frame-Options": "SAMEORIGIN",
+        }
     csp = DOCS_CSP if path in ("/docs", "/redoc") else PAGE_CSP
     return {**SECURITY_HEADERS, "Content-Security-Policy": csp, "X-Frame-Options": "DENY"}
 
@@ -75,8 +84,7 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # This host's trials still "running" in the database were cut short by a crash or a
         # stop; those of other hosts are theirs (reaped only once their lease expires).
-        lease = HostLease(settings.database_url, settings.app_host_name(),
-                          settings.host_lease_s)
+        lease = HostLease(settings.database_url, settings.app_host_name(), settings.host_lease_s)
         n = lease.start()
         if n:
             log.warning("marked %d trials interrupted after a restart", n)
@@ -88,12 +96,18 @@ def create_app(with_view: bool | None = None) -> FastAPI:
         lease.stop()
 
     # /docs, /redoc and /openapi.json are server/api/auth.py's: staff only.
-    app = FastAPI(title="PSN Lab", version=__version__, lifespan=lifespan,
-                  description="Human-subject studies of learning-aware shared autonomy.",
-                  docs_url=None, redoc_url=None, openapi_url=None)
+    app = FastAPI(
+        title="PSN Lab",
+        version=__version__,
+        lifespan=lifespan,
+        description="Human-subject studies of learning-aware shared autonomy.",
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+    )
 
     @app.middleware("http")
-    async def security_headers(request: Request, call_next) -> Response:  # noqa: ANN001
+    async def security_headers(request: Request, call_next) -> Response:
         response = await call_next(request)
         response.headers["X-PSNLab-Host"] = host_name  # which host answered (behind a proxy)
         for k, v in page_headers(request.url.path).items():
@@ -116,6 +130,7 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     from server.stream.proxy import make_view_router
 
     app.include_router(make_view_router(lambda token: app.state.live.port_of(token)))
+
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> FileResponse:
         return FileResponse(ROOT / "web" / "static" / "favicon.svg", media_type="image/svg+xml")

@@ -9,13 +9,17 @@ from typing import Annotated
 
 import typer
 
-app = typer.Typer(help="PSN Lab: human-subject studies of learning-aware shared autonomy.",
-                  no_args_is_help=True, add_completion=False)
+app = typer.Typer(
+    help="PSN Lab: human-subject studies of learning-aware shared autonomy.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
 study_app = typer.Typer(help="Studies.", no_args_is_help=True)
 admin_app = typer.Typer(help="Experimenter accounts.", no_args_is_help=True)
-bench_app = typer.Typer(help="Benchmarks: a table, and with --json one JSON line.",
-                        no_args_is_help=True)
+bench_app = typer.Typer(
+    help="Benchmarks: a table, and with --json one JSON line.", no_args_is_help=True
+)
 plot_app = typer.Typer(help="Figures of the worlds and estimators (PNG).", no_args_is_help=True)
 zpd_app = typer.Typer(help="Learnability (phi_zpd) estimators.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
@@ -38,8 +42,10 @@ def _call(module: str, func: str = "main", /, **kwargs: object) -> object:
         top = (exc.name or "").split(".")[0]
         if top not in TEST_ONLY:
             raise
-        typer.echo(f"psnlab: this needs {top}, a test-only package; install it with: "
-                   f"{TEST_ONLY[top]}", err=True)
+        typer.echo(
+            f"psnlab: this needs {top}, a test-only package; install it with: {TEST_ONLY[top]}",
+            err=True,
+        )
         raise typer.Exit(2) from None
 
 
@@ -59,8 +65,12 @@ def serve(
 @db_app.command("upgrade")
 def db_upgrade(
     revision: str = "head",
-    demo: Annotated[bool, typer.Option(help="Then create the demo study and an admin if "
-                                       "none (as `serve --demo` does).")] = False,
+    demo: Annotated[
+        bool,
+        typer.Option(
+            help="Then create the demo study and an admin if none (as `serve --demo` does)."
+        ),
+    ] = False,
 ) -> None:
     """Apply migrations up to REVISION (default: head)."""
     _call("server.commands", "db_upgrade", revision=revision, demo=demo)
@@ -133,10 +143,12 @@ def bench_db(json_out: JsonOpt = False) -> None:
 
 @bench_app.command("e2e")
 def bench_e2e(
-    browser_nice: Annotated[int, typer.Option(
-        help="CPU priority of the browser below the server's (0: equal).")] = 10,
-    dpr: Annotated[float, typer.Option(
-        help="Fixed render resolution of the view (0: the page's own).")] = 0.0,
+    browser_nice: Annotated[
+        int, typer.Option(help="CPU priority of the browser below the server's (0: equal).")
+    ] = 10,
+    dpr: Annotated[
+        float, typer.Option(help="Fixed render resolution of the view (0: the page's own).")
+    ] = 0.0,
     json_out: JsonOpt = False,
 ) -> None:
     """Input-to-pose latency in a real browser."""
@@ -223,21 +235,31 @@ def plot_zpd(
 def zpd_train(
     study: Annotated[int, typer.Option(help="Study id with calibration trials.")],
     task: Annotated[str, typer.Option(help="racing | parking")],
-    export_default: Annotated[bool, typer.Option(
-        help="Also write it as the default shipped in server/assist/data/.")] = False,
+    export_default: Annotated[
+        bool, typer.Option(help="Also write it as the default shipped in server/assist/data/.")
+    ] = False,
 ) -> None:
     """Train a phi_zpd estimator from recorded trials and store it, versioned, in the database."""
-    _call("server.assist.train", "train_from_study", study_id=study, task=task,
-          export_default=export_default)
+    _call(
+        "server.assist.train",
+        "train_from_study",
+        study_id=study,
+        task=task,
+        export_default=export_default,
+    )
 
 
 @app.command()
 def report(
     study: Annotated[int, typer.Option(help="Study id.")],
     out: Annotated[Path | None, typer.Option(help="Output folder.")] = None,
-    exclude_trials_if: Annotated[str | None, typer.Option(
-        help="Criteria on the trials' client conditions, e.g. 'fps_p5_below=20,"
-             "latency_ms_above=200', in place of the protocol's exclude_trials_if.")] = None,
+    exclude_trials_if: Annotated[
+        str | None,
+        typer.Option(
+            help="Criteria on the trials' client conditions, e.g. 'fps_p5_below=20,"
+            "latency_ms_above=200', in place of the protocol's exclude_trials_if."
+        ),
+    ] = None,
 ) -> None:
     """Write a self-contained HTML report and its tables as CSV."""
     crit = None
@@ -259,8 +281,13 @@ def simulate(
     seed: int = 0,
 ) -> None:
     """Run a whole study with simulated, learning participants through the real server."""
-    _call("server.learners.simulate", protocol=protocol, participants=participants,
-          workers=workers, seed=seed)
+    _call(
+        "server.learners.simulate",
+        protocol=protocol,
+        participants=participants,
+        workers=workers,
+        seed=seed,
+    )
 
 
 @app.command()

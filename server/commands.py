@@ -17,8 +17,11 @@ from server.study.protocol import ProtocolError, load_protocol
 DEMO_PROTOCOL = ROOT / "study_protocols" / "demo.yaml"
 # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback peer
 # (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
-UVICORN_OPTIONS: dict[str, object] = {"log_level": "warning", "ws_max_size": 1 << 16,
-                                      "proxy_headers": False}
+UVICORN_OPTIONS: dict[str, object] = {
+    "log_level": "warning",
+    "ws_max_size": 1 << 16,
+    "proxy_headers": False,
+}
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -38,8 +41,9 @@ def db_upgrade(revision: str = "head", demo: bool = False) -> None:
         db.upgrade(revision=revision)
     except db.DatabaseUnavailable as exc:
         fail(str(exc))
-    typer.echo(f"database {db.describe(get_settings().database_url)} at revision "
-               f"{db.current_revision()}")
+    typer.echo(
+        f"database {db.describe(get_settings().database_url)} at revision {db.current_revision()}"
+    )
     if demo:  # once, before several hosts start (docker-compose.yml's `migrate`)
         for line in ensure_demo():
             typer.echo(line)
@@ -66,8 +70,10 @@ def study_create(protocol: Path, name: str | None = None, links: int = 0) -> Non
     with db.session_scope() as s:
         study = repo.create_study(s, model, text, name=name, actor="cli")
         parts = repo.create_participants(s, study, links, actor="cli") if links else []
-        typer.echo(f"study {study.id}: {study.name} ({study.task}, "
-                   f"conditions {', '.join(model.conditions)})")
+        typer.echo(
+            f"study {study.id}: {study.name} ({study.task}, "
+            f"conditions {', '.join(model.conditions)})"
+        )
         for p in parts:
             typer.echo(f"  {p.condition:8s} {participant_link(p.code)}")
 
@@ -92,8 +98,10 @@ def admin_create(username: str, role: str = "admin", password: str | None = None
         if s.scalar(select(Experimenter).where(Experimenter.username == username)):
             fail(f"an account named {username!r} exists already")
         repo.create_experimenter(s, username, hash_password(password), role)
-    typer.echo(f"account {username} ({role}) created"
-               + (f"; one-time password: {password}" if generated else ""))
+    typer.echo(
+        f"account {username} ({role}) created"
+        + (f"; one-time password: {password}" if generated else "")
+    )
 
 
 def ensure_demo() -> list[str]:
@@ -111,8 +119,11 @@ def ensure_demo() -> list[str]:
         if study is None:
             model, text = load_protocol(DEMO_PROTOCOL)
             study = repo.create_study(s, model, text, actor="demo")
-        fresh = s.scalar(select(Participant).where(
-            Participant.study_id == study.id, Participant.status == "invited").limit(1))
+        fresh = s.scalar(
+            select(Participant)
+            .where(Participant.study_id == study.id, Participant.status == "invited")
+            .limit(1)
+        )
         if fresh is None:
             fresh = repo.create_participants(s, study, 1, actor="demo")[0]
         lines.append(f"participant demo link: {base}/p/{fresh.code}")
@@ -134,7 +145,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, demo: bool = False) -> None
             typer.echo(line)
     from server.app import create_app
 
-    typer.echo(f"serving PSN Lab on http://{host}:{port}  (database "
-               f"{db.describe(get_settings().database_url)})")
+    typer.echo(
+        f"serving PSN Lab on http://{host}:{port}  (database "
+        f"{db.describe(get_settings().database_url)})"
+    )
     sys.stdout.flush()
     uvicorn.run(create_app(), host=host, port=port, **UVICORN_OPTIONS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -25,35 +26,61 @@ class Settings(BaseSettings):
     public_url: str = Field(default="", description="Base URL of links (default: host:port)")
     secure_cookies: bool = Field(default=False, description="Set behind HTTPS.")
     trusted_proxies: str = Field(
-        default="", description="Comma list of IPs/CIDRs of reverse proxies whose "
+        default="",
+        description="Comma list of IPs/CIDRs of reverse proxies whose "
         "X-Forwarded-For is believed (the right-most untrusted address is the client); "
-        "empty: the header is ignored, whoever sends it.")
+        "empty: the header is ignored, whoever sends it.",
+    )
     tick_hz: float = 60.0
     flush_interval_s: float = 0.5
     watchdog_s: float = 0.25
     sample_buffer_max: int = Field(
         default=60 * 60 * 5, description="Samples held in memory while the database is away."
     )
-    views: bool = Field(default=True, description="Serve each participant's 3D view (viser); "
-                        "off for headless bot studies.")
+    views: bool = Field(
+        default=True,
+        description="Serve each participant's 3D view (viser); off for headless bot studies.",
+    )
     process_per_participant: bool = Field(
-        default=True, description="Run each participant's simulation, view and trial in a "
-        "process of its own (False: threads of the app's process).")
+        default=True,
+        description="Run each participant's simulation, view and trial in a "
+        "process of its own (False: threads of the app's process).",
+    )
+    worker_start: Literal["forkserver", "spawn"] = Field(
+        default="forkserver",
+        description="How participants' workers start: forked from a "
+        "server that has loaded their libraries once (shared memory), or each a fresh "
+        "interpreter.",
+    )
     max_workers: int = Field(
-        default=8, ge=0, description="Participants' workers (about 370 MB each) alive at "
-        "once; at the bound a start answers 503 with Retry-After (0: no bound).")
+        default=8,
+        ge=0,
+        description="Participants' workers (about 370 MB each) alive at "
+        "once; at the bound a start answers 503 with Retry-After (0: no bound).",
+    )
     worker_idle_s: float = Field(
-        default=300.0, ge=0, description="A worker with no trial for this long ends "
-        "(0: never); the participant's next start makes a new one.")
+        default=300.0,
+        ge=0,
+        description="A worker with no trial for this long ends "
+        "(0: never); the participant's next start makes a new one.",
+    )
     heartbeat_timeout_s: float = Field(
-        default=0.8, gt=0, description="A page that sent heartbeats and then none for this "
-        "long (a frozen tab) has its trial held.")
+        default=0.8,
+        gt=0,
+        description="A page that sent heartbeats and then none for this "
+        "long (a frozen tab) has its trial held.",
+    )
     host_name: str = Field(
-        default="", description="This app host's name among several sharing a database "
-        "(recorded on its trials; default: the machine's host name and the port).")
+        default="",
+        description="This app host's name among several sharing a database "
+        "(recorded on its trials; default: the machine's host name and the port).",
+    )
     host_lease_s: float = Field(
-        default=15.0, gt=0, description="A host silent this long is taken for dead by the "
-        "others, which interrupt its running trials (renewed every third of it).")
+        default=15.0,
+        gt=0,
+        description="A host silent this long is taken for dead by the "
+        "others, which interrupt its running trials (renewed every third of it).",
+    )
     log_json: bool = True
     allow_bot_time_scale: bool = Field(
         default=True, description="Bot sessions may run faster than real time."

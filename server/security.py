@@ -47,8 +47,7 @@ def _lower_priority() -> None:
 
 class _HashWorker:
     def __init__(self, queue: int) -> None:
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="argon2",
-                                        initializer=_lower_priority)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="argon2", initializer=_lower_priority)
         self._limit = queue + 1  # + the one being checked
         self._logins = 0
         self._lock = threading.Lock()
@@ -122,8 +121,9 @@ Network = ipaddress.IPv4Network | ipaddress.IPv6Network
 @lru_cache(maxsize=8)
 def parse_networks(spec: str) -> tuple[Network, ...]:
     """`PSNLAB_TRUSTED_PROXIES`: a comma list of IPs and CIDRs ("10.0.0.5, 172.18.0.0/16")."""
-    return tuple(ipaddress.ip_network(part.strip(), strict=False)
-                 for part in spec.split(",") if part.strip())
+    return tuple(
+        ipaddress.ip_network(part.strip(), strict=False) for part in spec.split(",") if part.strip()
+    )
 
 
 def _ip(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:

@@ -35,7 +35,9 @@ def upgrade() -> None:
         sa.Column("goals", sa.JSON(), nullable=True),
         sa.Column("ids", sa.JSON(), nullable=True),
         sa.ForeignKeyConstraint(
-            ["trial_id"], ["trials.id"], name=op.f("fk_psn_decisions_trial_id_trials"),
+            ["trial_id"],
+            ["trials.id"],
+            name=op.f("fk_psn_decisions_trial_id_trials"),
             ondelete="CASCADE",
         ),
         sa.PrimaryKeyConstraint("trial_id", "tick", name=op.f("pk_psn_decisions")),

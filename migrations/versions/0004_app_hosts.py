@@ -40,8 +40,9 @@ def upgrade() -> None:
     with op.batch_alter_table("participants") as batch:
         batch.add_column(sa.Column("host", sa.String(length=128), nullable=True))
         # several hosts may add participants at once: each position of the assignment once
-        batch.create_unique_constraint(batch.f("uq_participants_assignment_index"),
-                                       ["assignment_index", "study_id"])
+        batch.create_unique_constraint(
+            batch.f("uq_participants_assignment_index"), ["assignment_index", "study_id"]
+        )
 
 
 def downgrade() -> None:

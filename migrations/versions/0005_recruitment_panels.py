@@ -30,8 +30,9 @@ def upgrade() -> None:
         batch.add_column(sa.Column("panel_pid", sa.String(length=128), nullable=True))
         batch.add_column(sa.Column("panel_params", sa.JSON(), nullable=True))
         batch.add_column(sa.Column("withdrawn_at", sa.DateTime(timezone=True), nullable=True))
-        batch.create_unique_constraint(batch.f("uq_participants_study_id"),
-                                       ["study_id", "panel_pid"])
+        batch.create_unique_constraint(
+            batch.f("uq_participants_study_id"), ["study_id", "panel_pid"]
+        )
 
 
 def downgrade() -> None:

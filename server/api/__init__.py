@@ -13,8 +13,16 @@ class Problem(BaseModel):
 
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     """The documented error answers of a router (OpenAPI `responses`)."""
-    text = {400: "Bad request", 401: "No valid session", 403: "Not allowed (role or CSRF)",
-            404: "Not found", 409: "Conflicts with the current state", 410: "Gone",
-            413: "Too large", 422: "Invalid input", 429: "Too many attempts",
-            503: "Temporarily unavailable"}
+    text = {
+        400: "Bad request",
+        401: "No valid session",
+        403: "Not allowed (role or CSRF)",
+        404: "Not found",
+        409: "Conflicts with the current state",
+        410: "Gone",
+        413: "Too large",
+        422: "Invalid input",
+        429: "Too many attempts",
+        503: "Temporarily unavailable",
+    }
     return {c: {"model": Problem, "description": text[c]} for c in codes}

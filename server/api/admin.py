@@ -1,11 +1,9 @@
 """The experimenter's JSON API under /api/admin: studies, links, participants, interventions,
 audit log, exports and accounts. Every route needs a staff session (server/api/auth.py); every
 state-changing route needs the session's CSRF token and the experimenter or admin role; each
-intervention carries a reason and is written to the audit log (`repo.log_event`).
-
-Concurrency: interventions change rows with conditional UPDATEs (`... WHERE excluded = false`,
-`... WHERE NOT EXISTS practice trial`), and a trial ends only through `engine.finish_trial`,
-which lets one end win; the audit entry says which did."""
+intervention carries a reason and is written to the audit log. The interventions themselves
+(and how they meet a trial's own end) are server/study/interventions.py; the queries are
+server/storage/repo.py: this module parses, authorises, calls and shapes the answer."""
 
 from __future__ import annotations
 
@@ -16,9 +14,9 @@ import io
 import re
 import shutil
 import tempfile
-import threading
-import time
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -26,7 +24,6 @@ from fastapi import APIRouter, File, Form, HTTPException, Query, Request, Respon
 from fastapi import Path as FastPath
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import AfterValidator, BaseModel, Field
-from sqlalchemy import and_, delete, exists, func, select, update
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
@@ -36,25 +33,16 @@ from server.api.idempotency import IdempotencyKey
 from server.config import get_settings
 from server.security import hash_password, new_password
 from server.storage import db, repo
-from server.storage.models import (
-    ROLES,
-    Event,
-    Experimenter,
-    Participant,
-    PsnDecision,
-    QuestionnaireResponse,
-    Sample,
-    Study,
-    Trial,
-)
-from server.study import engine
+from server.storage.models import ROLES, Experimenter, Participant, Study, Trial
+from server.study import interventions
 from server.study.hosts import route_key
 from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import MAX_PROTOCOL_BYTES, ProtocolError, parse_protocol
 
-router = APIRouter(prefix="/api/admin", tags=["admin"],
-                   responses=errors(400, 401, 403, 404, 409, 413, 422))
+router = APIRouter(
+    prefix="/api/admin", tags=["admin"], responses=errors(400, 401, 403, 404, 409, 413, 422)
+)
 
 MAX_LINKS = 500
 MAX_ID = 2**31 - 1  # ids are 32-bit integers on PostgreSQL: larger ones cannot exist
@@ -76,8 +64,9 @@ def _live(request: Request) -> Live:
 
 
 class Reason(BaseModel):
-    reason: Clean = Field(..., min_length=1, max_length=500,
-                          description="Why: written to the audit log.")
+    reason: Clean = Field(
+        ..., min_length=1, max_length=500, description="Why: written to the audit log."
+    )
 
 
 def _reason(body: Reason) -> str:
@@ -119,30 +108,39 @@ def open_link(st: Study) -> dict[str, Any] | None:
     rec = (st.protocol or {}).get("recruitment")
     if not rec or not st.link_token:
         return None
-    return {"url": f"{get_settings().base_url()}/s/{st.link_token}", "panel": rec["panel"],
-            "params": rec.get("params") or [], "id_param": rec.get("id_param")}
+    return {
+        "url": f"{get_settings().base_url()}/s/{st.link_token}",
+        "panel": rec["panel"],
+        "params": rec.get("params") or [],
+        "id_param": rec.get("id_param"),
+    }
 
 
 # -- studies -----------------------------------------------------------------------------------
 
+
 def study_summary(session: Any, st: Study) -> dict[str, Any]:
-    counts = dict(session.execute(
-        select(Participant.status, func.count()).where(Participant.study_id == st.id)
-        .group_by(Participant.status)).all())
-    return {"id": st.id, "name": st.name, "task": st.task, "status": st.status,
-            "created_at": iso(st.created_at), "protocol_hash": st.protocol_hash,
-            "conditions": st.protocol.get("conditions", []),
-            "participants": sum(counts.values()), "by_status": counts}
+    counts = repo.participant_counts(session, st.id)
+    return {
+        "id": st.id,
+        "name": st.name,
+        "task": st.task,
+        "status": st.status,
+        "created_at": iso(st.created_at),
+        "protocol_hash": st.protocol_hash,
+        "conditions": st.protocol.get("conditions", []),
+        "participants": sum(counts.values()),
+        "by_status": counts,
+    }
 
 
 @router.get("/studies")
 def list_studies(staff: Reader) -> list[dict[str, Any]]:
     with db.session_scope() as s:
-        return [study_summary(s, st) for st in s.scalars(select(Study).order_by(Study.id.desc()))]
+        return [study_summary(s, st) for st in repo.studies(s)]
 
 
-def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str | None
-                             ) -> int:
+def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str | None) -> int:
     """Validate and store an uploaded protocol; ProtocolError names field and problem."""
     if len(data) > MAX_PROTOCOL_BYTES:
         raise ProtocolError(f"{filename}: the file is over {MAX_PROTOCOL_BYTES // 1024} KB")
@@ -152,8 +150,9 @@ def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str
         raise ProtocolError(f"{filename}: not a UTF-8 text file") from None
     model = parse_protocol(text, filename or "<upload>")
     with db.session_scope() as s:
-        st = repo.create_study(s, model, text, name=clean_text(name or "")[:200] or None,
-                               actor=staff.actor)
+        st = repo.create_study(
+            s, model, text, name=clean_text(name or "")[:200] or None, actor=staff.actor
+        )
         return st.id
 
 
@@ -169,7 +168,8 @@ def _replayed(response: Response, replayed: bool) -> None:
 
 @router.post("/studies", status_code=201)
 async def create_study(
-    staff: Runner, request: Request,
+    staff: Runner,
+    request: Request,
     protocol: Annotated[UploadFile, File(description="protocol YAML")],
     name: Annotated[str | None, Form(max_length=200)] = None,
     key: IdempotencyKey = None,
@@ -180,12 +180,16 @@ async def create_study(
     filename = protocol.filename or "protocol.yaml"
     try:
         sid, replayed = await run_in_threadpool(
-            idempotency.store(request).run, staff.id, key,
+            idempotency.store(request).run,
+            staff.id,
+            key,
             upload_fingerprint(filename, data, name),
-            lambda: create_study_from_upload(staff, filename, data, name))
+            lambda: create_study_from_upload(staff, filename, data, name),
+        )
     except ProtocolError as exc:
-        return JSONResponse({"detail": "invalid protocol", "errors": str(exc).splitlines()},
-                            status_code=422)
+        return JSONResponse(
+            {"detail": "invalid protocol", "errors": str(exc).splitlines()}, status_code=422
+        )
     res = JSONResponse({"id": sid}, status_code=201)
     _replayed(res, replayed)
     return res
@@ -195,8 +199,13 @@ async def create_study(
 def get_study(study_id: RowId, staff: Reader) -> dict[str, Any]:
     with db.session_scope() as s:
         st = _study(s, study_id)
-        return {**study_summary(s, st), "protocol": st.protocol, "protocol_yaml": st.protocol_yaml,
-                "seed": st.seed, "open_link": open_link(st)}
+        return {
+            **study_summary(s, st),
+            "protocol": st.protocol,
+            "protocol_yaml": st.protocol_yaml,
+            "seed": st.seed,
+            "open_link": open_link(st),
+        }
 
 
 class StatusBody(BaseModel):
@@ -211,8 +220,13 @@ def set_study_status(study_id: RowId, body: StatusBody, staff: Runner) -> dict[s
         st = _study(s, study_id)
         before = st.status
         st.status = body.status
-        repo.log_event(s, staff.actor, f"study.{'opened' if body.status == 'open' else 'closed'}",
-                       study_id=st.id, payload={"from": before, "reason": body.reason.strip()})
+        repo.log_event(
+            s,
+            staff.actor,
+            f"study.{'opened' if body.status == 'open' else 'closed'}",
+            study_id=st.id,
+            payload={"from": before, "reason": body.reason.strip()},
+        )
         return study_summary(s, st)
 
 
@@ -221,98 +235,139 @@ class LinksBody(BaseModel):
 
 
 @router.post("/studies/{study_id}/links")
-def create_links(study_id: RowId, body: LinksBody, staff: Runner, request: Request,
-                 response: Response, key: IdempotencyKey = None) -> list[dict[str, Any]]:
+def create_links(
+    study_id: RowId,
+    body: LinksBody,
+    staff: Runner,
+    request: Request,
+    response: Response,
+    key: IdempotencyKey = None,
+) -> list[dict[str, Any]]:
     """Generate `n` single-use participant links; conditions follow the permuted blocks. With
     an `Idempotency-Key`, a repeat creates nothing and answers the first batch."""
+
     def make() -> list[dict[str, Any]]:
         with db.session_scope() as s:
             st = _study(s, study_id)
             if st.status != "open":
                 raise HTTPException(409, "recruitment is closed: open the study first")
             parts = repo.create_participants(s, st, body.n, actor=staff.actor)
-            return [{"id": p.id, "code": p.code, "condition": p.condition, "link": link(p.code)}
-                    for p in parts]
+            return [
+                {"id": p.id, "code": p.code, "condition": p.condition, "link": link(p.code)}
+                for p in parts
+            ]
 
     links, replayed = idempotency.store(request).run(
-        staff.id, key, f"links:{study_id}:{body.n}", make)
+        staff.id, key, f"links:{study_id}:{body.n}", make
+    )
     _replayed(response, replayed)
     return links
 
 
-@router.get("/studies/{study_id}/links.csv", response_class=StreamingResponse,
-            responses={200: {"content": {"text/csv": {}}, "description": "CSV"}})
-def links_csv(study_id: RowId, staff: Runner,
-              unused: Annotated[bool, Query(description="only links not used yet")] = False
-              ) -> StreamingResponse:
+@router.get(
+    "/studies/{study_id}/links.csv",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/csv": {}}, "description": "CSV"}},
+)
+def links_csv(
+    study_id: RowId,
+    staff: Runner,
+    unused: Annotated[bool, Query(description="only links not used yet")] = False,
+) -> StreamingResponse:
     with db.session_scope() as s:
         _study(s, study_id)
-        stmt = select(Participant).where(Participant.study_id == study_id)
-        if unused:
-            stmt = stmt.where(Participant.status == "invited")
-        rows = [(p.id, p.code, p.condition, p.status, link(p.code))
-                for p in s.scalars(stmt.order_by(Participant.id))]
+        rows = [
+            (p.id, p.code, p.condition, p.status, link(p.code))
+            for p in repo.study_participants(s, study_id, invited_only=unused)
+        ]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(("participant_id", "code", "condition", "status", "link"))
     w.writerows(rows)
-    return StreamingResponse(iter([buf.getvalue()]), media_type="text/csv", headers={
-        "Content-Disposition": f'attachment; filename="study{study_id}_links.csv"',
-        "Cache-Control": "no-store"})
+    return StreamingResponse(
+        iter([buf.getvalue()]),
+        media_type="text/csv",
+        headers={
+            "Content-Disposition": f'attachment; filename="study{study_id}_links.csv"',
+            "Cache-Control": "no-store",
+        },
+    )
 
 
 # -- participants ------------------------------------------------------------------------------
 
+
 def _trial_summary(t: Trial) -> dict[str, Any]:
     m = t.metrics or {}
-    return {"id": t.id, "seq": t.seq, "phase": t.phase, "phase_index": t.phase_index,
-            "attempt": t.attempt, "assistance": t.assistance, "status": t.status,
-            "end_reason": t.end_reason, "excluded": t.excluded,
-            "exclusion_reason": t.exclusion_reason,
-            "started_at": iso(t.started_at), "ended_at": iso(t.ended_at),
-            "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m},
-            "client": t.client}  # the page's client conditions (client_conditions.py)
+    return {
+        "id": t.id,
+        "seq": t.seq,
+        "phase": t.phase,
+        "phase_index": t.phase_index,
+        "attempt": t.attempt,
+        "assistance": t.assistance,
+        "status": t.status,
+        "end_reason": t.end_reason,
+        "excluded": t.excluded,
+        "exclusion_reason": t.exclusion_reason,
+        "started_at": iso(t.started_at),
+        "ended_at": iso(t.ended_at),
+        "metrics": {k: m[k] for k in SUMMARY_METRICS if k in m},
+        "client": t.client,
+    }  # the page's client conditions (client_conditions.py)
 
 
-def participant_rows(session: Any, live: Live, study_id: int,
-                     only: list[int] | None = None) -> list[dict[str, Any]]:
+def participant_rows(
+    session: Any, live: Live, study_id: int, only: list[int] | None = None
+) -> list[dict[str, Any]]:
     """The participant table's rows: one query for the participants, one for their trials."""
     st = _study(session, study_id)
     names = steps(repo.study_protocol(st))
-    stmt = select(Participant).where(Participant.study_id == study_id)
-    tstmt = select(Trial).where(Trial.study_id == study_id)
-    if only is not None:
-        stmt, tstmt = stmt.where(Participant.id.in_(only)), tstmt.where(
-            Trial.participant_id.in_(only))
-    trials: dict[int, list[Trial]] = {}
-    for t in session.scalars(tstmt.order_by(Trial.id)):
-        trials.setdefault(t.participant_id, []).append(t)
+    trials = repo.trials_by_participant(session, study_id, only=only)
     out = []
-    for p in session.scalars(stmt.order_by(Participant.id)):
+    for p in repo.study_participants(session, study_id, only=only):
         ls = live.sessions.get(p.id)
         r = ls.trial_host if ls else None
         running = r is not None and r.alive
         # A trial running on another app host is known from the database only.
-        elsewhere = None if running else next(
-            (t for t in reversed(trials.get(p.id, [])) if t.status == "running"
-             and t.host not in (None, live.host_name)), None)
-        out.append({
-            "id": p.id, "code": p.code, "condition": p.condition, "status": p.status,
-            "excluded": p.excluded, "exclusion_reason": p.exclusion_reason, "is_bot": p.is_bot,
-            "step_index": p.current_step,
-            "step": names[min(p.current_step, len(names) - 1)], "n_steps": len(names),
-            "last_seen_at": iso(p.last_seen_at),
-            "system_check": p.system_check,  # before consent: measurements and outcome
-            "trials": [_trial_summary(t) for t in trials.get(p.id, [])],
-            "host": p.host, "route": route_key(p.code),  # the app host that last served them
-            "live": {"running": running or elsewhere is not None,
-                     "paused": bool(running and r.paused),
-                     "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
-                     "trial_id": ls.trial_id if running else (elsewhere.id if elsewhere
-                                                              else None),
-                     "host": live.host_name if running else (elsewhere.host if elsewhere
-                                                             else None)},
-        })
+        elsewhere = (
+            None
+            if running
+            else next(
+                (
+                    t
+                    for t in reversed(trials.get(p.id, []))
+                    if t.status == "running" and t.host not in (None, live.host_name)
+                ),
+                None,
+            )
+        )
+        out.append(
+            {
+                "id": p.id,
+                "code": p.code,
+                "condition": p.condition,
+                "status": p.status,
+                "excluded": p.excluded,
+                "exclusion_reason": p.exclusion_reason,
+                "is_bot": p.is_bot,
+                "step_index": p.current_step,
+                "step": names[min(p.current_step, len(names) - 1)],
+                "n_steps": len(names),
+                "last_seen_at": iso(p.last_seen_at),
+                "system_check": p.system_check,  # before consent: measurements and outcome
+                "trials": [_trial_summary(t) for t in trials.get(p.id, [])],
+                "host": p.host,
+                "route": route_key(p.code),  # the app host that last served them
+                "live": {
+                    "running": running or elsewhere is not None,
+                    "paused": bool(running and r.paused),
+                    "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
+                    "trial_id": ls.trial_id if running else (elsewhere.id if elsewhere else None),
+                    "host": live.host_name if running else (elsewhere.host if elsewhere else None),
+                },
+            }
+        )
     return out
 
 
@@ -337,15 +392,26 @@ def get_participant(pid: RowId, request: Request, staff: Reader) -> dict[str, An
         row = participant_rows(s, live, p.study_id, only=[pid])[0]
         st = s.get(Study, p.study_id)
         ls = live.sessions.get(pid)
-        row["study"] = {"id": st.id, "name": st.name, "task": st.task,
-                        "conditions": st.protocol.get("conditions", [])}
+        row["study"] = {
+            "id": st.id,
+            "name": st.name,
+            "task": st.task,
+            "conditions": st.protocol.get("conditions", []),
+        }
         row["steps"] = steps(repo.study_protocol(st))
         row["view_url"] = _view_url(ls)
-        row["can_change_condition"] = not _started_practice(s, pid)
+        row["can_change_condition"] = not repo.started_practice(s, pid)
         # staff only (never in the participant table's rows, which stream to every dashboard)
-        row["panel"] = {"name": p.panel, "pid": p.panel_pid, "params": p.panel_params or {},
-                        "withdrawn_at": iso(p.withdrawn_at)} if p.panel or p.withdrawn_at \
+        row["panel"] = (
+            {
+                "name": p.panel,
+                "pid": p.panel_pid,
+                "params": p.panel_params or {},
+                "withdrawn_at": iso(p.withdrawn_at),
+            }
+            if p.panel or p.withdrawn_at
             else None
+        )
         return row
 
 
@@ -360,145 +426,80 @@ def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     if r is None or not r.alive:
         return {"running": False, **live.worker_counts()}
     st = r.status
-    return {"running": True, **live.worker_counts(), "trial_id": r.trial_id,
-            "phase": st.phase, "holds": list(st.holds), "tick": st.tick, "t": st.t,
-            "speed": st.speed, "x": st.x, "y": st.y, "yaw": st.yaw, "collisions": st.collisions,
-            "raw": list(st.raw), "applied": list(st.applied), "alpha": st.alpha,
-            "phi_zpd": st.phi_zpd, "goal": list(st.goal) if st.goal else None,
-            "watchdog": st.watchdog, "beam": st.beam,
-            "view_url": _view_url(ls)}
+    return {
+        "running": True,
+        **live.worker_counts(),
+        "trial_id": r.trial_id,
+        "phase": st.phase,
+        "holds": list(st.holds),
+        "tick": st.tick,
+        "t": st.t,
+        "speed": st.speed,
+        "x": st.x,
+        "y": st.y,
+        "yaw": st.yaw,
+        "collisions": st.collisions,
+        "raw": list(st.raw),
+        "applied": list(st.applied),
+        "alpha": st.alpha,
+        "phi_zpd": st.phi_zpd,
+        "goal": list(st.goal) if st.goal else None,
+        "watchdog": st.watchdog,
+        "beam": st.beam,
+        "view_url": _view_url(ls),
+    }
 
 
-def _notify(request: Request, pid: int) -> None:
-    _live(request).broadcast({"type": "participant", "participant_id": pid})
+_REFUSED = {interventions.NotFound: 404, interventions.Conflict: 409, interventions.Invalid: 422}
 
 
-def _running_trial_id(session: Any, pid: int) -> int | None:
-    return session.scalar(select(Trial.id).where(Trial.participant_id == pid,
-                                                 Trial.status == "running")
-                          .order_by(Trial.id.desc()).limit(1))
-
-
-def _pause_or_resume(pid: int, body: Reason, request: Request, staff: Any, action: str,
-                     apply: Any) -> dict[str, Any]:
-    reason = _reason(body)
-    ok = apply(pid)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        tid = _running_trial_id(s, pid)
-        if not ok:
-            raise HTTPException(409, "no trial of this participant is running")
-        repo.log_event(s, staff.actor, f"intervention.{action}", study_id=p.study_id,
-                       participant_id=pid, trial_id=tid, payload={"reason": reason})
-    _notify(request, pid)
-    return {"ok": True, "trial_id": tid}
+@contextmanager
+def _refusals() -> Iterator[None]:
+    """An intervention's refusal as the HTTP error the dashboard shows (its message)."""
+    try:
+        yield
+    except interventions.Refused as exc:
+        raise HTTPException(_REFUSED[type(exc)], str(exc)) from exc
 
 
 @router.post("/participants/{pid}/pause")
 def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Pause the participant's running trial (the participant sees why it stopped)."""
-    return _pause_or_resume(pid, body, request, staff, "pause", _live(request).pause)
+    with _refusals():
+        tid = interventions.pause(_live(request), pid, staff.actor, _reason(body))
+    return {"ok": True, "trial_id": tid}
 
 
 @router.post("/participants/{pid}/resume")
 def resume(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
-    return _pause_or_resume(pid, body, request, staff, "resume", _live(request).resume)
-
-
-_abort_locks: dict[int, threading.Lock] = {}
-_abort_locks_guard = threading.Lock()
-
-
-def _abort(live: Live, pid: int, staff: Staff, reason: str, action: str) -> dict[str, Any]:
-    """Interrupt the running trial (the participant's next attempt is a redo). If the trial
-    ends by itself at the same moment, one end wins and the audit entry says which; two
-    experimenters aborting at once take turns, and the second finds nothing running."""
-    with _abort_locks_guard:
-        lock = _abort_locks.setdefault(pid, threading.Lock())
-    with lock:
-        return _abort_locked(live, pid, staff, reason, action)
-
-
-def _abort_locked(live: Live, pid: int, staff: Staff, reason: str, action: str
-                  ) -> dict[str, Any]:
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        study_id, tid = p.study_id, _running_trial_id(s, pid)
-    if tid is None:
-        return {"aborted": False, "trial_id": None, "outcome": "no trial running"}
-    stopped = live.abort(pid, reason="aborted")  # the runner's end goes through finish_trial
-    deadline = time.monotonic() + 10.0
-    while stopped and time.monotonic() < deadline:  # until the end is recorded
-        with db.session_scope() as s:
-            if s.scalar(select(Trial.status).where(Trial.id == tid)) != "running":
-                break
-        time.sleep(0.05)
-    with db.session_scope() as s:
-        if not stopped:  # no live runner (e.g. a stale row): end the row here, once
-            engine.finish_trial(s, tid, "interrupted", "aborted", {}, actor_name=staff.actor)
-        t = s.get(Trial, tid)
-        s.refresh(t)
-        won = t.status == "interrupted" and t.end_reason == "aborted"
-        outcome = "aborted" if won else f"the trial had already ended ({t.status}, " \
-                                        f"{t.end_reason})"
-        repo.log_event(s, staff.actor, action, study_id=study_id, participant_id=pid,
-                       trial_id=tid, payload={"reason": reason, "won": won, "outcome": outcome,
-                                              "trial_status": t.status})
-    return {"aborted": won, "trial_id": tid, "outcome": outcome}
+    with _refusals():
+        tid = interventions.resume(_live(request), pid, staff.actor, _reason(body))
+    return {"ok": True, "trial_id": tid}
 
 
 @router.post("/participants/{pid}/abort")
 def abort(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Abort the running trial: it is marked interrupted and the participant redoes it."""
-    out = _abort(_live(request), pid, staff, _reason(body), "intervention.abort")
-    _notify(request, pid)
-    if out["trial_id"] is None:
-        raise HTTPException(409, "no trial of this participant is running")
-    return out
+    with _refusals():
+        out = interventions.abort(_live(request), pid, staff.actor, _reason(body))
+    return {"aborted": out.aborted, "trial_id": out.trial_id, "outcome": out.outcome}
 
 
 @router.post("/participants/{pid}/exclude")
-def exclude_participant(pid: RowId, body: Reason, request: Request, staff: Runner
-                        ) -> dict[str, Any]:
+def exclude_participant(
+    pid: RowId, body: Reason, request: Request, staff: Runner
+) -> dict[str, Any]:
     """Exclude a participant from the analysis; a running trial is stopped."""
-    reason = _reason(body)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        res = s.execute(update(Participant).where(Participant.id == pid,
-                                                  Participant.excluded.is_(False))
-                        .values(excluded=True, exclusion_reason=reason, status="excluded"))
-        if res.rowcount != 1:
-            raise HTTPException(409, "this participant is excluded already")
-        repo.log_event(s, staff.actor, "intervention.exclude_participant", study_id=p.study_id,
-                       participant_id=pid, payload={"reason": reason})
-    _abort(_live(request), pid, staff, reason, "intervention.abort")
-    _notify(request, pid)
+    with _refusals():
+        interventions.exclude_participant(_live(request), pid, staff.actor, _reason(body))
     return {"ok": True}
 
 
 @router.post("/trials/{trial_id}/exclude")
-def exclude_trial(trial_id: RowId, body: Reason, request: Request, staff: Runner
-                  ) -> dict[str, Any]:
-    reason = _reason(body)
-    with db.session_scope() as s:
-        t = s.get(Trial, trial_id)
-        if t is None:
-            raise HTTPException(404, f"no trial {trial_id}")
-        res = s.execute(update(Trial).where(Trial.id == trial_id, Trial.excluded.is_(False))
-                        .values(excluded=True, exclusion_reason=reason))
-        if res.rowcount != 1:
-            raise HTTPException(409, "this trial is excluded already")
-        repo.log_event(s, staff.actor, "intervention.exclude_trial", study_id=t.study_id,
-                       participant_id=t.participant_id, trial_id=t.id,
-                       payload={"reason": reason})
-        pid = t.participant_id
-    _notify(request, pid)
+def exclude_trial(trial_id: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
+    with _refusals():
+        interventions.exclude_trial(_live(request), trial_id, staff.actor, _reason(body))
     return {"ok": True}
-
-
-def _started_practice(session: Any, pid: int) -> bool:
-    return session.scalar(select(exists().where(Trial.participant_id == pid,
-                                                Trial.phase != "baseline"))) or False
 
 
 class ConditionBody(Reason):
@@ -506,96 +507,81 @@ class ConditionBody(Reason):
 
 
 @router.post("/participants/{pid}/condition")
-def change_condition(pid: RowId, body: ConditionBody, request: Request, staff: Runner
-                     ) -> dict[str, Any]:
+def change_condition(
+    pid: RowId, body: ConditionBody, request: Request, staff: Runner
+) -> dict[str, Any]:
     """Change the condition; refused once a practice (non-baseline) trial has started."""
     reason = _reason(body)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        conditions = repo.study_protocol(s.get(Study, p.study_id)).conditions
-        if body.condition not in conditions:
-            raise HTTPException(422, f"condition must be one of {', '.join(conditions)}")
-        before = p.condition
-        # One statement: a practice trial starting at the same moment makes this refuse.
-        res = s.execute(update(Participant).where(
-            Participant.id == pid,
-            ~exists().where(and_(Trial.participant_id == pid, Trial.phase != "baseline")))
-            .values(condition=body.condition))
-        if res.rowcount != 1:
-            raise HTTPException(409, "practice has started: the condition can no longer change")
-        repo.log_event(s, staff.actor, "intervention.change_condition", study_id=p.study_id,
-                       participant_id=pid, payload={"reason": reason, "from": before,
-                                                    "to": body.condition})
-    _notify(request, pid)
-    return {"ok": True, "condition": body.condition}
+    with _refusals():
+        condition = interventions.change_condition(
+            _live(request), pid, body.condition, staff.actor, reason
+        )
+    return {"ok": True, "condition": condition}
 
 
 class DeleteBody(Reason):
-    confirm: Clean = Field(..., max_length=100,
-                           description="the participant's code, typed to confirm")
+    confirm: Clean = Field(
+        ..., max_length=100, description="the participant's code, typed to confirm"
+    )
 
 
 @router.post("/participants/{pid}/delete")
-def delete_participant(pid: RowId, body: DeleteBody, request: Request, staff: Runner
-                       ) -> dict[str, Any]:
+def delete_participant(
+    pid: RowId, body: DeleteBody, request: Request, staff: Runner
+) -> dict[str, Any]:
     """Delete one participant's data on request (trials, samples, answers); the audit log
     keeps that it happened, by whom and why (its entries lose the participant's id link)."""
     reason = _reason(body)
-    live = _live(request)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        if body.confirm.strip() != p.code:
-            raise HTTPException(422, "type the participant's code to confirm")
-    _abort(live, pid, staff, reason, "intervention.abort")
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        study_id = p.study_id
-        tids = list(s.scalars(select(Trial.id).where(Trial.participant_id == pid)))
-        counts = {"trials": len(tids), "samples": s.scalar(
-            select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))) or 0}
-        # Explicit deletes (not only ON DELETE CASCADE): the same on every database.
-        if tids:
-            s.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
-            s.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
-        s.execute(delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid))
-        s.execute(update(Event).where(Event.participant_id == pid).values(participant_id=None,
-                                                                            trial_id=None))
-        s.execute(delete(Trial).where(Trial.participant_id == pid))
-        s.execute(delete(Participant).where(Participant.id == pid))
-        repo.log_event(s, staff.actor, "participant.deleted", study_id=study_id,
-                       payload={"participant_id": pid, "reason": reason, **counts})
-    live.broadcast({"type": "deleted", "participant_id": pid, "study_id": study_id})
+    with _refusals():
+        counts = interventions.delete_participant(
+            _live(request), pid, body.confirm, staff.actor, reason
+        )
     return {"ok": True, **counts}
 
 
 # -- audit log ---------------------------------------------------------------------------------
 
-def query_events(session: Any, *, study_id: int | None = None, participant_id: int | None = None,
-                 trial_id: int | None = None, action: str | None = None, actor: str | None = None,
-                 before: int | None = None, limit: int = 200) -> list[dict[str, Any]]:
-    stmt = select(Event)
-    if study_id is not None:
-        stmt = stmt.where(Event.study_id == study_id)
-    if participant_id is not None:
-        stmt = stmt.where(Event.participant_id == participant_id)
-    if trial_id is not None:
-        stmt = stmt.where(Event.trial_id == trial_id)
-    action, actor = clean_text(action or ""), clean_text(actor or "")
-    if action:
-        stmt = stmt.where(Event.action.startswith(action, autoescape=True))
-    if actor:
-        stmt = stmt.where(Event.actor.contains(actor, autoescape=True))
-    if before is not None:
-        stmt = stmt.where(Event.id < before)
-    rows = session.scalars(stmt.order_by(Event.id.desc()).limit(limit))
-    return [{"id": e.id, "at": iso(e.at), "actor": e.actor, "action": e.action,
-             "study_id": e.study_id, "participant_id": e.participant_id, "trial_id": e.trial_id,
-             "payload": e.payload} for e in rows]
+
+def query_events(
+    session: Any,
+    *,
+    study_id: int | None = None,
+    participant_id: int | None = None,
+    trial_id: int | None = None,
+    action: str | None = None,
+    actor: str | None = None,
+    before: int | None = None,
+    limit: int = 200,
+) -> list[dict[str, Any]]:
+    rows = repo.events(
+        session,
+        study_id=study_id,
+        participant_id=participant_id,
+        trial_id=trial_id,
+        action_prefix=clean_text(action or ""),
+        actor_part=clean_text(actor or ""),
+        before=before,
+        limit=limit,
+    )
+    return [
+        {
+            "id": e.id,
+            "at": iso(e.at),
+            "actor": e.actor,
+            "action": e.action,
+            "study_id": e.study_id,
+            "participant_id": e.participant_id,
+            "trial_id": e.trial_id,
+            "payload": e.payload,
+        }
+        for e in rows
+    ]
 
 
 @router.get("/events")
 def list_events(
-    staff: Reader, study_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+    staff: Reader,
+    study_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     participant_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     trial_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     action: Annotated[str | None, Query(max_length=64)] = None,
@@ -606,22 +592,32 @@ def list_events(
     """The audit log, newest first; `action` is a prefix (e.g. `intervention.`), `actor` a
     substring; page with `before` = the last id seen."""
     with db.session_scope() as s:
-        return query_events(s, study_id=study_id, participant_id=participant_id,
-                            trial_id=trial_id, action=action, actor=actor, before=before,
-                            limit=limit)
+        return query_events(
+            s,
+            study_id=study_id,
+            participant_id=participant_id,
+            trial_id=trial_id,
+            action=action,
+            actor=actor,
+            before=before,
+            limit=limit,
+        )
 
 
 # -- export ------------------------------------------------------------------------------------
 
+
 def _log_export(staff: Staff, study_id: int, what: str) -> None:
     with db.session_scope() as s:
         _study(s, study_id)
-        repo.log_event(s, staff.actor, "study.exported", study_id=study_id,
-                       payload={"what": what})
+        repo.log_event(s, staff.actor, "study.exported", study_id=study_id, payload={"what": what})
 
 
-@router.get("/studies/{study_id}/export/{table}.csv", response_class=StreamingResponse,
-            responses={200: {"content": {"text/csv": {}}, "description": "CSV"}})
+@router.get(
+    "/studies/{study_id}/export/{table}.csv",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/csv": {}}, "description": "CSV"}},
+)
 def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingResponse:
     """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
     streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`)."""
@@ -631,16 +627,25 @@ def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingRes
         raise HTTPException(404, f"unknown table {table!r}; known: {', '.join(export.TABLES)}")
     _log_export(staff, study_id, f"{table}.csv")
     return StreamingResponse(
-        export.stream_csv(db.get_engine(), study_id, table), media_type="text/csv",
-        headers={"Content-Disposition": f'attachment; filename="study{study_id}_{table}.csv"',
-                 "Cache-Control": "no-store"})
+        export.stream_csv(db.get_engine(), study_id, table),
+        media_type="text/csv",
+        headers={
+            "Content-Disposition": f'attachment; filename="study{study_id}_{table}.csv"',
+            "Cache-Control": "no-store",
+        },
+    )
 
 
-@router.get("/studies/{study_id}/export.zip", response_class=StreamingResponse,
-            responses={200: {"content": {"application/zip": {}}, "description": "zip"}})
-def export_zip(study_id: RowId, staff: Reader,
-               format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",  # noqa: A002
-               ) -> FileResponse:
+@router.get(
+    "/studies/{study_id}/export.zip",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/zip": {}}, "description": "zip"}},
+)
+def export_zip(
+    study_id: RowId,
+    staff: Reader,
+    format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",
+) -> FileResponse:
     """Every table of the study and manifest.json in one zip, written by
     `server.storage.export.export_study` (chunked: memory does not grow with the samples)."""
     from server.storage import export
@@ -648,28 +653,40 @@ def export_zip(study_id: RowId, staff: Reader,
     _log_export(staff, study_id, f"zip:{format}")
     tmp = Path(tempfile.mkdtemp(prefix="psnlab-export-"))
     try:
-        summary = export.export_study(db.get_engine(), study_id, tmp / "study",
-                                      formats=(format,))
+        summary = export.export_study(db.get_engine(), study_id, tmp / "study", formats=(format,))
         zpath = tmp / f"study{study_id}_{format}.zip"
-        with zipfile.ZipFile(zpath, "w", zipfile.ZIP_DEFLATED if format == "csv"
-                             else zipfile.ZIP_STORED) as z:
+        with zipfile.ZipFile(
+            zpath, "w", zipfile.ZIP_DEFLATED if format == "csv" else zipfile.ZIP_STORED
+        ) as z:
             for path in sorted(summary.out_dir.iterdir()):
                 z.write(path, path.name)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return FileResponse(zpath, media_type="application/zip", filename=zpath.name,
-                        background=BackgroundTask(shutil.rmtree, tmp, True))
+    return FileResponse(
+        zpath,
+        media_type="application/zip",
+        filename=zpath.name,
+        background=BackgroundTask(shutil.rmtree, tmp, True),
+    )
 
 
 # -- accounts (admin only) ---------------------------------------------------------------------
 
+
 @router.get("/accounts")
 def list_accounts(staff: AdminOnly) -> list[dict[str, Any]]:
     with db.session_scope() as s:
-        return [{"id": e.id, "username": e.username, "role": e.role, "active": e.active,
-                 "created_at": iso(e.created_at)}
-                for e in s.scalars(select(Experimenter).order_by(Experimenter.id))]
+        return [
+            {
+                "id": e.id,
+                "username": e.username,
+                "role": e.role,
+                "active": e.active,
+                "created_at": iso(e.created_at),
+            }
+            for e in repo.experimenters(s)
+        ]
 
 
 class AccountBody(BaseModel):
@@ -678,24 +695,40 @@ class AccountBody(BaseModel):
 
 
 @router.post("/accounts", status_code=201)
-def create_account(body: AccountBody, staff: AdminOnly, request: Request, response: Response,
-                   key: IdempotencyKey = None) -> dict[str, Any]:
+def create_account(
+    body: AccountBody,
+    staff: AdminOnly,
+    request: Request,
+    response: Response,
+    key: IdempotencyKey = None,
+) -> dict[str, Any]:
     """A new account with a one-time password (shown once to its creator; its owner must change
     it). With an `Idempotency-Key`, a repeat creates nothing and answers the first account (to
     the same admin only)."""
+
     def make() -> dict[str, Any]:
         pw = new_password()
         with db.session_scope() as s:
-            if s.scalar(select(Experimenter.id).where(Experimenter.username == body.username)):
+            if repo.experimenter_exists(s, body.username):
                 raise HTTPException(409, f"an account named {body.username!r} exists already")
             e = repo.create_experimenter(s, body.username, hash_password(pw), body.role)
-            repo.log_event(s, staff.actor, "account.created",
-                           payload={"username": body.username, "role": body.role})
-            return {"id": e.id, "username": e.username, "role": e.role, "active": e.active,
-                    "one_time_password": pw}
+            repo.log_event(
+                s,
+                staff.actor,
+                "account.created",
+                payload={"username": body.username, "role": body.role},
+            )
+            return {
+                "id": e.id,
+                "username": e.username,
+                "role": e.role,
+                "active": e.active,
+                "one_time_password": pw,
+            }
 
     account, replayed = idempotency.store(request).run(
-        staff.id, key, f"account:{body.username}:{body.role}", make)
+        staff.id, key, f"account:{body.username}:{body.role}", make
+    )
     _replayed(response, replayed)
     return account
 
@@ -715,7 +748,10 @@ def set_account_active(account_id: RowId, body: ActiveBody, staff: AdminOnly) ->
         e.active = body.active
         if not body.active:  # its sessions end now (they must not come back on reactivation)
             end_sessions(s, e.id)
-        repo.log_event(s, staff.actor, "account." + ("activated" if body.active
-                                                     else "deactivated"),
-                       payload={"username": e.username})
+        repo.log_event(
+            s,
+            staff.actor,
+            "account." + ("activated" if body.active else "deactivated"),
+            payload={"username": e.username},
+        )
         return {"id": e.id, "active": e.active}

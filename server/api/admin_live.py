@@ -22,7 +22,6 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from server.api import errors
@@ -33,8 +32,9 @@ from server.storage.models import Participant, Study, Trial
 from server.study.hosts import routed_token
 
 log = logging.getLogger(__name__)
-router = APIRouter(prefix="/api/admin", tags=["admin"],
-                   responses=errors(400, 401, 403, 404, 409, 422, 503))
+router = APIRouter(
+    prefix="/api/admin", tags=["admin"], responses=errors(400, 401, 403, 404, 409, 422, 503)
+)
 
 SSE_LIFETIME_S = 120.0  # then the browser's EventSource reconnects (server stops never wait)
 HEARTBEAT_S = 15.0
@@ -46,13 +46,13 @@ PATH_COLOUR = (230, 60, 200)
 
 # -- server-sent events: participant rows as they change --------------------------------------
 
+
 def _sse(event: str, data: Any) -> bytes:
     return f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n".encode()
 
 
 @router.get("/studies/{study_id}/stream")
-async def participant_stream(study_id: RowId, request: Request, staff: Reader
-                             ) -> StreamingResponse:
+async def participant_stream(study_id: RowId, request: Request, staff: Reader) -> StreamingResponse:
     """`text/event-stream` of `row` events (a participant's table row, whenever its status,
     step, trial or live state changes) and `deleted` events, for one study."""
     live = request.app.state.live
@@ -66,12 +66,12 @@ async def participant_stream(study_id: RowId, request: Request, staff: Reader
         def put() -> None:
             if not queue.full():
                 queue.put_nowait(message)
+
         loop.call_soon_threadsafe(put)
 
     def rows_for(pids: set[int]) -> list[dict[str, Any]]:
         with db.session_scope() as s:
-            mine = list(s.scalars(select(Participant.id).where(
-                Participant.id.in_(pids), Participant.study_id == study_id)))
+            mine = repo.study_participant_ids(s, study_id, pids)
             return participant_rows(s, live, study_id, only=mine) if mine else []
 
     async def events() -> AsyncIterator[bytes]:
@@ -89,10 +89,14 @@ async def participant_stream(study_id: RowId, request: Request, staff: Reader
                 await asyncio.sleep(0.05)  # coalesce a burst into one query
                 while not queue.empty():
                     batch.append(queue.get_nowait())
-                deleted = [m for m in batch if m.get("type") == "deleted"
-                           and m.get("study_id") == study_id]
-                pids = {m["participant_id"] for m in batch
-                        if isinstance(m.get("participant_id"), int) and m.get("type") != "deleted"}
+                deleted = [
+                    m for m in batch if m.get("type") == "deleted" and m.get("study_id") == study_id
+                ]
+                pids = {
+                    m["participant_id"]
+                    for m in batch
+                    if isinstance(m.get("participant_id"), int) and m.get("type") != "deleted"
+                }
                 for m in deleted:
                     yield _sse("deleted", {"id": m["participant_id"]})
                 if pids:
@@ -102,11 +106,15 @@ async def participant_stream(study_id: RowId, request: Request, staff: Reader
             if listener in live.listeners:
                 live.listeners.remove(listener)
 
-    return StreamingResponse(events(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+    return StreamingResponse(
+        events(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )
 
 
 # -- replays -----------------------------------------------------------------------------------
+
 
 @dataclass
 class ReplaySession:
@@ -189,8 +197,16 @@ class Replays:
             raise
         t = samples["t"].to_numpy(float)
         # the token routes like the participant's requests (behind a proxy: to one host)
-        r = ReplaySession(routed_token(code), trial_id, host, replay, expert,
-                          float(t[0]), float(t[-1]), decisions=decisions)
+        r = ReplaySession(
+            routed_token(code),
+            trial_id,
+            host,
+            replay,
+            expert,
+            float(t[0]),
+            float(t[-1]),
+            decisions=decisions,
+        )
         with self._lock:
             self._by_token[r.token] = r
         return r
@@ -209,8 +225,9 @@ def _draw_overlays(server: Any, task: Any, samples: Any) -> int | None:
     """The nearest expert's racing line (metrics.dtw_to_experts picks it, as for the trial's
     DTW metric) and the participant's own path, under /world so that they move with it."""
     x, y = samples["x"].to_numpy(float), samples["y"].to_numpy(float)
-    server.scene.add_line_segments("/world/replay_path", _segments(x, y, 0.06, every=3),
-                                   PATH_COLOUR, thickness=0.12)
+    server.scene.add_line_segments(
+        "/world/replay_path", _segments(x, y, 0.06, every=3), PATH_COLOUR, thickness=0.12
+    )
     experts = getattr(task, "expert_trajectories", None)
     if not experts:
         return None  # parking has no stored expert trajectory; the spot is drawn by the scene
@@ -218,8 +235,9 @@ def _draw_overlays(server: Any, task: Any, samples: Any) -> int | None:
 
     _, k = dtw_to_experts(x, y, experts)
     e = np.asarray(experts[k], dtype=float)
-    server.scene.add_line_segments("/world/expert_path", _segments(e[:, 1], e[:, 2], 0.05),
-                                   EXPERT_COLOUR, thickness=0.25)
+    server.scene.add_line_segments(
+        "/world/expert_path", _segments(e[:, 1], e[:, 2], 0.05), EXPERT_COLOUR, thickness=0.25
+    )
     return int(k)
 
 
@@ -237,11 +255,18 @@ def _state(r: ReplaySession) -> dict[str, Any]:
 
     rp = r.replay
     d = decision_at(r.decisions, rp.t)
-    return {"token": r.token, "trial_id": r.trial_id, "url": f"/admin/replay-view/{r.token}/",
-            "t": rp.t - r.t0, "duration": rp.duration, "playing": rp.playing, "speed": rp.speed,
-            "expert_index": r.expert_index,
-            "decision": None if d is None else {**d, "t": d["t"] - r.t0},
-            "decisions": len(r.decisions)}
+    return {
+        "token": r.token,
+        "trial_id": r.trial_id,
+        "url": f"/admin/replay-view/{r.token}/",
+        "t": rp.t - r.t0,
+        "duration": rp.duration,
+        "playing": rp.playing,
+        "speed": rp.speed,
+        "expert_index": r.expert_index,
+        "decision": None if d is None else {**d, "t": d["t"] - r.t0},
+        "decisions": len(r.decisions),
+    }
 
 
 @router.post("/trials/{trial_id}/replay")
@@ -250,8 +275,14 @@ async def open_replay(trial_id: RowId, request: Request, staff: Reader) -> dict[
     r = await run_in_threadpool(replays_of(request).open, trial_id)
     with db.session_scope() as s:
         t = s.get(Trial, trial_id)
-        repo.log_event(s, staff.actor, "trial.replayed", study_id=t.study_id,
-                       participant_id=t.participant_id, trial_id=trial_id)
+        repo.log_event(
+            s,
+            staff.actor,
+            "trial.replayed",
+            study_id=t.study_id,
+            participant_id=t.participant_id,
+            trial_id=trial_id,
+        )
     return _state(r)
 
 
@@ -266,8 +297,9 @@ class ReplayCommand(BaseModel):
 
 
 @router.post("/replays/{token}")
-def replay_command(token: str, body: ReplayCommand, request: Request, staff: Reader
-                   ) -> dict[str, Any]:
+def replay_command(
+    token: str, body: ReplayCommand, request: Request, staff: Reader
+) -> dict[str, Any]:
     """play | pause | seek (value = seconds from the start) | speed (value in (0, 16]) | close."""
     reg = replays_of(request)
     r = reg.get(token)

@@ -12,7 +12,6 @@ from urllib.parse import quote
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
-from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from server.api import admin as api
@@ -21,7 +20,7 @@ from server.api.admin import RowId
 from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
 from server.api.templates import templates
 from server.storage import db, repo
-from server.storage.models import Experimenter, Participant, Study, Trial
+from server.storage.models import Participant, Study, Trial
 from server.study.hosts import route_key
 from server.study.plan import steps
 from server.study.protocol import ProtocolError
@@ -42,29 +41,43 @@ def _staff(request: Request, roles: frozenset[str] = READ_ROLES) -> Staff:
     if staff.must_change_password:
         raise _Redirect(RedirectResponse("/admin/password", status_code=303))
     if staff.role not in roles:
-        raise _Redirect(_render(request, "error.html", staff, status=403,
-                                message=f"Your role ({staff.role}) may not open this page."))
+        raise _Redirect(
+            _render(
+                request,
+                "error.html",
+                staff,
+                status=403,
+                message=f"Your role ({staff.role}) may not open this page.",
+            )
+        )
     return staff
 
 
-def _render(request: Request, template: str, staff: Staff | None, status: int = 200,
-            **context: Any) -> HTMLResponse:
-    return templates.TemplateResponse(request, template, {"staff": staff, **context},
-                                      status_code=status,
-                                      headers={"Cache-Control": "no-store"})
+def _render(
+    request: Request, template: str, staff: Staff | None, status: int = 200, **context: Any
+) -> HTMLResponse:
+    return templates.TemplateResponse(
+        request,
+        template,
+        {"staff": staff, **context},
+        status_code=status,
+        headers={"Cache-Control": "no-store"},
+    )
 
 
-def page(fn):  # noqa: ANN001, ANN201 - turns a _Redirect into its response
+def page(fn):
     import functools
     import inspect
 
     if inspect.iscoroutinefunction(fn):
+
         @functools.wraps(fn)
         async def wrapper(*a: Any, **kw: Any) -> Response:
             try:
                 return await fn(*a, **kw)
             except _Redirect as r:
                 return r.response
+
         return wrapper
 
     @functools.wraps(fn)
@@ -73,6 +86,7 @@ def page(fn):  # noqa: ANN001, ANN201 - turns a _Redirect into its response
             return fn(*a, **kw)
         except _Redirect as r:
             return r.response
+
     return sync_wrapper
 
 
@@ -81,16 +95,22 @@ def page(fn):  # noqa: ANN001, ANN201 - turns a _Redirect into its response
 def studies_page(request: Request) -> Response:
     staff = _staff(request)
     with db.session_scope() as s:
-        studies = [api.study_summary(s, st)
-                   for st in s.scalars(select(Study).order_by(Study.id.desc()))]
-    return _render(request, "studies.html", staff, studies=studies, errors=None,
-                   idempotency_key=idempotency.new_key())
+        studies = [api.study_summary(s, st) for st in repo.studies(s)]
+    return _render(
+        request,
+        "studies.html",
+        staff,
+        studies=studies,
+        errors=None,
+        idempotency_key=idempotency.new_key(),
+    )
 
 
 @router.post("/admin/studies", response_class=HTMLResponse)
 @page
 async def create_study_form(
-    request: Request, protocol: Annotated[UploadFile, File()],
+    request: Request,
+    protocol: Annotated[UploadFile, File()],
     name: Annotated[str, Form(max_length=200)] = "",
     idempotency_key: Annotated[str | None, Form(pattern=idempotency.KEY_PATTERN)] = None,
 ) -> Response:
@@ -101,16 +121,26 @@ async def create_study_form(
     filename = protocol.filename or "protocol.yaml"
     try:
         sid, _ = await run_in_threadpool(
-            idempotency.store(request).run, staff.id, idempotency_key,
+            idempotency.store(request).run,
+            staff.id,
+            idempotency_key,
             api.upload_fingerprint(filename, data, name),
-            lambda: api.create_study_from_upload(staff, filename, data, name))
+            lambda: api.create_study_from_upload(staff, filename, data, name),
+        )
     except ProtocolError as exc:
         with db.session_scope() as s:
-            studies = [api.study_summary(s, st)
-                       for st in s.scalars(select(Study).order_by(Study.id.desc()))]
-        return _render(request, "studies.html", staff, status=422, studies=studies,
-                       errors=str(exc).splitlines(), filename=protocol.filename, name=name,
-                       idempotency_key=idempotency.new_key())
+            studies = [api.study_summary(s, st) for st in repo.studies(s)]
+        return _render(
+            request,
+            "studies.html",
+            staff,
+            status=422,
+            studies=studies,
+            errors=str(exc).splitlines(),
+            filename=protocol.filename,
+            name=name,
+            idempotency_key=idempotency.new_key(),
+        )
     return RedirectResponse(f"/admin/studies/{sid}", status_code=303)
 
 
@@ -121,10 +151,16 @@ def study_page(study_id: RowId, request: Request) -> Response:
     with db.session_scope() as s:
         st = s.get(Study, study_id)
         if st is None:
-            return _render(request, "error.html", staff, status=404,
-                           message=f"There is no study {study_id}.")
-        study = {**api.study_summary(s, st), "protocol_yaml": st.protocol_yaml, "seed": st.seed,
-                 "steps": steps(repo.study_protocol(st)), "open_link": api.open_link(st)}
+            return _render(
+                request, "error.html", staff, status=404, message=f"There is no study {study_id}."
+            )
+        study = {
+            **api.study_summary(s, st),
+            "protocol_yaml": st.protocol_yaml,
+            "seed": st.seed,
+            "steps": steps(repo.study_protocol(st)),
+            "open_link": api.open_link(st),
+        }
     from server.storage.export import TABLES
 
     return _render(request, "study.html", staff, study=study, tables=TABLES)
@@ -137,12 +173,19 @@ def participant_page(pid: RowId, request: Request) -> Response:
     with db.session_scope() as s:
         p = s.get(Participant, pid)
         if p is None:
-            return _render(request, "error.html", staff, status=404,
-                           message=f"There is no participant {pid}.")
+            return _render(
+                request, "error.html", staff, status=404, message=f"There is no participant {pid}."
+            )
         st = s.get(Study, p.study_id)
-        info = {"id": p.id, "code": p.code, "study_id": st.id, "study_name": st.name,
-                "task": st.task, "conditions": st.protocol.get("conditions", []),
-                "route": route_key(p.code)}  # the proxy's key to the participant's host
+        info = {
+            "id": p.id,
+            "code": p.code,
+            "study_id": st.id,
+            "study_name": st.name,
+            "task": st.task,
+            "conditions": st.protocol.get("conditions", []),
+            "route": route_key(p.code),
+        }  # the proxy's key to the participant's host
     return _render(request, "participant.html", staff, p=info)
 
 
@@ -153,32 +196,60 @@ def replay_page(trial_id: RowId, request: Request) -> Response:
     with db.session_scope() as s:
         t = s.get(Trial, trial_id)
         if t is None:
-            return _render(request, "error.html", staff, status=404,
-                           message=f"There is no trial {trial_id}.")
+            return _render(
+                request, "error.html", staff, status=404, message=f"There is no trial {trial_id}."
+            )
         p = s.get(Participant, t.participant_id)
-        info = {"id": t.id, "seq": t.seq, "attempt": t.attempt, "phase": t.phase,
-                "status": t.status, "assistance": t.assistance, "participant_id": p.id,
-                "code": p.code, "study_id": t.study_id, "route": route_key(p.code)}
+        info = {
+            "id": t.id,
+            "seq": t.seq,
+            "attempt": t.attempt,
+            "phase": t.phase,
+            "status": t.status,
+            "assistance": t.assistance,
+            "participant_id": p.id,
+            "code": p.code,
+            "study_id": t.study_id,
+            "route": route_key(p.code),
+        }
     return _render(request, "replay.html", staff, trial=info)
 
 
 @router.get("/admin/audit", response_class=HTMLResponse)
 @page
-def audit_page(request: Request, study_id: str = "", participant_id: str = "",
-               trial_id: str = "", action: str = "", actor: str = "", before: str = ""
-               ) -> Response:
+def audit_page(
+    request: Request,
+    study_id: str = "",
+    participant_id: str = "",
+    trial_id: str = "",
+    action: str = "",
+    actor: str = "",
+    before: str = "",
+) -> Response:
     staff = _staff(request)
 
     def num(v: str) -> int | None:
         v = v.strip()
         return int(v) if v.isdigit() and len(v) <= 9 else None  # ids are 32-bit
 
-    filters = {"study_id": study_id, "participant_id": participant_id, "trial_id": trial_id,
-               "action": action[:64], "actor": actor[:120]}
+    filters = {
+        "study_id": study_id,
+        "participant_id": participant_id,
+        "trial_id": trial_id,
+        "action": action[:64],
+        "actor": actor[:120],
+    }
     with db.session_scope() as s:
-        events = api.query_events(s, study_id=num(study_id), participant_id=num(participant_id),
-                                  trial_id=num(trial_id), action=action[:64] or None,
-                                  actor=actor[:120] or None, before=num(before), limit=200)
+        events = api.query_events(
+            s,
+            study_id=num(study_id),
+            participant_id=num(participant_id),
+            trial_id=num(trial_id),
+            action=action[:64] or None,
+            actor=actor[:120] or None,
+            before=num(before),
+            limit=200,
+        )
     older = None
     if len(events) == 200:
         q = "&".join(f"{k}={quote(str(v))}" for k, v in filters.items() if v)
@@ -191,6 +262,8 @@ def audit_page(request: Request, study_id: str = "", participant_id: str = "",
 def accounts_page(request: Request) -> Response:
     staff = _staff(request, ADMIN_ROLES)
     with db.session_scope() as s:
-        accounts = [{"id": e.id, "username": e.username, "role": e.role, "active": e.active}
-                    for e in s.scalars(select(Experimenter).order_by(Experimenter.id))]
+        accounts = [
+            {"id": e.id, "username": e.username, "role": e.role, "active": e.active}
+            for e in repo.experimenters(s)
+        ]
     return _render(request, "accounts.html", staff, accounts=accounts)

@@ -66,6 +66,7 @@ router = APIRouter(tags=["admin-auth"], responses=errors(400, 401, 403, 422, 429
 
 # -- login back-off ----------------------------------------------------------------------------
 
+
 class LoginBackoff:
     """Failed logins counted per (account, client) and per client, never per account alone: an
     attacker can slow down only themselves, never lock the account's owner out.
@@ -118,8 +119,9 @@ class LoginBackoff:
         pair, own = self._keys(account, client)
         now = time.monotonic()
         with self._lock:
-            wait = max(self._wait(pair, self.PAIR_FREE, now),
-                       self._wait(own, self.CLIENT_FREE, now))
+            wait = max(
+                self._wait(pair, self.PAIR_FREE, now), self._wait(own, self.CLIENT_FREE, now)
+            )
         return math.ceil(wait) if wait > 0 else 0
 
     def fail(self, account: str, client: str) -> None:
@@ -145,6 +147,7 @@ limiter = LoginBackoff()
 
 
 # -- sessions --------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Staff:
@@ -172,9 +175,17 @@ class NotLoggedIn(HTTPException):
 
 
 def _must_change(session: Any, e: Experimenter) -> bool:
-    return session.scalar(select(Event.id).where(
-        Event.action == "account.password_changed",
-        Event.actor == f"experimenter:{e.username}").limit(1)) is None
+    return (
+        session.scalar(
+            select(Event.id)
+            .where(
+                Event.action == "account.password_changed",
+                Event.actor == f"experimenter:{e.username}",
+            )
+            .limit(1)
+        )
+        is None
+    )
 
 
 def _aware(t: dt.datetime) -> dt.datetime:
@@ -194,8 +205,7 @@ def lookup_session(token: str | None) -> Staff | None:
         e = row.experimenter
         if not e.active:
             return None
-        return Staff(e.id, e.username, e.role, row.csrf_token, _must_change(s, e),
-                     row.token_hash)
+        return Staff(e.id, e.username, e.role, row.csrf_token, _must_change(s, e), row.token_hash)
 
 
 def optional_staff(conn: HTTPConnection) -> Staff | None:
@@ -212,13 +222,14 @@ async def _check_csrf(request: Request, staff: Staff) -> None:
         return
     sent = request.headers.get(CSRF_HEADER)
     if sent is None and request.headers.get("content-type", "").startswith(
-            ("application/x-www-form-urlencoded", "multipart/form-data")):
+        ("application/x-www-form-urlencoded", "multipart/form-data")
+    ):
         sent = (await request.form()).get("csrf_token")
     if not isinstance(sent, str) or not secrets.compare_digest(sent, staff.csrf_token):
         raise HTTPException(403, "missing or wrong CSRF token: reload the page and try again")
 
 
-def require(roles: frozenset[str], *, allow_unchanged_password: bool = False):  # noqa: ANN201
+def require(roles: frozenset[str], *, allow_unchanged_password: bool = False):
     """A dependency: a valid session with one of `roles`; CSRF checked on unsafe methods."""
 
     async def dependency(request: Request) -> Staff:
@@ -235,7 +246,7 @@ def require(roles: frozenset[str], *, allow_unchanged_password: bool = False):  
     return dependency
 
 
-def require_connection(roles: frozenset[str] = READ_ROLES):  # noqa: ANN201
+def require_connection(roles: frozenset[str] = READ_ROLES):
     """Like `require` for WebSockets and plain reads (no CSRF: nothing changes)."""
 
     def dependency(conn: HTTPConnection) -> Staff:
@@ -255,13 +266,23 @@ AdminOnly = Annotated[Staff, Depends(require(ADMIN_ROLES))]
 
 
 def _set_cookie(response: Response, name: str, value: str, max_age: int) -> None:
-    response.set_cookie(name, value, max_age=max_age, httponly=True, samesite="strict",
-                        secure=get_settings().secure_cookies, path="/")
+    response.set_cookie(
+        name,
+        value,
+        max_age=max_age,
+        httponly=True,
+        samesite="strict",
+        secure=get_settings().secure_cookies,
+        path="/",
+    )
 
 
 def _busy() -> HTTPException:
-    return HTTPException(503, "the server is busy checking other logins: try again in a few "
-                         "seconds", headers={"Retry-After": "2"})
+    return HTTPException(
+        503,
+        "the server is busy checking other logins: try again in a few seconds",
+        headers={"Retry-After": "2"},
+    )
 
 
 def login(username: str, password: str, ip: str) -> tuple[str, Staff]:
@@ -271,13 +292,19 @@ def login(username: str, password: str, ip: str) -> tuple[str, Staff]:
     username = username.replace("\x00", "")[:80]  # PostgreSQL text never holds NUL
     wait = limiter.retry_after(username, ip)
     if wait:
-        raise HTTPException(429, f"too many failed logins: try again in {wait} s",
-                            headers={"Retry-After": str(wait)})
+        raise HTTPException(
+            429,
+            f"too many failed logins: try again in {wait} s",
+            headers={"Retry-After": str(wait)},
+        )
     if login_queue_full():
         raise _busy()
     with db.session_scope() as s:  # no connection held while the hash is checked
-        row = s.execute(select(Experimenter.id, Experimenter.password_hash, Experimenter.active)
-                        .where(Experimenter.username == username)).first()
+        row = s.execute(
+            select(Experimenter.id, Experimenter.password_hash, Experimenter.active).where(
+                Experimenter.username == username
+            )
+        ).first()
     try:
         # Verify against a dummy hash for unknown users, so that timing tells nothing.
         ok = verify_login(row.password_hash if row else _DUMMY_HASH, password)
@@ -292,13 +319,19 @@ def login(username: str, password: str, ip: str) -> tuple[str, Staff]:
                 csrf = secrets.token_urlsafe(32)
                 now = utcnow()
                 s.execute(delete(AdminSession).where(AdminSession.expires_at < now))
-                s.add(AdminSession(token_hash=token_hash(token), csrf_token=csrf,
-                                   experimenter_id=e.id, created_at=now,
-                                   expires_at=now + dt.timedelta(hours=SESSION_HOURS)))
-                repo.log_event(s, f"experimenter:{e.username}", "auth.login",
-                               payload={"ip": ip})
-                return token, Staff(e.id, e.username, e.role, csrf, _must_change(s, e),
-                                    token_hash(token))
+                s.add(
+                    AdminSession(
+                        token_hash=token_hash(token),
+                        csrf_token=csrf,
+                        experimenter_id=e.id,
+                        created_at=now,
+                        expires_at=now + dt.timedelta(hours=SESSION_HOURS),
+                    )
+                )
+                repo.log_event(s, f"experimenter:{e.username}", "auth.login", payload={"ip": ip})
+                return token, Staff(
+                    e.id, e.username, e.role, csrf, _must_change(s, e), token_hash(token)
+                )
     with db.session_scope() as s:  # its own transaction: the refusal is kept
         repo.log_event(s, f"ip:{ip}", "auth.login_failed", payload={"username": username})
     limiter.fail(username, ip)
@@ -338,11 +371,13 @@ def set_password(staff: Staff, current: str, new: str, repeat: str | None = None
             raise ValueError("the password was changed meanwhile: log in again")
         e.password_hash = new_hash
         ended = end_sessions(s, e.id, keep=staff.session_hash)
-        repo.log_event(s, staff.actor, "account.password_changed",
-                       payload={"sessions_ended": ended})
+        repo.log_event(
+            s, staff.actor, "account.password_changed", payload={"sessions_ended": ended}
+        )
 
 
 # -- routes ----------------------------------------------------------------------------------
+
 
 def _templates() -> Jinja2Templates:
     return templates
@@ -350,26 +385,34 @@ def _templates() -> Jinja2Templates:
 
 def _safe_next(target: str | None) -> str:
     # Only our own pages: never an absolute or protocol-relative URL (an open redirect).
-    if target and (target.startswith("/admin") or target in DOC_PAGES) \
-            and not target.startswith("//"):
+    if (
+        target
+        and (target.startswith("/admin") or target in DOC_PAGES)
+        and not target.startswith("//")
+    ):
         return target
     return "/admin"
 
 
 @router.get("/admin/login", response_class=HTMLResponse, include_in_schema=False)
-def login_page(request: Request, next: str | None = None) -> Response:  # noqa: A002
+def login_page(request: Request, next: str | None = None) -> Response:
     csrf = request.cookies.get(LOGIN_COOKIE) or secrets.token_urlsafe(24)
-    response = _templates().TemplateResponse(request, "login.html", {
-        "csrf_token": csrf, "next": _safe_next(next), "error": None, "staff": None})
+    response = _templates().TemplateResponse(
+        request,
+        "login.html",
+        {"csrf_token": csrf, "next": _safe_next(next), "error": None, "staff": None},
+    )
     _set_cookie(response, LOGIN_COOKIE, csrf, 3600)
     return response
 
 
 @router.post("/admin/login", include_in_schema=False)
 def login_form(
-    request: Request, username: Annotated[str, Form(max_length=200)],
-    password: Annotated[str, Form(max_length=200)], csrf_token: Annotated[str, Form()] = "",
-    next: Annotated[str, Form()] = "/admin",  # noqa: A002
+    request: Request,
+    username: Annotated[str, Form(max_length=200)],
+    password: Annotated[str, Form(max_length=200)],
+    csrf_token: Annotated[str, Form()] = "",
+    next: Annotated[str, Form()] = "/admin",
 ) -> Response:
     cookie = request.cookies.get(LOGIN_COOKIE, "")
     error, status, headers = None, 200, None
@@ -382,9 +425,19 @@ def login_form(
             error, status, headers = str(exc.detail), exc.status_code, exc.headers
     if error:
         csrf = secrets.token_urlsafe(24)
-        response = _templates().TemplateResponse(request, "login.html", {
-            "csrf_token": csrf, "next": _safe_next(next), "error": error, "staff": None,
-            "username": username}, status_code=status, headers=headers)
+        response = _templates().TemplateResponse(
+            request,
+            "login.html",
+            {
+                "csrf_token": csrf,
+                "next": _safe_next(next),
+                "error": error,
+                "staff": None,
+                "username": username,
+            },
+            status_code=status,
+            headers=headers,
+        )
         _set_cookie(response, LOGIN_COOKIE, csrf, 3600)
         return response
     target = "/admin/password" if staff.must_change_password else _safe_next(next)
@@ -400,11 +453,17 @@ def login_api(request: Request, body: dict[str, str]) -> JSONResponse:
     (A JSON body cannot be sent cross-site without CORS, which the app does not allow.)"""
     if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
         raise HTTPException(415, "send JSON")
-    token, staff = login(str(body.get("username", ""))[:200], str(body.get("password", ""))[:200],
-                         client_ip(request))
-    response = JSONResponse({"csrf_token": staff.csrf_token, "role": staff.role,
-                             "username": staff.username,
-                             "must_change_password": staff.must_change_password})
+    token, staff = login(
+        str(body.get("username", ""))[:200], str(body.get("password", ""))[:200], client_ip(request)
+    )
+    response = JSONResponse(
+        {
+            "csrf_token": staff.csrf_token,
+            "role": staff.role,
+            "username": staff.username,
+            "must_change_password": staff.must_change_password,
+        }
+    )
     _set_cookie(response, COOKIE, token, SESSION_HOURS * 3600)
     return response
 
@@ -449,22 +508,28 @@ def password_page(request: Request) -> Response:
     staff = optional_staff(request)
     if staff is None:
         return RedirectResponse("/admin/login?next=" + quote("/admin/password"), status_code=303)
-    return _templates().TemplateResponse(request, "password.html", {
-        "staff": staff, "error": None, "done": False})
+    return _templates().TemplateResponse(
+        request, "password.html", {"staff": staff, "error": None, "done": False}
+    )
 
 
 @router.post("/admin/password", include_in_schema=False)
 def password_form(
     request: Request,
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
-    current: Annotated[str, Form(max_length=200)], new: Annotated[str, Form(max_length=200)],
+    current: Annotated[str, Form(max_length=200)],
+    new: Annotated[str, Form(max_length=200)],
     repeat: Annotated[str, Form(max_length=200)],
 ) -> Response:
     try:
         set_password(staff, current, new, repeat)
     except ValueError as exc:
-        return _templates().TemplateResponse(request, "password.html", {
-            "staff": staff, "error": str(exc), "done": False}, status_code=422)
+        return _templates().TemplateResponse(
+            request,
+            "password.html",
+            {"staff": staff, "error": str(exc), "done": False},
+            status_code=422,
+        )
     return RedirectResponse("/admin?password=changed", status_code=303)
 
 
@@ -482,10 +547,14 @@ def password_api(
 
 
 @router.get("/api/admin/me")
-def me(staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))]
-       ) -> dict[str, Any]:
-    return {"username": staff.username, "role": staff.role,
-            "must_change_password": staff.must_change_password}
+def me(
+    staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
+) -> dict[str, Any]:
+    return {
+        "username": staff.username,
+        "role": staff.role,
+        "must_change_password": staff.must_change_password,
+    }
 
 
 # -- the API's own documentation: staff only ---------------------------------------------------

@@ -20,9 +20,16 @@ class Health(BaseModel):
     version: str
 
 
-@router.get("/health", response_model=Health,
-            responses={503: {"model": Health, "description": "Degraded: the database cannot "
-                             "be reached or cannot write"}})
+@router.get(
+    "/health",
+    response_model=Health,
+    responses={
+        503: {
+            "model": Health,
+            "description": "Degraded: the database cannot be reached or cannot write",
+        }
+    },
+)
 def health(request: Request) -> JSONResponse:
     database = store = "ok"
     try:
@@ -40,6 +47,13 @@ def health(request: Request) -> JSONResponse:
     if held and store == "ok":
         live.outbox.kick()  # the store takes writes again: no need to wait for the back-off
     ok = database == "ok" and store == "ok"
-    return JSONResponse({"status": "ok" if ok else "degraded", "database": database,
-                         "store": store, "held_writes": held, "version": __version__},
-                        status_code=200 if ok else 503)
+    return JSONResponse(
+        {
+            "status": "ok" if ok else "degraded",
+            "database": database,
+            "store": store,
+            "held_writes": held,
+            "version": __version__,
+        },
+        status_code=200 if ok else 503,
+    )

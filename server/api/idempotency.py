@@ -34,10 +34,15 @@ REPLAYED_HEADER = "Idempotent-Replayed"
 
 T = TypeVar("T")
 
-IdempotencyKey = Annotated[str | None, Header(
-    alias=HEADER, pattern=KEY_PATTERN,
-    description="A key made once per intended action (8-128 of A-Z a-z 0-9 _ . : -): a repeat "
-                "of the request with the same key gets the first answer and creates nothing.")]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias=HEADER,
+        pattern=KEY_PATTERN,
+        description="A key made once per intended action (8-128 of A-Z a-z 0-9 _ . : -): a repeat "
+        "of the request with the same key gets the first answer and creates nothing.",
+    ),
+]
 
 
 @dataclass
@@ -52,14 +57,16 @@ class _Entry:
 class IdempotencyStore:
     """The remembered keys of one app, by (account, key)."""
 
-    def __init__(self, ttl_s: float = TTL_S, wait_s: float = WAIT_S,
-                 max_keys: int = MAX_KEYS) -> None:
+    def __init__(
+        self, ttl_s: float = TTL_S, wait_s: float = WAIT_S, max_keys: int = MAX_KEYS
+    ) -> None:
         self.ttl_s, self.wait_s, self.max_keys = ttl_s, wait_s, max_keys
         self._lock = threading.Lock()
         self._entries: dict[tuple[int, str], _Entry] = {}
 
-    def run(self, owner: int, key: str | None, fingerprint: str,
-            action: Callable[[], T]) -> tuple[T, bool]:
+    def run(
+        self, owner: int, key: str | None, fingerprint: str, action: Callable[[], T]
+    ) -> tuple[T, bool]:
         """(the answer of `action`, whether it is a replay). Without a key, `action` runs."""
         if key is None:
             return action(), False
@@ -70,8 +77,7 @@ class IdempotencyStore:
                 entry = self._entries.get(slot)
                 mine = entry is None
                 if mine:
-                    entry = self._entries[slot] = _Entry(fingerprint,
-                                                         time.monotonic() + self.ttl_s)
+                    entry = self._entries[slot] = _Entry(fingerprint, time.monotonic() + self.ttl_s)
             if mine:
                 break
             if entry.fingerprint != fingerprint:

@@ -30,17 +30,20 @@ log = logging.getLogger(__name__)
 PAGE = ROOT / "web" / "participant" / "index.html"
 RETRY_AFTER_S = 2
 SAVING = "The study server cannot save right now. Please wait: this page tries again by itself."
-SAVING_PAGE = ('<!doctype html><html lang="en"><head><meta charset="utf-8">'
-               f'<meta http-equiv="refresh" content="{RETRY_AFTER_S * 2}">'
-               '<title>Saving…</title><link rel="stylesheet" href="/static/css/site.css">'
-               '</head><body><main class="card"><h1>Saving… reconnecting to the study server'
-               f'</h1><p>{SAVING}</p></main></body></html>')
+SAVING_PAGE = (
+    '<!doctype html><html lang="en"><head><meta charset="utf-8">'
+    f'<meta http-equiv="refresh" content="{RETRY_AFTER_S * 2}">'
+    '<title>Saving…</title><link rel="stylesheet" href="/static/css/site.css">'
+    '</head><body><main class="card"><h1>Saving… reconnecting to the study server'
+    f"</h1><p>{SAVING}</p></main></body></html>"
+)
 
 
 def _store_unavailable(request: Request, route: str, exc: BaseException | None) -> Response:
     if exc is not None:
-        log.warning("store unavailable", extra={"fields": {"route": route,
-                                                           "error": db.reason(exc)}})
+        log.warning(
+            "store unavailable", extra={"fields": {"route": route, "error": db.reason(exc)}}
+        )
     headers = {"Retry-After": str(RETRY_AFTER_S)}
     if not request.url.path.startswith("/api/"):
         return HTMLResponse(SAVING_PAGE, status_code=503, headers=headers)
@@ -58,8 +61,12 @@ class StoreRoute(APIRoute):
         async def route(request: Request) -> Response:
             code = request.path_params.get("code")
             live = getattr(request.app.state, "live", None)
-            if code and live is not None and request.url.path.startswith("/api/") \
-                    and live.outbox.held(code):
+            if (
+                code
+                and live is not None
+                and request.url.path.startswith("/api/")
+                and live.outbox.held(code)
+            ):
                 if not await asyncio.to_thread(live.outbox.wait_idle, code, 1.0):
                     return _store_unavailable(request, self.path, None)
             try:
@@ -72,21 +79,28 @@ class StoreRoute(APIRoute):
         return route
 
 
-router = APIRouter(tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503),
-                   route_class=StoreRoute)
+router = APIRouter(
+    tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503), route_class=StoreRoute
+)
 
 
 def _plain_page(heading: str, text: str) -> str:
-    return ('<!doctype html><html lang="en"><head><meta charset="utf-8">'
-            f'<title>{heading}</title><link rel="stylesheet" href="/static/css/site.css">'
-            f'</head><body><main class="card"><h1>{heading}</h1><p>{text}</p></main>'
-            '</body></html>')
+    return (
+        '<!doctype html><html lang="en"><head><meta charset="utf-8">'
+        f'<title>{heading}</title><link rel="stylesheet" href="/static/css/site.css">'
+        f'</head><body><main class="card"><h1>{heading}</h1><p>{text}</p></main>'
+        "</body></html>"
+    )
 
 
-NOT_FOUND = _plain_page("This link is not valid", "Please check the link you were given, or "
-                        "contact the researcher who sent it.")
-CLOSED = _plain_page("This study is not recruiting", "Recruitment for this study has closed. "
-                     "Thank you for your interest.")
+NOT_FOUND = _plain_page(
+    "This link is not valid",
+    "Please check the link you were given, or contact the researcher who sent it.",
+)
+CLOSED = _plain_page(
+    "This study is not recruiting",
+    "Recruitment for this study has closed. Thank you for your interest.",
+)
 
 MAX_MESSAGE = 1024  # bytes of one control message
 MAX_RATE = 240  # control messages per second per connection; the rest are dropped
@@ -120,8 +134,9 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
     if p.status == "withdrawn":  # the session is over: the final message, no worker
-        return withdrawal.final_view(p, ctx.protocol.withdrawal.message,
-                                     recruitment.final_urls(ctx.protocol.recruitment, p))
+        return withdrawal.final_view(
+            p, ctx.protocol.withdrawal.message, recruitment.final_urls(ctx.protocol.recruitment, p)
+        )
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
     running = s.trial_host is not None
     out = engine.view(session, ctx, live=running)
@@ -142,14 +157,18 @@ def participant_page(code: str, request: Request) -> Any:
     with db.session_scope() as session:
         p, why = _usable(session, code)
         if p is None:
-            return HTMLResponse(CLOSED if why == "closed" else NOT_FOUND,
-                                status_code=410 if why == "closed" else 404)
+            return HTMLResponse(
+                CLOSED if why == "closed" else NOT_FOUND,
+                status_code=410 if why == "closed" else 404,
+            )
         try:  # a per-participant link with a panel's parameters: kept, then a plain address
-            moved = panel.take_link_ids(session, p, request.url.path,
-                                        request.query_params.multi_items())
+            moved = panel.take_link_ids(
+                session, p, request.url.path, request.query_params.multi_items()
+            )
         except recruitment.RecruitmentError as exc:
-            return HTMLResponse(_plain_page("This link is not complete",
-                                            html.escape(str(exc))), status_code=400)
+            return HTMLResponse(
+                _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
+            )
     if moved is not None:
         return RedirectResponse(moved, status_code=303)
     return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
@@ -177,14 +196,22 @@ def complete_step(code: str, step: str, body: StepBody, request: Request) -> Any
         try:
             engine.complete_step(session, ctx, step, body.payload)
         except engine.StepConflict:
-            return JSONResponse({"detail": f"the current step is {ctx.step}",
-                                 "state": _view(request, session, p)}, status_code=409)
+            return JSONResponse(
+                {"detail": f"the current step is {ctx.step}", "state": _view(request, session, p)},
+                status_code=409,
+            )
         except engine.BadAnswer as exc:
             raise HTTPException(422, str(exc)) from None
         session.flush()
         out = _view(request, session, p)
-    _live(request).broadcast({"type": "participant", "participant_id": p.id,
-                              "step": out["step"], "status": out["status"]})
+    _live(request).broadcast(
+        {
+            "type": "participant",
+            "participant_id": p.id,
+            "step": out["step"],
+            "status": out["status"],
+        }
+    )
     return out
 
 
@@ -197,8 +224,10 @@ def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
         p = _lookup(session, code)
         ctx = engine.context(session, p)
         if ctx.step != "consent":
-            return JSONResponse({"detail": f"the current step is {ctx.step}",
-                                 "state": _view(request, session, p)}, status_code=409)
+            return JSONResponse(
+                {"detail": f"the current step is {ctx.step}", "state": _view(request, session, p)},
+                status_code=409,
+            )
         try:
             client_record.record_system_check(session, p, ctx.protocol.system_check, body)
         except client_record.CheckConflict as exc:
@@ -207,8 +236,14 @@ def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
             raise HTTPException(422, f"system check: {exc}") from None
         session.flush()
         out = _view(request, session, p)
-    _live(request).broadcast({"type": "participant", "participant_id": p.id,
-                              "step": out["step"], "status": out["status"]})
+    _live(request).broadcast(
+        {
+            "type": "participant",
+            "participant_id": p.id,
+            "step": out["step"],
+            "status": out["status"],
+        }
+    )
     return out
 
 
@@ -253,11 +288,15 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
     try:
         live.start_trial(pid)
     except (WorkersBusy, RunningElsewhere) as exc:  # the page says so, asks again later
-        return JSONResponse({"detail": str(exc), "busy": True, "retry_after": exc.retry_after},
-                            status_code=503, headers={"Retry-After": str(exc.retry_after)})
+        return JSONResponse(
+            {"detail": str(exc), "busy": True, "retry_after": exc.retry_after},
+            status_code=503,
+            headers={"Retry-After": str(exc.retry_after)},
+        )
     except TrialStartError as exc:
-        raise HTTPException(503, f"The trial could not start: {exc}. Please tell the "
-                            "researcher.") from None
+        raise HTTPException(
+            503, f"The trial could not start: {exc}. Please tell the researcher."
+        ) from None
     with db.session_scope() as session:
         return _view(request, session, session.get(Participant, pid))
 
@@ -276,14 +315,20 @@ def parse_control(raw: str | bytes) -> dict[str, Any]:
     if kind == "ping":
         return {"type": "ping", "id": msg.get("id") if isinstance(msg.get("id"), int) else None}
     if kind == "heartbeat":  # the page, every 250 ms and at once when its tab changes
-        flags = {k: msg.get(k, d) for k, d in (("visible", True), ("focused", True),
-                                                ("responsive", True), ("view", None))}
-        if not all(isinstance(v, bool) or (k == "view" and v is None)
-                   for k, v in flags.items()):
-            raise ValueError("visible, focused, responsive (and view, if given) must be "
-                             "true or false")
-        return {"type": "heartbeat", "visible": flags["visible"] and flags["focused"],
-                "responsive": flags["responsive"], "view": flags["view"]}
+        flags = {
+            k: msg.get(k, d)
+            for k, d in (("visible", True), ("focused", True), ("responsive", True), ("view", None))
+        }
+        if not all(isinstance(v, bool) or (k == "view" and v is None) for k, v in flags.items()):
+            raise ValueError(
+                "visible, focused, responsive (and view, if given) must be true or false"
+            )
+        return {
+            "type": "heartbeat",
+            "visible": flags["visible"] and flags["focused"],
+            "responsive": flags["responsive"],
+            "view": flags["view"],
+        }
     if kind != "control":
         raise ValueError(f"unknown message type {str(kind)[:20]!r}")
     seq = msg.get("seq")
@@ -319,10 +364,12 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
         def put() -> None:
             if not outbox.full():
                 outbox.put_nowait(message)
+
         loop.call_soon_threadsafe(put)
 
-    connection = live.connect(s, notify, websocket.query_params.get("view") == "1"
-                              and live.with_view)
+    connection = live.connect(
+        s, notify, websocket.query_params.get("view") == "1" and live.with_view
+    )
     sender = asyncio.create_task(_send_loop(websocket, s, outbox))
     window, count, dropped, rejected = time.monotonic(), 0, 0, 0
     try:
@@ -382,17 +429,30 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             r = s.trial_host
             if r is not None:
                 st = r.status
-                await ws.send_json({
-                    "type": "status", "trial_id": r.trial_id, "phase": st.phase,
-                    "holds": list(st.holds), "countdown": round(st.countdown, 2),
-                    "t": round(st.t, 3),
-                    "speed": round(st.speed, 2), "collisions": st.collisions,
-                    "x": round(st.x, 3), "y": round(st.y, 3), "yaw": round(st.yaw, 4),
-                    "seq": st.seq, "tick": st.tick, "watchdog": st.watchdog,
-                    "alpha": round(st.alpha, 3),
-                    "outcome": {k: v for k, v in st.outcome.items()
-                                if isinstance(v, int | float | bool | str | None)},
-                })
+                await ws.send_json(
+                    {
+                        "type": "status",
+                        "trial_id": r.trial_id,
+                        "phase": st.phase,
+                        "holds": list(st.holds),
+                        "countdown": round(st.countdown, 2),
+                        "t": round(st.t, 3),
+                        "speed": round(st.speed, 2),
+                        "collisions": st.collisions,
+                        "x": round(st.x, 3),
+                        "y": round(st.y, 3),
+                        "yaw": round(st.yaw, 4),
+                        "seq": st.seq,
+                        "tick": st.tick,
+                        "watchdog": st.watchdog,
+                        "alpha": round(st.alpha, 3),
+                        "outcome": {
+                            k: v
+                            for k, v in st.outcome.items()
+                            if isinstance(v, int | float | bool | str | None)
+                        },
+                    }
+                )
     except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
         return
     except Exception:

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import html
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
@@ -16,8 +16,9 @@ from server.storage import db, repo
 from server.study import panel, withdrawal
 from server.study.recruitment import RecruitmentError
 
-router = APIRouter(tags=["participant"], responses=errors(400, 404, 409, 410, 503),
-                   route_class=StoreRoute)
+router = APIRouter(
+    tags=["participant"], responses=errors(400, 404, 409, 410, 503), route_class=StoreRoute
+)
 
 
 @router.get("/s/{token}", response_class=HTMLResponse, include_in_schema=False)
@@ -29,20 +30,24 @@ def open_link(token: str, request: Request) -> Any:
     try:
         code, how = panel.open_link(token, query)
     except RecruitmentError as exc:  # the message names parameters, never echoes a value
-        return HTMLResponse(_plain_page("This link is not complete", html.escape(str(exc))),
-                            status_code=400)
+        return HTMLResponse(
+            _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
+        )
     if code is None:
-        return HTMLResponse(CLOSED if how == "closed" else NOT_FOUND,
-                            status_code=410 if how == "closed" else 404)
+        return HTMLResponse(
+            CLOSED if how == "closed" else NOT_FOUND, status_code=410 if how == "closed" else 404
+        )
     with db.session_scope() as session:  # the page's own parameters (e.g. dpr) go along
         st = panel.study_by_token(session, token)
         rest = panel.page_query(repo.study_protocol(st).recruitment, query)
-    return RedirectResponse(f"/p/{code}{rest}", status_code=303,
-                            headers={"Cache-Control": "no-store"})
+    return RedirectResponse(
+        f"/p/{code}{rest}", status_code=303, headers={"Cache-Control": "no-store"}
+    )
 
 
 class WithdrawBody(BaseModel):
-    confirm: bool = Field(..., description="true: the participant confirmed in the page")
+    # must be true (the page asks first): anything else is a validation error like any other
+    confirm: Literal[True] = Field(..., description="true: the participant confirmed")
     reason: str = Field("", max_length=500, description="optional, the participant's words")
 
 
@@ -51,8 +56,6 @@ def withdraw(code: str, body: WithdrawBody, request: Request) -> dict[str, Any]:
     """Withdraw from the study (after the page's confirmation): any running trial ends
     (interrupted, `withdrawn`), the protocol's data rule applies, and the answer is the final
     view (its message, and the panel's return URL if any). Repeating it changes nothing."""
-    if not body.confirm:
-        raise HTTPException(422, "confirm must be true: the page asks first")
     try:
         withdrawal.withdraw(request.app.state.live, code, body.reason)
     except withdrawal.NotWithdrawable:

@@ -57,8 +57,10 @@ def load_estimator(task: str, params: AssistParams) -> ZPDEstimator | None:
     if params.zpd is not None:
         return from_dict(params.zpd)
     if params.estimator != "default":
-        raise ValueError(f"estimator {params.estimator!r} must be resolved to its artifact "
-                         "(pass the stored params as `zpd`) before make_policy")
+        raise ValueError(
+            f"estimator {params.estimator!r} must be resolved to its artifact "
+            "(pass the stored params as `zpd`) before make_policy"
+        )
     try:
         return load_default(task)
     except FileNotFoundError:

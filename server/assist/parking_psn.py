@@ -44,8 +44,9 @@ class ParkingPSN(AssistancePolicy):
         rng = np.random.default_rng([self.params.seed, seed])
         return np.sort(rng.choice(n_candidates, size=self.beam, replace=False))
 
-    def choose(self, candidates: np.ndarray, alpha: float = 0.0,
-               ids: np.ndarray | None = None) -> int:
+    def choose(
+        self, candidates: np.ndarray, alpha: float = 0.0, ids: np.ndarray | None = None
+    ) -> int:
         """Eq. 2 over the beam of candidate start-of-parking states; index into `candidates`."""
         if self.phi_zpd is None:
             phi = np.zeros((len(candidates), 1))
@@ -71,8 +72,11 @@ class ParkingPSN(AssistancePolicy):
     def _alpha(self, state: np.ndarray) -> float:
         phi_s = self.phi_of(state)
         phi_a = 0.0 if not np.isfinite(phi_s) else phi_s
-        return float(adaptive_alpha(self.params.alpha, phi_a)
-                     if self.params.adaptive_alpha else self.params.alpha)
+        return float(
+            adaptive_alpha(self.params.alpha, phi_a)
+            if self.params.adaptive_alpha
+            else self.params.alpha
+        )
 
     def act(self, sim: Any, user_control: np.ndarray) -> Decision:
         u_user = clamp_control(user_control)

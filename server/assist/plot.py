@@ -8,10 +8,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from server.assist.zpd import ZPDEstimator, load_default  # noqa: E402
+from server.assist.zpd import ZPDEstimator, load_default
 
 SPEEDS = (20.0, 35.0, 50.0)  # m/s
 
@@ -58,8 +58,7 @@ def _parking(est: ZPDEstimator, out: Path) -> None:
         if b.kind == "parked_car" and abs(b.x) < 25 and b.y < 5:
             ax.add_patch(plt.Polygon(b.corners(), color="0.4"))
     sp = task.spot
-    ax.add_patch(plt.Rectangle((sp.x - 2.25, sp.y - 0.9), 4.5, 1.8, fill=False, ls="--",
-                               color="k"))
+    ax.add_patch(plt.Rectangle((sp.x - 2.25, sp.y - 0.9), 4.5, 1.8, fill=False, ls="--", color="k"))
     c = task.parking_start_candidates
     ax.scatter(c[:, 0], c[:, 1], marker="x", color="k", label="start-of-parking candidates")
     ax.axhline(0.0, color="0.2", lw=2)

@@ -45,15 +45,17 @@ class BlendedPolicy(AssistancePolicy):
         u_user = clamp_control(user_control)
         u_exp = self.expert.control(sim)
         applied = clamp_control(blend_continuous(u_user, u_exp, self.params.alpha))
-        return Decision(applied, self.params.alpha, self.phi_of(sim_state(sim)), None,
-                        self.expert.goal())
+        return Decision(
+            applied, self.params.alpha, self.phi_of(sim_state(sim)), None, self.expert.goal()
+        )
 
     def close(self) -> None:
         self.expert.close()
 
 
-def make_policy(mode: str, task: Any, params: dict[str, Any] | AssistParams | None = None
-                ) -> AssistancePolicy:
+def make_policy(
+    mode: str, task: Any, params: dict[str, Any] | AssistParams | None = None
+) -> AssistancePolicy:
     """Build the policy for `mode` (none | blended | psn) on `task` ("racing" | "parking", or a
     task object) with the protocol's parameters (paper defaults for anything not given)."""
     p = params if isinstance(params, AssistParams) else AssistParams(**(params or {}))

@@ -27,24 +27,40 @@ class BeamRecord:
     ids: tuple[int, ...] | None = None
 
     @classmethod
-    def of(cls, phi_states: np.ndarray, rewards: np.ndarray, j: np.ndarray, chosen: int,
-           alpha: float, goals: np.ndarray | None = None,
-           ids: np.ndarray | list[int] | None = None) -> BeamRecord:
-        return cls(tuple(float(v) for v in np.asarray(phi_states, float).mean(axis=1)),
-                   tuple(float(v) for v in np.asarray(rewards, float)),
-                   tuple(float(v) for v in np.asarray(j, float)), int(chosen), float(alpha),
-                   None if goals is None else tuple((float(g[0]), float(g[1])) for g in goals),
-                   None if ids is None else tuple(int(i) for i in ids))
+    def of(
+        cls,
+        phi_states: np.ndarray,
+        rewards: np.ndarray,
+        j: np.ndarray,
+        chosen: int,
+        alpha: float,
+        goals: np.ndarray | None = None,
+        ids: np.ndarray | list[int] | None = None,
+    ) -> BeamRecord:
+        return cls(
+            tuple(float(v) for v in np.asarray(phi_states, float).mean(axis=1)),
+            tuple(float(v) for v in np.asarray(rewards, float)),
+            tuple(float(v) for v in np.asarray(j, float)),
+            int(chosen),
+            float(alpha),
+            None if goals is None else tuple((float(g[0]), float(g[1])) for g in goals),
+            None if ids is None else tuple(int(i) for i in ids),
+        )
 
     @property
     def chosen_id(self) -> int:
         return self.chosen if self.ids is None else self.ids[self.chosen]
 
     def to_dict(self) -> dict[str, object]:
-        return {"phi_mean": list(self.phi_mean), "reward": list(self.reward), "j": list(self.j),
-                "chosen": self.chosen, "alpha": self.alpha,
-                "goals": None if self.goals is None else [list(g) for g in self.goals],
-                "ids": None if self.ids is None else list(self.ids)}
+        return {
+            "phi_mean": list(self.phi_mean),
+            "reward": list(self.reward),
+            "j": list(self.j),
+            "chosen": self.chosen,
+            "alpha": self.alpha,
+            "goals": None if self.goals is None else [list(g) for g in self.goals],
+            "ids": None if self.ids is None else list(self.ids),
+        }
 
 
 def adaptive_alpha(alpha: float, phi_zpd_s: float | np.ndarray) -> float | np.ndarray:

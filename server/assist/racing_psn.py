@@ -52,8 +52,7 @@ def inverse_length_reward(lengths: np.ndarray, collided: np.ndarray) -> np.ndarr
     return np.clip(1.0 - excess / R_SPAN, 0.0, 1.0) * (1.0 - np.asarray(collided, float))
 
 
-def trajectory_states(route: Route, speed_scale: float, every_m: float = PHI_EVERY_M
-                      ) -> np.ndarray:
+def trajectory_states(route: Route, speed_scale: float, every_m: float = PHI_EVERY_M) -> np.ndarray:
     """The states (M, 7) of a waypoint trajectory from the car to its goal: position, heading
     along the path, the expert's speed (x `speed_scale`) as forward velocity."""
     pts = route.points[: max(route.goal_index, 1) + 1]
@@ -125,8 +124,18 @@ class RacingPSN(AssistancePolicy):
             n = len(ln)
             i0 = int(order[np.searchsorted(srt, s_car) % n])
             gi = int(order[np.searchsorted(srt, (s_car + ahead) % length) % n])
-            routes.append(plan_route(state[:2], ln, gi, i0, beyond_m=150.0, closed=True,
-                                     uniform=True, rejoin_m=REJOIN_M))
+            routes.append(
+                plan_route(
+                    state[:2],
+                    ln,
+                    gi,
+                    i0,
+                    beyond_m=150.0,
+                    closed=True,
+                    uniform=True,
+                    rejoin_m=REJOIN_M,
+                )
+            )
         return routes, s_next % length
 
     def search(self, sim: Any, alpha_p: float, user: np.ndarray) -> int:
@@ -135,10 +144,18 @@ class RacingPSN(AssistancePolicy):
         state = sim_state(sim)
         routes, goal_s = self.candidates(state)
         base = self.follower
-        rollout_f = (base.clone_for(routes) if base is not None else
-                     RouteFollower(routes, self.dt, self.params.lookahead_m,
-                                   self.params.lookahead_s, self.params.speed_scale,
-                                   self.vehicle))
+        rollout_f = (
+            base.clone_for(routes)
+            if base is not None
+            else RouteFollower(
+                routes,
+                self.dt,
+                self.params.lookahead_m,
+                self.params.lookahead_s,
+                self.params.speed_scale,
+                self.vehicle,
+            )
+        )
         rollout_f.dt = self.dt * ROLLOUT_HOLD
         u_user = user if self.params.user_model == "hold" else np.zeros(3)
 
@@ -164,13 +181,19 @@ class RacingPSN(AssistancePolicy):
         best = int(np.argmax(j))
         self.last_scores = j
         goals = np.array([r.points[min(r.goal_index, len(r.points) - 1), :2] for r in routes])
-        self._record = BeamRecord.of(phi_mean[:, None], reward, j, best, alpha_p, goals,
-                                     list(range(len(routes))))
+        self._record = BeamRecord.of(
+            phi_mean[:, None], reward, j, best, alpha_p, goals, list(range(len(routes)))
+        )
         chosen = routes[best]
         if self.follower is None:
-            self.follower = RouteFollower([chosen], self.dt, self.params.lookahead_m,
-                                          self.params.lookahead_s, self.params.speed_scale,
-                                          self.vehicle)
+            self.follower = RouteFollower(
+                [chosen],
+                self.dt,
+                self.params.lookahead_m,
+                self.params.lookahead_s,
+                self.params.speed_scale,
+                self.vehicle,
+            )
         else:
             self.follower.set_routes([chosen], keep_state=True)
         gp = chosen.points[min(chosen.goal_index, len(chosen.points) - 1)]
@@ -194,8 +217,11 @@ class RacingPSN(AssistancePolicy):
         state = sim_state(sim)
         phi_s = self.phi_of(state)
         phi_for_alpha = 0.0 if not np.isfinite(phi_s) else phi_s
-        alpha_p = float(adaptive_alpha(self.params.alpha, phi_for_alpha)
-                        if self.params.adaptive_alpha else self.params.alpha)
+        alpha_p = float(
+            adaptive_alpha(self.params.alpha, phi_for_alpha)
+            if self.params.adaptive_alpha
+            else self.params.alpha
+        )
         self._since += 1
         if self._since >= self.replan_ticks or self._goal_reached(state):
             self.search(sim, alpha_p, u_user)

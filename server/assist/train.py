@@ -70,8 +70,9 @@ def racing_returns(trial: pd.DataFrame, dt_s: float | None = None) -> np.ndarray
     return (dist[j] - dist) * scale - COLLISION_PENALTY_M * (coll[j] - coll)
 
 
-def racing_dataset(trials: pd.DataFrame, samples: pd.DataFrame
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def racing_dataset(
+    trials: pd.DataFrame, samples: pd.DataFrame
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     sa_ids, ua_ids = _split(trials)
     out: dict[bool, tuple[list[np.ndarray], list[np.ndarray]]] = {True: ([], []), False: ([], [])}
     for tid, tr in samples.sort_values(["trial_id", "tick"]).groupby("trial_id", sort=False):
@@ -83,8 +84,12 @@ def racing_dataset(trials: pd.DataFrame, samples: pd.DataFrame
         out[tid in sa_ids][1].append(r[::SUBSAMPLE])
     if not out[True][0] or not out[False][0]:
         raise ValueError("the trials have no samples in one of the two conditions")
-    return (np.concatenate(out[True][0]), np.concatenate(out[True][1]),
-            np.concatenate(out[False][0]), np.concatenate(out[False][1]))
+    return (
+        np.concatenate(out[True][0]),
+        np.concatenate(out[True][1]),
+        np.concatenate(out[False][0]),
+        np.concatenate(out[False][1]),
+    )
 
 
 def parking_time(metrics: dict[str, Any] | None) -> float:
@@ -95,8 +100,9 @@ def parking_time(metrics: dict[str, Any] | None) -> float:
     return float(t)
 
 
-def parking_dataset(trials: pd.DataFrame, samples: pd.DataFrame
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def parking_dataset(
+    trials: pd.DataFrame, samples: pd.DataFrame
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     sa_ids, ua_ids = _split(trials)
     first = samples.sort_values(["trial_id", "tick"]).groupby("trial_id", sort=False).head(1)
     first = first.set_index("trial_id")
@@ -132,8 +138,14 @@ def parking_grid() -> TableZPD:
     return TableZPD([ex, ey], (0, 1))
 
 
-def fit_estimator(task: str, sa: np.ndarray, rsa: np.ndarray, ua: np.ndarray, rua: np.ndarray,
-                  table: TableZPD | None = None) -> ZPDEstimator:
+def fit_estimator(
+    task: str,
+    sa: np.ndarray,
+    rsa: np.ndarray,
+    ua: np.ndarray,
+    rua: np.ndarray,
+    table: TableZPD | None = None,
+) -> ZPDEstimator:
     if task == "racing":
         return LinearZPD().fit(sa, rsa, ua, rua)
     if task == "parking":
@@ -143,41 +155,57 @@ def fit_estimator(task: str, sa: np.ndarray, rsa: np.ndarray, ua: np.ndarray, ru
 
 def code_version() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, cwd=Path(__file__).parent, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            timeout=5,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
-def train_from_frames(task: str, trials: pd.DataFrame, samples: pd.DataFrame
-                      ) -> tuple[ZPDEstimator, dict[str, Any]]:
+def train_from_frames(
+    task: str, trials: pd.DataFrame, samples: pd.DataFrame
+) -> tuple[ZPDEstimator, dict[str, Any]]:
     """trials: columns trial_id, assistance, metrics (dict); samples: the storage columns."""
     data = (racing_dataset if task == "racing" else parking_dataset)(trials, samples)
     est = fit_estimator(task, *data)
     provenance = {
         "trials": sorted(int(t) for t in trials["trial_id"]),
-        "n_assisted_states": len(data[0]), "n_unassisted_states": len(data[2]),
-        "trained_at": dt.datetime.now(dt.UTC).isoformat(), "code_version": code_version(),
-        "labels": "racing: 5 s distance - 100 m/collision" if task == "racing"
+        "n_assisted_states": len(data[0]),
+        "n_unassisted_states": len(data[2]),
+        "trained_at": dt.datetime.now(dt.UTC).isoformat(),
+        "code_version": code_version(),
+        "labels": "racing: 5 s distance - 100 m/collision"
+        if task == "racing"
         else "parking: -parking time (fail = 120 s)",
     }
     return est, provenance
 
 
 def trials_frame(trials: list[Any]) -> pd.DataFrame:
-    return pd.DataFrame({"trial_id": [t.id for t in trials],
-                         "assistance": [t.assistance for t in trials],
-                         "metrics": [t.metrics for t in trials]})
+    return pd.DataFrame(
+        {
+            "trial_id": [t.id for t in trials],
+            "assistance": [t.assistance for t in trials],
+            "metrics": [t.metrics for t in trials],
+        }
+    )
 
 
 def write_default(task: str, est: ZPDEstimator, provenance: dict[str, Any]) -> Path:
     """Write `est` as the estimator shipped in the repository for `task` (zpd.default_path)."""
     path = default_path(task)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"estimator": est.to_dict(), "provenance": provenance},
-                               default=lambda o: float(o) if isinstance(o, np.floating)
-                               else str(o)))
+    path.write_text(
+        json.dumps(
+            {"estimator": est.to_dict(), "provenance": provenance},
+            default=lambda o: float(o) if isinstance(o, np.floating) else str(o),
+        )
+    )
     return path
 
 
@@ -195,13 +223,18 @@ def train_from_study(study_id: int, task: str, export_default: bool = False) -> 
         samples = repo.samples_frame(session, [int(t) for t in tf["trial_id"]])
         est, prov = train_from_frames(task, tf, samples)
         prov = {**prov, "study_id": study_id}
-        version = repo.save_zpd_artifact(session, task, est.kind, est.to_dict(), prov,
-                                         study_id=study_id)
+        version = repo.save_zpd_artifact(
+            session, task, est.kind, est.to_dict(), prov, study_id=study_id
+        )
         # trials were found, so the study exists
-        source = f"study {study_id} ({session.get(Study, study_id).name}), `psnlab zpd train`"
-    print(f"stored phi_zpd estimator for {task}: version {version} ({est.kind}, "
-          f"{prov['n_assisted_states']} assisted / {prov['n_unassisted_states']} unassisted "
-          f"states from {len(prov['trials'])} trials)")
+        study = session.get(Study, study_id)
+        assert study is not None
+        source = f"study {study_id} ({study.name}), `psnlab zpd train`"
+    print(
+        f"stored phi_zpd estimator for {task}: version {version} ({est.kind}, "
+        f"{prov['n_assisted_states']} assisted / {prov['n_unassisted_states']} unassisted "
+        f"states from {len(prov['trials'])} trials)"
+    )
     if export_default:
         path = write_default(task, est, {**prov, "source": source, "version": version})
         print(f"wrote the shipped default {path}")

@@ -136,8 +136,7 @@ class _Subsampled:
 
         p = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
         idx, d = np.empty(len(p), dtype=np.int64), np.empty(len(p))
-        _project_rows(p, self.centerline, self.normal_left, np.zeros(len(p), np.int64), -1,
-                      idx, d)
+        _project_rows(p, self.centerline, self.normal_left, np.zeros(len(p), np.int64), -1, idx, d)
         return idx, d
 
 
@@ -164,21 +163,24 @@ class LinearZPD(ZPDEstimator):
     kind = "linear"
     N_LOCAL = 5  # local terms per bump: 1, u, u^2, psi, v
 
-    def __init__(self, track: str = "psn_park", spacing_m: float = 40.0,
-                 ridge: float = 1e-3) -> None:
+    def __init__(
+        self, track: str = "psn_park", spacing_m: float = 40.0, ridge: float = 1e-3
+    ) -> None:
         super().__init__()
         self.track_name, self.spacing_m, self.ridge = track, float(spacing_m), float(ridge)
         self.track = _track(track)
-        self._coarse = _Subsampled(self.track.centerline[::COARSE],
-                                   self.track.normal_left[::COARSE])
+        self._coarse = _Subsampled(
+            self.track.centerline[::COARSE], self.track.normal_left[::COARSE]
+        )
         self.n_bumps = max(int(round(self.track.length / self.spacing_m)), 1)
         self.centres = np.arange(self.n_bumps) * (self.track.length / self.n_bumps)
         self.v_scale = 1.0
         self.w_sa: np.ndarray | None = None
         self.w_ua: np.ndarray | None = None
 
-    def track_frame(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                        np.ndarray]:
+    def track_frame(
+        self, states: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(s, u, psi, v) of states (N, 7): arc length, lateral share, relative heading, speed."""
         st = _as_2d(states)
         tr = self.track
@@ -221,7 +223,9 @@ class LinearZPD(ZPDEstimator):
 
     def _params(self) -> dict[str, Any]:
         return {
-            "track": self.track_name, "spacing_m": self.spacing_m, "ridge": self.ridge,
+            "track": self.track_name,
+            "spacing_m": self.spacing_m,
+            "ridge": self.ridge,
             "v_scale": self.v_scale,
             "w_sa": None if self.w_sa is None else self.w_sa.tolist(),
             "w_ua": None if self.w_ua is None else self.w_ua.tolist(),
@@ -230,8 +234,10 @@ class LinearZPD(ZPDEstimator):
     @classmethod
     def _from_params(cls, p: dict[str, Any]) -> LinearZPD:
         if "track" not in p:
-            raise ValueError("this racing phi_zpd was stored by an older version (position bumps "
-                             "without track-frame features); retrain it: psnlab zpd train")
+            raise ValueError(
+                "this racing phi_zpd was stored by an older version (position bumps "
+                "without track-frame features); retrain it: psnlab zpd train"
+            )
         est = cls(track=p["track"], spacing_m=p["spacing_m"], ridge=p["ridge"])
         est.v_scale = float(p["v_scale"])
         est.w_sa = np.asarray(p["w_sa"], float)
@@ -251,8 +257,9 @@ class TableZPD(ZPDEstimator):
 
     kind = "table"
 
-    def __init__(self, edges: list[np.ndarray] | list[list[float]],
-                 columns: tuple[int, ...] = (0, 1)) -> None:
+    def __init__(
+        self, edges: list[np.ndarray] | list[list[float]], columns: tuple[int, ...] = (0, 1)
+    ) -> None:
         super().__init__()
         self.edges = [np.asarray(e, float) for e in edges]
         self.columns = tuple(int(c) for c in columns)
@@ -351,8 +358,10 @@ class MLPZPD(ZPDEstimator):
         torch.manual_seed(self.seed)
         d, h = x.shape[1], self.hidden
         net = torch.nn.Sequential(
-            torch.nn.Linear(d, h), torch.nn.ReLU(),
-            torch.nn.Linear(h, h), torch.nn.ReLU(),
+            torch.nn.Linear(d, h),
+            torch.nn.ReLU(),
+            torch.nn.Linear(h, h),
+            torch.nn.ReLU(),
             torch.nn.Linear(h, 1),
         )
         opt = torch.optim.Adam(net.parameters(), lr=self.lr)
@@ -365,7 +374,8 @@ class MLPZPD(ZPDEstimator):
             opt.step()
         return [
             (m.weight.detach().numpy().astype(float), m.bias.detach().numpy().astype(float))
-            for m in net if isinstance(m, torch.nn.Linear)
+            for m in net
+            if isinstance(m, torch.nn.Linear)
         ]
 
     def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
@@ -390,11 +400,16 @@ class MLPZPD(ZPDEstimator):
             return [[w.tolist(), b.tolist()] for w, b in layers]
 
         return {
-            "hidden": self.hidden, "epochs": self.epochs, "lr": self.lr, "seed": self.seed,
+            "hidden": self.hidden,
+            "epochs": self.epochs,
+            "lr": self.lr,
+            "seed": self.seed,
             "x_mean": None if self.x_mean is None else self.x_mean.tolist(),
             "x_std": None if self.x_std is None else self.x_std.tolist(),
-            "r_mean": self.r_mean, "r_std": self.r_std,
-            "rho_sa": enc(self.rho_sa), "rho_ua": enc(self.rho_ua),
+            "r_mean": self.r_mean,
+            "r_std": self.r_std,
+            "rho_sa": enc(self.rho_sa),
+            "rho_ua": enc(self.rho_ua),
         }
 
     @classmethod

@@ -41,8 +41,12 @@ def main(samples: int = 1_200_000, json_out: bool = False) -> dict:
         db.upgrade(url)
         engine = db.make_engine(url)
         n_part, trials = 30, 6  # racing: baseline, practice, evaluation trials of 3 conditions
-        spec = SynthSpec(task="racing", n_per_condition=n_part // 3, seed=0,
-                         samples_per_trial=samples_per_trial_for(samples, n_part, trials))
+        spec = SynthSpec(
+            task="racing",
+            n_per_condition=n_part // 3,
+            seed=0,
+            samples_per_trial=samples_per_trial_for(samples, n_part, trials),
+        )
         made = write_study(engine, spec)
         engine.dispose()
         with db.session_scope(url) as s:
@@ -55,14 +59,19 @@ def main(samples: int = 1_200_000, json_out: bool = False) -> dict:
         try:
             pid = server.proc.pid
             with httpx.Client(base_url=server.base, timeout=600) as c:
-                c.post("/api/admin/login", json={"username": "bench",
-                                                 "password": "bench-password-1"}
-                       ).raise_for_status()
+                c.post(
+                    "/api/admin/login", json={"username": "bench", "password": "bench-password-1"}
+                ).raise_for_status()
                 for name, path in (
-                        ("samples.csv (streamed)",
-                         f"/api/admin/studies/{made.study_id}/export/samples.csv"),
-                        ("all tables, Parquet zip",
-                         f"/api/admin/studies/{made.study_id}/export.zip?format=parquet")):
+                    (
+                        "samples.csv (streamed)",
+                        f"/api/admin/studies/{made.study_id}/export/samples.csv",
+                    ),
+                    (
+                        "all tables, Parquet zip",
+                        f"/api/admin/studies/{made.study_id}/export.zip?format=parquet",
+                    ),
+                ):
                     before = _mem_mb(pid)
                     t0 = time.perf_counter()
                     size = lines = 0
@@ -72,17 +81,26 @@ def main(samples: int = 1_200_000, json_out: bool = False) -> dict:
                             size += len(chunk)
                             lines += chunk.count(b"\n")
                     after = _mem_mb(pid)
-                    rows.append({"export": name, "seconds": time.perf_counter() - t0,
-                                 "mb": size / 1e6, "csv_lines": lines if "csv" in name else None,
-                                 "rss_before_mb": before["VmRSS"],
-                                 "peak_rss_mb": after["VmHWM"]})
+                    rows.append(
+                        {
+                            "export": name,
+                            "seconds": time.perf_counter() - t0,
+                            "mb": size / 1e6,
+                            "csv_lines": lines if "csv" in name else None,
+                            "rss_before_mb": before["VmRSS"],
+                            "peak_rss_mb": after["VmHWM"],
+                        }
+                    )
         finally:
             server.stop()
-    summary = {"samples": made.samples, "generate_s": round(t_gen, 1),
-               "server_rss_before_mb": round(rows[0]["rss_before_mb"], 1),
-               "server_peak_rss_mb": round(max(r["peak_rss_mb"] for r in rows), 1),
-               "samples_csv_s": round(rows[0]["seconds"], 1),
-               "parquet_zip_s": round(rows[1]["seconds"], 1)}
+    summary = {
+        "samples": made.samples,
+        "generate_s": round(t_gen, 1),
+        "server_rss_before_mb": round(rows[0]["rss_before_mb"], 1),
+        "server_peak_rss_mb": round(max(r["peak_rss_mb"] for r in rows), 1),
+        "samples_csv_s": round(rows[0]["seconds"], 1),
+        "parquet_zip_s": round(rows[1]["seconds"], 1),
+    }
     return emit("admin_export", rows, summary, json_out)
 
 

@@ -33,8 +33,12 @@ def main(samples: int = 6_500_000, json_out: bool = False, keep: Path | None = N
         t0 = time.perf_counter()
         db.upgrade(url)
         engine = db.make_engine(url)
-        spec = SynthSpec(task="parking", n_per_condition=PARTICIPANTS // 3, seed=0,
-                         samples_per_trial=samples_per_trial_for(samples, PARTICIPANTS, TRIALS))
+        spec = SynthSpec(
+            task="parking",
+            n_per_condition=PARTICIPANTS // 3,
+            seed=0,
+            samples_per_trial=samples_per_trial_for(samples, PARTICIPANTS, TRIALS),
+        )
         made = write_study(engine, spec)
         engine.dispose()
         t_gen = time.perf_counter() - t0
@@ -57,14 +61,24 @@ def main(samples: int = 6_500_000, json_out: bool = False, keep: Path | None = N
     rows = [
         {"step": "generate (not timed in seconds)", "seconds": t_gen, "rows": made.samples},
         {"step": "load (trials + figure subsample)", "seconds": t_load, "rows": len(fig_samples)},
-        {"step": "analyse (gains, safety, Welch)", "seconds": t_analyse,
-         "rows": len(results.tests)},
+        {
+            "step": "analyse (gains, safety, Welch)",
+            "seconds": t_analyse,
+            "rows": len(results.tests),
+        },
         {"step": "figures (draw all)", "seconds": t_figures, "rows": len(figs)},
     ]
-    summary = {"samples": made.samples, "participants": made.participants,
-               "trials": made.trials, "seconds": round(total, 3),
-               "load_s": round(t_load, 3), "analyse_s": round(t_analyse, 3),
-               "figures_s": round(t_figures, 3), "generate_s": round(t_gen, 3),
-               "db_mb": round(size_mb, 1), "peak_rss_mb": round(peak_mb, 1),
-               "within_60s": total <= 60.0}
+    summary = {
+        "samples": made.samples,
+        "participants": made.participants,
+        "trials": made.trials,
+        "seconds": round(total, 3),
+        "load_s": round(t_load, 3),
+        "analyse_s": round(t_analyse, 3),
+        "figures_s": round(t_figures, 3),
+        "generate_s": round(t_gen, 3),
+        "db_mb": round(size_mb, 1),
+        "peak_rss_mb": round(peak_mb, 1),
+        "within_60s": total <= 60.0,
+    }
     return emit("analysis", rows, summary, json_out)

@@ -54,8 +54,10 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     # blended: the NMPC runs in its process beside the tick exactly as under psn, and with the
     # (silent) user the expert's 80 % share still parks the car
     pol = make_policy("blended", "parking", {})
-    starts = [*task.start_states("in_distribution", 4),
-              *task.start_states("out_of_distribution", 4)]
+    starts = [
+        *task.start_states("in_distribution", 4),
+        *task.start_states("out_of_distribution", 4),
+    ]
     dt = sim.dt
     n_ticks = int(round(seconds / dt))
     missed, late_ms, work_ms, trials, parked = 0, [0.0], [], 0, 0
@@ -87,13 +89,18 @@ def _parking_realtime(seconds: float) -> dict[str, float]:
     solve = list(pol.expert.solve_ms)
     pol.close()
     over = int(np.sum(np.asarray(work_ms) > dt * 1000.0))
-    return {"ticks": n_ticks, "ticks_missed": missed, "late_ms_max": max(late_ms),
-            "ticks_overrun": over,
-            "tick_work_ms_p99": float(
-        np.percentile(work_ms, 99)), "nmpc_solves": len(solve),
+    return {
+        "ticks": n_ticks,
+        "ticks_missed": missed,
+        "late_ms_max": max(late_ms),
+        "ticks_overrun": over,
+        "tick_work_ms_p99": float(np.percentile(work_ms, 99)),
+        "nmpc_solves": len(solve),
         "nmpc_solve_ms_p50": float(np.median(solve)) if solve else float("nan"),
         "nmpc_solve_ms_p99": float(np.percentile(solve, 99)) if solve else float("nan"),
-        "parking_trials_finished": trials, "parked": parked}
+        "parking_trials_finished": trials,
+        "parked": parked,
+    }
 
 
 def main(json_out: bool = False) -> None:
@@ -121,13 +128,22 @@ def main(json_out: bool = False) -> None:
     rows = [
         {"metric": "psn_decision_ms_p50", "value": summary["psn_decision_ms_p50"], "goal": "<= 5"},
         {"metric": "psn_decision_ms_p99", "value": summary["psn_decision_ms_p99"], "goal": "<= 12"},
-        {"metric": "psn_tick_ms_p50 (act, incl. decisions)", "value": summary["psn_tick_ms_p50"],
-         "goal": ""},
+        {
+            "metric": "psn_tick_ms_p50 (act, incl. decisions)",
+            "value": summary["psn_tick_ms_p50"],
+            "goal": "",
+        },
         {"metric": "nmpc_solve_ms_p50", "value": summary["nmpc_solve_ms_p50"], "goal": ""},
         {"metric": "nmpc_solve_ms_p99", "value": summary["nmpc_solve_ms_p99"], "goal": ""},
-        {"metric": f"ticks_missed ({seconds:.0f} s at 60 Hz)", "value": rt["ticks_missed"],
-         "goal": "0"},
-        {"metric": "ticks_overrun (tick work > 16.7 ms)", "value": rt["ticks_overrun"],
-         "goal": "0"},
+        {
+            "metric": f"ticks_missed ({seconds:.0f} s at 60 Hz)",
+            "value": rt["ticks_missed"],
+            "goal": "0",
+        },
+        {
+            "metric": "ticks_overrun (tick work > 16.7 ms)",
+            "value": rt["ticks_overrun"],
+            "goal": "0",
+        },
     ]
     emit("assist", rows, summary, json_out)

@@ -64,8 +64,7 @@ def _bot_study(url: str, protocol: Path, n: int) -> list[str]:
     db.upgrade(url)
     with db.session_scope(url) as s:
         study = repo.create_study(s, model, text, name="Cluster (bench)", seed=0, actor="bench")
-        return [p.code for p in repo.create_participants(s, study, n, is_bot=True,
-                                                         actor="bench")]
+        return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
 
 
 class Chaos:
@@ -84,10 +83,13 @@ class Chaos:
 
     def _rows(self) -> list[sa.Row]:
         with self.eng.connect() as c:
-            return c.execute(sa.text(
-                "select t.id, t.host, t.status, t.participant_id, "
-                "(select count(*) from samples s where s.trial_id = t.id) as n "
-                "from trials t")).all()
+            return c.execute(
+                sa.text(
+                    "select t.id, t.host, t.status, t.participant_id, "
+                    "(select count(*) from samples s where s.trial_id = t.id) as n "
+                    "from trials t"
+                )
+            ).all()
 
     def watch(self) -> None:
         first: tuple[float, int] | None = None
@@ -103,17 +105,23 @@ class Chaos:
                 if first is not None:
                     dt = time.monotonic() - first[0]
                     self.rate = (total - first[1]) / dt if dt > 0 else None
-                busiest = max({r.host for r in driving},
-                              key=lambda h: sum(1 for r in driving if r.host == h))
+                busiest = max(
+                    {r.host for r in driving}, key=lambda h: sum(1 for r in driving if r.host == h)
+                )
                 self.hosts[busiest].kill()
                 self.killed = busiest
-                self.log.append(f"killed host {busiest} (SIGKILL) with "
-                                f"{sum(1 for r in driving if r.host == busiest)} trial(s) "
-                                f"driving, {total} samples stored")
+                self.log.append(
+                    f"killed host {busiest} (SIGKILL) with "
+                    f"{sum(1 for r in driving if r.host == busiest)} trial(s) "
+                    f"driving, {total} samples stored"
+                )
                 self.killed_at = time.monotonic()
                 self._settle(busiest)
-            if self.killed is not None and self.resumed_s is None and any(
-                    r.host == self.killed and r.status == "interrupted" for r in rows):
+            if (
+                self.killed is not None
+                and self.resumed_s is None
+                and any(r.host == self.killed and r.status == "interrupted" for r in rows)
+            ):
                 self.resumed_s = time.monotonic() - self.killed_at  # its lease expired
 
     def _settle(self, host: str) -> None:
@@ -157,8 +165,9 @@ async def _bots(base: str, codes: list[str]) -> list[Any]:
     return await asyncio.gather(*(one(i, c) for i, c in enumerate(codes)))
 
 
-def main(json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICIPANTS
-         ) -> dict[str, Any]:
+def main(
+    json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICIPANTS
+) -> dict[str, Any]:
     from server.storage.tempserver import TempPostgres
 
     if hosts < 2:
@@ -169,9 +178,18 @@ def main(json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICI
         proto = Path(tmp) / "cluster.yaml"
         proto.write_text(PROTOCOL)
         created = _bot_study(url, proto, participants * 4)
-        servers = [LiveServer(url, Path(tmp) / f"host{i}.log", {
-            "PSNLAB_VIEWS": "false", "PSNLAB_HOST_LEASE_S": str(LEASE_S),
-            "PSNLAB_TRUSTED_PROXIES": "127.0.0.1"}) for i in range(hosts)]
+        servers = [
+            LiveServer(
+                url,
+                Path(tmp) / f"host{i}.log",
+                {
+                    "PSNLAB_VIEWS": "false",
+                    "PSNLAB_HOST_LEASE_S": str(LEASE_S),
+                    "PSNLAB_TRUSTED_PROXIES": "127.0.0.1",
+                },
+            )
+            for i in range(hosts)
+        ]
         for i, s in enumerate(servers):
             s.env["PSNLAB_HOST_NAME"] = f"app{i}"
             s.start()
@@ -187,10 +205,13 @@ def main(json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICI
             chaos.done.set()
             watcher.join(30)
             with chaos.eng.connect() as c:
-                trials = c.execute(sa.text(
-                    "select t.id, t.host, t.status, t.end_reason, t.metrics, p.code, "
-                    "(select count(*) from samples s where s.trial_id = t.id) as n "
-                    "from trials t join participants p on p.id = t.participant_id")).all()
+                trials = c.execute(
+                    sa.text(
+                        "select t.id, t.host, t.status, t.end_reason, t.metrics, p.code, "
+                        "(select count(*) from samples s where s.trial_id = t.id) as n "
+                        "from trials t join participants p on p.id = t.participant_id"
+                    )
+                ).all()
             chaos.eng.dispose()
             for s in servers:
                 s.stop()
@@ -205,7 +226,9 @@ def main(json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICI
         if t.status == "completed" and m.get("ticks") is not None:
             lost_samples += max(0, int(m["ticks"]) - t.n)
     summary = {
-        "hosts": hosts, "participants": participants, "completed": len(done),
+        "hosts": hosts,
+        "participants": participants,
+        "completed": len(done),
         "interrupted_on_survivors": len(cut),
         "resumed_after_host_loss": len(lost_with_host & done),
         "host_lost_trials": sum(1 for t in trials if t.end_reason == "host_lost"),
@@ -217,12 +240,23 @@ def main(json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICI
         "lease_s": LEASE_S,
         "wall_s": round(time.monotonic() - t0, 1),
     }
-    by_host = [{"host": h, "trials": sum(1 for t in trials if t.host == h),
-                "completed": sum(1 for t in trials if t.host == h and t.status == "completed"),
-                "interrupted": sum(1 for t in trials if t.host == h
-                                   and t.status == "interrupted"),
-                "killed": h == chaos.killed} for h in sorted(named)]
-    rows = by_host + [{"host": "event", "trials": e} for e in chaos.log] + [
-        {"host": "bot failed", "trials": str(r)[:160]} for r in results
-        if isinstance(r, Exception)][:5]
+    by_host = [
+        {
+            "host": h,
+            "trials": sum(1 for t in trials if t.host == h),
+            "completed": sum(1 for t in trials if t.host == h and t.status == "completed"),
+            "interrupted": sum(1 for t in trials if t.host == h and t.status == "interrupted"),
+            "killed": h == chaos.killed,
+        }
+        for h in sorted(named)
+    ]
+    rows = (
+        by_host
+        + [{"host": "event", "trials": e} for e in chaos.log]
+        + [
+            {"host": "bot failed", "trials": str(r)[:160]}
+            for r in results
+            if isinstance(r, Exception)
+        ][:5]
+    )
     return emit("cluster", rows, summary, json_out)

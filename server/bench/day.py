@@ -32,6 +32,7 @@ from typing import Any
 
 import sqlalchemy as sa
 
+from server.bench import procs
 from server.bench.harness import LiveServer
 from server.bench.report import emit
 
@@ -53,62 +54,6 @@ questionnaire: []
 """
 
 
-def _children(pid: int) -> list[int]:
-    """All descendants of `pid` (from /proc)."""
-    kids: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        kids.setdefault(ppid, []).append(int(d))
-    out, todo = [], [pid]
-    while todo:
-        for c in kids.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
-def _rss_mb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
-
-
-def _cpu_ticks(pid: int) -> int:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return int(fields[11]) + int(fields[12])
-    except (OSError, IndexError, ValueError):
-        return 0
-
-
-def _start_time(pid: int) -> int:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return int(f.read().rsplit(")", 1)[1].split()[19])
-    except (OSError, IndexError, ValueError):
-        return 1 << 62
-
-
-def _is_worker(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return b"spawn_main" in f.read()  # a spawned worker, not the resource tracker
-    except OSError:
-        return False
-
-
 class Day:
     def __init__(self, server: LiveServer, url: str, pg: Any) -> None:
         self.server, self.pg = server, pg
@@ -124,9 +69,12 @@ class Day:
         """Running trials with at least 2 s of samples stored."""
         try:
             with self.eng.connect() as c:
-                rows = c.execute(sa.text(
-                    "select t.id from trials t where t.status = 'running' and "
-                    "(select count(*) from samples s where s.trial_id = t.id) >= 120")).all()
+                rows = c.execute(
+                    sa.text(
+                        "select t.id from trials t where t.status = 'running' and "
+                        "(select count(*) from samples s where s.trial_id = t.id) >= 120"
+                    )
+                ).all()
             return [int(r[0]) for r in rows]
         except sa.exc.SQLAlchemyError:
             return []
@@ -137,19 +85,19 @@ class Day:
         assert self.server.proc is not None
         root = self.server.proc.pid
         while not self.done.is_set():
-            procs = [root, *_children(root)]
-            self.peak_rss = max(self.peak_rss, sum(_rss_mb(p) for p in procs))
-            workers = [p for p in procs[1:] if _is_worker(p)]
-            self.worker_rss = max([self.worker_rss, *(_rss_mb(p) for p in workers)])
+            tree = [root, *procs.descendants(root)]
+            self.peak_rss = max(self.peak_rss, sum(procs.memory_mb(p)["rss"] for p in tree))
+            workers = [p for p in tree[1:] if procs.is_worker(p)]
+            self.worker_rss = max([self.worker_rss, *(procs.memory_mb(p)["rss"] for p in workers)])
             if self.killed is None or not self.outage_done:
                 driving = [t for t in self._driving_trials() if t not in seen]
                 if driving and self.killed is None and workers:
                     # the driving worker: busy now, and the oldest such (a worker that is
                     # starting up is busy too, importing, but younger)
-                    before = {p: _cpu_ticks(p) for p in workers}
+                    before = {p: procs.cpu_ticks(p) for p in workers}
                     time.sleep(0.3)
-                    busy = [p for p in workers if _cpu_ticks(p) > before[p]] or workers
-                    busiest = min(busy, key=_start_time)
+                    busy = [p for p in workers if procs.cpu_ticks(p) > before[p]] or workers
+                    busiest = min(busy, key=procs.start_time)
                     os.kill(busiest, signal.SIGKILL)
                     self.killed = busiest
                     seen += driving
@@ -171,10 +119,8 @@ def _bot_study(url: str, protocol: Path, n: int) -> list[str]:
     model, text = load_protocol(protocol)
     db.upgrade(url)
     with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text, name="Study day (bench)", seed=0,
-                                  actor="bench")
-        return [p.code for p in repo.create_participants(s, study, n, is_bot=True,
-                                                         actor="bench")]
+        study = repo.create_study(s, model, text, name="Study day (bench)", seed=0, actor="bench")
+        return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
 
 
 async def _bots(base: str, codes: list[str]) -> list[Any]:
@@ -214,7 +160,7 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
             assert server.proc is not None
             deadline = time.monotonic() + 30.0
             while time.monotonic() < deadline:
-                alive = [p for p in _children(server.proc.pid) if _is_worker(p)]
+                alive = procs.workers(server.proc.pid)
                 if not alive:
                     break
                 time.sleep(0.5)
@@ -222,36 +168,44 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
             day.done.set()
             watcher.join(10)
             with day.eng.connect() as c:
-                trials = c.execute(sa.text(
-                    "select t.participant_id, t.end_reason, t.metrics, p.current_step, "
-                    "(select count(*) from samples s where s.trial_id = t.id) "
-                    "from trials t join participants p on p.id = t.participant_id")).all()
+                trials = c.execute(
+                    sa.text(
+                        "select t.participant_id, t.end_reason, t.metrics, p.current_step, "
+                        "(select count(*) from samples s where s.trial_id = t.id) "
+                        "from trials t join participants p on p.id = t.participant_id"
+                    )
+                ).all()
                 ids = dict(c.execute(sa.text("select code, id from participants")).all())
             day.eng.dispose()
             log_tail = (Path(tmp) / "server.log").read_text()[-2000:]
             server.stop()
     failed = [r for r in results if isinstance(r, Exception)]
     # a bot returns only once it has reached the debrief
-    finished = {int(ids[c]) for c, r in zip(codes, results, strict=True)
-                if not isinstance(r, Exception)}
+    finished = {
+        int(ids[c]) for c, r in zip(codes, results, strict=True) if not isinstance(r, Exception)
+    }
     completed = len(finished)
     lost = {int(pid) for pid, reason, *_ in trials if reason == "worker_lost"}
     metrics = [json.loads(m) if isinstance(m, str) else (m or {}) for m in (t[2] for t in trials)]
     late = sum(int(m.get("late_ticks") or 0) for m in metrics)
     ticks = sum(int(t[4]) for t in trials)
     summary = {
-        "participants": participants, "completed": completed, "failed": len(failed),
-        "worker_kills": int(day.killed is not None), "worker_lost_trials": sum(
-            1 for t in trials if t[1] == "worker_lost"),
+        "participants": participants,
+        "completed": completed,
+        "failed": len(failed),
+        "worker_kills": int(day.killed is not None),
+        "worker_lost_trials": sum(1 for t in trials if t[1] == "worker_lost"),
         "worker_kills_recovered": len(lost & finished),
         "postgres_restarts": int(day.outage_done),
         "workers_alive_at_end": len(alive),
-        "peak_rss_mb": round(day.peak_rss, 1), "worker_rss_mb": round(day.worker_rss, 1),
+        "peak_rss_mb": round(day.peak_rss, 1),
+        "worker_rss_mb": round(day.worker_rss, 1),
         "late_tick_share": late / ticks if ticks else float("nan"),
         "wall_s": round(time.monotonic() - t0, 1),
     }
     rows = [{"event": e} for e in day.log] + [
-        {"event": f"bot failed: {str(f)[:160]}"} for f in failed[:5]]
+        {"event": f"bot failed: {str(f)[:160]}"} for f in failed[:5]
+    ]
     if failed:
         rows.append({"event": "server log tail: " + log_tail[-300:].replace("\n", " | ")})
     return emit("day", rows, summary, json_out)

@@ -22,22 +22,33 @@ N_NAIVE = 10_000  # rows for the naive ORM path (it is slow)
 def _rows(trial_id: int, n: int, start: int = 0) -> list[tuple]:
     rng = np.random.default_rng(0)
     vals = rng.standard_normal((n, 18)).tolist()
-    return [(trial_id, start + k, k / 60.0, *v, k % 97 == 0, k % 5, 1.0, 2.0)
-            for k, v in enumerate(vals)]
+    return [
+        (trial_id, start + k, k / 60.0, *v, k % 97 == 0, k % 5, 1.0, 2.0)
+        for k, v in enumerate(vals)
+    ]
 
 
 def _trial(url: str) -> int:
     with db.session_scope(url) as s:
-        st = Study(name="bench", task="racing", protocol_yaml="", protocol={}, protocol_hash="",
-                   seed=0)
+        st = Study(
+            name="bench", task="racing", protocol_yaml="", protocol={}, protocol_hash="", seed=0
+        )
         s.add(st)
         s.flush()
-        p = Participant(study_id=st.id, code=f"bench-{time.time_ns()}", condition="none",
-                        assignment_index=0)
+        p = Participant(
+            study_id=st.id, code=f"bench-{time.time_ns()}", condition="none", assignment_index=0
+        )
         s.add(p)
         s.flush()
-        t = Trial(participant_id=p.id, study_id=st.id, task="racing", phase="baseline",
-                  phase_index=0, seq=0, assistance="none")
+        t = Trial(
+            participant_id=p.id,
+            study_id=st.id,
+            task="racing",
+            phase="baseline",
+            phase_index=0,
+            seq=0,
+            assistance="none",
+        )
         s.add(t)
         s.flush()
         return t.id
@@ -51,7 +62,7 @@ def fast_rows_per_s(url: str, n: int = N_FAST, batch: int = 10_000) -> float:
     write_rows(eng, _rows(_trial(url), 1000))  # warm the connection
     t0 = time.perf_counter()
     for i in range(0, n, batch):
-        write_rows(eng, rows[i:i + batch])
+        write_rows(eng, rows[i : i + batch])
     return n / (time.perf_counter() - t0)
 
 
@@ -91,8 +102,11 @@ def tick_jitter_ms(url: str, seconds: float = 3.0) -> dict[str, float]:
         next_t += period
     writer.close()
     a = np.array(late)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max())}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
 
 
 def main(json_out: bool = False) -> dict:
@@ -106,11 +120,17 @@ def main(json_out: bool = False) -> dict:
             fast = fast_rows_per_s(url)
             naive = naive_rows_per_s(url)
             jit = tick_jitter_ms(url)
-            rows.append({"engine": name, "writer_rows_per_s": round(fast),
-                         "naive_rows_per_s": round(naive), "speedup": round(fast / naive, 1),
-                         "tick_late_p50_ms": round(jit["p50"], 3),
-                         "tick_late_p99_ms": round(jit["p99"], 3),
-                         "tick_late_max_ms": round(jit["max"], 3)})
+            rows.append(
+                {
+                    "engine": name,
+                    "writer_rows_per_s": round(fast),
+                    "naive_rows_per_s": round(naive),
+                    "speedup": round(fast / naive, 1),
+                    "tick_late_p50_ms": round(jit["p50"], 3),
+                    "tick_late_p99_ms": round(jit["p99"], 3),
+                    "tick_late_max_ms": round(jit["max"], 3),
+                }
+            )
             summary[f"{name}_rows_per_s"] = round(fast)
             summary[f"{name}_naive_rows_per_s"] = round(naive)
             summary[f"{name}_tick_late_p99_ms"] = round(jit["p99"], 3)

@@ -48,8 +48,9 @@ JS_LATENCIES = """() => {
 }"""
 
 
-def main(json_out: bool = False, presses: int = 80, dpr: float | None = None,
-         browser_nice: int = 10) -> dict:
+def main(
+    json_out: bool = False, presses: int = 80, dpr: float | None = None, browser_nice: int = 10
+) -> dict:
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,8 +61,11 @@ def main(json_out: bool = False, presses: int = 80, dpr: float | None = None,
         server.start()
         try:
             c = httpx.Client(base_url=server.base, timeout=30)
-            for step, payload in (("consent", {"agree": True}), ("instructions", {}),
-                                  ("controls", {})):
+            for step, payload in (
+                ("consent", {"agree": True}),
+                ("instructions", {}),
+                ("controls", {}),
+            ):
                 c.post(f"/api/p/{code}/steps/{step}", json={"payload": payload})
             with sync_playwright() as pw:
                 browser = launch_chromium(pw, nice=browser_nice)
@@ -70,7 +74,9 @@ def main(json_out: bool = False, presses: int = 80, dpr: float | None = None,
                 page.locator("#trial-start").click()
                 page.wait_for_function(
                     "window.psn.status && window.psn.status.phase === 'driving' && "
-                    "window.psn.poses.length > 10", timeout=60000)
+                    "window.psn.poses.length > 10",
+                    timeout=60000,
+                )
                 page.keyboard.down("ArrowUp")
                 keys = ["ArrowLeft", "ArrowRight"]
                 for k in range(presses):
@@ -90,19 +96,30 @@ def main(json_out: bool = False, presses: int = 80, dpr: float | None = None,
     to_publish = lat[:, 3]
     to_receive = to_pose - to_send - to_publish
     to_page = lat[:, 4]
-    rows = [{"measure": name, "n": len(a), "p50_ms": round(float(np.percentile(a, 50)), 2),
-             "p95_ms": round(float(np.percentile(a, 95)), 2),
-             "max_ms": round(float(a.max()), 2)}
-            for name, a in (("key -> control sent", to_send),
-                            ("control sent -> pose published", to_publish),
-                            ("pose published -> received", to_receive),
-                            ("key -> pose received", to_pose),
-                            ("key -> pose on the page's main thread", to_page))]
-    summary = {"inputs": len(to_pose),
-               "input_to_pose_ms_p50": round(float(np.percentile(to_pose, 50)), 2),
-               "input_to_pose_ms_p95": round(float(np.percentile(to_pose, 95)), 2),
-               "input_to_send_ms_p50": round(float(np.percentile(to_send, 50)), 2),
-               "input_to_page_ms_p50": round(float(np.percentile(to_page, 50)), 2),
-               "input_to_page_ms_p95": round(float(np.percentile(to_page, 95)), 2),
-               "browser_nice": browser_nice, "dpr": dpr}
+    rows = [
+        {
+            "measure": name,
+            "n": len(a),
+            "p50_ms": round(float(np.percentile(a, 50)), 2),
+            "p95_ms": round(float(np.percentile(a, 95)), 2),
+            "max_ms": round(float(a.max()), 2),
+        }
+        for name, a in (
+            ("key -> control sent", to_send),
+            ("control sent -> pose published", to_publish),
+            ("pose published -> received", to_receive),
+            ("key -> pose received", to_pose),
+            ("key -> pose on the page's main thread", to_page),
+        )
+    ]
+    summary = {
+        "inputs": len(to_pose),
+        "input_to_pose_ms_p50": round(float(np.percentile(to_pose, 50)), 2),
+        "input_to_pose_ms_p95": round(float(np.percentile(to_pose, 95)), 2),
+        "input_to_send_ms_p50": round(float(np.percentile(to_send, 50)), 2),
+        "input_to_page_ms_p50": round(float(np.percentile(to_page, 50)), 2),
+        "input_to_page_ms_p95": round(float(np.percentile(to_page, 95)), 2),
+        "browser_nice": browser_nice,
+        "dpr": dpr,
+    }
     return emit("e2e", rows, summary, json_out)

@@ -19,8 +19,14 @@ ROOT = Path(__file__).resolve().parents[2]  # the checkout: protocols, migration
 
 
 def psnlab(*args: str, env: dict[str, str]) -> str:
-    res = subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT, env=env,
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "server.cli", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if res.returncode != 0:
         raise RuntimeError(res.stderr)
     return res.stdout
@@ -30,21 +36,37 @@ class LiveServer:
     def __init__(self, db_url: str, log_path: Path, extra_env: dict[str, str] | None = None):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        self.env = {**os.environ, "DATABASE_URL": db_url, "PSNLAB_PORT": str(self.port),
-                    "PSNLAB_LOG_JSON": "true", **(extra_env or {})}
+        self.env = {
+            **os.environ,
+            "DATABASE_URL": db_url,
+            "PSNLAB_PORT": str(self.port),
+            "PSNLAB_LOG_JSON": "true",
+            **(extra_env or {}),
+        }
         self.log_path = log_path
         self.proc: subprocess.Popen[bytes] | None = None
 
     def create_study(self, protocol: str, links: int) -> list[str]:
-        out = psnlab("study", "create", "--protocol", protocol, "--links", str(links),
-                     env=self.env)
+        out = psnlab("study", "create", "--protocol", protocol, "--links", str(links), env=self.env)
         return re.findall(r"/p/([A-Za-z0-9_-]+)", out)
 
     def start(self) -> LiveServer:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1",
-             "--port", str(self.port)], cwd=ROOT, env=self.env,
-            stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+            ],
+            cwd=ROOT,
+            env=self.env,
+            stdout=open(self.log_path, "ab"),
+            stderr=subprocess.STDOUT,
+        )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             try:
@@ -75,12 +97,18 @@ class LiveServer:
 # Debian chromium, headless with WebGL (swiftshader), no network chatter; Playwright gives each
 # launch a fresh profile. Never `playwright install`: /usr/bin/chromium is the browser.
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
-def launch_chromium(playwright, nice: int = 0):  # noqa: ANN001, ANN201 - playwright types
+def launch_chromium(playwright, nice: int = 0):  # playwright types
     """`nice` > 0 runs the browser at a lower CPU priority than the server: in a study they are
     on different machines, and here software WebGL would otherwise take the server's cores."""
     exe = CHROMIUM

@@ -2,15 +2,18 @@
 on this machine, each with its control WebSocket at 60 Hz and a live viser client, under PSN
 (the costliest condition). For each N: the achieved tick rate, the share of late ticks (a tick
 starting more than 5 ms behind schedule), server CPU per participant (the server's process
-tree), and `max_participants_60hz`, the largest N with under 1 % late ticks."""
+tree), the app process's own CPU (`app_cpu`, cores: it relays every participant's controls,
+status and view), the workers' memory (largest of each: `worker_rss_mb`, `worker_pss_mb`,
+`worker_uss_mb`, sampled every second while they drive), and `max_participants_60hz`, the
+largest N with under 1 % late ticks."""
 
 from __future__ import annotations
 
 import asyncio
 import json
 import math
-import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +21,7 @@ import httpx
 import sqlalchemy as sa
 import websockets
 
+from server.bench import procs
 from server.bench.harness import LiveServer
 from server.bench.report import emit
 
@@ -30,24 +34,6 @@ trial: {{time_limit_s: {limit}, countdown_s: 1}}
 """
 
 
-def _cpu_seconds(pid: int) -> float:
-    """utime + stime of a process and all its descendants (worker processes included)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total, todo = 0.0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / tick
-            for child in Path(f"/proc/{p}/task").iterdir():
-                kids = Path(f"/proc/{p}/task/{child.name}/children")
-                if kids.exists():
-                    todo += [int(k) for k in kids.read_text().split()]
-        except (FileNotFoundError, ProcessLookupError, IndexError):
-            continue
-    return total
-
-
 async def _participant(base: str, code: str, seconds: float) -> None:
     http = httpx.AsyncClient(base_url=base, timeout=60)
     for step, payload in (("consent", {"agree": True}), ("instructions", {}), ("controls", {})):
@@ -55,10 +41,11 @@ async def _participant(base: str, code: str, seconds: float) -> None:
     ws_url = base.replace("http", "ws")
     async with websockets.connect(f"{ws_url}/ws/p/{code}") as ws:
         state = (await http.post(f"/api/p/{code}/trial", json={})).json()
-        view = await websockets.connect(f"{ws_url}{state['view_url'].rstrip('/')}",
-                                        subprotocols=["viser-v1.1.1"], max_size=None)
+        view = await websockets.connect(
+            f"{ws_url}{state['view_url'].rstrip('/')}", subprotocols=["viser-v1.1.1"], max_size=None
+        )
 
-        async def drain(sock) -> None:  # noqa: ANN001 - a websockets connection
+        async def drain(sock) -> None:  # a websockets connection
             try:
                 async for _ in sock:
                     pass
@@ -80,8 +67,18 @@ async def _participant(base: str, code: str, seconds: float) -> None:
         t0, seq = loop.time(), 0
         while not ended.is_set() and loop.time() - t0 < seconds + 60:
             steer = 0.3 * math.sin(0.5 * (loop.time() - t0))
-            await ws.send(json.dumps({"type": "control", "seq": seq, "t": 0, "steer": steer,
-                                      "throttle": 0.7, "brake": 0.0}))
+            await ws.send(
+                json.dumps(
+                    {
+                        "type": "control",
+                        "seq": seq,
+                        "t": 0,
+                        "steer": steer,
+                        "throttle": 0.7,
+                        "brake": 0.0,
+                    }
+                )
+            )
             seq += 1
             await asyncio.sleep(1 / 60)
         await view.close()
@@ -99,13 +96,27 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     server.start()
     try:
         assert server.proc is not None
-        cpu0, wall0 = _cpu_seconds(server.proc.pid), time.monotonic()
+        root = server.proc.pid
+        cpu0, app0 = procs.cpu_seconds(root), procs.cpu_seconds(root, tree=False)
+        wall0 = time.monotonic()
+        mem: list[dict[str, float]] = []
+        done = threading.Event()
+
+        def sample_memory() -> None:  # the workers at their largest, while they drive
+            while not done.wait(1.0):
+                mem.extend(procs.memory_mb(p) for p in procs.workers(root))
+
+        sampler = threading.Thread(target=sample_memory, daemon=True)
+        sampler.start()
 
         async def everyone() -> None:
             await asyncio.gather(*(_participant(server.base, c, seconds) for c in codes))
 
         asyncio.run(everyone())
-        cpu, wall = _cpu_seconds(server.proc.pid) - cpu0, time.monotonic() - wall0
+        cpu, wall = procs.cpu_seconds(root) - cpu0, time.monotonic() - wall0
+        app_cpu = procs.cpu_seconds(root, tree=False) - app0
+        done.set()
+        sampler.join(5)
         time.sleep(1.0)
         eng = sa.create_engine(url)
         with eng.connect() as c:
@@ -116,11 +127,18 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     ms = [json.loads(r) if isinstance(r, str) else r for r in rows if r]
     ticks = sum(m.get("ticks", 0) for m in ms)
     late = sum(m.get("late_ticks", 0) for m in ms)
-    return {"participants": n, "trials_recorded": len(ms),
-            "tick_rate_hz": round(ticks / max(len(ms), 1) / seconds, 1),
-            "late_tick_share": round(late / max(ticks, 1), 4),
-            "cpu_per_participant": round(cpu / wall / n, 3),
-            "max_late_ms": round(max((m.get("max_lateness_ms", 0) for m in ms), default=0), 1)}
+    return {
+        "participants": n,
+        "trials_recorded": len(ms),
+        "tick_rate_hz": round(ticks / max(len(ms), 1) / seconds, 1),
+        "late_tick_share": round(late / max(ticks, 1), 4),
+        "cpu_per_participant": round(cpu / wall / n, 3),
+        "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
+        "worker_rss_mb": round(max((m["rss"] for m in mem), default=0.0), 1),
+        "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
+        "worker_uss_mb": round(max((m["uss"] for m in mem), default=0.0), 1),
+        "max_late_ms": round(max((m.get("max_lateness_ms", 0) for m in ms), default=0), 1),
+    }
 
 
 def main(participants: str = "1,2,4,8", seconds: float = 20.0, json_out: bool = False) -> dict:
@@ -129,9 +147,25 @@ def main(participants: str = "1,2,4,8", seconds: float = 20.0, json_out: bool = 
     with tempfile.TemporaryDirectory() as tmp:
         for n in ns:
             rows.append(_run_n(n, seconds, Path(tmp)))
-    ok = [r["participants"] for r in rows
-          if r["late_tick_share"] < 0.01 and r["trials_recorded"] == r["participants"]]
-    summary = {"max_participants_60hz": max(ok, default=0), "seconds_per_run": seconds,
-               "runs": {r["participants"]: {k: v for k, v in r.items() if k != "participants"}
-                        for r in rows}}
+    ok = [
+        r["participants"]
+        for r in rows
+        if r["late_tick_share"] < 0.01 and r["trials_recorded"] == r["participants"]
+    ]
+    top = max(rows, key=lambda r: r["participants"])
+    at8 = next((r for r in rows if r["participants"] == 8), None)
+    summary = {
+        "max_participants_60hz": max(ok, default=0),
+        "seconds_per_run": seconds,
+        "cpu_per_participant_at_8": at8["cpu_per_participant"] if at8 else None,
+        "app_cpu_at_8": at8["app_cpu"] if at8 else None,
+        # at the largest N: resident (shared libraries counted in every worker),
+        # proportional (shared pages divided among their sharers) and unique memory
+        "worker_rss_mb": top["worker_rss_mb"],
+        "worker_pss_mb": top["worker_pss_mb"],
+        "worker_uss_mb": top["worker_uss_mb"],
+        "runs": {
+            r["participants"]: {k: v for k, v in r.items() if k != "participants"} for r in rows
+        },
+    }
     return emit("load", rows, summary, json_out)

@@ -65,14 +65,25 @@ def main(json_out: bool = False) -> dict:
     torch.set_num_threads(1)
     rows = []
     plain, plain_cpu = plain_loop(2000)
-    rows.append({"loop": "plain DDQN (1 env, update every step)", "env_steps": 2000,
-                 "env_steps_per_s": plain, "env_steps_per_cpu_s": plain_cpu})
+    rows.append(
+        {
+            "loop": "plain DDQN (1 env, update every step)",
+            "env_steps": 2000,
+            "env_steps_per_s": plain,
+            "env_steps_per_cpu_s": plain_cpu,
+        }
+    )
     rates, cpu_rates = {}, {}
     for method, episodes in (("none", 40), ("psn", 12)):
         rates[method], cpu_rates[method], steps = student_loop(method, episodes)
-        rows.append({"loop": f"student, {method} (4 envs, update every 4 steps)",
-                     "env_steps": steps, "env_steps_per_s": rates[method],
-                     "env_steps_per_cpu_s": cpu_rates[method]})
+        rows.append(
+            {
+                "loop": f"student, {method} (4 envs, update every 4 steps)",
+                "env_steps": steps,
+                "env_steps_per_s": rates[method],
+                "env_steps_per_cpu_s": cpu_rates[method],
+            }
+        )
 
     steps_per_student = {m: float(ASSUMED_STEPS_PER_STUDENT) for m in METHODS}
     source = "80k training steps per student (assumed)"
@@ -82,8 +93,9 @@ def main(json_out: bool = False) -> dict:
         if set(done.method) == set(METHODS):
             steps_per_student = done.groupby("method").env_steps.mean().to_dict()
             source = f"training steps per student in {RESULTS} ({done.seed.nunique()} seeds)"
-    cpu_s = SEEDS * sum(n / cpu_rates["psn" if m == "psn" else "none"]
-                        for m, n in steps_per_student.items())
+    cpu_s = SEEDS * sum(
+        n / cpu_rates["psn" if m == "psn" else "none"] for m, n in steps_per_student.items()
+    )
     summary = {
         "env_steps_per_s": rates["none"],
         "env_steps_per_cpu_s": cpu_rates["none"],

@@ -39,8 +39,10 @@ http {{
 def nginx_binary() -> str:
     path = shutil.which("nginx") or "/usr/sbin/nginx"
     if not Path(path).exists():
-        raise RuntimeError("nginx is not installed: sudo apt-get install -y nginx "
-                           "(scripts/system-deps.sh does it as root)")
+        raise RuntimeError(
+            "nginx is not installed: sudo apt-get install -y nginx "
+            "(scripts/system-deps.sh does it as root)"
+        )
     return path
 
 
@@ -53,7 +55,8 @@ def version() -> str:
 def render(listen: str, upstreams: Path) -> str:
     """The shipped template with its two names filled in, as envsubst would."""
     return Template(TEMPLATE.read_text()).safe_substitute(
-        PSNLAB_LISTEN=listen, PSNLAB_UPSTREAMS=str(upstreams))
+        PSNLAB_LISTEN=listen, PSNLAB_UPSTREAMS=str(upstreams)
+    )
 
 
 class Nginx:
@@ -63,16 +66,17 @@ class Nginx:
         self.port = port or free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.root = Path(tempfile.mkdtemp(prefix="psnlab-nginx-"))
-        (self.root / "upstreams.conf").write_text("".join(
-            f"server {b} max_fails=1 fail_timeout=5s;\n" for b in backends))
+        (self.root / "upstreams.conf").write_text(
+            "".join(f"server {b} max_fails=1 fail_timeout=5s;\n" for b in backends)
+        )
         (self.root / "psnlab.conf").write_text(
-            render(f"127.0.0.1:{self.port}", self.root / "upstreams.conf"))
+            render(f"127.0.0.1:{self.port}", self.root / "upstreams.conf")
+        )
         (self.root / "nginx.conf").write_text(MAIN.format(root=self.root))
         self.proc: subprocess.Popen[bytes] | None = None
 
     def _args(self, *extra: str) -> list[str]:
-        return [nginx_binary(), "-p", str(self.root), "-c", str(self.root / "nginx.conf"),
-                *extra]
+        return [nginx_binary(), "-p", str(self.root), "-c", str(self.root / "nginx.conf"), *extra]
 
     def check(self) -> str:
         """`nginx -t` of the rendered configuration: its output (raises if invalid)."""
@@ -83,8 +87,9 @@ class Nginx:
 
     def start(self) -> Nginx:
         self.check()
-        self.proc = subprocess.Popen(self._args("-g", "daemon off;"),
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.proc = subprocess.Popen(
+            self._args("-g", "daemon off;"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -47,13 +47,13 @@ class PlantedZPD:
         return self.inside(np.atleast_2d(np.asarray(states, float))).astype(float)
 
 
-def _bootstrap_diff(a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0
-                    ) -> tuple[float, float, float]:
+def _bootstrap_diff(
+    a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0
+) -> tuple[float, float, float]:
     """mean(a) - mean(b) and its 95 % percentile bootstrap interval."""
     rng = np.random.default_rng(seed)
     da = rng.choice(a, (n, len(a))).mean(1) - rng.choice(b, (n, len(b))).mean(1)
-    return float(a.mean() - b.mean()), float(np.percentile(da, 2.5)), float(
-        np.percentile(da, 97.5))
+    return float(a.mean() - b.mean()), float(np.percentile(da, 2.5)), float(np.percentile(da, 97.5))
 
 
 def _spread(values: list[tuple[float, ...]]) -> float:
@@ -104,8 +104,11 @@ def racing_region(task: Any) -> tuple[Any, float, int]:
         tot, cnt = np.zeros(tr.n), np.zeros(tr.n)
         np.add.at(tot, idx, d)
         np.add.at(cnt, idx, 1)
-        offsets.append(np.interp(np.arange(tr.n), np.flatnonzero(cnt), tot[cnt > 0] / cnt[cnt > 0],
-                                 period=tr.n))
+        offsets.append(
+            np.interp(
+                np.arange(tr.n), np.flatnonzero(cnt), tot[cnt > 0] / cnt[cnt > 0], period=tr.n
+            )
+        )
     window = int(80.0 / tr.ds)
     best = (-1.0, 0, 0)
     for k in range(len(lines)):
@@ -130,8 +133,9 @@ def racing_region(task: Any) -> tuple[Any, float, int]:
     return inside, s0, k
 
 
-def _racing_run(mode: str, phi: Any, seed: int, s_start: float | None, seconds: float
-                ) -> tuple[float, list[Any]]:
+def _racing_run(
+    mode: str, phi: Any, seed: int, s_start: float | None, seconds: float
+) -> tuple[float, list[Any]]:
     """Share of ticks in `phi`'s region (if planted) and the beam records of one run."""
     from server.assist.policy import make_policy
     from server.sim.racing import RacingTask
@@ -170,15 +174,22 @@ def racing() -> dict[str, Any]:
     inside, s0, lap = racing_region(task)
     planted = PlantedZPD(inside)
     start = (s0 - 150.0) % task.track.length
-    share = {m: np.array([_racing_run(m, planted, seed, start, RACING_SECONDS)[0]
-                          for seed in range(RACING_RUNS)]) for m in ("psn", "blended")}
+    share = {
+        m: np.array(
+            [_racing_run(m, planted, seed, start, RACING_SECONDS)[0] for seed in range(RACING_RUNS)]
+        )
+        for m in ("psn", "blended")
+    }
     gain, lo, hi = _bootstrap_diff(share["psn"], share["blended"])
     _, records = _racing_run("psn", load_default("racing"), 0, None, 40.0)
     return {
-        "racing_planted_lap": lap, "racing_planted_s_m": s0,
+        "racing_planted_lap": lap,
+        "racing_planted_s_m": s0,
         "racing_share_psn": float(share["psn"].mean()),
         "racing_share_blended": float(share["blended"].mean()),
-        "racing_planted_gain": gain, "racing_planted_ci_low": lo, "racing_planted_ci_high": hi,
+        "racing_planted_gain": gain,
+        "racing_planted_ci_low": lo,
+        "racing_planted_ci_high": hi,
         "racing_decisions": len(records),
         "racing_phi_spread_median": _spread([r.phi_mean for r in records]),
         "racing_r_spread_median": _spread([r.reward for r in records]),
@@ -236,12 +247,20 @@ def parking() -> dict[str, Any]:
     cx, cy = pk.ParkingTask().parking_start_candidates[PLANTED_CELL, :2]
 
     def inside(states: np.ndarray) -> np.ndarray:
-        return ((np.abs(states[:, 0] - cx) <= pk.CELL_X / 2)
-                & (np.abs(states[:, 1] - cy) <= pk.CELL_Y / 2))
+        return (np.abs(states[:, 0] - cx) <= pk.CELL_X / 2) & (
+            np.abs(states[:, 1] - cy) <= pk.CELL_Y / 2
+        )
 
     planted = PlantedZPD(inside)
-    hits = {m: np.array([float(inside(_parking_attempt(m, planted, seed)[0][None, :])[0])
-                         for seed in range(PARKING_ATTEMPTS)]) for m in ("psn", "blended")}
+    hits = {
+        m: np.array(
+            [
+                float(inside(_parking_attempt(m, planted, seed)[0][None, :])[0])
+                for seed in range(PARKING_ATTEMPTS)
+            ]
+        )
+        for m in ("psn", "blended")
+    }
     gain, lo, hi = _bootstrap_diff(hits["psn"], hits["blended"])
     # with the shipped default: the choice only (the beam is drawn at the attempt's start)
     default = load_default("parking")
@@ -262,7 +281,8 @@ def parking() -> dict[str, Any]:
         "parking_planted_cell": PLANTED_CELL,
         "parking_share_psn": float(hits["psn"].mean()),
         "parking_share_blended": float(hits["blended"].mean()),
-        "parking_planted_gain": gain, "parking_planted_ci_low": lo,
+        "parking_planted_gain": gain,
+        "parking_planted_ci_low": lo,
         "parking_planted_ci_high": hi,
         "parking_attempts": len(records),
         "parking_phi_spread_median": _spread([r.phi_mean for r in records]),
@@ -273,15 +293,25 @@ def parking() -> dict[str, Any]:
 def main(json_out: bool = False) -> dict[str, Any]:
     r, p = racing(), parking()
     rows = [
-        {"task": "racing", "planted_share_psn": r["racing_share_psn"],
-         "planted_share_blended": r["racing_share_blended"], "gain": r["racing_planted_gain"],
-         "ci_low": r["racing_planted_ci_low"], "ci_high": r["racing_planted_ci_high"],
-         "phi_spread_median": r["racing_phi_spread_median"],
-         "distinct_candidates": r["racing_distinct_candidates"]},
-        {"task": "parking", "planted_share_psn": p["parking_share_psn"],
-         "planted_share_blended": p["parking_share_blended"], "gain": p["parking_planted_gain"],
-         "ci_low": p["parking_planted_ci_low"], "ci_high": p["parking_planted_ci_high"],
-         "phi_spread_median": p["parking_phi_spread_median"],
-         "distinct_candidates": p["parking_distinct_candidates"]},
+        {
+            "task": "racing",
+            "planted_share_psn": r["racing_share_psn"],
+            "planted_share_blended": r["racing_share_blended"],
+            "gain": r["racing_planted_gain"],
+            "ci_low": r["racing_planted_ci_low"],
+            "ci_high": r["racing_planted_ci_high"],
+            "phi_spread_median": r["racing_phi_spread_median"],
+            "distinct_candidates": r["racing_distinct_candidates"],
+        },
+        {
+            "task": "parking",
+            "planted_share_psn": p["parking_share_psn"],
+            "planted_share_blended": p["parking_share_blended"],
+            "gain": p["parking_planted_gain"],
+            "ci_low": p["parking_planted_ci_low"],
+            "ci_high": p["parking_planted_ci_high"],
+            "phi_spread_median": p["parking_phi_spread_median"],
+            "distinct_candidates": p["parking_distinct_candidates"],
+        },
     ]
     return emit("nudge", rows, {**r, **p}, json_out)

@@ -18,7 +18,7 @@ CLOCK = time.process_time  # CPU seconds of this (single-threaded) process: the 
 # core, robust to the other processes sharing the machine; wall-clock rates are printed beside
 
 
-def _best_of(fn, reps: int, rounds: int = 3, clock=CLOCK) -> float:  # noqa: ANN001
+def _best_of(fn, reps: int, rounds: int = 3, clock=CLOCK) -> float:
     """Seconds per call, best of `rounds`."""
     best = np.inf
     for _ in range(rounds):
@@ -29,7 +29,7 @@ def _best_of(fn, reps: int, rounds: int = 3, clock=CLOCK) -> float:  # noqa: ANN
     return float(best)
 
 
-def _sim_ticks_per_s(sim, controls: np.ndarray, clock=CLOCK) -> float:  # noqa: ANN001
+def _sim_ticks_per_s(sim, controls: np.ndarray, clock=CLOCK) -> float:
     best = 0.0
     for _ in range(3):
         sim.reset()
@@ -40,7 +40,7 @@ def _sim_ticks_per_s(sim, controls: np.ndarray, clock=CLOCK) -> float:  # noqa: 
     return best
 
 
-def _racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:  # noqa: ANN001
+def _racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:
     import pybullet as p
     import pybullet_data
 
@@ -55,11 +55,13 @@ def _racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:  # noqa: 
 
         def tick() -> None:
             for w in wheels:
-                p.setJointMotorControl2(car, w, p.VELOCITY_CONTROL, targetVelocity=20.0,
-                                        force=10.0, physicsClientId=cid)
+                p.setJointMotorControl2(
+                    car, w, p.VELOCITY_CONTROL, targetVelocity=20.0, force=10.0, physicsClientId=cid
+                )
             for s in steering:
-                p.setJointMotorControl2(car, s, p.POSITION_CONTROL, targetPosition=0.1,
-                                        physicsClientId=cid)
+                p.setJointMotorControl2(
+                    car, s, p.POSITION_CONTROL, targetPosition=0.1, physicsClientId=cid
+                )
             p.stepSimulation(physicsClientId=cid)
 
         return 1.0 / _best_of(tick, ticks, clock=clock)
@@ -97,8 +99,11 @@ def main(json_out: bool = False) -> dict:
 
     pybullet_us = _best_of(pb_save_restore, 20) * 1e6
     rng = np.random.default_rng(0)
-    cand = np.clip(np.repeat(controls[1800:1860][None], 5, axis=0)
-                   + rng.normal(0, 0.1, (5, 60, 3)), [-1, 0, 0], [1, 1, 1])
+    cand = np.clip(
+        np.repeat(controls[1800:1860][None], 5, axis=0) + rng.normal(0, 0.1, (5, 60, 3)),
+        [-1, 0, 0],
+        [1, 1, 1],
+    )
     rollout_ms = _best_of(lambda: sim.rollout_open_loop(cand), 200) * 1e3
     racecar = _racecar_ticks_per_s(sim.dt, 3000)
     racecar_wall = _racecar_ticks_per_s(sim.dt, 3000, time.perf_counter)
@@ -106,17 +111,37 @@ def main(json_out: bool = False) -> dict:
     sim.close()
 
     rows = [
-        {"metric": "ticks_per_s", "value": ticks_per_s, "goal": ">= 20000",
-         "note": f"racing, {len(controls)} ticks, {collisions} collisions, {bodies} bodies; "
-                 f"wall clock {wall_ticks_per_s:,.0f}/s"},
-        {"metric": "snapshot_restore_us", "value": snapshot_us, "goal": "<= 50",
-         "note": "Simulation.snapshot + restore"},
-        {"metric": "pybullet_save_restore_us", "value": pybullet_us, "goal": "(compare)",
-         "note": "saveState + restoreState, same world"},
-        {"metric": "rollout_b5_t60_ms", "value": rollout_ms, "goal": "<= 2",
-         "note": "open loop, collision checks"},
-        {"metric": "pybullet_racecar_ticks_per_s", "value": racecar, "goal": "(compare)",
-         "note": f"racecar.urdf, stepSimulation at 60 Hz; wall clock {racecar_wall:,.0f}/s"},
+        {
+            "metric": "ticks_per_s",
+            "value": ticks_per_s,
+            "goal": ">= 20000",
+            "note": f"racing, {len(controls)} ticks, {collisions} collisions, {bodies} bodies; "
+            f"wall clock {wall_ticks_per_s:,.0f}/s",
+        },
+        {
+            "metric": "snapshot_restore_us",
+            "value": snapshot_us,
+            "goal": "<= 50",
+            "note": "Simulation.snapshot + restore",
+        },
+        {
+            "metric": "pybullet_save_restore_us",
+            "value": pybullet_us,
+            "goal": "(compare)",
+            "note": "saveState + restoreState, same world",
+        },
+        {
+            "metric": "rollout_b5_t60_ms",
+            "value": rollout_ms,
+            "goal": "<= 2",
+            "note": "open loop, collision checks",
+        },
+        {
+            "metric": "pybullet_racecar_ticks_per_s",
+            "value": racecar,
+            "goal": "(compare)",
+            "note": f"racecar.urdf, stepSimulation at 60 Hz; wall clock {racecar_wall:,.0f}/s",
+        },
     ]
     summary = {r["metric"]: round(float(r["value"]), 3) for r in rows}
     return emit("sim", rows, summary, json_out)

@@ -6,13 +6,14 @@ parking time, collisions (NMPC solved inline, so the run is deterministic)."""
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import numpy as np
 
 from server.assist.params import AssistParams
 
 
-def racing() -> list[dict[str, object]]:
+def racing() -> list[dict[str, Any]]:
     from server.control.racing_expert import RacingExpert
     from server.sim.experts_gen import expert_lines
     from server.sim.raceline import lap_time, speed_profile
@@ -30,13 +31,19 @@ def racing() -> list[dict[str, object]]:
         ex.reset(sim)
         while not info.done:
             info = sim.step(ex.control(sim))
-        rows.append({"line": name, "lap_s": info.outcome["lap_time"],
-                     "recorded_s": float(task.expert_trajectories[k][-1, 0]),
-                     "ideal_s": ideal, "collisions": info.collisions})
+        rows.append(
+            {
+                "line": name,
+                "lap_s": info.outcome["lap_time"],
+                "recorded_s": float(task.expert_trajectories[k][-1, 0]),
+                "ideal_s": ideal,
+                "collisions": info.collisions,
+            }
+        )
     return rows
 
 
-def parking() -> list[dict[str, object]]:
+def parking() -> list[dict[str, Any]]:
     from server.control.parking_expert import ParkingExpert
     from server.sim.parking import ParkingTask
     from server.sim.simulation import Simulation
@@ -51,10 +58,16 @@ def parking() -> list[dict[str, object]]:
             ex.reset(sim)
             while not info.done:
                 info = sim.step(ex.control(sim))
-            rows.append({"start": f"{kind}[{k}]", "yaw_deg": float(np.rad2deg(st[2])),
-                         "parked": info.outcome["parked"],
-                         "parking_s": info.outcome["parking_time"], "trial_s": info.t,
-                         "collisions": info.collisions})
+            rows.append(
+                {
+                    "start": f"{kind}[{k}]",
+                    "yaw_deg": float(np.rad2deg(st[2])),
+                    "parked": info.outcome["parked"],
+                    "parking_s": info.outcome["parking_time"],
+                    "trial_s": info.t,
+                    "collisions": info.collisions,
+                }
+            )
     ex.close()
     return rows
 
@@ -72,5 +85,7 @@ if __name__ == "__main__":
             sub = [r for r in result if str(r["start"]).startswith(kind)]
             ok = [r for r in sub if r["parked"] and r["collisions"] == 0]
             times = [float(r["parking_s"]) for r in ok]
-            print(f"{kind}: success {len(ok)}/{len(sub)}, mean parking time "
-                  f"{np.mean(times) if times else float('nan'):.2f} s")
+            print(
+                f"{kind}: success {len(ok)}/{len(sub)}, mean parking time "
+                f"{np.mean(times) if times else float('nan'):.2f} s"
+            )

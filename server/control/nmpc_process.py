@@ -1,8 +1,8 @@
 """The parking NMPC in a process of its own, beside the simulation's tick.
 
-A solve takes about 30 ms, two ticks. In a thread of the tick's process, IPOPT's callbacks into
-casadi's Python layer still take the GIL for a few milliseconds at a time, and a tick that waits
-for it is late (`psnlab bench assist` counted 4 missed ticks in 10,800 that way). In its own
+A solve takes about two ticks. In a thread of the tick's process, IPOPT's callbacks into
+casadi's Python layer still take the GIL for milliseconds at a time, and a tick that waits for
+it is late (`psnlab bench assist` counts such ticks; figures: docs/performance.md). In its own
 process the solver shares nothing with the tick: the tick thread only writes a request to a
 socket and, on later ticks, reads the plan when it is there (`poll` never blocks).
 
@@ -37,11 +37,19 @@ class NMPCProcess:
         parent, child = socket.socketpair()
         self._conn = Connection(parent.detach())
         fd = child.fileno()
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(
+                [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
+            ),
+        }
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "server.control.nmpc_process", str(fd)],
-            pass_fds=(fd,), cwd=ROOT, env=env, stdin=subprocess.DEVNULL)
+            pass_fds=(fd,),
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
         child.close()
         self._conn.send(("build", scene, horizon, dt, params))
         self._plan: Plan | None = None
@@ -131,12 +139,12 @@ def _serve(conn: Connection) -> None:
                 conn.send(("plan", msg[1], nmpc.solve(msg[2], msg[3], msg[4])))
         except (EOFError, OSError):
             return
-        except Exception as exc:  # noqa: BLE001 - report it to the parent, which goes on
+        except Exception as exc:  # report it to the parent, which goes on
             conn.send(("error", f"{type(exc).__name__}: {exc}"[:300]))
 
 
 if __name__ == "__main__":
     # Background work next to the tick: at equal priority the woken solver preempts the tick
-    # thread that just sent it a request (measured: 4-5 ms on one request in six).
+    # thread that just sent it a request (figures: docs/performance.md).
     os.nice(SOLVER_NICE)
     _serve(Connection(int(sys.argv[1])))

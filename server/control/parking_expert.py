@@ -32,8 +32,11 @@ OBSTACLE_RANGE = 16.0  # parked cars whose centre is this close to the spot ente
 def scene_of(task: Any) -> ParkingScene:
     """The NMPC's view of the street: the spot, the nearby parked cars, the curb at y = 0."""
     sp = task.spot
-    boxes = tuple(Box(b.x, b.y, b.yaw, b.length, b.width) for b in task.geometry().boxes
-                  if b.kind == "parked_car" and np.hypot(b.x - sp.x, b.y - sp.y) < OBSTACLE_RANGE)
+    boxes = tuple(
+        Box(b.x, b.y, b.yaw, b.length, b.width)
+        for b in task.geometry().boxes
+        if b.kind == "parked_car" and np.hypot(b.x - sp.x, b.y - sp.y) < OBSTACLE_RANGE
+    )
     curbs = [b for b in task.geometry().boxes if b.kind == "curb" and b.y < sp.y]
     curb_y = max(b.y + b.width / 2 for b in curbs) if curbs else 0.0
     return ParkingScene((sp.x, sp.y, sp.yaw), boxes, (0.0, 1.0), curb_y)
@@ -42,12 +45,14 @@ def scene_of(task: Any) -> ParkingScene:
 class ParkingExpert:
     """Approach to `goal` (a start-of-parking state), then NMPC to the spot."""
 
-    def __init__(self, params: Any, goal: np.ndarray | None = None,
-                 synchronous: bool | None = None) -> None:
+    def __init__(
+        self, params: Any, goal: np.ndarray | None = None, synchronous: bool | None = None
+    ) -> None:
         self.params = params
         self.goal_state = None if goal is None else np.asarray(goal, float)
-        self.synchronous = bool(getattr(params, "nmpc_sync", False)) if synchronous is None \
-            else synchronous
+        self.synchronous = (
+            bool(getattr(params, "nmpc_sync", False)) if synchronous is None else synchronous
+        )
         self.nmpc: ParkingNMPC | None = None  # synchronous: solved in the tick's thread
         self.worker: NMPCProcess | None = None  # otherwise: in a process beside it
         self.plan: Plan | None = None
@@ -61,12 +66,14 @@ class ParkingExpert:
             self.goal_state = np.asarray(task.parking_start_candidates[DEFAULT_CANDIDATE], float)
         if self.synchronous:
             if self.nmpc is None:
-                self.nmpc = ParkingNMPC(scene_of(task), self.params.nmpc_horizon,
-                                        self.params.nmpc_dt, sim.params)
+                self.nmpc = ParkingNMPC(
+                    scene_of(task), self.params.nmpc_horizon, self.params.nmpc_dt, sim.params
+                )
             self.nmpc.reset()
         elif self.worker is None:  # it builds its problem while the car approaches
-            self.worker = NMPCProcess(scene_of(task), self.params.nmpc_horizon,
-                                      self.params.nmpc_dt, sim.params)
+            self.worker = NMPCProcess(
+                scene_of(task), self.params.nmpc_horizon, self.params.nmpc_dt, sim.params
+            )
         else:
             self.worker.reset()
         self.plan = None
@@ -93,14 +100,15 @@ class ParkingExpert:
         # the paper's proportional heading controller on top of pure pursuit: an angled start
         # beside the parked cars needs more lock than the pursuit arc asks for
         herr_s = (g[YAW] - s[YAW] + np.pi) % (2 * np.pi) - np.pi
-        steer = float(np.clip(pure_pursuit_steer(s, target, self.vehicle) + K_HEADING * herr_s,
-                              -1.0, 1.0))
+        steer = float(
+            np.clip(pure_pursuit_steer(s, target, self.vehicle) + K_HEADING * herr_s, -1.0, 1.0)
+        )
         dist = max(-along, 0.0)
         # creep while the heading is far off the lane: the turn then needs far less road
         herr = abs(herr_s)
         slow = float(np.clip(1.0 - herr / HEADING_SLOW, 0.25, 1.0))
         v_ref = min(APPROACH_SPEED * slow, np.sqrt(2.0 * APPROACH_DECEL * dist))
-        throttle, brake = pedals(SPEED_GAIN * (v_ref - s[VX]))
+        throttle, brake = map(float, pedals(SPEED_GAIN * (v_ref - s[VX])))
         if s[VX] < 0.6:  # never let the brake pedal engage reverse during the approach
             brake = 0.0
         return np.array([steer, float(throttle), float(brake)])

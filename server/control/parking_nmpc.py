@@ -73,11 +73,17 @@ class Plan:
 
 
 class ParkingNMPC:
-    def __init__(self, scene: ParkingScene, horizon: int = 40, dt: float = 0.25,
-                 params: VehicleParams = DEFAULT_PARAMS, max_iter: int = 150) -> None:
+    def __init__(
+        self,
+        scene: ParkingScene,
+        horizon: int = 40,
+        dt: float = 0.25,
+        params: VehicleParams = DEFAULT_PARAMS,
+        max_iter: int = 150,
+    ) -> None:
         self.scene, self.n, self.dt, self.params = scene, horizon, dt, params
         self._build(max_iter)
-        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+        self._warm: tuple[np.ndarray, np.ndarray, float] | None = None
 
     def _build(self, max_iter: int) -> None:
         p, n, dt = self.params, self.n, self.dt
@@ -91,9 +97,12 @@ class ParkingNMPC:
         def f(x: ca.MX, u: ca.MX) -> ca.MX:
             td = ca.tan(u[0])
             k = lr * td / L
-            return ca.vertcat(x[3] * (ca.cos(x[2]) - k * ca.sin(x[2])),
-                              x[3] * (ca.sin(x[2]) + k * ca.cos(x[2])),
-                              x[3] * td / L, u[1])
+            return ca.vertcat(
+                x[3] * (ca.cos(x[2]) - k * ca.sin(x[2])),
+                x[3] * (ca.sin(x[2]) + k * ca.cos(x[2])),
+                x[3] * td / L,
+                u[1],
+            )
 
         gx, gy, gpsi = self.scene.goal
         offs, r_ego = disc_layout(p.length, p.width)
@@ -103,7 +112,7 @@ class ParkingNMPC:
             for oi in o:
                 obst.append((b.x + oi * np.cos(b.yaw), b.y + oi * np.sin(b.yaw), r))
         nx, ny = self.scene.curb_normal
-        cost = 0
+        cost: ca.MX | float = 0  # a casadi expression once the first term is added
         opti.subject_to(xs[:, 0] == x0)
         rate = p.delta_rate * dt
         for k in range(n):
@@ -131,17 +140,33 @@ class ParkingNMPC:
         cost += 40.0 * ((xe[0] - gx) ** 2 + (xe[1] - gy) ** 2) + 80.0 * (1 - ca.cos(xe[2] - gpsi))
         cost += 20.0 * xe[3] ** 2
         opti.minimize(cost)
-        opti.solver("ipopt", {"print_time": False, "error_on_fail": False, "expand": True},
-                    {"print_level": 0, "sb": "yes", "max_iter": max_iter, "tol": 1e-4,
-                     "acceptable_tol": 1e-2, "acceptable_iter": 3,
-                     "warm_start_init_point": "yes", "mu_strategy": "adaptive"})
+        opti.solver(
+            "ipopt",
+            {"print_time": False, "error_on_fail": False, "expand": True},
+            {
+                "print_level": 0,
+                "sb": "yes",
+                "max_iter": max_iter,
+                "tol": 1e-4,
+                "acceptable_tol": 1e-2,
+                "acceptable_iter": 3,
+                "warm_start_init_point": "yes",
+                "mu_strategy": "adaptive",
+            },
+        )
         self.opti, self.xs, self.us, self.x0, self.d0 = opti, xs, us, x0, d0
 
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         gx, gy, gpsi = self.scene.goal
         w = np.linspace(0, 1, self.n + 1)
-        xs = np.stack([x0[0] + (gx - x0[0]) * w, x0[1] + (gy - x0[1]) * w,
-                       x0[2] + np.angle(np.exp(1j * (gpsi - x0[2]))) * w, np.zeros_like(w)])
+        xs = np.stack(
+            [
+                x0[0] + (gx - x0[0]) * w,
+                x0[1] + (gy - x0[1]) * w,
+                x0[2] + np.angle(np.exp(1j * (gpsi - x0[2]))) * w,
+                np.zeros_like(w),
+            ]
+        )
         return xs, np.zeros((2, self.n))
 
     def solve(self, x0: np.ndarray, delta0: float, t0: float = 0.0) -> Plan:
@@ -165,7 +190,9 @@ class ParkingNMPC:
             sol = self.opti.solve()
             stats = sol.stats()
             ok = bool(stats.get("success", False)) or stats.get("return_status") in (
-                "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
+                "Solved_To_Acceptable_Level",
+                "Maximum_Iterations_Exceeded",
+            )
             xv, uv = np.asarray(sol.value(self.xs)), np.asarray(sol.value(self.us))
             status = stats.get("return_status", "")
         except RuntimeError as exc:  # IPOPT failed hard: keep the guess, report it
@@ -177,8 +204,9 @@ class ParkingNMPC:
             self._warm = (xv, uv.reshape(2, -1), t0)
         else:
             self._warm = None
-        return Plan(t0, self.dt, xv.T.copy(), uv.reshape(2, -1).T.copy(), ok, ms,
-                    {"status": status})
+        return Plan(
+            t0, self.dt, xv.T.copy(), uv.reshape(2, -1).T.copy(), ok, ms, {"status": status}
+        )
 
     def reset(self) -> None:
         self._warm = None

@@ -39,9 +39,17 @@ MIN_SPEED = 8.0  # m/s: the expert never plans to stop on a racing line
 class RouteFollower:
     """Pure pursuit + PID along B routes. Call with states (B, 7); returns controls (B, 3)."""
 
-    def __init__(self, routes: Sequence[Route], dt: float, lookahead_m: float = 7.0,
-                 lookahead_s: float = 0.45, speed_scale: float = 1.0,
-                 params: VehicleParams = DEFAULT_PARAMS) -> None:
+    _last: np.ndarray  # pedal memory per car, set by set_routes
+
+    def __init__(
+        self,
+        routes: Sequence[Route],
+        dt: float,
+        lookahead_m: float = 7.0,
+        lookahead_s: float = 0.45,
+        speed_scale: float = 1.0,
+        params: VehicleParams = DEFAULT_PARAMS,
+    ) -> None:
         self.dt, self.params = dt, params
         self.lookahead_m, self.lookahead_s, self.speed_scale = lookahead_m, lookahead_s, speed_scale
         self.pid = PID()
@@ -49,12 +57,31 @@ class RouteFollower:
         self._prev = np.arange(BRAKE_PREVIEW)
         p = params
         # everything the kernel needs, in one array (numba takes no dataclasses)
-        self._consts = np.array([
-            p.lf, p.lr, p.wheelbase, p.delta_max, p.v_steer, p.mu * G * p.mass * p.lr
-            / p.wheelbase, p.mu * G * p.mass * p.lf / p.wheelbase, p.mass,
-            np.tan(np.pi / (2.0 * p.pac_c)) / p.pac_b, p.traction_force, p.power,
-            p.brake_force, p.brake_front_share, lookahead_m, lookahead_s, speed_scale,
-            BRAKE_G * p.mu * G, self.pid.kp, self.pid.ki, self.pid.i_limit, 0.0])
+        self._consts = np.array(
+            [
+                p.lf,
+                p.lr,
+                p.wheelbase,
+                p.delta_max,
+                p.v_steer,
+                p.mu * G * p.mass * p.lr / p.wheelbase,
+                p.mu * G * p.mass * p.lf / p.wheelbase,
+                p.mass,
+                np.tan(np.pi / (2.0 * p.pac_c)) / p.pac_b,
+                p.traction_force,
+                p.power,
+                p.brake_force,
+                p.brake_front_share,
+                lookahead_m,
+                lookahead_s,
+                speed_scale,
+                BRAKE_G * p.mu * G,
+                self.pid.kp,
+                self.pid.ki,
+                self.pid.i_limit,
+                0.0,
+            ]
+        )
         self.set_routes(routes)
 
     def set_routes(self, routes: Sequence[Route], keep_state: bool = False) -> None:
@@ -76,11 +103,13 @@ class RouteFollower:
         self._rows = np.arange(nb)
         self.lateral = np.zeros(nb)
         if keep_state and hasattr(self, "_last"):
-            self._last = np.broadcast_to(self._last[:1] if len(self._last) != nb else self._last,
-                                         (nb, 2)).copy()
+            self._last = np.broadcast_to(
+                self._last[:1] if len(self._last) != nb else self._last, (nb, 2)
+            ).copy()
             integ = self.pid.integral
-            self.pid.integral = np.broadcast_to(integ[:1] if len(integ) != nb else integ,
-                                                (nb,)).copy()
+            self.pid.integral = np.broadcast_to(
+                integ[:1] if len(integ) != nb else integ, (nb,)
+            ).copy()
             self.pid.prev = None
         else:
             self._last = np.zeros((nb, 2))
@@ -91,8 +120,9 @@ class RouteFollower:
         that continue the live car)."""
         f = RouteFollower.__new__(RouteFollower)
         f.__dict__.update({k: v for k, v in self.__dict__.items() if k != "pid"})
-        f.pid = PID(self.pid.kp, self.pid.ki, self.pid.kd, self.pid.i_limit,
-                    self.pid.integral.copy(), None)
+        f.pid = PID(
+            self.pid.kp, self.pid.ki, self.pid.kd, self.pid.i_limit, self.pid.integral.copy(), None
+        )
         f.set_routes(routes, keep_state=True)
         return f
 
@@ -103,8 +133,17 @@ class RouteFollower:
     def __call__(self, states: np.ndarray, k: int = 0) -> np.ndarray:
         s = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
         out = np.empty((len(s), 3))
-        _follow_rows(s, self.pts, self.idx, self.lateral, self.pid.integral, self._last,
-                     self._consts, self.dt, out)
+        _follow_rows(
+            s,
+            self.pts,
+            self.idx,
+            self.lateral,
+            self.pid.integral,
+            self._last,
+            self._consts,
+            self.dt,
+            out,
+        )
         return out
 
     def target(self) -> np.ndarray:
@@ -112,9 +151,17 @@ class RouteFollower:
 
 
 @njit(cache=True)
-def _follow_rows(S: np.ndarray, pts: np.ndarray, idx: np.ndarray, lateral: np.ndarray,
-                 integral: np.ndarray, last: np.ndarray, c: np.ndarray, dt: float,
-                 out: np.ndarray) -> None:
+def _follow_rows(
+    S: np.ndarray,
+    pts: np.ndarray,
+    idx: np.ndarray,
+    lateral: np.ndarray,
+    integral: np.ndarray,
+    last: np.ndarray,
+    c: np.ndarray,
+    dt: float,
+    out: np.ndarray,
+) -> None:
     """The expert's control law for each row of S (updates idx, lateral, integral, last):
     pure pursuit (rear axle, look-ahead max(l_min, t_l v)) plus yaw-rate damping towards the
     pursuit arc, lateral-error feedback and a front-slip limit; PID on the braking envelope of
@@ -228,15 +275,28 @@ class RacingExpert:
             self.line_index = int(np.argmin(times))
         self.line = self.lines[self.line_index]
         self.replan_ticks = max(int(round(self.params.replan_s / sim.dt)), 1)
-        self.follower = RouteFollower([self._route(sim.state)], sim.dt, self.params.lookahead_m,
-                                      self.params.lookahead_s, self.params.speed_scale,
-                                      sim.params)
+        self.follower = RouteFollower(
+            [self._route(sim.state)],
+            sim.dt,
+            self.params.lookahead_m,
+            self.params.lookahead_s,
+            self.params.speed_scale,
+            sim.params,
+        )
         self._ticks = 0
 
     def _route(self, state: np.ndarray) -> Route:
         i0 = nearest_index(self.line, state[:2])
-        return plan_route(state[:2], self.line, (i0 + len(self.line) // 6) % len(self.line), i0,
-                          beyond_m=200.0, closed=True, uniform=True, rejoin_m=REJOIN_M)
+        return plan_route(
+            state[:2],
+            self.line,
+            (i0 + len(self.line) // 6) % len(self.line),
+            i0,
+            beyond_m=200.0,
+            closed=True,
+            uniform=True,
+            rejoin_m=REJOIN_M,
+        )
 
     def control(self, sim: Any) -> np.ndarray:
         if self.follower is None:

@@ -41,10 +41,18 @@ def resample(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     return out, s
 
 
-def plan_route(car_xy: np.ndarray, line: np.ndarray, goal_index: int,
-               start_index: int | None = None, beyond_m: float = 120.0,
-               join_m: float = 25.0, spacing: float = 1.0, closed: bool | None = None,
-               uniform: bool = False, rejoin_m: float = 0.0) -> Route:
+def plan_route(
+    car_xy: np.ndarray,
+    line: np.ndarray,
+    goal_index: int,
+    start_index: int | None = None,
+    beyond_m: float = 120.0,
+    join_m: float = 25.0,
+    spacing: float = 1.0,
+    closed: bool | None = None,
+    uniform: bool = False,
+    rejoin_m: float = 0.0,
+) -> Route:
     """Waypoints from `car_xy` along `line` (N, >= 3: x, y, speed) to `line[goal_index]`.
 
     A closed line (a lap) wraps around; an open one stops at its end. `closed` = None guesses

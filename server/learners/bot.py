@@ -63,14 +63,19 @@ def _task(name: str) -> tuple[Any, ExpertReference | None]:
     return _TASKS[name]
 
 
-def answers(items: list[dict[str, Any]], driver: RacingDriver | ParkingDriver,
-            mean_alpha: float, improved: bool, rng: np.random.Generator) -> dict[str, Any]:
+def answers(
+    items: list[dict[str, Any]],
+    driver: RacingDriver | ParkingDriver,
+    mean_alpha: float,
+    improved: bool,
+    rng: np.random.Generator,
+) -> dict[str, Any]:
     """Plausible questionnaire answers from what the bot went through."""
     out: dict[str, Any] = {}
     racing = isinstance(driver, RacingDriver)
     for it in items:
         if it["type"] == "nasa_tlx":  # workload: lower with help and after improving
-            base = 55 - (10 if improved else 0) - (10 if mean_alpha > 0.3 else 0)
+            base: float = 55 - (10 if improved else 0) - (10 if mean_alpha > 0.3 else 0)
             for sub in it["subscales"]:
                 v = 5 * round((base + rng.normal(0.0, 15.0)) / 5)
                 out[sub["id"]] = int(min(max(v, it["min"]), it["max"]))
@@ -81,23 +86,32 @@ def answers(items: list[dict[str, Any]], driver: RacingDriver | ParkingDriver,
             out[it["id"]] = int(min(max(v, 1), scale))
         else:
             if mean_alpha > 0.3:
-                text = ("The assistance took the corners for me; I tried to follow its line."
-                        if racing else "The car steered itself into the gap; I watched when it "
-                        "turned the wheel.")
+                text = (
+                    "The assistance took the corners for me; I tried to follow its line."
+                    if racing
+                    else "The car steered itself into the gap; I watched when it turned the wheel."
+                )
             elif racing:
-                text = ("I learned to brake earlier before the tight turns and to use the whole "
-                        "track width." if improved else "The car is hard to keep on the track "
-                        "at speed.")
+                text = (
+                    "I learned to brake earlier before the tight turns and to use the whole "
+                    "track width."
+                    if improved
+                    else "The car is hard to keep on the track at speed."
+                )
             else:
-                text = ("I came to understand where to turn the wheel when reversing."
-                        if improved else "Reversing into the gap is hard to judge.")
+                text = (
+                    "I came to understand where to turn the wheel when reversing."
+                    if improved
+                    else "Reversing into the gap is hard to judge."
+                )
             out[it["id"]] = text
     return out
 
 
 class Bot:
-    def __init__(self, base_url: str, code: str, seed: int, time_scale: float = 1.0,
-                 on_trial: Any = None) -> None:
+    def __init__(
+        self, base_url: str, code: str, seed: int, time_scale: float = 1.0, on_trial: Any = None
+    ) -> None:
         self.base = base_url.rstrip("/")
         self.code = code
         self.rng = np.random.default_rng(seed)
@@ -130,8 +144,7 @@ class Bot:
                     lap = [m.get("metrics", {}) for m in res.trials]
                     improved = _improved(lap)
                     mean_alpha = float(np.mean(self.alphas)) if self.alphas else 0.0
-                    a = answers(state.get("items", []), self.driver, mean_alpha, improved,
-                                self.rng)
+                    a = answers(state.get("items", []), self.driver, mean_alpha, improved, self.rng)
                     state = await self._step(http, step, {"answers": a})
                 elif step.startswith("trial:"):
                     end = await self._trial(http, state)
@@ -154,8 +167,10 @@ class Bot:
         res.server_errors = self.server_errors
         if self.latencies:
             lat = np.asarray(self.latencies) * self.time_scale
-            res.loop_latency_s = {"median": float(np.median(lat)),
-                                  "p95": float(np.percentile(lat, 95))}
+            res.loop_latency_s = {
+                "median": float(np.median(lat)),
+                "p95": float(np.percentile(lat, 95)),
+            }
         return res
 
     async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
@@ -172,8 +187,9 @@ class Bot:
             raise BotError(f"{self.code}: GET state -> {r.status_code} {r.text[:200]}")
         return r.json()
 
-    async def _step(self, http: httpx.AsyncClient, step: str, payload: dict[str, Any]
-                    ) -> dict[str, Any]:
+    async def _step(
+        self, http: httpx.AsyncClient, step: str, payload: dict[str, Any]
+    ) -> dict[str, Any]:
         for _ in range(60):
             r = await http.post(f"/api/p/{self.code}/steps/{step}", json={"payload": payload})
             if r.status_code != 503:
@@ -194,10 +210,12 @@ class Bot:
             if r.status_code == 503 and attempt < 39:  # the last trial is still being saved,
                 # or busy / still open on another host (its lease has not expired): then wait
                 # as long as the server says
-                busy = r.headers.get("content-type", "").startswith("application/json") \
-                    and r.json().get("busy")
-                await asyncio.sleep(min(float(r.headers.get("Retry-After", 1)), 5.0)
-                                    if busy else 0.25)
+                busy = r.headers.get("content-type", "").startswith(
+                    "application/json"
+                ) and r.json().get("busy")
+                await asyncio.sleep(
+                    min(float(r.headers.get("Retry-After", 1)), 5.0) if busy else 0.25
+                )
                 continue
             if r.status_code >= 500 and errors < MAX_SERVER_ERRORS:
                 # as a person clicks Start again after an error page; counted and reported
@@ -225,8 +243,9 @@ class Bot:
         finally:
             driver.end_trial()
 
-    async def _drive(self, http: httpx.AsyncClient, ws_url: str, rate: float, dt_sim: float
-                     ) -> dict[str, Any]:
+    async def _drive(
+        self, http: httpx.AsyncClient, ws_url: str, rate: float, dt_sim: float
+    ) -> dict[str, Any]:
         driver = self.driver
         assert driver is not None
         async with connect(ws_url, max_size=1 << 20, open_timeout=20) as ws:
@@ -241,8 +260,9 @@ class Bot:
                     try:
                         raw = await asyncio.wait_for(ws.recv(), timeout=SILENCE_S)
                     except TimeoutError:
-                        raise BotError(f"{self.code}: no message for {SILENCE_S:g} s in trial "
-                                       f"{trial_id}") from None
+                        raise BotError(
+                            f"{self.code}: no message for {SILENCE_S:g} s in trial {trial_id}"
+                        ) from None
                     m = json.loads(raw)
                     if m.get("type") == "status" and m.get("trial_id") == trial_id:
                         sent = sent_at.pop(m.get("seq"), None)
@@ -267,10 +287,18 @@ class Bot:
                         steer, throttle, brake = driver.act(dt_sim)
                     else:  # countdown: hold the brake, as a person waiting for "go"
                         steer, throttle, brake = 0.0, 0.0, 0.0
-                    await ws.send(json.dumps({"type": "control", "seq": seq,
-                                              "t": round(time.monotonic() * 1000.0, 1),
-                                              "steer": steer, "throttle": throttle,
-                                              "brake": brake}))
+                    await ws.send(
+                        json.dumps(
+                            {
+                                "type": "control",
+                                "seq": seq,
+                                "t": round(time.monotonic() * 1000.0, 1),
+                                "steer": steer,
+                                "throttle": throttle,
+                                "brake": brake,
+                            }
+                        )
+                    )
                     sent_at[seq] = time.monotonic()
                     sent_at.pop(seq - 400, None)  # bounded: statuses name only recent ones
                     seq += 1
@@ -290,10 +318,11 @@ class Bot:
 
 def _improved(metrics: list[dict[str, Any]]) -> bool:
     key = "lap_time_s" if any("lap_time_s" in m for m in metrics) else "parking_time_s"
-    vals = [m.get(key) for m in metrics if m.get(key) is not None]
+    vals = [m[key] for m in metrics if m.get(key) is not None]
     return len(vals) >= 2 and vals[-1] < vals[0]
 
 
-async def run_bot(base_url: str, code: str, seed: int, time_scale: float = 1.0,
-                  on_trial: Any = None) -> BotResult:
+async def run_bot(
+    base_url: str, code: str, seed: int, time_scale: float = 1.0, on_trial: Any = None
+) -> BotResult:
     return await Bot(base_url, code, seed, time_scale, on_trial).run()

@@ -160,6 +160,7 @@ class _Perception:
         """(x, y, yaw, speed) of the delayed percept carried forward k_pred * delay seconds
         with its speed and the yaw rate seen between the last two delayed percepts."""
         c, p = self.current, self.previous
+        assert c is not None, "no percept yet"
         x, y, yaw, v = float(c["x"]), float(c["y"]), float(c["yaw"]), float(c["speed"])
         r = 0.0
         if p is not None and c["t"] > p["t"]:
@@ -173,6 +174,7 @@ class _Perception:
         """Speed with the sign of the motion seen between the last two delayed percepts
         (forward positive): the status carries |v| only, a driver sees which way it rolls."""
         c, p = self.current, self.previous
+        assert c is not None, "no percept yet"
         v = float(c["speed"])
         if p is None or v < 0.05:
             return v
@@ -221,8 +223,10 @@ class RacingSkill:
     practice_s: float = 0.0  # P: own-control time so far
 
     def copy(self) -> RacingSkill:
-        return RacingSkill(**{k: (v.copy() if isinstance(v, np.ndarray) else v)
-                              for k, v in self.__dict__.items()})
+        fields: dict[str, Any] = {
+            k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()
+        }
+        return RacingSkill(**fields)
 
 
 class ExpertReference:
@@ -260,10 +264,16 @@ def draw_racing_driver(rng: np.random.Generator, n_segments: int) -> RacingSkill
     P = POPULATION_RACING
     u = {k: float(rng.uniform(*r)) for k, r in P.items()}
     jitter = rng.uniform(-0.03, 0.03, n_segments)
-    return RacingSkill(pace=np.clip(u["pace"] + jitter, 0.4, 0.97), line=np.full(n_segments,
-                       u["line"]), sigma0=u["sigma"], gain0=u["gain"], delay=u["delay"],
-                       lookahead_t=u["lookahead_t"], preview_t=u["preview_t"],
-                       steer_rate=u["steer_rate"])
+    return RacingSkill(
+        pace=np.clip(u["pace"] + jitter, 0.4, 0.97),
+        line=np.full(n_segments, u["line"]),
+        sigma0=u["sigma"],
+        gain0=u["gain"],
+        delay=u["delay"],
+        lookahead_t=u["lookahead_t"],
+        preview_t=u["preview_t"],
+        steer_rate=u["steer_rate"],
+    )
 
 
 @dataclass
@@ -294,9 +304,15 @@ def _practise(driver: Any, status: dict[str, Any]) -> float | None:
 class RacingDriver:
     """Perceives statuses, outputs (steer, throttle, brake), learns on leaving each segment."""
 
-    def __init__(self, task: Any, skill: RacingSkill, rng: np.random.Generator,
-                 rates: LearningRates | None = None, ref: ExpertReference | None = None,
-                 params: VehicleParams = DEFAULT_PARAMS) -> None:
+    def __init__(
+        self,
+        task: Any,
+        skill: RacingSkill,
+        rng: np.random.Generator,
+        rates: LearningRates | None = None,
+        ref: ExpertReference | None = None,
+        params: VehicleParams = DEFAULT_PARAMS,
+    ) -> None:
         self.task, self.skill, self.rng = task, skill, rng
         self.rates = rates or LearningRates()
         self.ref = ref or ExpertReference(task)
@@ -374,6 +390,7 @@ class RacingDriver:
     def _plan(self) -> None:
         """The target command from the delayed percept: preview steering and the pace."""
         st = self.perception.current
+        assert st is not None, "no percept yet"
         s, ref, tr, p = self.skill, self.ref, self.task.track, self.p
         x, y, yaw, v = self.perception.predicted(PREDICT)
         idx = self._index(x, y)
@@ -415,8 +432,13 @@ class RacingDriver:
 
     def describe(self) -> dict[str, float]:
         s = self.skill
-        return {"pace": float(s.pace.mean()), "line": float(s.line.mean()),
-                "sigma": self.sigma, "gain": self.gain, "practice_s": s.practice_s}
+        return {
+            "pace": float(s.pace.mean()),
+            "line": float(s.line.mean()),
+            "sigma": self.sigma,
+            "gain": self.gain,
+            "practice_s": s.practice_s,
+        }
 
 
 # -- parking -----------------------------------------------------------------------------------
@@ -439,8 +461,15 @@ class ParkingSkill:
 
 def draw_parking_driver(rng: np.random.Generator) -> ParkingSkill:
     u = {k: float(rng.uniform(*r)) for k, r in POPULATION_PARKING.items()}
-    return ParkingSkill(b_x=u["b_x"], b_1=u["b_1"], b_2=u["b_2"], lock=u["lock"], k_h=u["k_h"],
-                        sigma0=u["sigma"], delay=u["delay"])
+    return ParkingSkill(
+        b_x=u["b_x"],
+        b_1=u["b_1"],
+        b_2=u["b_2"],
+        lock=u["lock"],
+        k_h=u["k_h"],
+        sigma0=u["sigma"],
+        delay=u["delay"],
+    )
 
 
 LANE_Y = 4.15  # the right lane's centre (server/sim/parking.py LANE1_Y)
@@ -462,9 +491,14 @@ class _ParkingMemory:
 class ParkingDriver:
     """Approach, stop beside the gap, reverse in with two arcs; learns after each attempt."""
 
-    def __init__(self, task: Any, skill: ParkingSkill, rng: np.random.Generator,
-                 rates: LearningRates | None = None, params: VehicleParams = DEFAULT_PARAMS
-                 ) -> None:
+    def __init__(
+        self,
+        task: Any,
+        skill: ParkingSkill,
+        rng: np.random.Generator,
+        rates: LearningRates | None = None,
+        params: VehicleParams = DEFAULT_PARAMS,
+    ) -> None:
         self.task, self.skill, self.rng = task, skill, rng
         self.rates = rates or LearningRates()
         self.p = params
@@ -528,6 +562,7 @@ class ParkingDriver:
 
     def _plan(self) -> None:
         st = self.perception.current
+        assert st is not None, "no percept yet"
         s, p, spot = self.skill, self.p, self.task.spot
         x, y, psi = float(st["x"]), float(st["y"]), float(st["yaw"])
         v = self.perception.signed_speed()
@@ -579,8 +614,9 @@ class ParkingDriver:
                     self.mode = "reverse0"
                 else:
                     pedal = min(1.0, 5.0 * abs(v))
-                    self.target = np.array([steer, pedal if v < 0 else 0.0,
-                                            pedal if v > 0 else 0.0])
+                    self.target = np.array(
+                        [steer, pedal if v < 0 else 0.0, pedal if v > 0 else 0.0]
+                    )
                     return
         if self.mode == "hold":  # brake against the motion; nothing once stopped
             pedal = min(1.0, 5.0 * abs(v)) if abs(v) > 0.02 else 0.0
@@ -599,12 +635,20 @@ class ParkingDriver:
 
     def describe(self) -> dict[str, float]:
         s = self.skill
-        return {"b_x": s.b_x, "b_1": s.b_1, "b_2": s.b_2, "lock": s.lock, "k_h": s.k_h,
-                "sigma": self.sigma, "practice_s": s.practice_s}
+        return {
+            "b_x": s.b_x,
+            "b_1": s.b_1,
+            "b_2": s.b_2,
+            "lock": s.lock,
+            "k_h": s.k_h,
+            "sigma": self.sigma,
+            "practice_s": s.practice_s,
+        }
 
 
-def make_driver(task_name: str, task: Any, rng: np.random.Generator,
-                ref: ExpertReference | None = None) -> RacingDriver | ParkingDriver:
+def make_driver(
+    task_name: str, task: Any, rng: np.random.Generator, ref: ExpertReference | None = None
+) -> RacingDriver | ParkingDriver:
     """A novice drawn from the task's population."""
     if task_name == "racing":
         ref = ref or ExpertReference(task)

@@ -26,15 +26,30 @@ class OfflineTrial:
 
 def status_of(info: Any, alpha: float) -> dict[str, Any]:
     s = info.state
-    return {"type": "status", "phase": "driving", "t": float(info.t),
-            "x": float(s[X]), "y": float(s[Y]), "yaw": float(s[YAW]),
-            "speed": float(math.hypot(s[VX], s[VY])), "collisions": int(info.collisions),
-            "alpha": float(alpha), "outcome": dict(info.outcome)}
+    return {
+        "type": "status",
+        "phase": "driving",
+        "t": float(info.t),
+        "x": float(s[X]),
+        "y": float(s[Y]),
+        "yaw": float(s[YAW]),
+        "speed": float(math.hypot(s[VX], s[VY])),
+        "collisions": int(info.collisions),
+        "alpha": float(alpha),
+        "outcome": dict(info.outcome),
+    }
 
 
-def drive(sim: Any, driver: Any, policy: Any = None, *, time_limit: float = 180.0,
-          reported_alpha: float | None = None, options: dict | None = None,
-          seed: int = 0) -> OfflineTrial:
+def drive(
+    sim: Any,
+    driver: Any,
+    policy: Any = None,
+    *,
+    time_limit: float = 180.0,
+    reported_alpha: float | None = None,
+    options: dict | None = None,
+    seed: int = 0,
+) -> OfflineTrial:
     """One trial. `policy` (server.assist) blends the driver's control as on the server; with
     `reported_alpha` the driver is told that share instead (to test the credit rule alone)."""
     info = sim.reset(seed=seed, options=options)

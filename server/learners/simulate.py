@@ -35,6 +35,8 @@ def headless_server(log_path: Path) -> Iterator[LiveServer]:
         yield server.start()
     finally:
         server.stop()
+
+
 RESULTS = ROOT / "results" / "simulate"
 
 
@@ -44,8 +46,9 @@ def results_dir(task: str, study_id: int) -> Path:
     return Path(os.environ.get("PSNLAB_SIMULATE_OUT", RESULTS)) / f"{task}_study_{study_id}"
 
 
-def create(protocol: Path, participants: int, seed: int
-           ) -> tuple[int, str, list[tuple[str, str]], int]:
+def create(
+    protocol: Path, participants: int, seed: int
+) -> tuple[int, str, list[tuple[str, str]], int]:
     """The study and its bot participants: (study id, task, [(code, condition)], trials each)."""
     from server.storage import db, repo
     from server.study.protocol import load_protocol
@@ -55,14 +58,21 @@ def create(protocol: Path, participants: int, seed: int
         raise SystemExit(f"psnlab simulate: no synthetic driver for task {model.task!r}")
     db.upgrade()
     with db.session_scope() as s:
-        study = repo.create_study(s, model, text, name=f"{model.name} (simulated)", seed=seed,
-                                  actor="simulate")
+        study = repo.create_study(
+            s, model, text, name=f"{model.name} (simulated)", seed=seed, actor="simulate"
+        )
         people = repo.create_participants(s, study, participants, is_bot=True, actor="simulate")
         return study.id, model.task, [(p.code, p.condition) for p in people], model.n_trials()
 
 
-async def run_bots(base_url: str, people: list[tuple[str, str]], workers: int, seed: int,
-                   time_scale: float, on_trial: Any = None) -> list[Any]:
+async def run_bots(
+    base_url: str,
+    people: list[tuple[str, str]],
+    workers: int,
+    seed: int,
+    time_scale: float,
+    on_trial: Any = None,
+) -> list[Any]:
     """All bots, `workers` at a time, in this process's event loop."""
     from server.learners.bot import run_bot
 
@@ -72,8 +82,9 @@ async def run_bots(base_url: str, people: list[tuple[str, str]], workers: int, s
         async with gate:
             return await run_bot(base_url, code, seed * 100_003 + i, time_scale, on_trial)
 
-    return await asyncio.gather(*(one(i, c) for i, (c, _) in enumerate(people)),
-                                return_exceptions=True)
+    return await asyncio.gather(
+        *(one(i, c) for i, (c, _) in enumerate(people)), return_exceptions=True
+    )
 
 
 def _interrupt(*_: object) -> None:
@@ -93,12 +104,19 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
     study_id, task, people, n_trials = create(Path(protocol), participants, seed)
     out = results_dir(task, study_id)
     out.mkdir(parents=True, exist_ok=True)
-    console.print(f"study {study_id}: {participants} bots x {n_trials} trials, {workers} at "
-                  f"once, time scale {time_scale:g}")
+    console.print(
+        f"study {study_id}: {participants} bots x {n_trials} trials, {workers} at "
+        f"once, time scale {time_scale:g}"
+    )
     t0 = time.monotonic()
     url = os.environ.get("PSNLAB_SIMULATE_URL")
-    with Progress("[progress.description]{task.description}", BarColumn(),
-                  MofNCompleteColumn(), TimeElapsedColumn(), console=console) as bar:
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
         job = bar.add_task("trials", total=participants * n_trials)
 
         def tick(_code: str, _end: dict[str, Any]) -> None:
@@ -108,38 +126,72 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
             results = asyncio.run(run_bots(url, people, workers, seed, time_scale, tick))
         else:
             with headless_server(out / "server.log") as server:
-                results = asyncio.run(run_bots(server.base, people, workers, seed, time_scale,
-                                               tick))
+                results = asyncio.run(
+                    run_bots(server.base, people, workers, seed, time_scale, tick)
+                )
     wall = time.monotonic() - t0
-    failed = [(c, r) for (c, _), r in zip(people, results, strict=True)
-              if isinstance(r, BaseException)]
-    rows = [{"code": c, "condition": cond, "skill_before": r.skill_before,
-             "skill_after": r.skill_after, "wall_s": r.wall_s,
-             "loop_latency_s": r.loop_latency_s, "server_errors": r.server_errors,
-             "trials": [{k: m.get(k) for k in ("trial_id", "end_reason", "metrics")}
-                        for m in r.trials]}
-            for (c, cond), r in zip(people, results, strict=True)
-            if not isinstance(r, BaseException)]
-    (out / "bots.json").write_text(json.dumps({"study_id": study_id, "wall_s": wall,
-                                               "workers": workers, "time_scale": time_scale,
-                                               "bots": rows}, indent=1, default=float))
-    console.print(f"study {study_id}: {len(rows)} of {participants} bots finished in "
-                  f"{wall:.0f} s wall ({workers} at once, time scale {time_scale:g})")
+    failed = [
+        (c, r) for (c, _), r in zip(people, results, strict=True) if isinstance(r, BaseException)
+    ]
+    rows = [
+        {
+            "code": c,
+            "condition": cond,
+            "skill_before": r.skill_before,
+            "skill_after": r.skill_after,
+            "wall_s": r.wall_s,
+            "loop_latency_s": r.loop_latency_s,
+            "server_errors": r.server_errors,
+            "trials": [
+                {k: m.get(k) for k in ("trial_id", "end_reason", "metrics")} for m in r.trials
+            ],
+        }
+        for (c, cond), r in zip(people, results, strict=True)
+        if not isinstance(r, BaseException)
+    ]
+    (out / "bots.json").write_text(
+        json.dumps(
+            {
+                "study_id": study_id,
+                "wall_s": wall,
+                "workers": workers,
+                "time_scale": time_scale,
+                "bots": rows,
+            },
+            indent=1,
+            default=float,
+        )
+    )
+    console.print(
+        f"study {study_id}: {len(rows)} of {participants} bots finished in "
+        f"{wall:.0f} s wall ({workers} at once, time scale {time_scale:g})"
+    )
     for code, exc in failed:
         console.print(f"[red]bot {code} failed: {exc!r}[/red]")
     from server.study.protocol import load_protocol
 
     phases = {ph.name for ph in load_protocol(Path(protocol))[0].phases}
     if not {"baseline", "evaluation"} <= phases:  # e.g. zpd_calibration: data for `zpd train`
-        console.print(f"no learning report: the protocol has phases {sorted(phases)}; "
-                      f"train the estimator with `psnlab zpd train --study {study_id}`")
+        console.print(
+            f"no learning report: the protocol has phases {sorted(phases)}; "
+            f"train the estimator with `psnlab zpd train --study {study_id}`"
+        )
     elif (ROOT / "analysis" / "report.py").exists() and rows:
         from analysis.report import main as report_main
 
         path = report_main(study_id, out)
         console.print(f"report: {path}")
-    print(json.dumps({"study_id": study_id, "wall_s": round(wall, 1), "finished": len(rows),
-                      "failed": len(failed), "out": str(out)}))
+    print(
+        json.dumps(
+            {
+                "study_id": study_id,
+                "wall_s": round(wall, 1),
+                "finished": len(rows),
+                "failed": len(failed),
+                "out": str(out),
+            }
+        )
+    )
     if failed:
         raise SystemExit(1)
     return study_id

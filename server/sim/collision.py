@@ -12,9 +12,19 @@ from server.sim.track import _project_rows
 
 
 @njit(cache=True)
-def track_contact(S: np.ndarray, hint: np.ndarray, cl: np.ndarray, nl: np.ndarray,
-                  heading: np.ndarray, lim_left: np.ndarray, lim_right: np.ndarray,
-                  hl: float, hw: float, window: int, out: np.ndarray) -> None:
+def track_contact(
+    S: np.ndarray,
+    hint: np.ndarray,
+    cl: np.ndarray,
+    nl: np.ndarray,
+    heading: np.ndarray,
+    lim_left: np.ndarray,
+    lim_right: np.ndarray,
+    hl: float,
+    hw: float,
+    window: int,
+    out: np.ndarray,
+) -> None:
     """out[i] = True when car i's rectangle crosses a barrier face at lateral offset
     lim_left (left, positive) or -lim_right (right) of the centreline; hint is updated."""
     n = S.shape[0]
@@ -30,8 +40,7 @@ def track_contact(S: np.ndarray, hint: np.ndarray, cl: np.ndarray, nl: np.ndarra
 
 
 @njit(cache=True)
-def boxes_contact(S: np.ndarray, boxes: np.ndarray, hl: float, hw: float,
-                  out: np.ndarray) -> None:
+def boxes_contact(S: np.ndarray, boxes: np.ndarray, hl: float, hw: float, out: np.ndarray) -> None:
     """out[i] = True when car i's rectangle overlaps any box (K, 5: cx, cy, yaw, hl, hw);
     separating-axis test on the four edge normals."""
     for i in range(S.shape[0]):
@@ -43,8 +52,9 @@ def boxes_contact(S: np.ndarray, boxes: np.ndarray, hl: float, hw: float,
             sep = False
             for ax_x, ax_y in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
                 ra = hl * abs(ca * ax_x + sa * ax_y) + hw * abs(-sa * ax_x + ca * ax_y)
-                rb = boxes[k, 3] * abs(cb * ax_x + sb * ax_y) + \
-                    boxes[k, 4] * abs(-sb * ax_x + cb * ax_y)
+                rb = boxes[k, 3] * abs(cb * ax_x + sb * ax_y) + boxes[k, 4] * abs(
+                    -sb * ax_x + cb * ax_y
+                )
                 if abs(tx * ax_x + ty * ax_y) > ra + rb:
                     sep = True
                     break

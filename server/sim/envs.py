@@ -22,8 +22,9 @@ from server.sim.simulation import Simulation, StepInfo
 from server.sim.vehicle import YAW
 
 OBS_BOUND = 1e5  # positions in metres stay far inside this
-ACTION_SPACE = spaces.Box(np.array([-1, 0, 0], np.float32), np.array([1, 1, 1], np.float32),
-                          dtype=np.float32)
+ACTION_SPACE = spaces.Box(
+    np.array([-1, 0, 0], np.float32), np.array([1, 1, 1], np.float32), dtype=np.float32
+)
 
 
 class _SimEnv(gym.Env):
@@ -44,8 +45,9 @@ class _SimEnv(gym.Env):
     def _ends(self, info: StepInfo) -> tuple[bool, bool]:
         raise NotImplementedError
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         sim_seed = int(self.np_random.integers(2**31 - 1))
         info = self.sim.reset(seed=sim_seed, options=options)
@@ -96,8 +98,13 @@ class ParkingEnv(_SimEnv):
 
     def _obs(self, info: StepInfo) -> np.ndarray:
         s, o = self.task.spot, info.outcome
-        return np.r_[info.state, info.state[0] - s.x, info.state[1] - s.y, o["heading_error"],
-                     float(o["phase"] == "parking")].astype(np.float32)
+        return np.r_[
+            info.state,
+            info.state[0] - s.x,
+            info.state[1] - s.y,
+            o["heading_error"],
+            float(o["phase"] == "parking"),
+        ].astype(np.float32)
 
     def _reward(self, prev: StepInfo, info: StepInfo) -> float:
         return -0.01 + (10.0 if info.outcome["parked"] and not prev.outcome["parked"] else 0.0)

@@ -27,8 +27,9 @@ class Box:
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         hl, hw = self.length / 2, self.width / 2
         loc = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-        return np.column_stack((self.x + loc[:, 0] * c - loc[:, 1] * s,
-                                self.y + loc[:, 0] * s + loc[:, 1] * c))
+        return np.column_stack(
+            (self.x + loc[:, 0] * c - loc[:, 1] * s, self.y + loc[:, 0] * s + loc[:, 1] * c)
+        )
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,13 @@ def collisions(flags: Sequence[bool] | np.ndarray) -> int:
     return int(f[0]) + int(np.count_nonzero(f[1:] & ~f[:-1]))
 
 
-def _replay(task: Any, t: np.ndarray, x: np.ndarray, y: np.ndarray,
-            extra: dict[str, np.ndarray] | None = None) -> list[dict[str, Any]]:
+def _replay(
+    task: Any,
+    t: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    extra: dict[str, np.ndarray] | None = None,
+) -> list[dict[str, Any]]:
     """Run the task's progress update over recorded positions; one outcome per sample."""
     from server.sim.vehicle import STATE_DIM, VX, VY, YAW
 
@@ -111,8 +116,9 @@ def resample_path(x: Any, y: Any, spacing: float = DTW_SPACING) -> np.ndarray:
     return np.column_stack((np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])))
 
 
-def dtw_to_experts(x: Any, y: Any, experts: Sequence[np.ndarray],
-                   spacing: float = DTW_SPACING) -> tuple[float, int]:
+def dtw_to_experts(
+    x: Any, y: Any, experts: Sequence[np.ndarray], spacing: float = DTW_SPACING
+) -> tuple[float, int]:
     """(DTW distance [m] to the nearest expert, that expert's index); experts are arrays whose
     columns 1, 2 are x, y (the stored layout) or (N, 2) arrays of x, y."""
     from dtaidistance import dtw_ndim
@@ -124,15 +130,19 @@ def dtw_to_experts(x: Any, y: Any, experts: Sequence[np.ndarray],
     for k, e in enumerate(experts):
         e = np.asarray(e, dtype=float)
         ex, ey = (e[:, 0], e[:, 1]) if e.shape[1] == 2 else (e[:, 1], e[:, 2])
-        d = float(dtw_ndim.distance_fast(np.ascontiguousarray(trial),
-                                         np.ascontiguousarray(resample_path(ex, ey, spacing))))
+        d = float(
+            dtw_ndim.distance_fast(
+                np.ascontiguousarray(trial), np.ascontiguousarray(resample_path(ex, ey, spacing))
+            )
+        )
         if d < best:
             best, best_k = d, k
     return best, best_k
 
 
-def control_jerk(t: Any, steer: Any, throttle: Any, brake: Any,
-                 smooth: float = JERK_SMOOTH) -> float:
+def control_jerk(
+    t: Any, steer: Any, throttle: Any, brake: Any, smooth: float = JERK_SMOOTH
+) -> float:
     """Control jerk = mean |d^2u/dt^2| [1/s^2]: the time-mean of the absolute second time
     derivative of each control channel u (smoothed over `smooth` seconds), summed over steer,
     throttle and brake. The controls are dimensionless, so the unit is 1/s^2.
@@ -166,12 +176,13 @@ def control_jerk(t: Any, steer: Any, throttle: Any, brake: Any,
         ug = np.interp(grid, t, u)
         pad = np.r_[np.full(width // 2, ug[0]), ug, np.full(width - 1 - width // 2, ug[-1])]
         us = np.convolve(pad, kernel, mode="valid")
-        total += float(np.mean(np.abs(np.diff(us, n=2)))) / dt ** 2
+        total += float(np.mean(np.abs(np.diff(us, n=2)))) / dt**2
     return total
 
 
-def _parking_outcomes(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any, task: Any
-                      ) -> list[dict[str, Any]]:
+def _parking_outcomes(
+    t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any, task: Any
+) -> list[dict[str, Any]]:
     from server.sim.parking import ParkingTask
 
     t, x, y = _arr(t, "t"), _arr(x, "x"), _arr(y, "y")
@@ -180,8 +191,9 @@ def _parking_outcomes(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any, task: 
     return _replay(task or ParkingTask(), t, x, y, extra)
 
 
-def parking_time(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any,
-                 task: Any = None) -> float | None:
+def parking_time(
+    t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any, task: Any = None
+) -> float | None:
     """Time from the parking phase's start to the first tick parked [s], or None."""
     for out in _parking_outcomes(t, x, y, yaw, vx, vy, task):
         if out["parked"]:
@@ -189,7 +201,6 @@ def parking_time(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any,
     return None
 
 
-def parking_success(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any,
-                    task: Any = None) -> bool:
+def parking_success(t: Any, x: Any, y: Any, yaw: Any, vx: Any, vy: Any, task: Any = None) -> bool:
     """Parked (in the spot within tolerances, stopped) at any tick of the parking phase."""
     return parking_time(t, x, y, yaw, vx, vy, task) is not None

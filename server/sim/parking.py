@@ -88,8 +88,9 @@ class ParkingTask:
         if self.start not in ("in_distribution", "out_of_distribution", "candidate"):
             raise ValueError(f"unknown parking start {self.start!r}")
         self._boxes = self._make_boxes()
-        self._box_array = np.array([[b.x, b.y, b.yaw, b.length / 2, b.width / 2]
-                                    for b in self._boxes])
+        self._box_array = np.array(
+            [[b.x, b.y, b.yaw, b.length / 2, b.width / 2] for b in self._boxes]
+        )
 
     # -- world --------------------------------------------------------------------------------
 
@@ -97,8 +98,10 @@ class ParkingTask:
         p = self.params
         half = GAP / 2 + p.length / 2
         y_park, y_far = PARKING_LANE / 2, STREET_WIDTH - PARKING_LANE / 2
-        cars = [Box(-half, y_park, 0.0, p.length, p.width, 1.4, "parked_car"),
-                Box(half, y_park, 0.0, p.length, p.width, 1.4, "parked_car")]
+        cars = [
+            Box(-half, y_park, 0.0, p.length, p.width, 1.4, "parked_car"),
+            Box(half, y_park, 0.0, p.length, p.width, 1.4, "parked_car"),
+        ]
         # the rest of the street's parked cars (with irregular gaps, none big enough to park)
         for x in (-16.5, -24.0, -38.0, 17.2, 24.6, 33.0):
             cars.append(Box(x, y_park, 0.0, p.length, p.width, 1.4, "parked_car"))
@@ -106,8 +109,10 @@ class ParkingTask:
             cars.append(Box(x, y_far, np.pi, p.length, p.width, 1.4, "parked_car"))
         length = STREET_X[1] - STREET_X[0]
         cx = (STREET_X[0] + STREET_X[1]) / 2
-        curbs = [Box(cx, -SIDEWALK / 2, 0.0, length, SIDEWALK, CURB_HEIGHT, "curb"),
-                 Box(cx, STREET_WIDTH + SIDEWALK / 2, 0.0, length, SIDEWALK, CURB_HEIGHT, "curb")]
+        curbs = [
+            Box(cx, -SIDEWALK / 2, 0.0, length, SIDEWALK, CURB_HEIGHT, "curb"),
+            Box(cx, STREET_WIDTH + SIDEWALK / 2, 0.0, length, SIDEWALK, CURB_HEIGHT, "curb"),
+        ]
         return cars + curbs
 
     def geometry(self) -> WorldGeometry:
@@ -137,7 +142,8 @@ class ParkingTask:
             boxes=list(self._boxes),
             start_line=np.array([[APPROACH_X, PARKING_LANE], [APPROACH_X, PARKING_LANE + LANE]]),
             target=Box(s.x, s.y, s.yaw, GAP, PARKING_LANE, 0.0, "spot"),
-            car_length=self.params.length, car_width=self.params.width,
+            car_length=self.params.length,
+            car_width=self.params.width,
             car_height=self.params.height,
             bounds=(x0, -SIDEWALK, x1, STREET_WIDTH + SIDEWALK),
         )
@@ -156,8 +162,7 @@ class ParkingTask:
         elif kind == "out_of_distribution":
             yaw = rng.choice([-1.0, 1.0]) * rng.uniform(np.deg2rad(15), np.deg2rad(30))
         else:
-            raise ValueError(f"unknown start kind {kind!r}: in_distribution | "
-                             "out_of_distribution")
+            raise ValueError(f"unknown start kind {kind!r}: in_distribution | out_of_distribution")
         s = np.zeros(STATE_DIM)
         s[X], s[Y], s[YAW] = APPROACH_X, LANE1_Y, yaw
         return s
@@ -174,8 +179,9 @@ class ParkingTask:
                 out.append(s)
         return np.array(out)
 
-    def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None
-                      ) -> tuple[np.ndarray, ParkingProgress]:
+    def initial_state(
+        self, rng: np.random.Generator, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, ParkingProgress]:
         """options: `start` ("in_distribution" | "out_of_distribution" | "candidate"),
         `index` (candidate 0..N_CANDIDATES-1), or a full `state` (7,)."""
         opts = dict(options or {})
@@ -204,11 +210,16 @@ class ParkingTask:
         """Within the position and heading tolerances and stopped."""
         s = self.spot
         dyaw = (state[YAW] - s.yaw + np.pi) % (2 * np.pi) - np.pi
-        return bool(abs(state[X] - s.x) <= s.tol_x and abs(state[Y] - s.y) <= s.tol_y
-                    and abs(dyaw) <= s.tol_yaw and np.hypot(state[VX], state[VY]) < s.v_stop)
+        return bool(
+            abs(state[X] - s.x) <= s.tol_x
+            and abs(state[Y] - s.y) <= s.tol_y
+            and abs(dyaw) <= s.tol_yaw
+            and np.hypot(state[VX], state[VY]) < s.v_stop
+        )
 
-    def update(self, pr: ParkingProgress, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
-               ) -> tuple[dict[str, Any], bool]:
+    def update(
+        self, pr: ParkingProgress, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
+    ) -> tuple[dict[str, Any], bool]:
         t = tick * dt
         x, y = float(s1[X]), float(s1[Y])
         v = float(np.hypot(s1[VX], s1[VY]))
@@ -223,11 +234,16 @@ class ParkingTask:
         pr.timed_out = t >= self.time_limit
         done = pr.parked or pr.left_street or pr.timed_out
         s = self.spot
+        parking_time = None
+        if pr.parked:
+            # parked_t is set only in the parking phase, after parking_start_t
+            assert pr.parked_t is not None and pr.parking_start_t is not None
+            parking_time = pr.parked_t - pr.parking_start_t
         outcome = {
             "phase": pr.phase,
             "parking_start_t": pr.parking_start_t,
             "parked": pr.parked,
-            "parking_time": (pr.parked_t - pr.parking_start_t) if pr.parked else None,
+            "parking_time": parking_time,
             "distance_to_spot": float(np.hypot(x - s.x, y - s.y)),
             "heading_error": float((s1[YAW] - s.yaw + np.pi) % (2 * np.pi) - np.pi),
             "left_street": pr.left_street,
@@ -237,8 +253,9 @@ class ParkingTask:
 
     # -- planners -----------------------------------------------------------------------------
 
-    def rollout_checker(self, state: np.ndarray, progress: ParkingProgress, batch: int
-                        ) -> Callable[[np.ndarray, np.ndarray], None]:
+    def rollout_checker(
+        self, state: np.ndarray, progress: ParkingProgress, batch: int
+    ) -> Callable[[np.ndarray, np.ndarray], None]:
         """A collision test for rollouts: the car's rectangle against every box (SAT)."""
         hl, hw, boxes = self.params.length / 2, self.params.width / 2, self._box_array
 

@@ -41,9 +41,18 @@ def min_curvature_offsets(track: Track, margin: float) -> np.ndarray:
     hi = track.w_left - margin
     if np.any(lo >= hi):
         raise ValueError("margin leaves no room on the track")
-    solver = ca.nlpsol("mincurv", "ipopt", {"x": a, "f": obj},
-                       {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes",
-                        "ipopt.hessian_constant": "yes", "ipopt.jac_c_constant": "yes"})
+    solver = ca.nlpsol(
+        "mincurv",
+        "ipopt",
+        {"x": a, "f": obj},
+        {
+            "ipopt.print_level": 0,
+            "print_time": 0,
+            "ipopt.sb": "yes",
+            "ipopt.hessian_constant": "yes",
+            "ipopt.jac_c_constant": "yes",
+        },
+    )
     res = solver(x0=np.zeros(n), lbx=lo, ubx=hi)
     return np.clip(np.asarray(res["x"]).reshape(-1), lo, hi)
 
@@ -58,8 +67,13 @@ def line_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dpsi / (0.5 * (ds + np.roll(ds, 1))), ds
 
 
-def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
-                  v_cap: float | None = None, brake_share: float = 0.8) -> np.ndarray:
+def speed_profile(
+    xy: np.ndarray,
+    params: VehicleParams,
+    grip: float = 0.9,
+    v_cap: float | None = None,
+    brake_share: float = 0.8,
+) -> np.ndarray:
     """Friction-limited speed (N,) along the closed line `xy` (see module doc)."""
     p = params
     kappa, ds = line_curvature(xy)
@@ -70,8 +84,9 @@ def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
     n = len(v)
 
     def a_acc(vi: float) -> float:
-        drive = min(p.traction_force, p.power / max(vi, 1.0), p.mu * p.mass * G * p.lf
-                    / p.wheelbase)
+        drive = min(
+            p.traction_force, p.power / max(vi, 1.0), p.mu * p.mass * G * p.lf / p.wheelbase
+        )
         return (drive - 0.5 * p.rho * p.cda * vi * vi - p.c_rr * p.mass * G) / p.mass
 
     a_brk = min(p.brake_force / p.mass, a_max) * brake_share
@@ -79,8 +94,9 @@ def speed_profile(xy: np.ndarray, params: VehicleParams, grip: float = 0.9,
         for i in range(n):
             j = (i + 1) % n
             lat = min((v[i] ** 2 * abs(kappa[i]) / a_max) ** 2, 1.0)
-            v[j] = min(v[j], np.sqrt(v[i] ** 2 + 2 * ds[i] * max(a_acc(v[i]), 0.0)
-                                     * np.sqrt(1.0 - lat)))
+            v[j] = min(
+                v[j], np.sqrt(v[i] ** 2 + 2 * ds[i] * max(a_acc(v[i]), 0.0) * np.sqrt(1.0 - lat))
+            )
         for i in range(n - 1, -1, -1):
             j = (i + 1) % n
             lat = min((v[j] ** 2 * abs(kappa[j]) / a_max) ** 2, 1.0)

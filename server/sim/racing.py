@@ -69,8 +69,13 @@ class RacingTask:
         reach_l = tr.w_left + RUNOFF + BARRIER_THICKNESS
         reach_r = tr.w_right + RUNOFF + BARRIER_THICKNESS
         c, nl = tr.centerline[self.checkpoint_idx], tr.normal_left[self.checkpoint_idx]
-        self.checkpoints = np.stack((c + nl * reach_l[self.checkpoint_idx, None],
-                                     c - nl * reach_r[self.checkpoint_idx, None]), axis=1)
+        self.checkpoints = np.stack(
+            (
+                c + nl * reach_l[self.checkpoint_idx, None],
+                c - nl * reach_r[self.checkpoint_idx, None],
+            ),
+            axis=1,
+        )
         tang = np.stack((np.cos(tr.heading), np.sin(tr.heading)), axis=1)
         self._cp_tangent = tang[self.checkpoint_idx]
         self._lim_left = np.ascontiguousarray(tr.w_left + RUNOFF)
@@ -101,18 +106,24 @@ class RacingTask:
         lo, hi = allpts.min(axis=0) - 20.0, allpts.max(axis=0) + 20.0
         return WorldGeometry(
             name=tr.name,
-            barriers=[Barrier(bl, True, +1.0, BARRIER_THICKNESS),
-                      Barrier(br, True, -1.0, BARRIER_THICKNESS)],
+            barriers=[
+                Barrier(bl, True, +1.0, BARRIER_THICKNESS),
+                Barrier(br, True, -1.0, BARRIER_THICKNESS),
+            ],
             road_strips=[(left, right)],
             road_closed=True,
-            markings=[Marking(edge_l, 0.2), Marking(edge_r, 0.2),
-                      Marking(self.checkpoints[0], 0.6, color="white"),
-                      Marking(np.vstack((outer_l, outer_l[:1])), 0.1, dashed=True, color="grey"),
-                      Marking(np.vstack((outer_r, outer_r[:1])), 0.1, dashed=True, color="grey")],
+            markings=[
+                Marking(edge_l, 0.2),
+                Marking(edge_r, 0.2),
+                Marking(self.checkpoints[0], 0.6, color="white"),
+                Marking(np.vstack((outer_l, outer_l[:1])), 0.1, dashed=True, color="grey"),
+                Marking(np.vstack((outer_r, outer_r[:1])), 0.1, dashed=True, color="grey"),
+            ],
             boxes=[],
             start_line=self.checkpoints[0].copy(),
             sector_lines=[s.copy() for s in sector_cps],
-            car_length=self.params.length, car_width=self.params.width,
+            car_length=self.params.length,
+            car_width=self.params.width,
             car_height=self.params.height,
             bounds=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
         )
@@ -126,8 +137,9 @@ class RacingTask:
         xy = tr.centerline[i] + tr.normal_left[i] * d
         return float(xy[0]), float(xy[1]), float(tr.heading[i])
 
-    def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None
-                      ) -> tuple[np.ndarray, RacingProgress]:
+    def initial_state(
+        self, rng: np.random.Generator, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, RacingProgress]:
         """Standing start START_BEHIND metres before the line; options may set `s` (arc length
         [m]), `d` (lateral offset [m]), `speed` [m/s] or a full `state` (7,)."""
         opts = dict(options or {})
@@ -163,8 +175,9 @@ class RacingTask:
         u = (wx * dy - wy * dx) / den
         return t if (0.0 <= t <= 1.0 and 0.0 <= u <= 1.0) else None
 
-    def update(self, pr: RacingProgress, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
-               ) -> tuple[dict[str, Any], bool]:
+    def update(
+        self, pr: RacingProgress, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
+    ) -> tuple[dict[str, Any], bool]:
         tr = self.track
         ax, ay, bx, by = float(s0[X]), float(s0[Y]), float(s1[X]), float(s1[Y])
         idx, d = project_point(bx, by, tr.centerline, tr.normal_left, pr.idx, 40)
@@ -217,15 +230,27 @@ class RacingTask:
 
     # -- planners -----------------------------------------------------------------------------
 
-    def rollout_checker(self, state: np.ndarray, progress: RacingProgress, batch: int
-                        ) -> Callable[[np.ndarray, np.ndarray], None]:
+    def rollout_checker(
+        self, state: np.ndarray, progress: RacingProgress, batch: int
+    ) -> Callable[[np.ndarray, np.ndarray], None]:
         """A collision test for rollouts: the car's rectangle against the barrier faces."""
         tr, hl, hw = self.track, self.params.length / 2, self.params.width / 2
         hint = np.full(batch, progress.idx, dtype=np.int64)
 
         def check(S: np.ndarray, out: np.ndarray) -> None:
-            track_contact(S, hint, tr.centerline, tr.normal_left, tr.heading, self._lim_left,
-                          self._lim_right, hl, hw, 40, out)
+            track_contact(
+                S,
+                hint,
+                tr.centerline,
+                tr.normal_left,
+                tr.heading,
+                self._lim_left,
+                self._lim_right,
+                hl,
+                hw,
+                40,
+                out,
+            )
 
         return check
 
@@ -234,8 +259,10 @@ class RacingTask:
         """B = 5 expert laps, arrays (N, 8): t, x, y, speed, yaw, steer, throttle, brake
         (generated by `python -m server.sim.experts_gen` for the default circuit)."""
         if self.track.name != "psn_park":
-            raise ValueError("expert trajectories are stored for the psn_park circuit only; "
-                             "generate others with server.sim.experts_gen")
+            raise ValueError(
+                "expert trajectories are stored for the psn_park circuit only; "
+                "generate others with server.sim.experts_gen"
+            )
         missing = [str(f) for f in EXPERT_FILES if not f.exists()]
         if missing:
             raise FileNotFoundError(f"missing {missing}: run python -m server.sim.experts_gen")

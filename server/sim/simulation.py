@@ -11,7 +11,7 @@ vehicle kernel and test collisions geometrically (server/sim/collision.py) again
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -36,13 +36,16 @@ class Task(Protocol):
     time_limit: float
 
     def geometry(self) -> WorldGeometry: ...
-    def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None
-                      ) -> tuple[np.ndarray, Any]: ...
-    def update(self, progress: Any, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
-               ) -> tuple[dict[str, Any], bool]: ...
+    def initial_state(
+        self, rng: np.random.Generator, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, Any]: ...
+    def update(
+        self, progress: Any, s0: np.ndarray, s1: np.ndarray, tick: int, dt: float
+    ) -> tuple[dict[str, Any], bool]: ...
     def copy_progress(self, progress: Any) -> Any: ...
-    def rollout_checker(self, state: np.ndarray, progress: Any, batch: int
-                        ) -> Callable[[np.ndarray, np.ndarray], None]: ...
+    def rollout_checker(
+        self, state: np.ndarray, progress: Any, batch: int
+    ) -> Callable[[np.ndarray, np.ndarray], None]: ...
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,7 @@ class Snapshot:
     in_contact: bool
     done: bool
     progress: Any
-    rng_state: dict[str, Any]
+    rng_state: Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -156,8 +159,9 @@ class Simulation:
         self.state = s1
         outcome, done = self.task.update(self.progress, s0, s1, self.tick, self.dt)
         self.done = self.done or done
-        self._last = StepInfo(s1, self.tick, self.tick * self.dt, onset, touching,
-                              self.collisions, self.done, outcome)
+        self._last = StepInfo(
+            s1, self.tick, self.tick * self.dt, onset, touching, self.collisions, self.done, outcome
+        )
         return self._last
 
     @property
@@ -170,7 +174,7 @@ class Simulation:
         # sweep: if the centre's path crosses an obstacle face, stop the centre before it
         hit = self.world.ray((s0[X], s0[Y]), (s1[X], s1[Y]))
         swept = hit is not None
-        if swept:
+        if hit is not None:
             frac = max(hit[0] - 0.02, 0.0)
             s1[X] = s0[X] + frac * (s1[X] - s0[X])
             s1[Y] = s0[Y] + frac * (s1[Y] - s0[Y])
@@ -215,9 +219,15 @@ class Simulation:
     # -- snapshots ----------------------------------------------------------------------------
 
     def snapshot(self) -> Snapshot:
-        return Snapshot(self.state.copy(), self.tick, self.collisions, self.in_contact,
-                        self.done, self.task.copy_progress(self.progress),
-                        self.rng.bit_generator.state)
+        return Snapshot(
+            self.state.copy(),
+            self.tick,
+            self.collisions,
+            self.in_contact,
+            self.done,
+            self.task.copy_progress(self.progress),
+            self.rng.bit_generator.state,
+        )
 
     def restore(self, snap: Snapshot) -> None:
         self.state = snap.state.copy()
@@ -230,8 +240,9 @@ class Simulation:
 
     # -- batch rollouts (never touch the live world) ------------------------------------------
 
-    def rollout(self, controller: Callable[[np.ndarray, int], np.ndarray], horizon: int,
-                batch: int) -> Rollout:
+    def rollout(
+        self, controller: Callable[[np.ndarray, int], np.ndarray], horizon: int, batch: int
+    ) -> Rollout:
         """Closed loop: controls_k = controller(states_k (B, 7), k) for k < horizon."""
         return self._rollout(controller, horizon, batch, clamp=True)
 
@@ -242,8 +253,13 @@ class Simulation:
             raise ValueError(f"controls must be (B, T, 3), got {u.shape}")
         return self._rollout(lambda _states, k: u[:, k], u.shape[1], u.shape[0], clamp=False)
 
-    def _rollout(self, controller: Callable[[np.ndarray, int], np.ndarray], horizon: int,
-                 batch: int, clamp: bool) -> Rollout:
+    def _rollout(
+        self,
+        controller: Callable[[np.ndarray, int], np.ndarray],
+        horizon: int,
+        batch: int,
+        clamp: bool,
+    ) -> Rollout:
         if horizon < 1 or batch < 1:
             raise ValueError("horizon and batch must be >= 1")
         # time-major buffers so that each tick's slice is contiguous for the compiled kernels
@@ -269,9 +285,11 @@ class Simulation:
             collided[k] = dead
             states[k + 1] = nxt
             cur, nxt = nxt, cur
-        return Rollout(np.ascontiguousarray(states.transpose(1, 0, 2)),
-                       np.ascontiguousarray(controls.transpose(1, 0, 2)),
-                       np.ascontiguousarray(collided.T))
+        return Rollout(
+            np.ascontiguousarray(states.transpose(1, 0, 2)),
+            np.ascontiguousarray(controls.transpose(1, 0, 2)),
+            np.ascontiguousarray(collided.T),
+        )
 
     def close(self) -> None:
         self.world.close()

@@ -15,8 +15,15 @@ DS = 2.0  # centreline sample spacing [m]
 
 
 @njit(cache=True)
-def _project_rows(P: np.ndarray, cl: np.ndarray, nl: np.ndarray, hint: np.ndarray,
-                  window: int, idx_out: np.ndarray, d_out: np.ndarray) -> None:
+def _project_rows(
+    P: np.ndarray,
+    cl: np.ndarray,
+    nl: np.ndarray,
+    hint: np.ndarray,
+    window: int,
+    idx_out: np.ndarray,
+    d_out: np.ndarray,
+) -> None:
     """Nearest centreline sample to each point P[i] within +-window samples of hint[i]
     (window < 0: all samples), and its signed lateral offset along the left normal."""
     n = cl.shape[0]
@@ -37,8 +44,9 @@ def _project_rows(P: np.ndarray, cl: np.ndarray, nl: np.ndarray, hint: np.ndarra
 
 
 @njit(cache=True)
-def project_point(x: float, y: float, cl: np.ndarray, nl: np.ndarray, hint: int,
-                  window: int) -> tuple[int, float]:
+def project_point(
+    x: float, y: float, cl: np.ndarray, nl: np.ndarray, hint: int, window: int
+) -> tuple[int, float]:
     """Scalar `_project_rows` for the live simulation's tick (no array allocation)."""
     n = cl.shape[0]
     best, bi = 1e300, 0
@@ -101,8 +109,9 @@ class Track:
         """Points at lateral offsets d (N,) (positive left) from the centreline."""
         return self.centerline + self.normal_left * np.asarray(d, float)[:, None]
 
-    def project(self, xy: np.ndarray, hint: np.ndarray | int | None = None,
-                window: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    def project(
+        self, xy: np.ndarray, hint: np.ndarray | int | None = None, window: int = 40
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Nearest centreline sample index and signed lateral offset (positive left) of points
         (..., 2). With `hint` (a previous index) only +-`window` samples around it are searched."""
         P = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
@@ -125,8 +134,14 @@ class Track:
     # -- construction -------------------------------------------------------------------------
 
     @classmethod
-    def from_points(cls, pts: np.ndarray, w_right: np.ndarray | float,
-                    w_left: np.ndarray | float, name: str = "track", ds: float = DS) -> Track:
+    def from_points(
+        cls,
+        pts: np.ndarray,
+        w_right: np.ndarray | float,
+        w_left: np.ndarray | float,
+        name: str = "track",
+        ds: float = DS,
+    ) -> Track:
         """A periodic cubic spline through control points, resampled every ~ds metres."""
         pts = np.asarray(pts, float)
         if np.allclose(pts[0], pts[-1]):
@@ -161,28 +176,62 @@ class Track:
         return cls.from_points(arr[:, :2], arr[:, 2], arr[:, 3], name=path.stem, ds=ds)
 
     def to_csv(self, path: str | Path) -> None:
-        np.savetxt(path, np.column_stack((self.centerline, self.w_right, self.w_left)),
-                   delimiter=",", fmt="%.4f", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
+        np.savetxt(
+            path,
+            np.column_stack((self.centerline, self.w_right, self.w_left)),
+            delimiter=",",
+            fmt="%.4f",
+            header="x_m,y_m,w_tr_right_m,w_tr_left_m",
+        )
 
 
 # Our circuit ("PSN Park"), counter-clockwise, start/finish on the main straight at the origin
 # heading +x. Fast sweepers on the east side, a chicane on the back straight, and a long run
 # down the west side into a tight left-hander that leads back onto the main straight.
-PSN_PARK_POINTS = np.array([
-    [0.0, 0.0], [200.0, 0.0], [400.0, 0.0], [520.0, 10.0],       # main straight
-    [620.0, 60.0], [680.0, 150.0], [700.0, 260.0],               # T1-T2 fast left sweeper
-    [680.0, 360.0], [610.0, 420.0], [560.0, 470.0],              # T3 right, into the infield
-    [560.0, 520.0], [600.0, 545.0],                               # T4 hairpin-ish left
-    [680.0, 570.0], [710.0, 640.0], [680.0, 730.0], [600.0, 775.0],  # T5 long left
-    [500.0, 780.0], [400.0, 780.0],                              # back straight
-    [360.0, 780.0], [340.0, 784.0], [325.0, 796.0], [305.0, 798.0], [290.0, 786.0],
-    [270.0, 780.0],                                              # chicane (left-right)
-    [180.0, 780.0], [90.0, 760.0], [20.0, 710.0],                # T7 fast left
-    [-20.0, 640.0], [-80.0, 590.0], [-150.0, 560.0],             # T8 right kink, T9 left
-    [-200.0, 500.0], [-215.0, 400.0], [-215.0, 250.0],           # west straight
-    [-215.0, 100.0], [-215.0, 50.0], [-210.0, 22.0], [-195.0, 5.0], [-170.0, 0.0],
-    [-120.0, 0.0], [-60.0, 0.0],                                 # T10 tight left, entered fast
-])
+PSN_PARK_POINTS = np.array(
+    [
+        [0.0, 0.0],
+        [200.0, 0.0],
+        [400.0, 0.0],
+        [520.0, 10.0],  # main straight
+        [620.0, 60.0],
+        [680.0, 150.0],
+        [700.0, 260.0],  # T1-T2 fast left sweeper
+        [680.0, 360.0],
+        [610.0, 420.0],
+        [560.0, 470.0],  # T3 right, into the infield
+        [560.0, 520.0],
+        [600.0, 545.0],  # T4 hairpin-ish left
+        [680.0, 570.0],
+        [710.0, 640.0],
+        [680.0, 730.0],
+        [600.0, 775.0],  # T5 long left
+        [500.0, 780.0],
+        [400.0, 780.0],  # back straight
+        [360.0, 780.0],
+        [340.0, 784.0],
+        [325.0, 796.0],
+        [305.0, 798.0],
+        [290.0, 786.0],
+        [270.0, 780.0],  # chicane (left-right)
+        [180.0, 780.0],
+        [90.0, 760.0],
+        [20.0, 710.0],  # T7 fast left
+        [-20.0, 640.0],
+        [-80.0, 590.0],
+        [-150.0, 560.0],  # T8 right kink, T9 left
+        [-200.0, 500.0],
+        [-215.0, 400.0],
+        [-215.0, 250.0],  # west straight
+        [-215.0, 100.0],
+        [-215.0, 50.0],
+        [-210.0, 22.0],
+        [-195.0, 5.0],
+        [-170.0, 0.0],
+        [-120.0, 0.0],
+        [-60.0, 0.0],  # T10 tight left, entered fast
+    ]
+)
 TRACK_HALF_WIDTH = 6.0  # 12 m wide
 
 

@@ -156,10 +156,34 @@ def paper_state(state: np.ndarray) -> np.ndarray:
     return out
 
 
-_PARAM_FIELDS = ("mass", "iz", "lf", "lr", "mu", "pac_b", "pac_c", "power", "traction_force",
-                 "brake_force", "brake_front_share", "reverse_force", "reverse_top_speed", "cda",
-                 "rho", "c_rr", "delta_max", "delta_rate", "v_steer", "v_kin_lo", "v_kin_hi",
-                 "substeps", "h_cg", "traction_control", "pac_b_rear", "mu_rear")
+_PARAM_FIELDS = (
+    "mass",
+    "iz",
+    "lf",
+    "lr",
+    "mu",
+    "pac_b",
+    "pac_c",
+    "power",
+    "traction_force",
+    "brake_force",
+    "brake_front_share",
+    "reverse_force",
+    "reverse_top_speed",
+    "cda",
+    "rho",
+    "c_rr",
+    "delta_max",
+    "delta_rate",
+    "v_steer",
+    "v_kin_lo",
+    "v_kin_hi",
+    "substeps",
+    "h_cg",
+    "traction_control",
+    "pac_b_rear",
+    "mu_rear",
+)
 
 
 def param_vector(params: VehicleParams) -> np.ndarray:
@@ -171,12 +195,60 @@ def param_vector(params: VehicleParams) -> np.ndarray:
 def step_rows(S: np.ndarray, U: np.ndarray, P: np.ndarray, dt: float, out: np.ndarray) -> None:
     """The kernel of `step` for rows S (N, 7), U (N, 3), written into out (N, 7) (may be S).
 
-    Compiled (numba) because a numpy expression per force costs ~1 us each and a tick needs ~60 of
-    them; the equations are those of the module docstring, in the same order."""
-    m, iz, lf, lr, mu, pb, pc, pw, ftr, fbr, fshare, frev, vrev, cda, rho, crr, dmax, drate, \
-        vsteer, vlo, vhi, nsub, hcg, tc = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8], \
-        P[9], P[10], P[11], P[12], P[13], P[14], P[15], P[16], P[17], P[18], P[19], P[20], \
-        int(P[21]), P[22], P[23]
+    Compiled (numba) because a tick needs dozens of small per-force expressions, and as numpy
+    calls their overhead alone would dominate the tick (figures: docs/performance.md); the
+    equations are those of the module docstring, in the same order."""
+    (
+        m,
+        iz,
+        lf,
+        lr,
+        mu,
+        pb,
+        pc,
+        pw,
+        ftr,
+        fbr,
+        fshare,
+        frev,
+        vrev,
+        cda,
+        rho,
+        crr,
+        dmax,
+        drate,
+        vsteer,
+        vlo,
+        vhi,
+        nsub,
+        hcg,
+        tc,
+    ) = (
+        P[0],
+        P[1],
+        P[2],
+        P[3],
+        P[4],
+        P[5],
+        P[6],
+        P[7],
+        P[8],
+        P[9],
+        P[10],
+        P[11],
+        P[12],
+        P[13],
+        P[14],
+        P[15],
+        P[16],
+        P[17],
+        P[18],
+        P[19],
+        P[20],
+        int(P[21]),
+        P[22],
+        P[23],
+    )
     pbr, mur = P[24], P[25]
     h = dt / nsub
     L = lf + lr
@@ -230,13 +302,18 @@ def step_rows(S: np.ndarray, U: np.ndarray, P: np.ndarray, dt: float, out: np.nd
         out[i, 4], out[i, 5], out[i, 6] = vy, r, delta
 
 
-def step(state: np.ndarray, control: np.ndarray, params: VehicleParams = DEFAULT_PARAMS,
-         dt: float = 1.0 / 60.0) -> np.ndarray:
+def step(
+    state: np.ndarray,
+    control: np.ndarray,
+    params: VehicleParams = DEFAULT_PARAMS,
+    dt: float = 1.0 / 60.0,
+) -> np.ndarray:
     """Advance `state` (..., 7) by one control tick under `control` (..., 3) (see module doc);
     returns a new array. The control must already be in its box (`clamp_control`)."""
     S = np.ascontiguousarray(state, dtype=np.float64).reshape(-1, STATE_DIM)
-    U = np.ascontiguousarray(np.broadcast_to(control, np.shape(state)[:-1] + (3,)),
-                             dtype=np.float64).reshape(-1, 3)
+    U = np.ascontiguousarray(
+        np.broadcast_to(control, np.shape(state)[:-1] + (3,)), dtype=np.float64
+    ).reshape(-1, 3)
     out = np.empty_like(S)
     step_rows(S, U, _param_cache(params), dt, out)
     return out.reshape(np.shape(state))

@@ -5,8 +5,8 @@ pose and pybullet answers with contacts (penetration depth and normal) and ray c
 boxes, one per polyline segment, grouped 16 to a compound body (`createCollisionShapeArray`
 silently keeps only 16 children). Contacts come from `getClosestPoints` between the ego body and
 the few obstacle bodies whose bounding box is near the car: `performCollisionDetection` visits
-every body (~0.1 us each, 0.3 ms for a 3 km walled circuit), which would cap the tick rate. The
-ego body has mass > 0 (two static bodies produce no contact points) and
+every body, and on a long walled circuit that alone would cap the tick rate (figures:
+docs/performance.md). The ego body has mass > 0 (two static bodies produce no contact points) and
 `deterministicOverlappingPairs=1` makes contact order reproducible."""
 
 from __future__ import annotations
@@ -55,16 +55,21 @@ class World:
         for barrier in geometry.barriers:
             self._add_barrier(barrier)
         for box in geometry.boxes:
-            self._add_boxes([(box.x, box.y, box.yaw,
-                              [box.length / 2, box.width / 2, box.height / 2])])
+            self._add_boxes(
+                [(box.x, box.y, box.yaw, [box.length / 2, box.width / 2, box.height / 2])]
+            )
         self.reach = float(np.hypot(geometry.car_length, geometry.car_width) / 2 + CONTACT_SLOP)
         # uniform grid: cell -> obstacle bodies whose box, grown by the car's reach, touches it
         grid: dict[tuple[int, int], list[int]] = {}
         for (x0, y0, x1, y1), body in zip(self._aabbs, self._bodies, strict=True):
-            for i in range(int(np.floor((x0 - self.reach) / GRID_CELL)),
-                           int(np.floor((x1 + self.reach) / GRID_CELL)) + 1):
-                for j in range(int(np.floor((y0 - self.reach) / GRID_CELL)),
-                               int(np.floor((y1 + self.reach) / GRID_CELL)) + 1):
+            for i in range(
+                int(np.floor((x0 - self.reach) / GRID_CELL)),
+                int(np.floor((x1 + self.reach) / GRID_CELL)) + 1,
+            ):
+                for j in range(
+                    int(np.floor((y0 - self.reach) / GRID_CELL)),
+                    int(np.floor((y1 + self.reach) / GRID_CELL)) + 1,
+                ):
                     grid.setdefault((i, j), []).append(body)
         self._grid = {k: tuple(v) for k, v in grid.items()}
         # the ego body is as tall as the obstacles, so that a vertical overlap is always deeper
@@ -72,8 +77,7 @@ class World:
         half = [geometry.car_length / 2, geometry.car_width / 2, COLLISION_HEIGHT / 2]
         ego_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         self.ego_half_height = half[2]
-        self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=[0, 0, 50],
-                                     physicsClientId=c)
+        self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=[0, 0, 50], physicsClientId=c)
         p.setCollisionFilterPair(self.ego, self.ground, -1, -1, 0, physicsClientId=c)
 
     # -- construction -------------------------------------------------------------------------
@@ -81,22 +85,29 @@ class World:
     def _add_boxes(self, boxes: list[tuple[float, float, float, list[float]]]) -> None:
         """One static body holding up to MAX_CHILDREN boxes (cx, cy, yaw, half extents)."""
         for k in range(0, len(boxes), MAX_CHILDREN):
-            chunk = [(b[0], b[1], b[2], [b[3][0], b[3][1], COLLISION_HEIGHT / 2])
-                     for b in boxes[k:k + MAX_CHILDREN]]
+            chunk = [
+                (b[0], b[1], b[2], [b[3][0], b[3][1], COLLISION_HEIGHT / 2])
+                for b in boxes[k : k + MAX_CHILDREN]
+            ]
             shape = p.createCollisionShapeArray(
-                [p.GEOM_BOX] * len(chunk), halfExtents=[b[3] for b in chunk],
+                [p.GEOM_BOX] * len(chunk),
+                halfExtents=[b[3] for b in chunk],
                 collisionFramePositions=[[b[0], b[1], b[3][2]] for b in chunk],
-                collisionFrameOrientations=[p.getQuaternionFromEuler([0, 0, b[2]])
-                                            for b in chunk],
-                physicsClientId=self.cid)
+                collisionFrameOrientations=[p.getQuaternionFromEuler([0, 0, b[2]]) for b in chunk],
+                physicsClientId=self.cid,
+            )
             body = p.createMultiBody(0, shape, physicsClientId=self.cid)
             self.obstacles.add(body)
             corners = []
             for cx, cy, yaw, half in chunk:
                 c, s = np.cos(yaw), np.sin(yaw)
                 for lx, ly in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
-                    corners.append((cx + lx * half[0] * c - ly * half[1] * s,
-                                    cy + lx * half[0] * s + ly * half[1] * c))
+                    corners.append(
+                        (
+                            cx + lx * half[0] * c - ly * half[1] * s,
+                            cy + lx * half[0] * s + ly * half[1] * c,
+                        )
+                    )
             arr = np.array(corners)
             self._aabbs.append((*arr.min(axis=0), *arr.max(axis=0)))
             self._bodies.append(body)
@@ -114,16 +125,25 @@ class World:
             yaw = float(np.arctan2(d[1], d[0]))
             nx, ny = -d[1] / seg * b.outward, d[0] / seg * b.outward  # away from the road
             mid = (a + e) / 2 + np.array([nx, ny]) * b.thickness / 2
-            boxes.append((float(mid[0]), float(mid[1]), yaw,
-                          [seg / 2 + SEGMENT_OVERLAP, b.thickness / 2, b.height / 2]))
+            boxes.append(
+                (
+                    float(mid[0]),
+                    float(mid[1]),
+                    yaw,
+                    [seg / 2 + SEGMENT_OVERLAP, b.thickness / 2, b.height / 2],
+                )
+            )
         self._add_boxes(boxes)
 
     # -- queries ------------------------------------------------------------------------------
 
     def place_ego(self, x: float, y: float, yaw: float) -> None:
         p.resetBasePositionAndOrientation(
-            self.ego, (x, y, self.ego_half_height + EGO_LIFT),
-            (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)), physicsClientId=self.cid)
+            self.ego,
+            (x, y, self.ego_half_height + EGO_LIFT),
+            (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)),
+            physicsClientId=self.cid,
+        )
 
     def near_bodies(self, x: float, y: float) -> tuple[int, ...]:
         """Obstacle bodies whose bounding box is within reach of a car centred at (x, y)."""
@@ -144,8 +164,9 @@ class World:
                     out.append(Contact((n[0] / norm, n[1] / norm), -float(cp[8]), body))
         return out
 
-    def ray(self, a: tuple[float, float], b: tuple[float, float], z: float = 0.5
-            ) -> tuple[float, tuple[float, float], tuple[float, float]] | None:
+    def ray(
+        self, a: tuple[float, float], b: tuple[float, float], z: float = 0.5
+    ) -> tuple[float, tuple[float, float], tuple[float, float]] | None:
         """First obstacle hit by the segment a -> b at height z: (fraction, point, normal)."""
         hit = p.rayTest([a[0], a[1], z], [b[0], b[1], z], physicsClientId=self.cid)[0]
         if hit[0] < 0 or hit[0] not in self.obstacles:

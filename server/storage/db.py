@@ -35,14 +35,22 @@ _RETRY_SQLSTATES = ("08", "40", "53", "57", "58", "25006")
 def unavailable(exc: BaseException) -> bool:
     """True when `exc` means the store is away or cannot write now (retry later), False for a
     write it will never accept (a constraint, bad data)."""
-    if isinstance(exc, OperationalError | InterfaceError | PoolTimeout | OSError
-                  | DatabaseUnavailable | StoreUnavailable):
+    if isinstance(
+        exc,
+        OperationalError
+        | InterfaceError
+        | PoolTimeout
+        | OSError
+        | DatabaseUnavailable
+        | StoreUnavailable,
+    ):
         return True
     if not isinstance(exc, DBAPIError):
         return False
     sqlstate = getattr(exc.orig, "sqlstate", None)
     return exc.connection_invalidated or (
-        isinstance(sqlstate, str) and sqlstate.startswith(_RETRY_SQLSTATES))
+        isinstance(sqlstate, str) and sqlstate.startswith(_RETRY_SQLSTATES)
+    )
 
 
 def reason(exc: BaseException) -> str:
@@ -52,7 +60,7 @@ def reason(exc: BaseException) -> str:
     return (lines[0] if lines else type(exc).__name__)[:300]
 
 
-def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001 - DB-API connection
+def _sqlite_pragmas(dbapi_conn, _record) -> None:  # DB-API connection
     cur = dbapi_conn.cursor()
     cur.execute("PRAGMA journal_mode=WAL")  # readers never block the sample writer
     cur.execute("PRAGMA synchronous=NORMAL")  # durable at each checkpoint; WAL keeps it safe
@@ -117,7 +125,8 @@ def check_connection(url: str | None = None) -> None:
         raise DatabaseUnavailable(f"cannot reach the database {describe(url)}: {exc}") from None
     except OperationalError as exc:
         raise DatabaseUnavailable(
-            f"cannot reach the database {describe(url)}: {reason(exc)}") from None
+            f"cannot reach the database {describe(url)}: {reason(exc)}"
+        ) from None
 
 
 def check_writable(url: str | None = None) -> None:
@@ -147,7 +156,7 @@ def check_writable(url: str | None = None) -> None:
         raise StoreUnavailable(reason(exc)) from None
 
 
-def _alembic_config(url: str):  # noqa: ANN202 - alembic.config.Config
+def _alembic_config(url: str):  # alembic.config.Config
     from alembic.config import Config
 
     cfg = Config()

@@ -37,8 +37,15 @@ from server.study.client_conditions import (
     system_check_columns,
 )
 
-TABLES = ("participants", "participants_wide", "trials", "samples", "answers", "events",
-          "decisions")
+TABLES = (
+    "participants",
+    "participants_wide",
+    "trials",
+    "samples",
+    "answers",
+    "events",
+    "decisions",
+)
 FORMATS = ("csv", "parquet")
 EXPORT_VERSION = 1
 
@@ -57,78 +64,132 @@ METRIC_TYPES: dict[str, str] = {
 # What the trial outcome columns mean (also written into manifest.json as "codebook").
 TRIAL_CODEBOOK: dict[str, str] = {
     "status": "completed: the trial ran to its natural end, so its data are complete (the task "
-              "ended by itself, or the time limit was reached); interrupted: it was cut short "
-              "(see end_reason) and is run again as the next attempt; running: not ended yet.",
+    "ended by itself, or the time limit was reached); interrupted: it was cut short "
+    "(see end_reason) and is run again as the next attempt; running: not ended yet.",
     "end_reason": "why the trial ended. finished: the task ended by itself (racing: the "
-                  "protocol's laps driven; parking: parked, or the car left the street); "
-                  "time_limit: trial.time_limit_s of simulated time reached first (status "
-                  "completed); aborted (experimenter), withdrawn (the participant withdrew "
-                  "from the study during it), disconnected (participant away past the "
-                  "reconnect grace), storage (samples could not be written), error (server "
-                  "fault), worker_lost (the participant's simulation process died), "
-                  "server_restart / server_lost / server_stopped (the server went down or "
-                  "stopped), host_lost (its app host died: another host interrupted it once "
-                  "the dead host's lease expired): all of these are status interrupted.",
+    "protocol's laps driven; parking: parked, or the car left the street); "
+    "time_limit: trial.time_limit_s of simulated time reached first (status "
+    "completed); aborted (experimenter), withdrawn (the participant withdrew "
+    "from the study during it), disconnected (participant away past the "
+    "reconnect grace), storage (samples could not be written), error (server "
+    "fault), worker_lost (the participant's simulation process died), "
+    "server_restart / server_lost / server_stopped (the server went down or "
+    "stopped), host_lost (its app host died: another host interrupted it once "
+    "the dead host's lease expired): all of these are status interrupted.",
     "host": "the app host that ran the trial (PSNLAB_HOST_NAME; docs/scaling.md).",
     "task_completed": "the participant did the task: every lap of trial.laps driven (racing), "
-                      "or the car parked (parking). False for a trial that ran out of time, "
-                      "even though its status is completed. (Trials recorded before this "
-                      "column existed carry `completed` instead, which meant end_reason == "
-                      "finished and counted time-outs as finished.)",
+    "or the car parked (parking). False for a trial that ran out of time, "
+    "even though its status is completed. (Trials recorded before this "
+    "column existed carry `completed` instead, which meant end_reason == "
+    "finished and counted time-outs as finished.)",
     "success": "parking: parked within the spot's tolerances (= parking_time_s is not NA).",
 }
 
 PARTICIPANT_TYPES: dict[str, str] = {
-    "participant_id": "int64", "study_id": "int64", "code": "string", "condition": "string",
-    "assignment_index": "Int64", "status": "string", "consent_at": "datetime",
-    "current_step": "Int64", "excluded": "boolean", "exclusion_reason": "string",
-    "is_bot": "boolean", "completion_code": "string", "last_seen_at": "datetime",
-    "created_at": "datetime", "finished_at": "datetime", **SYSTEM_CHECK_TYPES,
-    **{"withdrawn_at": "datetime", "panel": "string", "panel_pid": "string",
-       "panel_params": "string"},  # recruitment panels (server/study/recruitment.py)
+    "participant_id": "int64",
+    "study_id": "int64",
+    "code": "string",
+    "condition": "string",
+    "assignment_index": "Int64",
+    "status": "string",
+    "consent_at": "datetime",
+    "current_step": "Int64",
+    "excluded": "boolean",
+    "exclusion_reason": "string",
+    "is_bot": "boolean",
+    "completion_code": "string",
+    "last_seen_at": "datetime",
+    "created_at": "datetime",
+    "finished_at": "datetime",
+    **SYSTEM_CHECK_TYPES,
+    **{
+        "withdrawn_at": "datetime",
+        "panel": "string",
+        "panel_pid": "string",
+        "panel_params": "string",
+    },  # recruitment panels (server/study/recruitment.py)
 }
 TRIAL_TYPES: dict[str, str] = {
-    "trial_id": "int64", "participant_id": "int64", "study_id": "int64", "task": "string",
-    "phase": "string", "phase_index": "Int64", "seq": "Int64", "attempt": "Int64",
-    "assistance": "string", "start_variant": "string", "status": "string",
-    "started_at": "datetime", "ended_at": "datetime", "excluded": "boolean",
-    "exclusion_reason": "string", "end_reason": "string", "host": "string", **METRIC_TYPES,
+    "trial_id": "int64",
+    "participant_id": "int64",
+    "study_id": "int64",
+    "task": "string",
+    "phase": "string",
+    "phase_index": "Int64",
+    "seq": "Int64",
+    "attempt": "Int64",
+    "assistance": "string",
+    "start_variant": "string",
+    "status": "string",
+    "started_at": "datetime",
+    "ended_at": "datetime",
+    "excluded": "boolean",
+    "exclusion_reason": "string",
+    "end_reason": "string",
+    "host": "string",
+    **METRIC_TYPES,
     **CLIENT_TYPES,
 }
 ANSWER_TYPES: dict[str, str] = {
-    "response_id": "int64", "participant_id": "int64", "item_id": "string",
-    "value_num": "float64", "value_text": "string", "answered_at": "datetime",
+    "response_id": "int64",
+    "participant_id": "int64",
+    "item_id": "string",
+    "value_num": "float64",
+    "value_text": "string",
+    "answered_at": "datetime",
 }
 EVENT_TYPES: dict[str, str] = {
-    "event_id": "int64", "at": "datetime", "actor": "string", "action": "string",
-    "study_id": "Int64", "participant_id": "Int64", "trial_id": "Int64", "payload": "string",
+    "event_id": "int64",
+    "at": "datetime",
+    "actor": "string",
+    "action": "string",
+    "study_id": "Int64",
+    "participant_id": "Int64",
+    "trial_id": "Int64",
+    "payload": "string",
 }
 SAMPLE_TYPES: dict[str, str] = {
-    c: ("int64" if c in ("trial_id", "tick") else "boolean" if c == "collision"
-        else "Int16" if c == "candidate" else "float64")
+    c: (
+        "int64"
+        if c in ("trial_id", "tick")
+        else "boolean"
+        if c == "collision"
+        else "Int16"
+        if c == "candidate"
+        else "float64"
+    )
     for c in SAMPLE_COLUMNS
 }
 # PSN decisions, long: one row per candidate of each beam search (the psn_decisions table holds
 # one row per search with JSON lists; tidy rows are what R and pandas group and count).
 DECISION_TYPES: dict[str, str] = {
-    "trial_id": "int64", "tick": "int64", "t": "float64", "candidate": "int64",
-    "candidate_id": "Int64", "chosen": "boolean", "phi_mean": "float64", "reward": "float64",
-    "j": "float64", "alpha": "float64", "goal_x": "float64", "goal_y": "float64",
+    "trial_id": "int64",
+    "tick": "int64",
+    "t": "float64",
+    "candidate": "int64",
+    "candidate_id": "Int64",
+    "chosen": "boolean",
+    "phi_mean": "float64",
+    "reward": "float64",
+    "j": "float64",
+    "alpha": "float64",
+    "goal_x": "float64",
+    "goal_y": "float64",
 }
 DECISION_CODEBOOK: dict[str, str] = {
     "(table)": "one row per candidate of each PSN beam search (Eq. 2): racing searches at every "
-               "replan (~0.5 s), parking once per trial; trials without PSN have no rows.",
+    "replan (~0.5 s), parking once per trial; trials without PSN have no rows.",
     "tick": "the tick of the search: the samples row (trial_id, tick) it was made on; t is "
-            "that row's simulated time in s.",
+    "that row's simulated time in s.",
     "candidate": "position in the beam, from 0.",
     "candidate_id": "which candidate it is, comparable across searches (racing: the expert "
-                    "lap its route follows; parking: the approach cell); NA where the policy "
-                    "does not say. The samples' `candidate` column is the chosen position.",
+    "lap its route follows; parking: the approach cell); NA where the policy "
+    "does not say. The samples' `candidate` column is the chosen position.",
     "chosen": "this candidate was chosen (argmax of J; ties go to the first).",
     "phi_mean": "(1/T) sum_i phi_zpd(s_i) over the candidate's states: Eq. 2's first term "
-                "before w1.",
+    "before w1.",
     "reward": "R(tau) as the policy scored it (server/assist/racing_psn.py, parking_psn.py), "
-              "Eq. 2's second term before w2.",
+    "Eq. 2's second term before w2.",
     "j": "J(tau) = w1 * phi_mean + w2 * reward.",
     "alpha": "alpha' = alpha * (1 - phi_zpd(s)) at the search (the same on each row of it).",
     "goal_x, goal_y": "the candidate's goal in world m, where the task has one.",
@@ -170,8 +231,11 @@ def coerce(df: pd.DataFrame, types: dict[str, str]) -> pd.DataFrame:
     for col, kind in types.items():
         s = df[col] if col in df.columns else pd.Series(pd.NA, index=df.index, dtype="object")
         if kind == "datetime":
-            out[col] = pd.to_datetime(s, utc=True, format="mixed") if len(s) else \
-                pd.Series(pd.NaT, index=df.index, dtype="datetime64[ns, UTC]")
+            out[col] = (
+                pd.to_datetime(s, utc=True, format="mixed")
+                if len(s)
+                else pd.Series(pd.NaT, index=df.index, dtype="datetime64[ns, UTC]")
+            )
             if len(s) and out[col].isna().all():  # all empty (e.g. withdrawn_at): one unit
                 out[col] = out[col].astype("datetime64[us, UTC]")  # from database, CSV, Parquet
         elif kind == "boolean":
@@ -214,9 +278,17 @@ def _to_boolean(s: pd.Series) -> pd.Series:
 
 
 def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
-    row = conn.execute(text("SELECT id, name, task, protocol, protocol_hash, status, seed, "
-                            "created_at FROM studies WHERE id = :sid"),
-                       {"sid": study_id}).mappings().first()
+    row = (
+        conn.execute(
+            text(
+                "SELECT id, name, task, protocol, protocol_hash, status, seed, "
+                "created_at FROM studies WHERE id = :sid"
+            ),
+            {"sid": study_id},
+        )
+        .mappings()
+        .first()
+    )
     if row is None:
         raise LookupError(f"no study with id {study_id}")
     study = dict(row)
@@ -228,11 +300,17 @@ def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
 def participants_frame(conn: Connection, study_id: int) -> pd.DataFrame:
     df = pd.read_sql(text(_SQL_PARTICIPANTS), conn, params={"sid": study_id})
     # the panel link's kept parameters, by name, as JSON text (one column whatever the panel)
-    df["panel_params"] = [None if v is None else json.dumps(_json(v), sort_keys=True)
-                          for v in df["panel_params"]]
+    df["panel_params"] = [
+        None if v is None else json.dumps(_json(v), sort_keys=True) for v in df["panel_params"]
+    ]
     # a NULL JSON column may come back as NaN (pandas), not None
-    checks = pd.DataFrame([system_check_columns(_json(c) if isinstance(c, str | dict) else None)
-                           for c in df.pop("system_check")], index=df.index)
+    checks = pd.DataFrame(
+        [
+            system_check_columns(_json(c) if isinstance(c, str | dict) else None)
+            for c in df.pop("system_check")
+        ],
+        index=df.index,
+    )
     return coerce(pd.concat([df, checks], axis=1), PARTICIPANT_TYPES)
 
 
@@ -241,8 +319,10 @@ def trials_frame(conn: Connection, study_id: int) -> pd.DataFrame:
     df = pd.read_sql(text(_SQL_TRIALS), conn, params={"sid": study_id})
     metrics = pd.DataFrame([_json(m) or {} for m in df.pop("metrics")], index=df.index)
     metrics = metrics.reindex(columns=[*METRIC_TYPES, *sorted(set(metrics) - set(METRIC_TYPES))])
-    client = pd.DataFrame([client_columns(_json(c) if isinstance(c, str | dict) else None)
-                           for c in df.pop("client")], index=df.index)
+    client = pd.DataFrame(
+        [client_columns(_json(c) if isinstance(c, str | dict) else None) for c in df.pop("client")],
+        index=df.index,
+    )
     return coerce(pd.concat([df, metrics, client], axis=1), TRIAL_TYPES)
 
 
@@ -252,12 +332,14 @@ def answers_frame(conn: Connection, study_id: int) -> pd.DataFrame:
 
 def _events_chunks(conn: Connection, study_id: int, chunk_rows: int) -> Iterator[pd.DataFrame]:
     result = conn.execution_options(stream_results=True, max_row_buffer=chunk_rows).execute(
-        text(_SQL_EVENTS), {"sid": study_id})
+        text(_SQL_EVENTS), {"sid": study_id}
+    )
     cols = list(result.keys())
     for part in result.partitions(chunk_rows):
         df = pd.DataFrame.from_records(part, columns=cols)
-        df["payload"] = [None if v is None else json.dumps(_json(v), sort_keys=True)
-                         for v in df["payload"]]
+        df["payload"] = [
+            None if v is None else json.dumps(_json(v), sort_keys=True) for v in df["payload"]
+        ]
         yield coerce(df, EVENT_TYPES)
 
 
@@ -267,13 +349,15 @@ FROM psn_decisions d JOIN trials t ON t.id = d.trial_id
 WHERE t.study_id = :sid ORDER BY d.trial_id, d.tick"""
 
 
-def decision_chunks(conn: Connection, study_id: int, chunk_rows: int = 100_000
-                    ) -> Iterator[pd.DataFrame]:
+def decision_chunks(
+    conn: Connection, study_id: int, chunk_rows: int = 100_000
+) -> Iterator[pd.DataFrame]:
     """The study's PSN decisions as DECISION_TYPES frames of about `chunk_rows` rows (one per
     candidate), in (trial_id, tick, candidate) order; one empty frame when there are none, so
     that a streamed CSV has its header."""
     result = conn.execution_options(stream_results=True, max_row_buffer=1000).execute(
-        text(_SQL_DECISIONS), {"sid": study_id})
+        text(_SQL_DECISIONS), {"sid": study_id}
+    )
     rows: list[dict[str, Any]] = []
     sent = False
     for d in result.mappings():
@@ -281,11 +365,22 @@ def decision_chunks(conn: Connection, study_id: int, chunk_rows: int = 100_000
         goals, ids = _json(d["goals"]) or [], _json(d["ids"]) or []
         for k in range(len(j)):
             g = goals[k] if k < len(goals) else None
-            rows.append({"trial_id": d["trial_id"], "tick": d["tick"], "t": d["t"],
-                         "candidate": k, "candidate_id": ids[k] if k < len(ids) else None,
-                         "chosen": k == d["chosen"], "phi_mean": phi[k], "reward": reward[k],
-                         "j": j[k], "alpha": d["alpha"],
-                         "goal_x": g[0] if g else None, "goal_y": g[1] if g else None})
+            rows.append(
+                {
+                    "trial_id": d["trial_id"],
+                    "tick": d["tick"],
+                    "t": d["t"],
+                    "candidate": k,
+                    "candidate_id": ids[k] if k < len(ids) else None,
+                    "chosen": k == d["chosen"],
+                    "phi_mean": phi[k],
+                    "reward": reward[k],
+                    "j": j[k],
+                    "alpha": d["alpha"],
+                    "goal_x": g[0] if g else None,
+                    "goal_y": g[1] if g else None,
+                }
+            )
         if len(rows) >= chunk_rows:
             yield coerce(pd.DataFrame(rows), DECISION_TYPES)
             rows, sent = [], True
@@ -293,26 +388,34 @@ def decision_chunks(conn: Connection, study_id: int, chunk_rows: int = 100_000
         yield coerce(pd.DataFrame(rows, columns=list(DECISION_TYPES)), DECISION_TYPES)
 
 
-def wide_frame(participants: pd.DataFrame, trials: pd.DataFrame,
-               answers: pd.DataFrame) -> pd.DataFrame:
+def wide_frame(
+    participants: pd.DataFrame, trials: pd.DataFrame, answers: pd.DataFrame
+) -> pd.DataFrame:
     """One row per participant: its columns, then per protocol trial (phase, k) the metrics of
     its last attempt as `<phase><k+1>_<metric>`, then each answer as `q_<item_id>`."""
     wide = participants.set_index("participant_id")
     if len(trials):
-        last = trials.sort_values(["participant_id", "seq", "attempt"]).groupby(
-            ["participant_id", "seq"], as_index=False).tail(1)
+        last = (
+            trials.sort_values(["participant_id", "seq", "attempt"])
+            .groupby(["participant_id", "seq"], as_index=False)
+            .tail(1)
+        )
         metric_cols = [c for c in last.columns if c not in TRIAL_TYPES or c in METRIC_TYPES]
         metric_cols = [c for c in metric_cols if last[c].notna().any()]
         last = last.assign(slot=last["phase"].astype(str) + (last["phase_index"] + 1).astype(str))
         order = last.drop_duplicates("slot").sort_values("seq")["slot"].tolist()
         piv = last.pivot(index="participant_id", columns="slot", values=metric_cols)
         piv = piv.swaplevel(axis=1).reindex(
-            columns=pd.MultiIndex.from_product([order, metric_cols]))
+            columns=pd.MultiIndex.from_product([order, metric_cols])
+        )
         piv.columns = [f"{slot}_{m}" for slot, m in piv.columns]
         wide = wide.join(piv)
     if len(answers):
-        val = answers["value_num"].astype("object").where(answers["value_num"].notna(),
-                                                          answers["value_text"].astype("object"))
+        val = (
+            answers["value_num"]
+            .astype("object")
+            .where(answers["value_num"].notna(), answers["value_text"].astype("object"))
+        )
         q = answers.assign(v=val).pivot(index="participant_id", columns="item_id", values="v")
         for c in q.columns:  # an item is numeric when all its answers are, else text
             num = pd.to_numeric(q[c], errors="coerce")
@@ -344,8 +447,11 @@ def sample_chunks(
     Read through the driver's own cursor (a server-side cursor on PostgreSQL) in small
     batches that are turned into numpy columns at once: Python row objects cost ~40x the
     numbers they hold, so only FETCH_ROWS of them exist at any time."""
-    cols = list(SAMPLE_COLUMNS) if columns is None else \
-        ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+    cols = (
+        list(SAMPLE_COLUMNS)
+        if columns is None
+        else ["trial_id", "tick", *[c for c in columns if c not in ("trial_id", "tick")]]
+    )
     unknown = set(cols) - set(SAMPLE_COLUMNS)
     if unknown:
         raise ValueError(f"unknown sample columns {sorted(unknown)}; known: {SAMPLE_COLUMNS}")
@@ -362,8 +468,10 @@ def sample_chunks(
         where.append(f"s.trial_id IN ({', '.join(map(str, ids))})")
     if every > 1:
         where.append(f"s.tick % {int(every)} = 0")
-    sql = (f"SELECT {', '.join(f's.{c}' for c in cols)} FROM samples s "
-           f"WHERE {' AND '.join(where)} ORDER BY s.trial_id, s.tick")
+    sql = (
+        f"SELECT {', '.join(f's.{c}' for c in cols)} FROM samples s "
+        f"WHERE {' AND '.join(where)} ORDER BY s.trial_id, s.tick"
+    )
     types = [SAMPLE_TYPES[c] for c in cols]
     parts: list[list[np.ndarray]] = []
     held = 0
@@ -379,6 +487,7 @@ def sample_chunks(
 
 def _driver_rows(conn: Connection, sql: str, batch: int) -> Iterator[list[tuple]]:
     dbapi = conn.connection.driver_connection
+    assert dbapi is not None  # None only once the connection is closed
     if conn.dialect.name == "postgresql":  # a named cursor streams from the server
         cur = dbapi.cursor(name=f"psnlab_export_{id(conn)}")
     else:
@@ -421,12 +530,18 @@ def _frame(parts: list[list[np.ndarray]], cols: list[str], types: list[str]) -> 
 # -- writers -----------------------------------------------------------------------------------
 
 
-def _arrow_schema(types: dict[str, str], df: pd.DataFrame):  # noqa: ANN202 - pyarrow.Schema
+def _arrow_schema(types: dict[str, str], df: pd.DataFrame):  # pyarrow.Schema
     import pyarrow as pa
 
-    kinds = {"int64": pa.int64(), "Int64": pa.int64(), "Int16": pa.int16(),
-             "float64": pa.float64(), "boolean": pa.bool_(), "string": pa.string(),
-             "datetime": pa.timestamp("us", tz="UTC")}
+    kinds = {
+        "int64": pa.int64(),
+        "Int64": pa.int64(),
+        "Int16": pa.int16(),
+        "float64": pa.float64(),
+        "boolean": pa.bool_(),
+        "string": pa.string(),
+        "datetime": pa.timestamp("us", tz="UTC"),
+    }
     fields = []
     for c in df.columns:
         kind = types.get(c)
@@ -441,8 +556,9 @@ class _TableWriter:
     """Appends chunks of one table to CSV and/or Parquet files (both written by pyarrow from
     the same Arrow table, so the two formats hold the same values)."""
 
-    def __init__(self, out_dir: Path, name: str, formats: Sequence[str],
-                 types: dict[str, str]) -> None:
+    def __init__(
+        self, out_dir: Path, name: str, formats: Sequence[str], types: dict[str, str]
+    ) -> None:
         self.out_dir, self.name, self.formats, self.types = out_dir, name, formats, types
         self.rows = 0
         self._writers: list[Any] = []
@@ -521,11 +637,16 @@ def export_study(
         participants = participants_frame(conn, study_id)
         trials = trials_frame(conn, study_id)
         answers = answers_frame(conn, study_id)
-        small = {"participants": (participants, PARTICIPANT_TYPES),
-                 "trials": (trials, TRIAL_TYPES), "answers": (answers, ANSWER_TYPES)}
+        small = {
+            "participants": (participants, PARTICIPANT_TYPES),
+            "trials": (trials, TRIAL_TYPES),
+            "answers": (answers, ANSWER_TYPES),
+        }
         if "participants_wide" in tables:
-            small["participants_wide"] = (wide_frame(participants, trials, answers),
-                                          PARTICIPANT_TYPES)
+            small["participants_wide"] = (
+                wide_frame(participants, trials, answers),
+                PARTICIPANT_TYPES,
+            )
         for name, (df, types) in small.items():
             if name in tables:
                 w = _TableWriter(out, name, formats, types)
@@ -533,8 +654,7 @@ def export_study(
                 w.close(df)
                 summary.counts[name], summary.paths = w.rows, summary.paths + w.paths
         streamed = {
-            "samples": (lambda: sample_chunks(conn, study_id, chunk_rows=chunk_rows),
-                        SAMPLE_TYPES),
+            "samples": (lambda: sample_chunks(conn, study_id, chunk_rows=chunk_rows), SAMPLE_TYPES),
             "events": (lambda: _events_chunks(conn, study_id, chunk_rows), EVENT_TYPES),
             "decisions": (lambda: decision_chunks(conn, study_id, chunk_rows), DECISION_TYPES),
         }
@@ -553,15 +673,19 @@ def export_study(
         "formats": list(formats),
         "counts": summary.counts,
         "metrics": list(METRIC_TYPES),
-        "codebook": {"trials": TRIAL_CODEBOOK, "decisions": DECISION_CODEBOOK,
-                     "client_conditions": CLIENT_CODEBOOK},
+        "codebook": {
+            "trials": TRIAL_CODEBOOK,
+            "decisions": DECISION_CODEBOOK,
+            "client_conditions": CLIENT_CODEBOOK,
+        },
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     return summary
 
 
-def stream_csv(source: str | Engine, study_id: int, table: str,
-               chunk_rows: int = 50_000) -> Iterator[bytes]:
+def stream_csv(
+    source: str | Engine, study_id: int, table: str, chunk_rows: int = 50_000
+) -> Iterator[bytes]:
     """One table of a study as CSV bytes (the same bytes as export_study's file), chunk by
     chunk, for an HTTP streaming response."""
     import pyarrow as pa
@@ -572,9 +696,13 @@ def stream_csv(source: str | Engine, study_id: int, table: str,
     engine = _engine(source)
     with engine.connect() as conn:
         read_study(conn, study_id)  # a clear LookupError for a missing study
-        types = {"samples": SAMPLE_TYPES, "events": EVENT_TYPES, "trials": TRIAL_TYPES,
-                 "answers": ANSWER_TYPES, "decisions": DECISION_TYPES}.get(table,
-                                                                           PARTICIPANT_TYPES)
+        types = {
+            "samples": SAMPLE_TYPES,
+            "events": EVENT_TYPES,
+            "trials": TRIAL_TYPES,
+            "answers": ANSWER_TYPES,
+            "decisions": DECISION_TYPES,
+        }.get(table, PARTICIPANT_TYPES)
         if table == "samples":
             chunks: Iterable[pd.DataFrame] = sample_chunks(conn, study_id, chunk_rows=chunk_rows)
         elif table == "events":
@@ -584,13 +712,19 @@ def stream_csv(source: str | Engine, study_id: int, table: str,
         else:
             p, t = participants_frame(conn, study_id), trials_frame(conn, study_id)
             a = answers_frame(conn, study_id)
-            chunks = [{"participants": p, "trials": t, "answers": a}.get(table)
-                      if table != "participants_wide" else wide_frame(p, t, a)]
+            chunks = [
+                {"participants": p, "trials": t, "answers": a}.get(table)
+                if table != "participants_wide"
+                else wide_frame(p, t, a)
+            ]
         schema = None
         for df in chunks:
             first = schema is None
             schema = schema or _arrow_schema(types, df)
             buf = io.BytesIO()
-            pacsv.write_csv(pa.Table.from_pandas(df, schema=schema, preserve_index=False), buf,
-                            pacsv.WriteOptions(include_header=first, quoting_style="needed"))
+            pacsv.write_csv(
+                pa.Table.from_pandas(df, schema=schema, preserve_index=False),
+                buf,
+                pacsv.WriteOptions(include_header=first, quoting_style="needed"),
+            )
             yield buf.getvalue()

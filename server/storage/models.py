@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import (
     JSON,
@@ -60,7 +60,8 @@ class Study(Base):
     status: Mapped[str] = mapped_column(String(16), default="open")  # open | closed
     seed: Mapped[int] = mapped_column(BigInteger, doc="Seed of the condition assignment.")
     link_token: Mapped[str | None] = mapped_column(
-        String(64), unique=True, doc="The open link /s/{token} (a protocol with recruitment).")
+        String(64), unique=True, doc="The open link /s/{token} (a protocol with recruitment)."
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     participants: Mapped[list[Participant]] = relationship(back_populates="study")
 
@@ -92,8 +93,10 @@ class Participant(Base):
     __tablename__ = "participants"
     # one place per panel participant in a study (server/study/recruitment.py); NULLs repeat.
     # One participant per position of the assignment: hosts creating at once cannot share one.
-    __table_args__ = (UniqueConstraint("study_id", "panel_pid"),
-                      UniqueConstraint("assignment_index", "study_id"))
+    __table_args__ = (
+        UniqueConstraint("study_id", "panel_pid"),
+        UniqueConstraint("assignment_index", "study_id"),
+    )
     id: Mapped[int] = mapped_column(primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     code: Mapped[str] = mapped_column(String(64), unique=True, doc="Pseudonymous link code.")
@@ -108,16 +111,20 @@ class Participant(Base):
     completion_code: Mapped[str | None] = mapped_column(String(32))
     last_seen_at: Mapped[dt.datetime | None] = mapped_column()
     host: Mapped[str | None] = mapped_column(
-        String(128), doc="The app host that last served them (PSNLAB_HOST_NAME).")
+        String(128), doc="The app host that last served them (PSNLAB_HOST_NAME)."
+    )
     system_check: Mapped[dict[str, Any] | None] = mapped_column(
-        JSON, doc="The page's system check before consent (server/study/client_conditions.py).")
+        JSON, doc="The page's system check before consent (server/study/client_conditions.py)."
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column()
     panel: Mapped[str | None] = mapped_column(String(16), doc="Recruitment panel, if any.")
     panel_pid: Mapped[str | None] = mapped_column(
-        String(128), doc="The panel's participant identifier (e.g. PROLIFIC_PID).")
+        String(128), doc="The panel's participant identifier (e.g. PROLIFIC_PID)."
+    )
     panel_params: Mapped[dict[str, Any] | None] = mapped_column(
-        JSON, doc="The panel link's kept query parameters, by name.")
+        JSON, doc="The panel link's kept query parameters, by name."
+    )
     withdrawn_at: Mapped[dt.datetime | None] = mapped_column()
     study: Mapped[Study] = relationship(back_populates="participants")
     trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.id")
@@ -144,9 +151,11 @@ class Trial(Base):
     end_reason: Mapped[str | None] = mapped_column(String(64))
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     host: Mapped[str | None] = mapped_column(
-        String(128), index=True, doc="The app host that ran it (PSNLAB_HOST_NAME).")
+        String(128), index=True, doc="The app host that ran it (PSNLAB_HOST_NAME)."
+    )
     client: Mapped[dict[str, Any] | None] = mapped_column(
-        JSON, doc="Client conditions the page measured (server/study/client_conditions.py).")
+        JSON, doc="Client conditions the page measured (server/study/client_conditions.py)."
+    )
     participant: Mapped[Participant] = relationship(back_populates="trials")
 
 
@@ -186,7 +195,42 @@ class Sample(Base):
     goal_y: Mapped[float | None] = mapped_column(Float)
 
 
-SAMPLE_COLUMNS: tuple[str, ...] = tuple(c.name for c in Sample.__table__.columns)
+class SampleRow(NamedTuple):
+    """One `samples` row as the runner makes it (server/study/runner.py) and the SampleWriter
+    writes it (server/storage/samples.py): its fields are the table's columns, in order. A
+    NamedTuple is a tuple (built as cheaply, written by executemany and COPY as it is) whose
+    positions have names, so the runner names each value."""
+
+    trial_id: int
+    tick: int
+    t: float
+    x: float
+    y: float
+    z: float
+    yaw: float
+    pitch: float
+    roll: float
+    vx: float
+    vy: float
+    vz: float
+    yaw_rate: float
+    steer_raw: float
+    throttle_raw: float
+    brake_raw: float
+    steer: float
+    throttle: float
+    brake: float
+    alpha: float
+    phi_zpd: float | None
+    collision: bool
+    candidate: int | None
+    goal_x: float | None
+    goal_y: float | None
+
+
+SAMPLE_COLUMNS: tuple[str, ...] = SampleRow._fields
+if SAMPLE_COLUMNS != tuple(c.name for c in Sample.__table__.columns):  # fail at import
+    raise RuntimeError("SampleRow's fields must be the samples table's columns, in order")
 
 
 class PsnDecision(Base):
@@ -211,7 +255,8 @@ class PsnDecision(Base):
     j: Mapped[list[float | None]] = mapped_column(JSON)
     goals: Mapped[list[list[float]] | None] = mapped_column(JSON)
     ids: Mapped[list[int] | None] = mapped_column(
-        JSON, doc="Which candidate each is (racing: expert lap; parking: approach cell).")
+        JSON, doc="Which candidate each is (racing: expert lap; parking: approach cell)."
+    )
 
 
 class Event(Base):
@@ -272,7 +317,6 @@ class ZpdArtifact(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
-
 SAMPLES_TRIAL_FK = "fk_samples_trial_id_trials"
 
 
@@ -282,7 +326,10 @@ def schema_comparison_filter(dialect: str) -> Callable[..., bool]:
     0002), so its absence there is no drift."""
 
     def include(obj: Any, name: str | None, type_: str, reflected: bool, compare_to: Any) -> bool:
-        return not (dialect == "postgresql" and type_ == "foreign_key_constraint"
-                    and name == SAMPLES_TRIAL_FK)
+        return not (
+            dialect == "postgresql"
+            and type_ == "foreign_key_constraint"
+            and name == SAMPLES_TRIAL_FK
+        )
 
     return include

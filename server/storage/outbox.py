@@ -99,8 +99,9 @@ class Outbox:
                 if db.unavailable(exc):
                     head.error = self.last_error = db.reason(exc)
                     if head.attempts == 1 or head.attempts % 20 == 0:
-                        log.warning("write %s held (attempt %d): %s", head.key, head.attempts,
-                                    head.error)
+                        log.warning(
+                            "write %s held (attempt %d): %s", head.key, head.attempts, head.error
+                        )
                     with self._cond:
                         self._cond.wait(backoff)  # a kick or a new write ends it early
                     backoff = min(backoff * 2, self.max_backoff)
@@ -110,8 +111,12 @@ class Outbox:
             else:
                 self.last_error = None
                 if head.attempts > 1:
-                    log.info("held write %s applied after %d attempts, %.1f s", head.key,
-                             head.attempts, time.monotonic() - head.queued_at)
+                    log.info(
+                        "held write %s applied after %d attempts, %.1f s",
+                        head.key,
+                        head.attempts,
+                        time.monotonic() - head.queued_at,
+                    )
             backoff = self.min_backoff
             with self._cond:
                 self._queue.popleft()

@@ -10,7 +10,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import func, insert, select
+from sqlalchemy import and_, delete, exists, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -20,6 +20,7 @@ from server.storage.models import (
     Experimenter,
     Participant,
     PsnDecision,
+    QuestionnaireResponse,
     Sample,
     Study,
     Trial,
@@ -46,15 +47,26 @@ def log_event(
     payload: dict[str, Any] | None = None,
     at: dt.datetime | None = None,
 ) -> Event:
-    ev = Event(actor=actor, action=action, study_id=study_id, participant_id=participant_id,
-               trial_id=trial_id, payload=payload, at=at or utcnow())
+    ev = Event(
+        actor=actor,
+        action=action,
+        study_id=study_id,
+        participant_id=participant_id,
+        trial_id=trial_id,
+        payload=payload,
+        at=at or utcnow(),
+    )
     session.add(ev)
     return ev
 
 
 def create_study(
-    session: Session, protocol: Protocol, protocol_yaml: str, name: str | None = None,
-    seed: int | None = None, actor: str = "system",
+    session: Session,
+    protocol: Protocol,
+    protocol_yaml: str,
+    name: str | None = None,
+    seed: int | None = None,
+    actor: str = "system",
 ) -> Study:
     study = Study(
         name=name or protocol.name,
@@ -69,9 +81,13 @@ def create_study(
     )
     session.add(study)
     session.flush()
-    log_event(session, actor, "study.created", study_id=study.id,
-              payload={"name": study.name, "protocol_hash": study.protocol_hash,
-                       "seed": study.seed})
+    log_event(
+        session,
+        actor,
+        "study.created",
+        study_id=study.id,
+        payload={"name": study.name, "protocol_hash": study.protocol_hash, "seed": study.seed},
+    )
     return study
 
 
@@ -90,19 +106,30 @@ def create_participants(
     them first (the unique assignment_index), they are taken again after its."""
     protocol = study_protocol(study)
     for attempt in range(ASSIGN_TRIES):
-        start = session.scalar(
-            select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
-                Participant.study_id == study.id)
-        ) + 1
+        start = (
+            session.scalar(
+                select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
+                    Participant.study_id == study.id
+                )
+            )
+            + 1
+        )
         out = []
         try:
             with session.begin_nested():
                 for i in range(start, start + n):
-                    cond = condition_for(protocol.conditions, i, study.seed,
-                                         protocol.assignment.blocks_of)
-                    p = Participant(study_id=study.id, code=new_code(), condition=cond,
-                                    assignment_index=i, is_bot=is_bot, status="invited",
-                                    current_step=0)
+                    cond = condition_for(
+                        protocol.conditions, i, study.seed, protocol.assignment.blocks_of
+                    )
+                    p = Participant(
+                        study_id=study.id,
+                        code=new_code(),
+                        condition=cond,
+                        assignment_index=i,
+                        is_bot=is_bot,
+                        status="invited",
+                        current_step=0,
+                    )
                     session.add(p)
                     out.append(p)
             break
@@ -110,9 +137,18 @@ def create_participants(
             if attempt == ASSIGN_TRIES - 1:
                 raise
     for p in out:
-        log_event(session, actor, "participant.created", study_id=study.id, participant_id=p.id,
-                  payload={"condition": p.condition, "assignment_index": p.assignment_index,
-                           "is_bot": is_bot})
+        log_event(
+            session,
+            actor,
+            "participant.created",
+            study_id=study.id,
+            participant_id=p.id,
+            payload={
+                "condition": p.condition,
+                "assignment_index": p.assignment_index,
+                "is_bot": is_bot,
+            },
+        )
     return out
 
 
@@ -122,23 +158,34 @@ def participant_by_code(session: Session, code: str) -> Participant | None:
     return session.scalar(select(Participant).where(Participant.code == code))
 
 
-def create_experimenter(session: Session, username: str, password_hash: str, role: str
-                        ) -> Experimenter:
+def create_experimenter(
+    session: Session, username: str, password_hash: str, role: str
+) -> Experimenter:
     e = Experimenter(username=username, password_hash=password_hash, role=role)
     session.add(e)
     session.flush()
-    log_event(session, "system", "experimenter.created", payload={"username": username,
-                                                                 "role": role})
+    log_event(
+        session, "system", "experimenter.created", payload={"username": username, "role": role}
+    )
     return e
 
 
 def calibration_trials(session: Session, study_id: int, task: str) -> list[Trial]:
     """Completed, non-excluded trials of a study for a task, with assistance mode and metrics."""
-    return list(session.scalars(
-        select(Trial).join(Participant).where(
-            Trial.study_id == study_id, Trial.task == task, Trial.status == "completed",
-            Trial.excluded.is_(False), Participant.excluded.is_(False))
-        .order_by(Trial.id)))
+    return list(
+        session.scalars(
+            select(Trial)
+            .join(Participant)
+            .where(
+                Trial.study_id == study_id,
+                Trial.task == task,
+                Trial.status == "completed",
+                Trial.excluded.is_(False),
+                Participant.excluded.is_(False),
+            )
+            .order_by(Trial.id)
+        )
+    )
 
 
 def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
@@ -148,9 +195,11 @@ def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
     frames = []
     conn = session.connection()
     for i in range(0, len(trial_ids), 500):
-        stmt = (select(*Sample.__table__.columns)
-                .where(Sample.trial_id.in_(trial_ids[i:i + 500]))
-                .order_by(Sample.trial_id, Sample.tick))
+        stmt = (
+            select(*Sample.__table__.columns)
+            .where(Sample.trial_id.in_(trial_ids[i : i + 500]))
+            .order_by(Sample.trial_id, Sample.tick)
+        )
         frames.append(pd.read_sql(stmt, conn))
     return pd.concat(frames, ignore_index=True)
 
@@ -158,8 +207,9 @@ def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
 DECISION_FIELDS = ("tick", "t", "chosen", "alpha", "phi_mean", "reward", "j", "goals", "ids")
 
 
-def add_psn_decisions(session: Session, trial_id: int,
-                      decisions: Iterable[Mapping[str, Any]]) -> int:
+def add_psn_decisions(
+    session: Session, trial_id: int, decisions: Iterable[Mapping[str, Any]]
+) -> int:
     """Store a trial's PSN decisions (dicts as the runner collects them: tick, t and
     BeamRecord.to_dict()); returns how many."""
     rows = [{"trial_id": trial_id, **{k: d.get(k) for k in DECISION_FIELDS}} for d in decisions]
@@ -169,35 +219,58 @@ def add_psn_decisions(session: Session, trial_id: int,
 
 
 def has_psn_decisions(session: Session, trial_id: int) -> bool:
-    return session.scalar(select(PsnDecision.tick).where(PsnDecision.trial_id == trial_id)
-                          .limit(1)) is not None
+    return (
+        session.scalar(select(PsnDecision.tick).where(PsnDecision.trial_id == trial_id).limit(1))
+        is not None
+    )
 
 
 def psn_decisions(session: Session, trial_id: int) -> list[dict[str, Any]]:
     """A trial's PSN decisions in tick order, as dicts of DECISION_FIELDS."""
-    out = session.scalars(select(PsnDecision).where(PsnDecision.trial_id == trial_id)
-                          .order_by(PsnDecision.tick))
+    out = session.scalars(
+        select(PsnDecision).where(PsnDecision.trial_id == trial_id).order_by(PsnDecision.tick)
+    )
     return [{k: getattr(d, k) for k in DECISION_FIELDS} for d in out]
 
 
 def save_zpd_artifact(
-    session: Session, task: str, kind: str, params: dict[str, Any], provenance: dict[str, Any],
-    blob: bytes | None = None, study_id: int | None = None,
+    session: Session,
+    task: str,
+    kind: str,
+    params: dict[str, Any],
+    provenance: dict[str, Any],
+    blob: bytes | None = None,
+    study_id: int | None = None,
 ) -> int:
     """Store a trained estimator as the next version for its task; returns the version."""
-    version = (session.scalar(select(func.max(ZpdArtifact.version))
-                              .where(ZpdArtifact.task == task)) or 0) + 1
-    session.add(ZpdArtifact(task=task, kind=kind, version=version, params=params, blob=blob,
-                            provenance={**provenance, "saved_at": utcnow().isoformat()},
-                            study_id=study_id))
+    version = (
+        session.scalar(select(func.max(ZpdArtifact.version)).where(ZpdArtifact.task == task)) or 0
+    ) + 1
+    session.add(
+        ZpdArtifact(
+            task=task,
+            kind=kind,
+            version=version,
+            params=params,
+            blob=blob,
+            provenance={**provenance, "saved_at": utcnow().isoformat()},
+            study_id=study_id,
+        )
+    )
     session.flush()
-    log_event(session, "system", "zpd.saved", study_id=study_id,
-              payload={"task": task, "kind": kind, "version": version})
+    log_event(
+        session,
+        "system",
+        "zpd.saved",
+        study_id=study_id,
+        payload={"task": task, "kind": kind, "version": version},
+    )
     return version
 
 
-def load_zpd_artifact(session: Session, task: str, version: int | None = None
-                      ) -> ZpdArtifact | None:
+def load_zpd_artifact(
+    session: Session, task: str, version: int | None = None
+) -> ZpdArtifact | None:
     stmt = select(ZpdArtifact).where(ZpdArtifact.task == task)
     if version is not None:
         stmt = stmt.where(ZpdArtifact.version == version)
@@ -209,3 +282,195 @@ def touch(participant: Participant, host: str | None = None) -> None:
     participant.last_seen_at = dt.datetime.now(dt.UTC)
     if host is not None:
         participant.host = host
+
+
+# -- the dashboard's listings ---------------------------------------------------------------
+
+
+def studies(session: Session) -> list[Study]:
+    """Every study, newest first."""
+    return list(session.scalars(select(Study).order_by(Study.id.desc())))
+
+
+def participant_counts(session: Session, study_id: int) -> dict[str, int]:
+    """A study's participants by status."""
+    return dict(
+        session.execute(
+            select(Participant.status, func.count())
+            .where(Participant.study_id == study_id)
+            .group_by(Participant.status)
+        ).all()
+    )
+
+
+def study_participants(
+    session: Session,
+    study_id: int,
+    *,
+    only: Iterable[int] | None = None,
+    invited_only: bool = False,
+) -> list[Participant]:
+    """A study's participants in id order; `only` these ids, `invited_only` links not used."""
+    stmt = select(Participant).where(Participant.study_id == study_id)
+    if only is not None:
+        stmt = stmt.where(Participant.id.in_(list(only)))
+    if invited_only:
+        stmt = stmt.where(Participant.status == "invited")
+    return list(session.scalars(stmt.order_by(Participant.id)))
+
+
+def study_participant_ids(session: Session, study_id: int, among: Iterable[int]) -> list[int]:
+    """Which of the ids `among` are participants of the study."""
+    return list(
+        session.scalars(
+            select(Participant.id).where(
+                Participant.id.in_(list(among)), Participant.study_id == study_id
+            )
+        )
+    )
+
+
+def trials_by_participant(
+    session: Session, study_id: int, *, only: Iterable[int] | None = None
+) -> dict[int, list[Trial]]:
+    """A study's trials (of the participants `only`) grouped by participant, in id order: one
+    query for a whole table."""
+    stmt = select(Trial).where(Trial.study_id == study_id)
+    if only is not None:
+        stmt = stmt.where(Trial.participant_id.in_(list(only)))
+    out: dict[int, list[Trial]] = {}
+    for t in session.scalars(stmt.order_by(Trial.id)):
+        out.setdefault(t.participant_id, []).append(t)
+    return out
+
+
+def events(
+    session: Session,
+    *,
+    study_id: int | None = None,
+    participant_id: int | None = None,
+    trial_id: int | None = None,
+    action_prefix: str = "",
+    actor_part: str = "",
+    before: int | None = None,
+    limit: int = 200,
+) -> list[Event]:
+    """The audit log, newest first, filtered (`action_prefix`, `actor_part`: "" = any)."""
+    stmt = select(Event)
+    if study_id is not None:
+        stmt = stmt.where(Event.study_id == study_id)
+    if participant_id is not None:
+        stmt = stmt.where(Event.participant_id == participant_id)
+    if trial_id is not None:
+        stmt = stmt.where(Event.trial_id == trial_id)
+    if action_prefix:
+        stmt = stmt.where(Event.action.startswith(action_prefix, autoescape=True))
+    if actor_part:
+        stmt = stmt.where(Event.actor.contains(actor_part, autoescape=True))
+    if before is not None:
+        stmt = stmt.where(Event.id < before)
+    return list(session.scalars(stmt.order_by(Event.id.desc()).limit(limit)))
+
+
+def experimenters(session: Session) -> list[Experimenter]:
+    return list(session.scalars(select(Experimenter).order_by(Experimenter.id)))
+
+
+def experimenter_exists(session: Session, username: str) -> bool:
+    return (
+        session.scalar(select(Experimenter.id).where(Experimenter.username == username)) is not None
+    )
+
+
+# -- the experimenter's interventions (server/study/interventions.py) -----------------------
+# Each change is one conditional statement, so that of two experimenters (or an experimenter
+# and the participant) acting at once exactly one changes the row; `False` = the other did.
+
+
+def running_trial_id(session: Session, participant_id: int) -> int | None:
+    """The participant's running trial (the latest, should a crash have left two)."""
+    return session.scalar(
+        select(Trial.id)
+        .where(Trial.participant_id == participant_id, Trial.status == "running")
+        .order_by(Trial.id.desc())
+        .limit(1)
+    )
+
+
+def trial_status(session: Session, trial_id: int) -> str | None:
+    return session.scalar(select(Trial.status).where(Trial.id == trial_id))
+
+
+def exclude_participant(session: Session, participant_id: int, reason: str) -> bool:
+    """Mark them excluded; False when they were already."""
+    res = session.execute(
+        update(Participant)
+        .where(Participant.id == participant_id, Participant.excluded.is_(False))
+        .values(excluded=True, exclusion_reason=reason, status="excluded")
+    )
+    return res.rowcount == 1
+
+
+def exclude_trial(session: Session, trial_id: int, reason: str) -> bool:
+    """Mark the trial excluded; False when it was already."""
+    res = session.execute(
+        update(Trial)
+        .where(Trial.id == trial_id, Trial.excluded.is_(False))
+        .values(excluded=True, exclusion_reason=reason)
+    )
+    return res.rowcount == 1
+
+
+def started_practice(session: Session, participant_id: int) -> bool:
+    """Whether a trial other than a baseline one has started (the condition is then fixed)."""
+    return (
+        session.scalar(
+            select(
+                exists().where(Trial.participant_id == participant_id, Trial.phase != "baseline")
+            )
+        )
+        or False
+    )
+
+
+def set_condition_before_practice(session: Session, participant_id: int, condition: str) -> bool:
+    """Change the condition unless practice has started; one statement, so that a practice
+    trial starting at the same moment makes it refuse (False)."""
+    res = session.execute(
+        update(Participant)
+        .where(
+            Participant.id == participant_id,
+            ~exists().where(
+                and_(Trial.participant_id == participant_id, Trial.phase != "baseline")
+            ),
+        )
+        .values(condition=condition)
+    )
+    return res.rowcount == 1
+
+
+def delete_participant(session: Session, participant_id: int) -> dict[str, int]:
+    """Delete a participant and their trials, samples, PSN decisions and answers; their audit
+    entries stay without the links to them. Returns {trials, samples}: how many."""
+    pid = participant_id
+    tids = list(session.scalars(select(Trial.id).where(Trial.participant_id == pid)))
+    counts = {
+        "trials": len(tids),
+        "samples": session.scalar(
+            select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))
+        )
+        or 0,
+    }
+    # Explicit deletes (not only ON DELETE CASCADE): the same on every database.
+    if tids:
+        session.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
+        session.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
+    session.execute(
+        delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid)
+    )
+    session.execute(
+        update(Event).where(Event.participant_id == pid).values(participant_id=None, trial_id=None)
+    )
+    session.execute(delete(Trial).where(Trial.participant_id == pid))
+    session.execute(delete(Participant).where(Participant.id == pid))
+    return counts

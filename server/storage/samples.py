@@ -1,11 +1,12 @@
 """The batched sample writer: one row per simulation tick, written off the tick thread.
 
-The tick thread only appends a tuple to a list (no I/O, no logging). A writer thread swaps the
-list out every `flush_interval` seconds and writes it in one transaction: SQLite `executemany`
-in WAL mode, PostgreSQL binary COPY. Rows that cannot be written (the database is away) are held
-and retried; `overflowed` tells the trial runner when more are held than the bound allows, so it
-can interrupt the trial cleanly instead of losing data silently. The primary key (trial_id, tick)
-makes a retried batch harmless: duplicates are ignored, never written twice."""
+The tick thread only appends a row (`models.SampleRow`, a NamedTuple) to a list (no I/O, no
+logging). A writer thread swaps the list out every `flush_interval` seconds and writes it in one
+transaction: SQLite `executemany` in WAL mode, PostgreSQL binary COPY. Rows that cannot be
+written (the database is away) are held and retried; `overflowed` tells the trial runner when
+more are held than the bound allows, so it can interrupt the trial cleanly instead of losing data
+silently. The primary key (trial_id, tick) makes a retried batch harmless: duplicates are
+ignored, never written twice."""
 
 from __future__ import annotations
 
@@ -15,17 +16,20 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from sqlalchemy import Engine
+from sqlalchemy import Boolean, Engine, Float, Integer, SmallInteger
 from sqlalchemy.exc import IntegrityError
 
-from server.storage.models import SAMPLE_COLUMNS
+from server.storage.models import SAMPLE_COLUMNS, Sample, SampleRow
 
 log = logging.getLogger(__name__)
 
-Row = tuple  # in SAMPLE_COLUMNS order
+# What write_rows takes: SampleRows, or plain tuples in SAMPLE_COLUMNS order (bulk writers
+# such as analysis/synth.py build those from column arrays).
+Row = SampleRow | tuple
 
-_PG_TYPES = ["integer", "integer"] + ["float8"] * 19 + ["bool", "int2", "float8", "float8"]
-assert len(_PG_TYPES) == len(SAMPLE_COLUMNS)
+# The binary COPY's types, from the table's own column types (in SAMPLE_COLUMNS order).
+_PG_TYPE = {Integer: "integer", SmallInteger: "int2", Float: "float8", Boolean: "bool"}
+_PG_TYPES = [_PG_TYPE[type(c.type)] for c in Sample.__table__.columns]
 _COLS = ", ".join(SAMPLE_COLUMNS)
 _SQLITE_INSERT = (
     f"INSERT OR IGNORE INTO samples ({_COLS}) VALUES ({', '.join('?' * len(SAMPLE_COLUMNS))})"
@@ -90,8 +94,8 @@ class SampleWriter:
         self.engine = engine
         self.flush_interval = flush_interval
         self.max_held = max_held
-        self._pending: list[Row] = []
-        self._held: list[Row] = []  # taken from _pending, not yet written
+        self._pending: list[SampleRow] = []
+        self._held: list[SampleRow] = []  # taken from _pending, not yet written
         self._lock = threading.Lock()
         self._io_lock = threading.Lock()
         self._wake = threading.Event()
@@ -101,7 +105,7 @@ class SampleWriter:
         self._thread.start()
 
     # -- tick thread ---------------------------------------------------------------------------
-    def add(self, row: Row) -> None:
+    def add(self, row: SampleRow) -> None:
         with self._lock:  # uncontended: ~0.1 us; guards the swap in _write_once
             self._pending.append(row)
 
@@ -133,8 +137,11 @@ class SampleWriter:
                 self.stats.held = len(self._held)
                 self.stats.overflowed = len(self._held) > self.max_held
                 if self.stats.failures == 1 or self.stats.failures % 20 == 0:
-                    log.warning("sample write failed; holding %d rows: %s", len(self._held),
-                                self.stats.last_error)
+                    log.warning(
+                        "sample write failed; holding %d rows: %s",
+                        len(self._held),
+                        self.stats.last_error,
+                    )
                 return False
             self.stats.written += n
             self.stats.batches += 1

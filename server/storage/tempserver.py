@@ -50,18 +50,43 @@ class TempPostgres:
         subprocess.run([*self._as_user, *args], check=True, capture_output=True)
 
     def start(self) -> TempPostgres:
-        self._run(str(self.bindir / "initdb"), "-D", str(self.datadir), "-U", "postgres",
-                  "--auth=trust", "-E", "UTF8", "--no-sync")
+        self._run(
+            str(self.bindir / "initdb"),
+            "-D",
+            str(self.datadir),
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-sync",
+        )
         self._spawn()
         return self
 
     def _spawn(self) -> None:
         self.proc = subprocess.Popen(
-            [*self._as_user, str(self.bindir / "postgres"), "-D", str(self.datadir),
-             "-h", "127.0.0.1", "-p", str(self.port), "-k", str(self.root),
-             "-c", "fsync=off", "-c", "full_page_writes=off",
-             "-c", "max_connections=200"],
-            stdout=subprocess.DEVNULL, stderr=open(self.root / "server.log", "ab"))
+            [
+                *self._as_user,
+                str(self.bindir / "postgres"),
+                "-D",
+                str(self.datadir),
+                "-h",
+                "127.0.0.1",
+                "-p",
+                str(self.port),
+                "-k",
+                str(self.root),
+                "-c",
+                "fsync=off",
+                "-c",
+                "full_page_writes=off",
+                "-c",
+                "max_connections=200",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=open(self.root / "server.log", "ab"),
+        )
         self.wait_ready()
 
     def wait_ready(self, timeout: float = 30.0) -> None:
@@ -72,8 +97,10 @@ class TempPostgres:
                     return
             except psycopg.OperationalError:
                 if time.monotonic() > deadline:
-                    raise RuntimeError("PostgreSQL did not start: "
-                                       + (self.root / "server.log").read_text()[-2000:]) from None
+                    raise RuntimeError(
+                        "PostgreSQL did not start: "
+                        + (self.root / "server.log").read_text()[-2000:]
+                    ) from None
                 time.sleep(0.1)
 
     def dsn(self, database: str) -> str:

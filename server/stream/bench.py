@@ -20,7 +20,7 @@ from server.stream.viser_host import ViserHost
 TICKS = 600
 
 
-def _poses(task, ticks: int) -> np.ndarray:  # noqa: ANN001
+def _poses(task, ticks: int) -> np.ndarray:
     tr = task.track
     states = np.zeros((ticks, 7))
     idx = (np.arange(ticks) * 0.4).astype(int) % tr.n  # ~48 m/s at ds = 2 m
@@ -60,10 +60,17 @@ def main(json_out: bool = False) -> None:
             c.close()
         host.stop()
         ms = cost * 1e3
-        rows.append({"clients": n_clients, "build_ms": build_ms, "mean_ms": float(ms.mean()),
-                     "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-                     "max_ms": float(ms.max()),
-                     "frames_per_client_s": frames / max(n_clients, 1) / (TICKS / 60)})
+        rows.append(
+            {
+                "clients": n_clients,
+                "build_ms": build_ms,
+                "mean_ms": float(ms.mean()),
+                "p50_ms": float(np.percentile(ms, 50)),
+                "p99_ms": float(np.percentile(ms, 99)),
+                "max_ms": float(ms.max()),
+                "frames_per_client_s": frames / max(n_clients, 1) / (TICKS / 60),
+            }
+        )
         summary[f"update_mean_ms_{n_clients}c"] = float(ms.mean())
         summary[f"update_p99_ms_{n_clients}c"] = float(np.percentile(ms, 99))
     # The first build in a process also pays one-off warm-up (imports, first serialisation).

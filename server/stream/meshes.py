@@ -64,8 +64,9 @@ def ribbon(points: object, width: float, z: float = 0.0) -> Mesh:
     return v, faces
 
 
-def wall(points: object, height: float, thickness: float, shift: float = 0.0,
-         bottom: float = 0.0) -> Mesh:
+def wall(
+    points: object, height: float, thickness: float, shift: float = 0.0, bottom: float = 0.0
+) -> Mesh:
     """A wall of `height` and `thickness` standing on a polyline (both sides and the top),
     its middle `shift` metres to the polyline's left (negative: right), its sides reaching
     down to `bottom` (the ground, below the road)."""
@@ -81,8 +82,10 @@ def wall(points: object, height: float, thickness: float, shift: float = 0.0,
     i = np.arange(m - 1, dtype=np.uint32) * 4
     faces = []
     for a, b in ((0, 1), (1, 2), (2, 3)):  # outer side, top, inner side
-        faces += [np.stack([i + a, i + b, i + 4 + b], 1),
-                  np.stack([i + a, i + 4 + b, i + 4 + a], 1)]
+        faces += [
+            np.stack([i + a, i + b, i + 4 + b], 1),
+            np.stack([i + a, i + 4 + b, i + 4 + a], 1),
+        ]
     return v, np.concatenate(faces)
 
 
@@ -123,16 +126,20 @@ def strip(left: object, right: object, z: float = 0.0, max_len: float | None = N
     return v, faces
 
 
-def _subdivide(left: np.ndarray, right: np.ndarray,
-               max_len: float) -> tuple[np.ndarray, np.ndarray]:
+def _subdivide(
+    left: np.ndarray, right: np.ndarray, max_len: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Both edges with evenly spaced stations inserted into every segment longer than
     `max_len` on either edge (the stations stay paired)."""
-    seg = np.maximum(np.linalg.norm(np.diff(left, axis=0), axis=1),
-                     np.linalg.norm(np.diff(right, axis=0), axis=1))
+    seg = np.maximum(
+        np.linalg.norm(np.diff(left, axis=0), axis=1),
+        np.linalg.norm(np.diff(right, axis=0), axis=1),
+    )
     pieces = np.maximum(np.ceil(seg / max_len), 1).astype(int)
     start = np.repeat(np.arange(len(seg)), pieces)  # the segment each new station lies on
     frac = (np.arange(len(start)) - np.repeat(np.cumsum(pieces) - pieces, pieces)) / np.repeat(
-        pieces, pieces)
+        pieces, pieces
+    )
 
     def along(p: np.ndarray) -> np.ndarray:
         inner = p[start] + frac[:, None] * (p[start + 1] - p[start])
@@ -152,8 +159,9 @@ def grid(lo: object, hi: object, cell: float, z: float = 0.0) -> Mesh:
     nx = len(xs)
     i = (np.arange(len(ys) - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
     i = i.astype(np.uint32)
-    faces = np.concatenate([np.stack([i, i + 1, i + nx + 1], 1),
-                            np.stack([i, i + nx + 1, i + nx], 1)])
+    faces = np.concatenate(
+        [np.stack([i, i + 1, i + nx + 1], 1), np.stack([i, i + nx + 1, i + nx], 1)]
+    )
     return v, faces
 
 
@@ -212,15 +220,28 @@ def box(center: object, size: object, yaw: float, bottom: float = 0.0) -> Mesh:
     `yaw` about z, its sides reaching down to `bottom` (its top stays at the height)."""
     cx, cy = np.asarray(center, dtype=np.float64)[:2]
     lx, ly, lz = np.asarray(size, dtype=np.float64)
-    corners = np.array([[sx * lx / 2, sy * ly / 2, z] for z in (bottom, lz)
-                        for sy in (-1, 1) for sx in (-1, 1)])
+    corners = np.array(
+        [[sx * lx / 2, sy * ly / 2, z] for z in (bottom, lz) for sy in (-1, 1) for sx in (-1, 1)]
+    )
     c, s = np.cos(yaw), np.sin(yaw)
     x = cx + c * corners[:, 0] - s * corners[:, 1]
     y = cy + s * corners[:, 0] + c * corners[:, 1]
     v = np.stack([x, y, corners[:, 2]], axis=1).astype(np.float32)
     f = np.array(
-        [[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
-         [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]],
+        [
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ],
         dtype=np.uint32,
     )
     return v, f

@@ -7,19 +7,29 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from typing import Any
 
 import msgspec.msgpack
 import viser
 from viser import _messages
+from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
+from websockets.typing import Subprotocol
 
 
 def camera_message() -> bytes:
     """The message a browser sends when its camera moves (viser needs one before it lets the
     server set that client's camera)."""
     msg = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 10.0), fov=1.0, near=0.01, far=1000.0,
-        image_height=540, image_width=960, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0),
+        wxyz=(1.0, 0.0, 0.0, 0.0),
+        position=(0.0, 0.0, 10.0),
+        fov=1.0,
+        near=0.01,
+        far=1000.0,
+        image_height=540,
+        image_width=960,
+        look_at=(0.0, 0.0, 0.0),
+        up_direction=(0.0, 0.0, 1.0),
     )
     return msgspec.msgpack.encode(msg.as_serializable_dict())
 
@@ -48,8 +58,12 @@ class ProbeClient:
     async def _main(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async with ws_connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
-                              max_size=None, compression=None) as ws:
+        async with ws_connect(
+            self.url,
+            subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
+            max_size=None,
+            compression=None,
+        ) as ws:
             self.subprotocol = ws.subprotocol
             await ws.send(camera_message())
             self._connected.set()
@@ -57,7 +71,7 @@ class ProbeClient:
             await self._stop.wait()
             reader.cancel()
 
-    async def _read(self, ws) -> None:  # noqa: ANN001
+    async def _read(self, ws: ClientConnection) -> None:
         async for data in ws:
             self.frames += 1
             self.bytes += len(data)
@@ -74,11 +88,17 @@ class LiveApp:
     """A FastAPI app served by uvicorn on 127.0.0.1 and a free port, in a background thread
     (the benchmark and the tests reach the proxy the way a browser does)."""
 
-    def __init__(self, app: object) -> None:
+    def __init__(self, app: Any) -> None:  # an ASGI app
         import uvicorn
 
-        config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
-                                ws="websockets-sansio", lifespan="off")
+        config = uvicorn.Config(
+            app,
+            host="127.0.0.1",
+            port=0,
+            log_level="warning",
+            ws="websockets-sansio",
+            lifespan="off",
+        )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, daemon=True)
         self._thread.start()

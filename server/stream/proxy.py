@@ -38,8 +38,15 @@ INJECT_JS = (Path(__file__).parent / "inject.js").read_text(encoding="utf-8")
 # "software WebGL" warning, meant for a viser user, not for our participant).
 INJECT_CSS = ".mantine-Notifications-root, .mantine-Paper-root { display: none !important; }"
 # Headers we never pass upstream: viser needs none of the participant's credentials.
-_DROP_REQUEST_HEADERS = {"host", "cookie", "authorization", "accept-encoding", "connection",
-                         "upgrade", "content-length"}
+_DROP_REQUEST_HEADERS = {
+    "host",
+    "cookie",
+    "authorization",
+    "accept-encoding",
+    "connection",
+    "upgrade",
+    "content-length",
+}
 _MAX_WS_MESSAGE = 50 * 1024 * 1024  # viser's own limit
 
 
@@ -64,8 +71,9 @@ class _PageCache:
     async def get(self, client: httpx.AsyncClient, port: int) -> tuple[bytes, bytes]:
         async with self._lock:
             if self.plain is None or self.gzipped is None:
-                r = await client.get(f"http://{LOOPBACK}:{port}/",
-                                     headers={"accept-encoding": "identity"})
+                r = await client.get(
+                    f"http://{LOOPBACK}:{port}/", headers={"accept-encoding": "identity"}
+                )
                 r.raise_for_status()
                 self.plain = inject(r.text).encode("utf-8")
                 self.gzipped = gzip.compress(self.plain, compresslevel=6)
@@ -107,17 +115,24 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
                 return Response(
                     gz if wants_gzip else plain,
                     media_type="text/html; charset=utf-8",
-                    headers={"cache-control": "no-store",
-                             **({"content-encoding": "gzip"} if wants_gzip else {}),
-                             "vary": "accept-encoding"},
+                    headers={
+                        "cache-control": "no-store",
+                        **({"content-encoding": "gzip"} if wants_gzip else {}),
+                        "vary": "accept-encoding",
+                    },
                 )
-            headers = {k: v for k, v in request.headers.items()
-                       if k.lower() not in _DROP_REQUEST_HEADERS}
-            upstream = await client.get(f"http://{LOOPBACK}:{port}/{path}",
-                                        params=request.query_params, headers=headers)
+            headers = {
+                k: v for k, v in request.headers.items() if k.lower() not in _DROP_REQUEST_HEADERS
+            }
+            upstream = await client.get(
+                f"http://{LOOPBACK}:{port}/{path}", params=request.query_params, headers=headers
+            )
             # httpx has already decoded the body; send it as-is with its media type.
-            return Response(upstream.content, status_code=upstream.status_code,
-                            media_type=upstream.headers.get("content-type"))
+            return Response(
+                upstream.content,
+                status_code=upstream.status_code,
+                media_type=upstream.headers.get("content-type"),
+            )
 
     async def view_ws(websocket: WebSocket, token: str) -> None:
         port = await lookup(token)
@@ -127,8 +142,11 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
         offered = list(websocket.scope.get("subprotocols") or [])
         try:
             upstream = await ws_connect(
-                f"ws://{LOOPBACK}:{port}/", subprotocols=offered or None,
-                max_size=_MAX_WS_MESSAGE, compression=None, open_timeout=5.0,
+                f"ws://{LOOPBACK}:{port}/",
+                subprotocols=offered or None,
+                max_size=_MAX_WS_MESSAGE,
+                compression=None,
+                open_timeout=5.0,
                 ping_interval=None,
             )
         except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
@@ -142,8 +160,9 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
     return router
 
 
-async def _bridge(downstream: WebSocket, upstream: websockets.asyncio.client.ClientConnection
-                  ) -> None:
+async def _bridge(
+    downstream: WebSocket, upstream: websockets.asyncio.client.ClientConnection
+) -> None:
     """Copy messages both ways until either side closes; then close the other with its code."""
     close_code, close_reason = 1000, ""
 

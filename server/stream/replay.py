@@ -37,16 +37,21 @@ def _column(samples: Any, name: str, required: bool = True) -> np.ndarray | None
     return np.asarray(samples[name], dtype=np.float64)
 
 
+def _required(samples: Any, name: str) -> np.ndarray:
+    col = _column(samples, name)
+    assert col is not None  # _column raises for a missing required column
+    return col
+
+
 class Replay:
     def __init__(self, scene: ParticipantScene, samples: Mapping[str, Any] | Any) -> None:
-        t = _column(samples, "t")
-        assert t is not None
+        t = _required(samples, "t")
         if len(t) < 1 or np.any(np.diff(t) < 0):
             raise ValueError("replay samples need at least one row, in time order")
         self.scene = scene
         self._t = t
-        self._x, self._y = _column(samples, "x"), _column(samples, "y")
-        self._yaw = np.unwrap(_column(samples, "yaw"))  # continuous, so that it interpolates
+        self._x, self._y = _required(samples, "x"), _required(samples, "y")
+        self._yaw = np.unwrap(_required(samples, "yaw"))  # continuous, so that it interpolates
         gx, gy = _column(samples, "goal_x", False), _column(samples, "goal_y", False)
         self._goal = None if gx is None or gy is None else np.stack([gx, gy], axis=1)
         self.t = float(t[0])

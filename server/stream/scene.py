@@ -73,8 +73,15 @@ ROAD_PIECE_M = 10.0
 GROUND_CELL_M = 50.0
 
 
-def depth_gap(distance: float, *, height: float, bits: int, near: float = NEAR_M,
-              far: float = FAR_M, steps: float = 2.0) -> float:
+def depth_gap(
+    distance: float,
+    *,
+    height: float,
+    bits: int,
+    near: float = NEAR_M,
+    far: float = FAR_M,
+    steps: float = 2.0,
+) -> float:
     """The vertical gap [m] between two horizontal layers, seen from a camera `height` metres
     above the upper one, that a fixed-point depth buffer of `bits` bits resolves by `steps`
     steps out to view depth `distance`.
@@ -169,23 +176,29 @@ class ParticipantScene:
         scene, g = self.server.scene, self.geometry
         scene.set_up_direction("+z")
         scene.set_background_image(_sky_image(), format="png")
-        # No environment map: image-based lighting per pixel doubled the frame time of a
-        # software-rendered view (183 -> 83 ms per frame headless, 640 x 400), and a frame that
-        # takes long delays every pose the view receives. A hemisphere light gives the fill.
+        # No environment map: image-based lighting per pixel about doubles the frame time of a
+        # software-rendered view (figures: docs/performance.md), and a frame that takes long
+        # delays every pose the view receives. A hemisphere light gives the fill.
         scene.configure_default_lights(enabled=True, cast_shadow=False)
         scene.configure_environment_map(hdri=None)
-        scene.add_light_hemisphere("/fill", sky_color=(235, 242, 255),
-                                   ground_color=(150, 145, 130), intensity=1.6)
+        scene.add_light_hemisphere(
+            "/fill", sky_color=(235, 242, 255), ground_color=(150, 145, 130), intensity=1.6
+        )
         scene.configure_fog(near=120.0, far=fog_far(g), color=SKY_HORIZON)
         # Ground: grass well past the world, in squares.
         xmin, ymin, xmax, ymax = _extent(g)
         m = max(400.0, _span(g))
-        ground = meshes.grid((xmin - m, ymin - m), (xmax + m, ymax + m), GROUND_CELL_M,
-                             z=self.ground_z)
+        ground = meshes.grid(
+            (xmin - m, ymin - m), (xmax + m, ymax + m), GROUND_CELL_M, z=self.ground_z
+        )
         self._add_mesh("/world/ground", ground, GRASS)
 
-        road = [meshes.strip(_closed(left, g.road_closed), _closed(right, g.road_closed),
-                             max_len=ROAD_PIECE_M) for left, right in g.road_strips]
+        road = [
+            meshes.strip(
+                _closed(left, g.road_closed), _closed(right, g.road_closed), max_len=ROAD_PIECE_M
+            )
+            for left, right in g.road_strips
+        ]
         self._add_mesh("/world/road", meshes.merge(road), ASPHALT)
         if g.road_closed:  # a circuit: red-and-white kerbs along both edges
             reds, whites = [], []
@@ -212,8 +225,15 @@ class ParticipantScene:
         for b in g.barriers:
             p = _closed(b.points, b.closed)
             # The inner face follows the polyline; the wall's body lies on the outward side.
-            walls.append(meshes.wall(p, b.height, b.thickness, shift=b.outward * b.thickness / 2,
-                                     bottom=self.ground_z))
+            walls.append(
+                meshes.wall(
+                    p,
+                    b.height,
+                    b.thickness,
+                    shift=b.outward * b.thickness / 2,
+                    bottom=self.ground_z,
+                )
+            )
             # A coloured rail on the wall's top face (the camera is ~2 m above it: in reach).
             tops.append(meshes.ribbon(p, 0.3, z=b.height + DECAL_STEP))
         self._add_mesh("/world/barriers", meshes.merge(walls), BARRIER)
@@ -233,14 +253,17 @@ class ParticipantScene:
         for i, b in enumerate(self.geometry.boxes):
             if b.kind == "parked_car":
                 node = f"/world/parked/{i}"
-                self.server.scene.add_frame(node, show_axes=False, position=(b.x, b.y, 0.0),
-                                            wxyz=_yaw_wxyz(b.yaw))
+                self.server.scene.add_frame(
+                    node, show_axes=False, position=(b.x, b.y, 0.0), wxyz=_yaw_wxyz(b.yaw)
+                )
                 self._car_body(node, b.length, b.width, PARKED_COLOURS[i % len(PARKED_COLOURS)])
             else:
                 colour = BLOCK_COLOURS.get(b.kind, BARRIER)
                 blocks.setdefault(colour, []).append(
-                    meshes.box((b.x, b.y), (b.length, b.width, b.height), b.yaw,
-                               bottom=self.ground_z))
+                    meshes.box(
+                        (b.x, b.y), (b.length, b.width, b.height), b.yaw, bottom=self.ground_z
+                    )
+                )
         for i, (colour, parts) in enumerate(blocks.items()):
             self._add_mesh(f"/world/blocks{i}", meshes.merge(parts), colour)
 
@@ -254,7 +277,8 @@ class ParticipantScene:
         n = np.array([-u[1], u[0]])
         cells = max(int(width / 0.75), 2)
         step = width / cells
-        black, white = [], []
+        black: list[meshes.Mesh] = []
+        white: list[meshes.Mesh] = []
         for i in range(cells):
             for row in (-1, 0):
                 c0 = a + u * (i * step) + n * (row * 0.75)
@@ -268,43 +292,77 @@ class ParticipantScene:
         if len(faces) == 0:
             return
         self.server.scene.add_mesh_simple(
-            name, vertices, faces, color=color, side="double", flat_shading=False,
-            cast_shadow=False, receive_shadow=False,
+            name,
+            vertices,
+            faces,
+            color=color,
+            side="double",
+            flat_shading=False,
+            cast_shadow=False,
+            receive_shadow=False,
         )
 
     # -- the car and the nudge target ---------------------------------------------------------
 
-    def _car_body(self, node: str, length: float, width: float,
-                  color: tuple[int, int, int]) -> list[Any]:
+    def _car_body(
+        self, node: str, length: float, width: float, color: tuple[int, int, int]
+    ) -> list[Any]:
         """A car from boxes and cylinders, origin at the centre of gravity, +x forward;
         returns the two front wheels' frames (they steer)."""
         scene = self.server.scene
         offset = -0.1  # the body's centre sits slightly behind the CoG (lf 1.2 m, lr 1.4 m)
-        scene.add_box(f"{node}/body", color=color, dimensions=(length, width, 0.6),
-                      position=(offset, 0.0, 0.66), cast_shadow=False, receive_shadow=False)
-        scene.add_box(f"{node}/cabin", color=CAR_GLASS,
-                      dimensions=(0.48 * length, 0.86 * width, 0.5),
-                      position=(offset - 0.08 * length, 0.0, 1.21), cast_shadow=False,
-                      receive_shadow=False)
-        scene.add_box(f"{node}/roof", color=color, dimensions=(0.36 * length, 0.8 * width, 0.06),
-                      position=(offset - 0.1 * length, 0.0, 1.49), cast_shadow=False,
-                      receive_shadow=False)
+        scene.add_box(
+            f"{node}/body",
+            color=color,
+            dimensions=(length, width, 0.6),
+            position=(offset, 0.0, 0.66),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        scene.add_box(
+            f"{node}/cabin",
+            color=CAR_GLASS,
+            dimensions=(0.48 * length, 0.86 * width, 0.5),
+            position=(offset - 0.08 * length, 0.0, 1.21),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        scene.add_box(
+            f"{node}/roof",
+            color=color,
+            dimensions=(0.36 * length, 0.8 * width, 0.06),
+            position=(offset - 0.1 * length, 0.0, 1.49),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
         for side in (-1, 1):  # tail lights: seen from the chase camera
-            scene.add_box(f"{node}/tail{side}", color=(255, 60, 40),
-                          dimensions=(0.04, 0.32, 0.12),
-                          position=(offset - length / 2, side * 0.32 * width, 0.8),
-                          cast_shadow=False, receive_shadow=False)
+            scene.add_box(
+                f"{node}/tail{side}",
+                color=(255, 60, 40),
+                dimensions=(0.04, 0.32, 0.12),
+                position=(offset - length / 2, side * 0.32 * width, 0.8),
+                cast_shadow=False,
+                receive_shadow=False,
+            )
         front = []
         for name, x in (("front", 1.2), ("rear", -1.4)):
             for side in (-1, 1):
                 wheel = f"{node}/{name}{side}"
-                frame = scene.add_frame(wheel, show_axes=False,
-                                        position=(x, side * (width / 2 - 0.06), 0.34))
+                frame = scene.add_frame(
+                    wheel, show_axes=False, position=(x, side * (width / 2 - 0.06), 0.34)
+                )
                 if name == "front":
                     front.append(frame)
-                scene.add_cylinder(f"{wheel}/tyre", radius=0.34, height=0.26, color=TYRE,
-                                   radial_segments=16, wxyz=(math.sqrt(0.5), math.sqrt(0.5), 0, 0),
-                                   cast_shadow=False, receive_shadow=False)
+                scene.add_cylinder(
+                    f"{wheel}/tyre",
+                    radius=0.34,
+                    height=0.26,
+                    color=TYRE,
+                    radial_segments=16,
+                    wxyz=(math.sqrt(0.5), math.sqrt(0.5), 0, 0),
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
         return front
 
     def _build_car(self, length: float, width: float) -> None:
@@ -313,12 +371,26 @@ class ParticipantScene:
 
     def _build_goal(self) -> None:
         self.goal = self.server.scene.add_frame("/world/goal", show_axes=False, visible=False)
-        self.server.scene.add_cylinder("/world/goal/disc", radius=1.2, height=0.04, color=GOAL,
-                                       opacity=0.55, position=(0.0, 0.0, KERB_Z + 0.03),
-                                       cast_shadow=False, receive_shadow=False)
-        self.server.scene.add_cylinder("/world/goal/beam", radius=0.12, height=3.0, color=GOAL,
-                                       opacity=0.7, position=(0.0, 0.0, 1.5),
-                                       cast_shadow=False, receive_shadow=False)
+        self.server.scene.add_cylinder(
+            "/world/goal/disc",
+            radius=1.2,
+            height=0.04,
+            color=GOAL,
+            opacity=0.55,
+            position=(0.0, 0.0, KERB_Z + 0.03),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        self.server.scene.add_cylinder(
+            "/world/goal/beam",
+            radius=0.12,
+            height=3.0,
+            color=GOAL,
+            opacity=0.7,
+            position=(0.0, 0.0, 1.5),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
 
     # -- per tick -------------------------------------------------------------------------------
 
@@ -354,8 +426,11 @@ class ParticipantScene:
                     wheel.wxyz = wxyz
             self._update_goal(goal)
             self.pose_tag.position = (x, y, yaw)
-            self.tag.position = (float(-1 if seq is None else seq),
-                                 float(-1 if tick is None else tick), t)
+            self.tag.position = (
+                float(-1 if seq is None else seq),
+                float(-1 if tick is None else tick),
+                t,
+            )
 
     def _update_goal(self, goal: tuple[float, float] | np.ndarray | None) -> None:
         if goal is None or not self.show_goal:

@@ -22,8 +22,9 @@ class CheckConflict(Exception):
     """The system check cannot be recorded now (another step, already screened out)."""
 
 
-def record_system_check(session: Any, p: Participant, settings: SystemCheckSettings,
-                        data: Any) -> dict[str, Any]:
+def record_system_check(
+    session: Any, p: Participant, settings: SystemCheckSettings, data: Any
+) -> dict[str, Any]:
     """Store the page's system check with participant `p` (a re-run during consent, e.g. after
     a reload, replaces it) and apply the protocol's rule: `exclude` screens the participant
     out (status excluded, the reason recorded, a screen-out code), `allow` flags them."""
@@ -33,11 +34,15 @@ def record_system_check(session: Any, p: Participant, settings: SystemCheckSetti
         raise CheckConflict("this participation has ended")
     report = parse(SystemCheckReport, data)
     failures = evaluate(settings, report)
-    action = "passed" if not failures else "excluded" if settings.below == "exclude" \
-        else "allowed"
-    stored: dict[str, Any] = {"at": utcnow().isoformat(), "action": action,
-                              "passed": not failures, "failures": failures,
-                              "settings": settings.model_dump(), "report": report.model_dump()}
+    action = "passed" if not failures else "excluded" if settings.below == "exclude" else "allowed"
+    stored: dict[str, Any] = {
+        "at": utcnow().isoformat(),
+        "action": action,
+        "passed": not failures,
+        "failures": failures,
+        "settings": settings.model_dump(),
+        "report": report.model_dump(),
+    }
     actor = f"participant:{p.id}"
     if action == "excluded":
         stored["screen_out_code"] = "S" + secrets.token_hex(4).upper()
@@ -45,12 +50,23 @@ def record_system_check(session: Any, p: Participant, settings: SystemCheckSetti
         p.finished_at = utcnow()
     p.system_check = stored
     repo.touch(p)
-    repo.log_event(session, actor, "system_check.done", study_id=p.study_id,
-                   participant_id=p.id, payload=stored)
+    repo.log_event(
+        session,
+        actor,
+        "system_check.done",
+        study_id=p.study_id,
+        participant_id=p.id,
+        payload=stored,
+    )
     if action == "excluded":
-        repo.log_event(session, actor, "participant.screened_out", study_id=p.study_id,
-                       participant_id=p.id, payload={"reason": p.exclusion_reason,
-                                                     "screen_out_code": stored["screen_out_code"]})
+        repo.log_event(
+            session,
+            actor,
+            "participant.screened_out",
+            study_id=p.study_id,
+            participant_id=p.id,
+            payload={"reason": p.exclusion_reason, "screen_out_code": stored["screen_out_code"]},
+        )
     return stored
 
 
@@ -64,20 +80,29 @@ def record_client(session: Any, trial: Trial, data: Any) -> dict[str, Any] | Non
     stored = {**report.model_dump(), "received_at": utcnow().isoformat()}
     trial.client = stored
     if report.complete:  # one audit entry per trial, not one per partial report
-        repo.log_event(session, f"participant:{trial.participant_id}", "trial.client_conditions",
-                       study_id=trial.study_id, participant_id=trial.participant_id,
-                       trial_id=trial.id, payload=stored)
+        repo.log_event(
+            session,
+            f"participant:{trial.participant_id}",
+            "trial.client_conditions",
+            study_id=trial.study_id,
+            participant_id=trial.participant_id,
+            trial_id=trial.id,
+            payload=stored,
+        )
     return stored
 
 
 def participant_view(settings: SystemCheckSettings, p: Participant) -> dict[str, Any]:
     """What the participant page needs to know of the system check."""
     stored = p.system_check or {}
-    out: dict[str, Any] = {"system_check": settings.model_dump() if settings.enabled else None,
-                           "system_check_result": None}
+    out: dict[str, Any] = {
+        "system_check": settings.model_dump() if settings.enabled else None,
+        "system_check_result": None,
+    }
     if stored:
         out["system_check_result"] = {
-            "action": stored.get("action"), "failures": [f["text"] for f in
-                                                         stored.get("failures", [])],
-            "screen_out_code": stored.get("screen_out_code")}
+            "action": stored.get("action"),
+            "failures": [f["text"] for f in stored.get("failures", [])],
+            "screen_out_code": stored.get("screen_out_code"),
+        }
     return out

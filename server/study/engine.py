@@ -64,10 +64,22 @@ def actor(p: Participant) -> str:
     return f"participant:{p.id}"
 
 
-def _event(session: Session, ctx: Context, action: str, payload: dict | None = None,
-           trial_id: int | None = None) -> None:
-    repo.log_event(session, actor(ctx.participant), action, study_id=ctx.study.id,
-                   participant_id=ctx.participant.id, trial_id=trial_id, payload=payload)
+def _event(
+    session: Session,
+    ctx: Context,
+    action: str,
+    payload: dict | None = None,
+    trial_id: int | None = None,
+) -> None:
+    repo.log_event(
+        session,
+        actor(ctx.participant),
+        action,
+        study_id=ctx.study.id,
+        participant_id=ctx.participant.id,
+        trial_id=trial_id,
+        payload=payload,
+    )
 
 
 def _trials(session: Session, ctx: Context, seq: int | None = None) -> list[Trial]:
@@ -81,8 +93,12 @@ def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any
     """Everything the participant page needs to show the current step."""
     p, proto = ctx.participant, ctx.protocol
     out: dict[str, Any] = {
-        "step": ctx.step, "step_index": p.current_step, "n_steps": len(ctx.steps),
-        "status": p.status, "task": proto.task, "study": proto.name,
+        "step": ctx.step,
+        "step_index": p.current_step,
+        "n_steps": len(ctx.steps),
+        "status": p.status,
+        "task": proto.task,
+        "study": proto.name,
         "paused_by_experimenter": False,
     }
     if ctx.step == "consent":
@@ -102,28 +118,42 @@ def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any
         running = [t for t in attempts if t.status == "running"]
         out["trial"] = {
             "id": running[-1].id if live and running else None,
-            "seq": spec.seq, "k": spec.seq + 1, "n": len(ctx.plan), "phase": spec.phase,
-            "phase_k": spec.phase_index + 1, "phase_n": spec.phase_trials,
+            "seq": spec.seq,
+            "k": spec.seq + 1,
+            "n": len(ctx.plan),
+            "phase": spec.phase,
+            "phase_k": spec.phase_index + 1,
+            "phase_n": spec.phase_trials,
             "attempt": len(attempts) + (0 if live else 1),
             "assistance": spec.assistance if proto.show_assistance else None,
-            "time_limit_s": proto.trial.time_limit_s, "countdown_s": proto.trial.countdown_s,
+            "time_limit_s": proto.trial.time_limit_s,
+            "countdown_s": proto.trial.countdown_s,
             "interrupted_before": any(t.status == "interrupted" for t in attempts),
             "running": live,
         }
     done = [t for t in _trials(session, ctx) if t.status == "completed"]
     if done:
         last = done[-1]
-        out["last_trial"] = {"seq": last.seq, "phase": last.phase, "end_reason": last.end_reason,
-                             "metrics": last.metrics or {}}
+        out["last_trial"] = {
+            "seq": last.seq,
+            "phase": last.phase,
+            "end_reason": last.end_reason,
+            "metrics": last.metrics or {},
+        }
     return out
 
 
-def complete_step(session: Session, ctx: Context, step: str,
-                  payload: dict[str, Any] | None = None) -> None:
+def complete_step(
+    session: Session, ctx: Context, step: str, payload: dict[str, Any] | None = None
+) -> None:
     """Complete the current non-trial step; trials end through `finish_trial`."""
     p = ctx.participant
-    if step != ctx.step or step.startswith("trial:") or step == "debrief" \
-            or p.status == "withdrawn":  # a withdrawal ends the way through
+    if (
+        step != ctx.step
+        or step.startswith("trial:")
+        or step == "debrief"
+        or p.status == "withdrawn"
+    ):  # a withdrawal ends the way through
         raise StepConflict(ctx.step)
     if step == "consent":
         if not (payload or {}).get("agree"):
@@ -156,9 +186,10 @@ def _store_answers(session: Session, ctx: Context, answers: dict[str, Any]) -> N
     for item in ctx.protocol.questionnaire:
         if item.type == "nasa_tlx":  # six answers, one per subscale (instruments.py)
             try:
-                rows += [QuestionnaireResponse(participant_id=ctx.participant.id, item_id=i,
-                                               value_num=v)
-                         for i, v in instruments.tlx_values(item, answers)]
+                rows += [
+                    QuestionnaireResponse(participant_id=ctx.participant.id, item_id=i, value_num=v)
+                    for i, v in instruments.tlx_values(item, answers)
+                ]
             except ValueError as exc:
                 raise BadAnswer(str(exc)) from None
             continue
@@ -168,18 +199,29 @@ def _store_answers(session: Session, ctx: Context, answers: dict[str, Any]) -> N
                 raise BadAnswer(f"{_named(item)}: an answer is required")
             continue
         if item.type == "likert":
-            if isinstance(v, bool) or not isinstance(v, int | float) or not float(v).is_integer() \
-                    or not 1 <= v <= item.scale:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not float(v).is_integer()
+                or not 1 <= v <= item.scale
+            ):
                 raise BadAnswer(f"{_named(item)}: choose a value from 1 to {item.scale}")
-            rows.append(QuestionnaireResponse(participant_id=ctx.participant.id, item_id=item.id,
-                                              value_num=float(v)))
+            rows.append(
+                QuestionnaireResponse(
+                    participant_id=ctx.participant.id, item_id=item.id, value_num=float(v)
+                )
+            )
         else:
             if not isinstance(v, str) or len(v) > 5000:
                 raise BadAnswer(f"{_named(item)}: text of at most 5000 characters")
-            rows.append(QuestionnaireResponse(participant_id=ctx.participant.id, item_id=item.id,
-                                              value_text=v))
-    unknown = set(answers) - {a for i in ctx.protocol.questionnaire
-                              for a in instruments.answer_ids(i)}
+            rows.append(
+                QuestionnaireResponse(
+                    participant_id=ctx.participant.id, item_id=item.id, value_text=v
+                )
+            )
+    unknown = set(answers) - {
+        a for i in ctx.protocol.questionnaire for a in instruments.answer_ids(i)
+    }
     if unknown:
         raise BadAnswer(f"unknown items: {', '.join(sorted(map(str, unknown)))[:200]}")
     session.add_all(rows)
@@ -194,16 +236,30 @@ def start_trial(session: Session, ctx: Context, host: str | None = None) -> Tria
     for t in running:  # a stale run (e.g. before a crash) cannot be resumed: interrupt it
         _interrupt(session, ctx, t, "superseded")
     attempt = len(_trials(session, ctx, spec.seq)) + 1
-    trial = Trial(participant_id=ctx.participant.id, study_id=ctx.study.id,
-                  task=ctx.protocol.task, phase=spec.phase, phase_index=spec.phase_index,
-                  seq=spec.seq, attempt=attempt, assistance=spec.assistance,
-                  start_variant=spec.start_variant, status="running", started_at=utcnow(),
-                  host=host)
+    trial = Trial(
+        participant_id=ctx.participant.id,
+        study_id=ctx.study.id,
+        task=ctx.protocol.task,
+        phase=spec.phase,
+        phase_index=spec.phase_index,
+        seq=spec.seq,
+        attempt=attempt,
+        assistance=spec.assistance,
+        start_variant=spec.start_variant,
+        status="running",
+        started_at=utcnow(),
+        host=host,
+    )
     session.add(trial)
     session.flush()
     repo.touch(ctx.participant, host)
-    _event(session, ctx, "trial.started", {"seq": spec.seq, "attempt": attempt,
-                                           "assistance": spec.assistance}, trial.id)
+    _event(
+        session,
+        ctx,
+        "trial.started",
+        {"seq": spec.seq, "attempt": attempt, "assistance": spec.assistance},
+        trial.id,
+    )
     return trial
 
 
@@ -212,17 +268,25 @@ def _interrupt(session: Session, ctx: Context, trial: Trial, reason: str) -> Non
     _event(session, ctx, "trial.interrupted", {"reason": reason}, trial.id)
 
 
-def finish_trial(session: Session, trial_id: int, status: str, end_reason: str,
-                 metrics: dict[str, Any], actor_name: str = "system",
-                 ended_at: dt.datetime | None = None) -> bool:
+def finish_trial(
+    session: Session,
+    trial_id: int,
+    status: str,
+    end_reason: str,
+    metrics: dict[str, Any],
+    actor_name: str = "system",
+    ended_at: dt.datetime | None = None,
+) -> bool:
     """Record a trial's end. Only a running trial can end, once: returns False (and changes
     nothing) when something else (an abort, a second end, this end's earlier attempt) got
     there first, so a repeated write is harmless. `ended_at`: when it ended, if it is
     recorded later (a held write)."""
     ended_at = ended_at or utcnow()
     res = session.execute(
-        update(Trial).where(Trial.id == trial_id, Trial.status == "running")
-        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=ended_at))
+        update(Trial)
+        .where(Trial.id == trial_id, Trial.status == "running")
+        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=ended_at)
+    )
     if res.rowcount != 1:
         return False
     trial = session.get(Trial, trial_id)
@@ -231,7 +295,14 @@ def finish_trial(session: Session, trial_id: int, status: str, end_reason: str,
     ctx = context(session, p)
     if status == "completed" and ctx.step == f"trial:{trial.seq}":
         p.current_step += 1
-    repo.log_event(session, actor_name, f"trial.{status}", study_id=trial.study_id,
-                   participant_id=p.id, trial_id=trial.id,
-                   payload={"end_reason": end_reason, "metrics": metrics}, at=ended_at)
+    repo.log_event(
+        session,
+        actor_name,
+        f"trial.{status}",
+        study_id=trial.study_id,
+        participant_id=p.id,
+        trial_id=trial.id,
+        payload={"end_reason": end_reason, "metrics": metrics},
+        at=ended_at,
+    )
     return True

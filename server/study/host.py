@@ -45,8 +45,7 @@ class Host(Protocol):
     on_event: Callable[[RunnerEvent], None]
     on_exit: Callable[[], None]
 
-    def start_trial(self, cfg: RunnerConfig, mode: str, params: dict[str, Any] | None
-                    ) -> None: ...
+    def start_trial(self, cfg: RunnerConfig, mode: str, params: dict[str, Any] | None) -> None: ...
 
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None: ...
 
@@ -147,8 +146,14 @@ class TrialEvent:
 
 
 class ParticipantHost:
-    def __init__(self, task: str, task_kwargs: dict[str, Any], with_view: bool, writer: Any,
-                 label: str = "psnlab") -> None:
+    def __init__(
+        self,
+        task: str,
+        task_kwargs: dict[str, Any],
+        with_view: bool,
+        writer: Any,
+        label: str = "psnlab",
+    ) -> None:
         from server.sim import Simulation, make_task
 
         self.sim = Simulation(make_task(task, **task_kwargs))
@@ -186,8 +191,15 @@ class ParticipantHost:
             # simulated clock then waits for the plan.
             params = {**(params or {}), "nmpc_sync": True}
         policy = make_policy(mode, self.sim.task, params)
-        runner = TrialRunner(self.sim, policy, cfg, self.writer, self._ended, self.scene,
-                             lambda event: self.on_event(event))
+        runner = TrialRunner(
+            self.sim,
+            policy,
+            cfg,
+            self.writer,
+            self._ended,
+            self.scene,
+            lambda event: self.on_event(event),
+        )
         self.runner, self._running = runner, True
         try:
             runner.start()  # warms the policy up first (runner.warm_up): may raise
@@ -206,15 +218,25 @@ class ParticipantHost:
         except Exception:
             log.exception("metrics of trial %s failed", result.trial_id)
             metrics = {}
-        metrics.update(late_ticks=result.late_ticks,
-                       max_lateness_ms=round(result.max_lateness_ms, 2),
-                       samples_flushed=bool(flushed))
+        metrics.update(
+            late_ticks=result.late_ticks,
+            max_lateness_ms=round(result.max_lateness_ms, 2),
+            samples_flushed=bool(flushed),
+        )
         status, reason = result.status, result.end_reason
         if status == "completed" and not flushed:
             status, reason = "interrupted", "storage"
         self._running = False  # ended: a new trial may start once the end is recorded
-        self.on_end({"trial_id": result.trial_id, "status": status, "end_reason": reason,
-                     "ticks": result.ticks, "metrics": metrics, "decisions": result.decisions})
+        self.on_end(
+            {
+                "trial_id": result.trial_id,
+                "status": status,
+                "end_reason": reason,
+                "ticks": result.ticks,
+                "metrics": metrics,
+                "decisions": result.decisions,
+            }
+        )
 
     # -- the live trial ----------------------------------------------------------------------
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
@@ -268,14 +290,51 @@ class ParticipantHost:
 # -- a ParticipantHost in a worker process ----------------------------------------------------
 
 
-def _child_main(conn: Any, task: str, task_kwargs: dict[str, Any], with_view: bool,
-                db_url: str, flush_interval: float, max_held: int, label: str) -> None:
-    from server.config import get_settings
+WORKER_NAME = b"psnlab-worker"  # the workers' process name (/proc/PID/comm), for tools
+
+
+def _name_process(name: bytes) -> None:
+    try:  # prctl(PR_SET_NAME): a forked worker is otherwise named like its fork server
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+_contexts: dict[str, Any] = {}
+
+
+def worker_context(start: str) -> Any:
+    """The multiprocessing context workers start in. `forkserver` (the default): a server
+    process loads `server.study.preload` once and forks each worker from it, so the libraries,
+    numba's machine code and the tasks' data are shared pages (docs/performance.md, "Worker
+    memory"); `spawn`: each worker a fresh interpreter loading everything itself."""
+    if start not in _contexts:
+        ctx = mp.get_context(start)
+        if start == "forkserver":
+            ctx.set_forkserver_preload(["server.study.preload"])
+        _contexts[start] = ctx
+    return _contexts[start]
+
+
+def _child_main(
+    conn: Any,
+    task: str,
+    task_kwargs: dict[str, Any],
+    with_view: bool,
+    db_url: str,
+    flush_interval: float,
+    max_held: int,
+    label: str,
+    log_json: bool = True,
+) -> None:
     from server.logs import setup_logging
     from server.storage import db
     from server.storage.samples import SampleWriter
 
-    setup_logging(get_settings().log_json)
+    _name_process(WORKER_NAME)
+    setup_logging(log_json)  # the app's setting (a fork server's environment may be older)
     writer = SampleWriter(db.make_engine(db_url), flush_interval, max_held)
     send_lock = threading.Lock()
 
@@ -334,14 +393,39 @@ class RemoteHost:
     pipe and on the process's sentinel: a worker that dies (kill -9, out of memory) is noticed
     at once, its running trial ends `worker_lost`, and nothing sent to it afterwards raises."""
 
-    def __init__(self, task: str, task_kwargs: dict[str, Any], with_view: bool, db_url: str,
-                 flush_interval: float, max_held: int, label: str = "psnlab",
-                 start_timeout: float = 60.0) -> None:
-        ctx = mp.get_context("spawn")  # a clean interpreter: no app threads or sockets forked
+    def __init__(
+        self,
+        task: str,
+        task_kwargs: dict[str, Any],
+        with_view: bool,
+        db_url: str,
+        flush_interval: float,
+        max_held: int,
+        label: str = "psnlab",
+        start_timeout: float = 60.0,
+        start: str = "forkserver",
+        log_json: bool = True,
+    ) -> None:
+        # Never a fork of the app's process (its threads and sockets): a fork server's child
+        # or a fresh interpreter (`worker_context`).
+        ctx = worker_context(start)
         self._conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child_main, name=label, daemon=True,
-                                args=(child, task, task_kwargs, with_view, db_url,
-                                      flush_interval, max_held, label))
+        self.proc = ctx.Process(
+            target=_child_main,
+            name=label,
+            daemon=True,
+            args=(
+                child,
+                task,
+                task_kwargs,
+                with_view,
+                db_url,
+                flush_interval,
+                max_held,
+                label,
+                log_json,
+            ),
+        )
         self.proc.start()
         child.close()
         self._send_lock = threading.Lock()
@@ -358,13 +442,13 @@ class RemoteHost:
         self._ready = threading.Event()
         self._fail: str | None = None
         self.port: int | None = None
-        self._receiver = threading.Thread(target=self._receive, daemon=True,
-                                          name=f"{label}-recv")
+        self._receiver = threading.Thread(target=self._receive, daemon=True, name=f"{label}-recv")
         self._receiver.start()
         if not self._ready.wait(start_timeout) or self._fail or self._exited:
             self.close()
-            raise RuntimeError(f"the participant's process did not start: "
-                               f"{self._fail or 'it exited'}")
+            raise RuntimeError(
+                f"the participant's process did not start: {self._fail or 'it exited'}"
+            )
 
     def _send(self, msg: Any) -> bool:
         """Send, or say that the worker is gone (the receiver then reports it): never raises."""
@@ -408,16 +492,30 @@ class RemoteHost:
         self._started.set()  # a start waiting for its answer fails now
         if self._closing:
             return
-        log.warning("participant worker exited", extra={"fields": {
-            "pid": self.proc.pid, "exitcode": self.proc.exitcode, "trial_id": self._trial_id,
-            "running": self._alive}})
+        log.warning(
+            "participant worker exited",
+            extra={
+                "fields": {
+                    "pid": self.proc.pid,
+                    "exitcode": self.proc.exitcode,
+                    "trial_id": self._trial_id,
+                    "running": self._alive,
+                }
+            },
+        )
         if self._alive and self._trial_id is not None and not starting:
             # Its samples are in the database up to its last flush; the rest died with it.
             self._alive = False
             self._status = replace(self._status, phase="ended")
-            self.on_end({"trial_id": self._trial_id, "status": "interrupted",
-                         "end_reason": "worker_lost", "ticks": self._status.tick,
-                         "metrics": {"samples_flushed": False}})
+            self.on_end(
+                {
+                    "trial_id": self._trial_id,
+                    "status": "interrupted",
+                    "end_reason": "worker_lost",
+                    "ticks": self._status.tick,
+                    "metrics": {"samples_flushed": False},
+                }
+            )
         self._alive = False
         self.on_exit()
 
@@ -427,8 +525,11 @@ class RemoteHost:
         self._started.clear()
         self._start_error = None
         self._trial_id, self._alive = cfg.trial_id, True
-        self._status = LiveStatus(phase="paused" if cfg.holds else "countdown",
-                                  countdown=cfg.countdown_s, holds=tuple(sorted(cfg.holds)))
+        self._status = LiveStatus(
+            phase="paused" if cfg.holds else "countdown",
+            countdown=cfg.countdown_s,
+            holds=tuple(sorted(cfg.holds)),
+        )
         sent = self._send(StartTrial(cfg, mode, params))
         if not sent or not self._started.wait(60.0) or self._start_error or self._exited:
             self._alive = False

@@ -49,8 +49,9 @@ class RunningElsewhere(RuntimeError):
     the proxy sends them back there, or its lease has expired)."""
 
     def __init__(self, host: str, retry_after: int) -> None:
-        super().__init__(f"your session is still open on another server ({host}); "
-                         f"retrying in {retry_after} s")
+        super().__init__(
+            f"your session is still open on another server ({host}); retrying in {retry_after} s"
+        )
         self.host, self.retry_after = host, retry_after
 
 
@@ -62,26 +63,34 @@ def live_hosts(session: Session, now: dt.datetime | None = None) -> set[str]:
 
 def sweep_own(session: Session, name: str) -> int:
     """At start-up: this host's running trials (and any of no host) were cut by its stop."""
-    stmt = select(Trial.id).where(Trial.status == "running",
-                                  or_(Trial.host == name, Trial.host.is_(None)))
-    return sum(engine.finish_trial(session, tid, "interrupted", "server_restart",
-                                   _metrics(session, tid))
-               for tid in session.scalars(stmt).all())
+    stmt = select(Trial.id).where(
+        Trial.status == "running", or_(Trial.host == name, Trial.host.is_(None))
+    )
+    return sum(
+        engine.finish_trial(session, tid, "interrupted", "server_restart", _metrics(session, tid))
+        for tid in session.scalars(stmt).all()
+    )
 
 
 def reap_orphans(session: Session, name: str, now: dt.datetime | None = None) -> int:
     """Interrupt the running trials of hosts without a live lease (never this host's own);
     forget hosts whose lease expired."""
     alive = live_hosts(session, now) | {name}
-    stmt = select(Trial.id, Trial.host).where(Trial.status == "running",
-                                              Trial.host.is_not(None))
+    stmt = select(Trial.id, Trial.host).where(Trial.status == "running", Trial.host.is_not(None))
     n = 0
     for tid, host in session.execute(stmt).all():
         if host not in alive:
-            n += engine.finish_trial(session, tid, "interrupted", HOST_LOST,
-                                     _metrics(session, tid), actor_name=f"host:{name}")
-    session.execute(delete(AppHost).where(AppHost.lease_until < (now or utcnow()),
-                                          AppHost.name != name))
+            n += engine.finish_trial(
+                session,
+                tid,
+                "interrupted",
+                HOST_LOST,
+                _metrics(session, tid),
+                actor_name=f"host:{name}",
+            )
+    session.execute(
+        delete(AppHost).where(AppHost.lease_until < (now or utcnow()), AppHost.name != name)
+    )
     return n
 
 
@@ -89,17 +98,26 @@ def claim(session: Session, participant_id: int, name: str, lease_s: float) -> N
     """Before host `name` starts a participant's trial (superseding any running one): a trial
     of theirs running on another host that is alive raises RunningElsewhere; one on a host
     that is dead is interrupted as lost."""
-    stmt = select(Trial).where(Trial.participant_id == participant_id,
-                               Trial.status == "running", Trial.host.is_not(None),
-                               Trial.host != name)
+    stmt = select(Trial).where(
+        Trial.participant_id == participant_id,
+        Trial.status == "running",
+        Trial.host.is_not(None),
+        Trial.host != name,
+    )
     now = utcnow()
     for trial in session.scalars(stmt).all():
         row = session.get(AppHost, trial.host)
         if row is not None and _aware(row.lease_until) >= now:
             left = (_aware(row.lease_until) - now).total_seconds()
             raise RunningElsewhere(trial.host, max(1, min(int(left) + 1, int(lease_s) + 1)))
-        engine.finish_trial(session, trial.id, "interrupted", HOST_LOST, trial.metrics or {},
-                            actor_name=f"host:{name}")
+        engine.finish_trial(
+            session,
+            trial.id,
+            "interrupted",
+            HOST_LOST,
+            trial.metrics or {},
+            actor_name=f"host:{name}",
+        )
 
 
 def _metrics(session: Session, trial_id: int) -> dict:
@@ -129,9 +147,16 @@ class HostLease:
         with db.session_scope(self.url) as session:
             session.execute(delete(AppHost).where(AppHost.name == self.name))
             now = utcnow()
-            session.add(AppHost(name=self.name, started_at=now, heartbeat_at=now,
-                                lease_until=self._until(now), pid=os.getpid(),
-                                version=__version__))
+            session.add(
+                AppHost(
+                    name=self.name,
+                    started_at=now,
+                    heartbeat_at=now,
+                    lease_until=self._until(now),
+                    pid=os.getpid(),
+                    version=__version__,
+                )
+            )
             swept = sweep_own(session, self.name)
         self.renew()
         self._thread = threading.Thread(target=self._loop, name="host-lease", daemon=True)
@@ -141,19 +166,32 @@ class HostLease:
     def renew(self) -> None:
         with db.session_scope(self.url) as session:
             now = utcnow()
-            res = session.execute(update(AppHost).where(AppHost.name == self.name)
-                                  .values(heartbeat_at=now, lease_until=self._until(now)))
+            res = session.execute(
+                update(AppHost)
+                .where(AppHost.name == self.name)
+                .values(heartbeat_at=now, lease_until=self._until(now))
+            )
             if res.rowcount == 0:  # our lease expired (an outage) and another host removed it
-                log.warning("host lease lost and taken again", extra={"fields": {
-                    "host": self.name}})
-                session.add(AppHost(name=self.name, started_at=now, heartbeat_at=now,
-                                    lease_until=self._until(now), pid=os.getpid(),
-                                    version=__version__))
+                log.warning(
+                    "host lease lost and taken again", extra={"fields": {"host": self.name}}
+                )
+                session.add(
+                    AppHost(
+                        name=self.name,
+                        started_at=now,
+                        heartbeat_at=now,
+                        lease_until=self._until(now),
+                        pid=os.getpid(),
+                        version=__version__,
+                    )
+                )
             n = reap_orphans(session, self.name, now)
         if n:
             self.reaped += n
-            log.warning("trials of a lost host interrupted", extra={"fields": {
-                "host": self.name, "trials": n}})
+            log.warning(
+                "trials of a lost host interrupted",
+                extra={"fields": {"host": self.name, "trials": n}},
+            )
 
     def stop(self) -> None:
         """A clean stop: the lease is given up (this host's trials were ended first)."""
@@ -174,5 +212,6 @@ class HostLease:
             try:
                 self.renew()
             except Exception as exc:
-                log.warning("host lease not renewed: %s", db.reason(exc)
-                            if db.unavailable(exc) else exc)
+                log.warning(
+                    "host lease not renewed: %s", db.reason(exc) if db.unavailable(exc) else exc
+                )

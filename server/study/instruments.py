@@ -27,21 +27,44 @@ class Subscale:
 
 
 NASA_TLX: tuple[Subscale, ...] = (
-    Subscale("mental", "Mental demand", "How mentally demanding was the task?",
-             "Very low", "Very high"),
-    Subscale("physical", "Physical demand", "How physically demanding was the task?",
-             "Very low", "Very high"),
-    Subscale("temporal", "Temporal demand", "How hurried or rushed was the pace of the task?",
-             "Very low", "Very high"),
-    Subscale("performance", "Performance",
-             "How successful were you in accomplishing what you were asked to do?",
-             "Perfect", "Failure"),
-    Subscale("effort", "Effort",
-             "How hard did you have to work to accomplish your level of performance?",
-             "Very low", "Very high"),
-    Subscale("frustration", "Frustration",
-             "How insecure, discouraged, irritated, stressed, and annoyed were you?",
-             "Very low", "Very high"),
+    Subscale(
+        "mental", "Mental demand", "How mentally demanding was the task?", "Very low", "Very high"
+    ),
+    Subscale(
+        "physical",
+        "Physical demand",
+        "How physically demanding was the task?",
+        "Very low",
+        "Very high",
+    ),
+    Subscale(
+        "temporal",
+        "Temporal demand",
+        "How hurried or rushed was the pace of the task?",
+        "Very low",
+        "Very high",
+    ),
+    Subscale(
+        "performance",
+        "Performance",
+        "How successful were you in accomplishing what you were asked to do?",
+        "Perfect",
+        "Failure",
+    ),
+    Subscale(
+        "effort",
+        "Effort",
+        "How hard did you have to work to accomplish your level of performance?",
+        "Very low",
+        "Very high",
+    ),
+    Subscale(
+        "frustration",
+        "Frustration",
+        "How insecure, discouraged, irritated, stressed, and annoyed were you?",
+        "Very low",
+        "Very high",
+    ),
 )
 TLX_MIN, TLX_MAX, TLX_STEP = 0, 100, 5
 TLX_PROMPT = "How did you find the driving? Mark each scale."
@@ -66,8 +89,15 @@ def item_view(item: Any) -> dict[str, Any]:
     if item.type == "nasa_tlx":
         out["prompt"] = item.prompt or TLX_PROMPT
         out["min"], out["max"], out["step"] = TLX_MIN, TLX_MAX, TLX_STEP
-        out["subscales"] = [{"id": f"{item.id}_{s.key}", "title": s.title, "prompt": s.prompt,
-                             "labels": [s.low, s.high]} for s in NASA_TLX]
+        out["subscales"] = [
+            {
+                "id": f"{item.id}_{s.key}",
+                "title": s.title,
+                "prompt": s.prompt,
+                "labels": [s.low, s.high],
+            }
+            for s in NASA_TLX
+        ]
     return out
 
 
@@ -81,10 +111,16 @@ def tlx_values(item: Any, answers: Mapping[str, Any]) -> list[tuple[str, float]]
             if item.required:
                 raise ValueError(f"{s.title}: please mark the scale")
             continue
-        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) \
-                or not TLX_MIN <= v <= TLX_MAX or float(v) % TLX_STEP:
-            raise ValueError(f"{s.title}: choose a value from {TLX_MIN} to {TLX_MAX} in steps "
-                             f"of {TLX_STEP}")
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or not np.isfinite(v)
+            or not TLX_MIN <= v <= TLX_MAX
+            or float(v) % TLX_STEP
+        ):
+            raise ValueError(
+                f"{s.title}: choose a value from {TLX_MIN} to {TLX_MAX} in steps of {TLX_STEP}"
+            )
         out.append((sid, float(v)))
     return out
 
@@ -93,4 +129,3 @@ def raw_tlx(values: Iterable[float | None]) -> float:
     """The raw TLX score: the mean of the six subscales (NaN unless all six are there)."""
     v = [np.nan if x is None else float(x) for x in values]
     return float(np.mean(v)) if len(v) == len(NASA_TLX) and np.isfinite(v).all() else np.nan
-

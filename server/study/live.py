@@ -115,8 +115,13 @@ class Live:
         self.with_view = with_view
         self.host_name = settings.app_host_name()  # written on the trials this host runs
         self.processes = settings.process_per_participant
-        self.writer = None if self.processes else SampleWriter(
-            db.engine_for(self.url), settings.flush_interval_s, settings.sample_buffer_max)
+        self.writer = (
+            None
+            if self.processes
+            else SampleWriter(
+                db.engine_for(self.url), settings.flush_interval_s, settings.sample_buffer_max
+            )
+        )
         self.sessions: dict[int, LiveSession] = {}
         self._by_token: dict[str, LiveSession] = {}
         self.outbox = Outbox()  # trial ends held while the database is away
@@ -127,8 +132,9 @@ class Live:
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._loop, name="live-loop", daemon=True)
         self._loop_thread.start()
-        self._events_thread = threading.Thread(target=self._event_loop, name="live-events",
-                                               daemon=True)
+        self._events_thread = threading.Thread(
+            target=self._event_loop, name="live-events", daemon=True
+        )
         self._events_thread.start()
 
     # -- lookup ----------------------------------------------------------------------------
@@ -136,13 +142,19 @@ class Live:
         s = self._by_token.get(token)
         return s.host.port if s and s.host else None
 
-    def session(self, participant: Participant, task: str, task_kwargs: dict[str, Any]
-                ) -> LiveSession:
+    def session(
+        self, participant: Participant, task: str, task_kwargs: dict[str, Any]
+    ) -> LiveSession:
         with self._lock:
             s = self.sessions.get(participant.id)
             if s is None:
-                s = LiveSession(participant.id, task, task_kwargs, participant.study_id,
-                                view_token=hosts.routed_token(participant.code))
+                s = LiveSession(
+                    participant.id,
+                    task,
+                    task_kwargs,
+                    participant.study_id,
+                    view_token=hosts.routed_token(participant.code),
+                )
                 self.sessions[participant.id] = s
                 self._by_token[s.view_token] = s
             return s
@@ -162,11 +174,20 @@ class Live:
             try:
                 if self.processes:
                     host: Host = RemoteHost(
-                        s.task, s.task_kwargs, self.with_view, self.url,
-                        self.settings.flush_interval_s, self.settings.sample_buffer_max, label)
+                        s.task,
+                        s.task_kwargs,
+                        self.with_view,
+                        self.url,
+                        self.settings.flush_interval_s,
+                        self.settings.sample_buffer_max,
+                        label,
+                        start=self.settings.worker_start,
+                        log_json=self.settings.log_json,
+                    )
                 else:
-                    host = ParticipantHost(s.task, s.task_kwargs, self.with_view, self.writer,
-                                           label)
+                    host = ParticipantHost(
+                        s.task, s.task_kwargs, self.with_view, self.writer, label
+                    )
             except BaseException:
                 with self._lock:
                     s.reserved = False
@@ -180,8 +201,10 @@ class Live:
             host.on_event = lambda event, s=s: self._queue_event(s, event)
             host.on_exit = lambda s=s, host=host: self._on_exit(s, host)
             s.host, s.idle_since = host, time.monotonic()
-            log.info("worker started", extra={"fields": {
-                "participant_id": s.participant_id, **self.worker_counts()}})
+            log.info(
+                "worker started",
+                extra={"fields": {"participant_id": s.participant_id, **self.worker_counts()}},
+            )
             return host
 
     def warm(self, s: LiveSession) -> None:
@@ -189,8 +212,9 @@ class Live:
         does not wait for a process, pybullet and viser to come up."""
         if s.host is None and not s.warming:
             s.warming = True
-            threading.Thread(target=self._warm, args=(s,), daemon=True,
-                             name=f"warm-{s.participant_id}").start()
+            threading.Thread(
+                target=self._warm, args=(s,), daemon=True, name=f"warm-{s.participant_id}"
+            ).start()
 
     def _warm(self, s: LiveSession) -> None:
         try:
@@ -217,17 +241,29 @@ class Live:
             if bound > 0 and used >= bound:
                 victim = self._idle_victim(s) if make_room else None
                 if victim is None:
-                    log.warning("worker bound reached", extra={"fields": {
-                        "participant_id": s.participant_id, "max_workers": bound}})
+                    log.warning(
+                        "worker bound reached",
+                        extra={
+                            "fields": {"participant_id": s.participant_id, "max_workers": bound}
+                        },
+                    )
                     raise WorkersBusy()
                 threading.Thread(target=victim.close, daemon=True, name="evict").start()
             s.reserved = True
 
     def _idle_victim(self, s: LiveSession) -> Host | None:
         """Under self._lock: detach and return the longest-idle host (no trial, no start)."""
-        idle = sorted((x for x in self.sessions.values() if x is not s and x.host is not None
-                       and x.trial_host is None and not (x.starting or x.ending or x.warming)),
-                      key=lambda x: x.idle_since)
+        idle = sorted(
+            (
+                x
+                for x in self.sessions.values()
+                if x is not s
+                and x.host is not None
+                and x.trial_host is None
+                and not (x.starting or x.ending or x.warming)
+            ),
+            key=lambda x: x.idle_since,
+        )
         for x in idle:
             if not x.host_lock.acquire(blocking=False):  # busy: its lock order is the reverse
                 continue
@@ -235,8 +271,10 @@ class Live:
                 host, x.host, x.reserved = x.host, None, False
             finally:
                 x.host_lock.release()
-            log.info("worker ended to make room", extra={"fields": {
-                "participant_id": x.participant_id, "for": s.participant_id}})
+            log.info(
+                "worker ended to make room",
+                extra={"fields": {"participant_id": x.participant_id, "for": s.participant_id}},
+            )
             return host
         return None
 
@@ -259,8 +297,16 @@ class Live:
                     return False
                 self._detach(s, host)
             host.close()
-            log.info("worker released", extra={"fields": {
-                "participant_id": s.participant_id, "reason": why, **self.worker_counts()}})
+            log.info(
+                "worker released",
+                extra={
+                    "fields": {
+                        "participant_id": s.participant_id,
+                        "reason": why,
+                        **self.worker_counts(),
+                    }
+                },
+            )
             return True
         finally:
             s.releasing = False
@@ -268,8 +314,9 @@ class Live:
     def _release_soon(self, s: LiveSession, why: str) -> None:
         if not s.releasing:
             s.releasing = True
-            threading.Thread(target=self.release, args=(s, why), daemon=True,
-                             name=f"release-{s.participant_id}").start()
+            threading.Thread(
+                target=self.release, args=(s, why), daemon=True, name=f"release-{s.participant_id}"
+            ).start()
 
     def _watch(self, message: dict[str, Any]) -> None:
         """A listener of our own broadcasts: after a trial's end, a step or an intervention,
@@ -281,8 +328,9 @@ class Live:
         if message["type"] == "trial_end":
             s.idle_since = time.monotonic()
         if s.host is not None or message["type"] == "deleted":
-            threading.Thread(target=self._review, args=(s,), daemon=True,
-                             name=f"review-{pid}").start()
+            threading.Thread(
+                target=self._review, args=(s,), daemon=True, name=f"review-{pid}"
+            ).start()
 
     def _review(self, s: LiveSession) -> None:
         try:
@@ -303,8 +351,10 @@ class Live:
         try:
             self._events.put_nowait((s, event))
         except queue.Full:
-            log.error("trial event dropped: the queue is full", extra={"fields": {
-                "trial_id": event.trial_id, "kind": event.kind}})
+            log.error(
+                "trial event dropped: the queue is full",
+                extra={"fields": {"trial_id": event.trial_id, "kind": event.kind}},
+            )
         self.broadcast({"type": "participant", "participant_id": s.participant_id})
 
     def _event_loop(self) -> None:
@@ -320,16 +370,23 @@ class Live:
             for attempt in range(60):
                 try:
                     with db.session_scope(self.url) as session:
-                        repo.log_event(session, "system", f"trial.{ev.kind}",
-                                       study_id=s.study_id, participant_id=s.participant_id,
-                                       trial_id=ev.trial_id,
-                                       payload={"tick": ev.tick, "t": round(ev.t, 4),
-                                                **ev.payload})
+                        repo.log_event(
+                            session,
+                            "system",
+                            f"trial.{ev.kind}",
+                            study_id=s.study_id,
+                            participant_id=s.participant_id,
+                            trial_id=ev.trial_id,
+                            payload={"tick": ev.tick, "t": round(ev.t, 4), **ev.payload},
+                        )
                     break
                 except Exception as exc:
-                    if attempt == 59 or self._stop.wait(min(0.25 * 2 ** attempt, 2.0)):
-                        log.error("trial event not written: %s", exc, extra={"fields": {
-                            "trial_id": ev.trial_id, "kind": ev.kind}})
+                    if attempt == 59 or self._stop.wait(min(0.25 * 2**attempt, 2.0)):
+                        log.error(
+                            "trial event not written: %s",
+                            exc,
+                            extra={"fields": {"trial_id": ev.trial_id, "kind": ev.kind}},
+                        )
                         break
 
     def broadcast(self, message: dict[str, Any]) -> None:
@@ -379,29 +436,51 @@ class Live:
             hosts.claim(session, participant_id, self.host_name, self.settings.host_lease_s)
             trial_id = engine.start_trial(session, ctx, self.host_name).id
         options = plan.reset_options(spec)
-        cfg = RunnerConfig(trial_id=trial_id, time_limit_s=proto.trial.time_limit_s,
-                           countdown_s=proto.trial.countdown_s,
-                           tick_hz=self.settings.tick_hz,
-                           watchdog_s=self.settings.watchdog_s, time_scale=s.time_scale,
-                           show_goal=proto.show_nudge_target, reset_options=options,
-                           reconnect_grace_s=proto.trial.reconnect_grace_s,
-                           holds=tuple(sorted(s.holds - {"experimenter"})))
+        cfg = RunnerConfig(
+            trial_id=trial_id,
+            time_limit_s=proto.trial.time_limit_s,
+            countdown_s=proto.trial.countdown_s,
+            tick_hz=self.settings.tick_hz,
+            watchdog_s=self.settings.watchdog_s,
+            time_scale=s.time_scale,
+            show_goal=proto.show_nudge_target,
+            reset_options=options,
+            reconnect_grace_s=proto.trial.reconnect_grace_s,
+            holds=tuple(sorted(s.holds - {"experimenter"})),
+        )
         try:
-            s.host.start_trial(cfg, spec.assistance,
-                               params.model_dump() if params is not None else None)
+            s.host.start_trial(
+                cfg, spec.assistance, params.model_dump() if params is not None else None
+            )
         except Exception as exc:
             log.exception("assistance %s could not start", spec.assistance)
             # the attempt is recorded as interrupted (error); the next one starts afresh
-            self.outbox.submit(f"trial:{trial_id}:end", lambda: self._write_end(
-                {"trial_id": trial_id, "status": "interrupted", "end_reason": "error",
-                 "metrics": {}}, [], utcnow()), owner=self._codes[participant_id]).wait(
-                END_WAIT_S)
+            self.outbox.submit(
+                f"trial:{trial_id}:end",
+                lambda: self._write_end(
+                    {
+                        "trial_id": trial_id,
+                        "status": "interrupted",
+                        "end_reason": "error",
+                        "metrics": {},
+                    },
+                    [],
+                    utcnow(),
+                ),
+                owner=self._codes[participant_id],
+            ).wait(END_WAIT_S)
             raise TrialStartError(f"the assistance could not start ({exc})") from exc
         s.trial_id, s.paused_by_experimenter = trial_id, False
         self._sync_holds(s)  # a heartbeat may have changed them while the trial started
         s.grace_s = proto.trial.reconnect_grace_s
-        self.broadcast({"type": "trial", "participant_id": participant_id, "trial_id": trial_id,
-                        "status": "running"})
+        self.broadcast(
+            {
+                "type": "trial",
+                "participant_id": participant_id,
+                "trial_id": trial_id,
+                "status": "running",
+            }
+        )
         return trial_id
 
     def _on_end(self, s: LiveSession, summary: EndSummary) -> None:
@@ -412,17 +491,28 @@ class Live:
         trial_id, ended_at = summary["trial_id"], utcnow()
         try:
             held = self.outbox.submit(
-                f"trial:{trial_id}:end", lambda: self._record_end(summary, ended_at),
-                owner=self._codes.get(s.participant_id, str(s.participant_id)))
+                f"trial:{trial_id}:end",
+                lambda: self._record_end(summary, ended_at),
+                owner=self._codes.get(s.participant_id, str(s.participant_id)),
+            )
             written = held.wait(END_WAIT_S)
         finally:
             s.ending = False
-        log.info("trial ended", extra={"fields": {
-            **{k: summary[k] for k in ("trial_id", "status", "end_reason", "ticks")},
-            "late_ticks": summary["metrics"].get("late_ticks"),
-            "recorded": bool(written and held.result), "held": not written}})
-        msg = {"type": "trial_end", **{k: summary[k] for k in
-                                       ("trial_id", "status", "end_reason", "metrics")}}
+        log.info(
+            "trial ended",
+            extra={
+                "fields": {
+                    **{k: summary[k] for k in ("trial_id", "status", "end_reason", "ticks")},
+                    "late_ticks": summary["metrics"].get("late_ticks"),
+                    "recorded": bool(written and held.result),
+                    "held": not written,
+                }
+            },
+        )
+        msg = {
+            "type": "trial_end",
+            **{k: summary[k] for k in ("trial_id", "status", "end_reason", "metrics")},
+        }
         if s.notify:
             s.notify(msg)
         self.broadcast({**msg, "participant_id": s.participant_id})
@@ -436,19 +526,25 @@ class Live:
         except Exception as exc:
             if not decisions or db.unavailable(exc):
                 raise
-            log.exception("the PSN decisions of trial %s could not be stored",
-                          summary["trial_id"])
+            log.exception("the PSN decisions of trial %s could not be stored", summary["trial_id"])
             return self._write_end(summary, [], ended_at)
 
-    def _write_end(self, summary: EndSummary, decisions: list[dict[str, Any]],
-                   ended_at: dt.datetime) -> bool:
+    def _write_end(
+        self, summary: EndSummary, decisions: list[dict[str, Any]], ended_at: dt.datetime
+    ) -> bool:
         """The trial's end and its PSN decisions, in one transaction; repeating it changes
         nothing. The decisions are kept even when the row was ended elsewhere first: they are
         what the policy did, like the samples."""
         tid = summary["trial_id"]
         with db.session_scope(self.url) as session:
-            won = engine.finish_trial(session, tid, summary["status"], summary["end_reason"],
-                                      summary["metrics"], ended_at=ended_at)
+            won = engine.finish_trial(
+                session,
+                tid,
+                summary["status"],
+                summary["end_reason"],
+                summary["metrics"],
+                ended_at=ended_at,
+            )
             if decisions and not repo.has_psn_decisions(session, tid):
                 repo.add_psn_decisions(session, tid, decisions)
         return won
@@ -460,8 +556,12 @@ class Live:
         poses if it has one (`watch_view`)."""
         with s.lock:
             if s.notify is not None:
-                s.notify({"type": "taken_over",
-                          "message": "This study was opened in another tab or window."})
+                s.notify(
+                    {
+                        "type": "taken_over",
+                        "message": "This study was opened in another tab or window.",
+                    }
+                )
             s.connection += 1
             s.notify = notify
             s.disconnected_at = None
@@ -479,13 +579,26 @@ class Live:
             s.notify = None
             s.disconnected_at = time.monotonic()
             s.heartbeat_at = None
-            log.info("participant disconnected", extra={"fields": {
-                "participant_id": s.participant_id, "trial_id": s.trial_id,
-                "running": s.trial_host is not None}})
+            log.info(
+                "participant disconnected",
+                extra={
+                    "fields": {
+                        "participant_id": s.participant_id,
+                        "trial_id": s.trial_id,
+                        "running": s.trial_host is not None,
+                    }
+                },
+            )
             self._set_hold(s, "disconnected", True)  # freeze the trial while nobody drives
 
-    def page_state(self, s: LiveSession, connection: int, visible: bool,
-                   view: bool | None, responsive: bool = True) -> None:
+    def page_state(
+        self,
+        s: LiveSession,
+        connection: int,
+        visible: bool,
+        view: bool | None,
+        responsive: bool = True,
+    ) -> None:
         """A heartbeat of the page: its tab is visible and focused (`visible`), its view
         shows poses (`view`, None: it has none), its thread runs (`responsive`)."""
         with s.lock:
@@ -525,23 +638,44 @@ class Live:
 
     def _check(self, s: LiveSession, now: float, heartbeat_s: float, idle_s: float) -> None:
         r = s.trial_host
-        if s.heartbeat_at is not None and now - s.heartbeat_at > heartbeat_s \
-                and "unresponsive" not in s.holds:
+        if (
+            s.heartbeat_at is not None
+            and now - s.heartbeat_at > heartbeat_s
+            and "unresponsive" not in s.holds
+        ):
             with s.lock:
                 if s.heartbeat_at is not None:
-                    log.info("no heartbeat from the page: trial held", extra={"fields": {
-                        "participant_id": s.participant_id, "trial_id": s.trial_id,
-                        "silent_s": round(now - s.heartbeat_at, 2)}})
+                    log.info(
+                        "no heartbeat from the page: trial held",
+                        extra={
+                            "fields": {
+                                "participant_id": s.participant_id,
+                                "trial_id": s.trial_id,
+                                "silent_s": round(now - s.heartbeat_at, 2),
+                            }
+                        },
+                    )
                     self._set_hold(s, "unresponsive", True)
-        if r is not None and s.disconnected_at is not None \
-                and now - s.disconnected_at > s.grace_s:
-            log.warning("participant away past the grace: trial interrupted",
-                        extra={"fields": {"participant_id": s.participant_id,
-                                          "trial_id": s.trial_id, "grace_s": s.grace_s}})
+        if r is not None and s.disconnected_at is not None and now - s.disconnected_at > s.grace_s:
+            log.warning(
+                "participant away past the grace: trial interrupted",
+                extra={
+                    "fields": {
+                        "participant_id": s.participant_id,
+                        "trial_id": s.trial_id,
+                        "grace_s": s.grace_s,
+                    }
+                },
+            )
             r.stop("disconnected")
             s.disconnected_at = None
-        if r is None and s.host is not None and idle_s > 0 and now - s.idle_since > idle_s \
-                and not (s.starting or s.warming or s.ending):
+        if (
+            r is None
+            and s.host is not None
+            and idle_s > 0
+            and now - s.idle_since > idle_s
+            and not (s.starting or s.warming or s.ending)
+        ):
             self._release_soon(s, "idle")
 
     def _live_trial(self, participant_id: int) -> LiveSession | None:

@@ -20,18 +20,21 @@ def task_completed(task: Any, outcome: dict[str, Any]) -> bool:
 def trial_metrics(task: Any, result: TrialResult) -> dict[str, Any]:
     """Metrics of a racing or parking trial; `task` is the simulation's task object."""
     a = result.arrays
-    out: dict[str, Any] = {"collisions": m.collisions(a["collision"]), "ticks": result.ticks,
-                           "sim_time_s": round(result.sim_time_s, 4),
-                           "task_completed": task_completed(task, result.outcome)}
+    out: dict[str, Any] = {
+        "collisions": m.collisions(a["collision"]),
+        "ticks": result.ticks,
+        "sim_time_s": round(result.sim_time_s, 4),
+        "task_completed": task_completed(task, result.outcome),
+    }
     if len(a["t"]) < 3:
         return out
     out["jerk"] = m.control_jerk(a["t"], a["steer"], a["throttle"], a["brake"])
     if task.name == "racing":
         out["lap_time_s"] = m.lap_time(a["t"], a["x"], a["y"], task)
-        out["dtw"], out["dtw_expert"] = m.dtw_to_experts(a["x"], a["y"],
-                                                         task.expert_trajectories)
+        out["dtw"], out["dtw_expert"] = m.dtw_to_experts(a["x"], a["y"], task.expert_trajectories)
     else:
-        out["parking_time_s"] = m.parking_time(a["t"], a["x"], a["y"], a["yaw"], a["vx"],
-                                               a["vy"], task)
+        out["parking_time_s"] = m.parking_time(
+            a["t"], a["x"], a["y"], a["yaw"], a["vx"], a["vy"], task
+        )
         out["success"] = out["parking_time_s"] is not None
     return out

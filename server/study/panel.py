@@ -25,23 +25,31 @@ _create_lock = threading.Lock()
 
 
 def _clash(session: Session, study_id: int, pid: str, but: int | None = None) -> int | None:
-    stmt = select(Participant.id).where(Participant.study_id == study_id,
-                                        Participant.panel_pid == pid)
+    stmt = select(Participant.id).where(
+        Participant.study_id == study_id, Participant.panel_pid == pid
+    )
     if but is not None:
         stmt = stmt.where(Participant.id != but)
     return session.scalar(stmt)
 
 
-def _keep(session: Session, p: Participant, rec: Recruitment, ids: dict[str, str],
-          pid: str, how: str) -> None:
+def _keep(
+    session: Session, p: Participant, rec: Recruitment, ids: dict[str, str], pid: str, how: str
+) -> None:
     p.panel, p.panel_pid, p.panel_params = rec.panel, pid, ids
-    repo.log_event(session, "system", "participant.panel_ids", study_id=p.study_id,
-                   participant_id=p.id, payload={"panel": rec.panel, "via": how,
-                                                 "params": sorted(ids)})
+    repo.log_event(
+        session,
+        "system",
+        "participant.panel_ids",
+        study_id=p.study_id,
+        participant_id=p.id,
+        payload={"panel": rec.panel, "via": how, "params": sorted(ids)},
+    )
 
 
-def take_link_ids(session: Session, p: Participant, path: str,
-                  query: Sequence[tuple[str, str]]) -> str | None:
+def take_link_ids(
+    session: Session, p: Participant, path: str, query: Sequence[tuple[str, str]]
+) -> str | None:
     """A per-participant link opened with the panel's parameters: keep them (the first
     link's win; later ones are not stored again) and return the address without them, for a
     redirect (so they stay out of the page's address and history). None: nothing to do.
@@ -53,8 +61,9 @@ def take_link_ids(session: Session, p: Participant, path: str,
     if not p.panel_params:
         pid = rec.require_id(ids)
         if _clash(session, p.study_id, pid, but=p.id) is not None:
-            raise RecruitmentError(f"this {rec.id_param} is already taking part with another "
-                                   "link: please use that one")
+            raise RecruitmentError(
+                f"this {rec.id_param} is already taking part with another link: please use that one"
+            )
         _keep(session, p, rec, ids, pid, "participant_link")
     return path + page_query(rec, query)
 

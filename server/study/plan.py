@@ -42,11 +42,16 @@ def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialS
         if phase.start == "candidates":
             # distinct candidate cells in random order, so that a calibration study's
             # participants together cover the whole approach region
-            cells = [int(c) for c in rng.choice(N_CANDIDATES, size=len(modes),
-                                                replace=len(modes) > N_CANDIDATES)]
+            cells = [
+                int(c)
+                for c in rng.choice(
+                    N_CANDIDATES, size=len(modes), replace=len(modes) > N_CANDIDATES
+                )
+            ]
         for k, mode in enumerate(modes):
-            specs.append(TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start,
-                                   cells[k]))
+            specs.append(
+                TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start, cells[k])
+            )
     return specs
 
 

@@ -128,8 +128,10 @@ class WithdrawalSettings(_Strict):
     """What a participant's withdrawal does to their data (server/study/withdrawal.py)."""
 
     data: Literal["keep", "delete"] = "keep"  # delete: trials, samples and answers go
-    message: str = ("You have withdrawn from the study. Thank you for the time you gave it; "
-                    "you do not need to do anything else.")
+    message: str = (
+        "You have withdrawn from the study. Thank you for the time you gave it; "
+        "you do not need to do anything else."
+    )
 
 
 class Texts(_Strict):
@@ -189,11 +191,14 @@ class Protocol(_Strict):
             if p.name == "calibration" and p.mix is None:
                 raise ValueError("a calibration phase needs a mix of assistance modes")
             if p.start not in TASK_STARTS[self.task]:
-                raise ValueError(f"phases.{i}.start: {p.start!r} is not a start of the "
-                                 f"{self.task} task (allowed: {', '.join(TASK_STARTS[self.task])})")
+                raise ValueError(
+                    f"phases.{i}.start: {p.start!r} is not a start of the "
+                    f"{self.task} task (allowed: {', '.join(TASK_STARTS[self.task])})"
+                )
         if self.task == "parking" and self.trial.laps != 1:
-            raise ValueError("trial.laps: a parking trial is one attempt, it has no laps; "
-                             "leave trial.laps at 1")
+            raise ValueError(
+                "trial.laps: a parking trial is one attempt, it has no laps; leave trial.laps at 1"
+            )
         return self
 
     def n_trials(self) -> int:

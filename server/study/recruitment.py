@@ -42,8 +42,10 @@ PARAM_NAME = r"^[A-Za-z][A-Za-z0-9_]{0,39}$"
 MAX_VALUE = 128
 # Codes the platform makes, usable in a URL template besides the kept parameters: the
 # participant's completion code, and the system check's screen-out code (client_record.py).
-EXTRA_PLACEHOLDERS = {"completion_url": ("completion_code",),
-                      "screen_out_url": ("screen_out_code",)}
+EXTRA_PLACEHOLDERS = {
+    "completion_url": ("completion_code",),
+    "screen_out_url": ("screen_out_code",),
+}
 VALUE = re.compile(r"^[A-Za-z0-9._~-]+$")
 
 
@@ -72,8 +74,12 @@ class Recruitment(BaseModel):
 
     panel: Panel
     # the link's query parameters to keep; default: the panel's (PANEL_PARAMS)
-    params: Annotated[list[Annotated[str, Field(pattern=PARAM_NAME)]],
-                      Field(min_length=1, max_length=10)] | None = None
+    params: (
+        Annotated[
+            list[Annotated[str, Field(pattern=PARAM_NAME)]], Field(min_length=1, max_length=10)
+        ]
+        | None
+    ) = None
     # which kept parameter identifies the participant; default: the first of `params`
     id_param: str | None = None
     completion_url: str | None = None
@@ -93,8 +99,9 @@ class Recruitment(BaseModel):
         if self.id_param is None:
             self.id_param = self.params[0]
         elif self.id_param not in self.params:
-            raise ValueError(f"id_param {self.id_param!r} is not one of params "
-                             f"({', '.join(self.params)})")
+            raise ValueError(
+                f"id_param {self.id_param!r} is not one of params ({', '.join(self.params)})"
+            )
         for name in ("completion_url", "screen_out_url", "return_url"):
             template = getattr(self, name)
             if template is None:
@@ -106,8 +113,11 @@ class Recruitment(BaseModel):
                 raise ValueError(f"{name}: {exc}") from None
             for f in fields:
                 if f not in allowed:
-                    raise ValueError(f"{name}: unknown placeholder {{{f}}} (allowed: "
-                                     + ", ".join(f"{{{a}}}" for a in allowed) + ")")
+                    raise ValueError(
+                        f"{name}: unknown placeholder {{{f}}} (allowed: "
+                        + ", ".join(f"{{{a}}}" for a in allowed)
+                        + ")"
+                    )
             _check_url(name, template)
         return self
 
@@ -137,14 +147,17 @@ class Recruitment(BaseModel):
     def require_id(self, ids: Mapping[str, str]) -> str:
         pid = ids.get(self.id_param or "")
         if not pid:
-            raise RecruitmentError(f"the link has no {self.id_param}: please open the study "
-                                   f"from {self.panel_name} again")
+            raise RecruitmentError(
+                f"the link has no {self.id_param}: please open the study "
+                f"from {self.panel_name} again"
+            )
         if self.panel == "mturk" and ids.get("assignmentId") == MTURK_PREVIEW:
             raise RecruitmentError("this is a preview of the HIT: accept it to begin")
         return pid
 
-    def render(self, template: str | None, ids: Mapping[str, str] | None,
-               **codes: str | None) -> str | None:
+    def render(
+        self, template: str | None, ids: Mapping[str, str] | None, **codes: str | None
+    ) -> str | None:
         """A URL template filled in, or None when it needs a value this participant lacks
         (e.g. they came by a per-participant link without the panel's parameters)."""
         if template is None or not ids:
@@ -181,15 +194,19 @@ def final_urls(recruitment: Recruitment | None, p: Any) -> dict[str, Any]:
     ids = panel_ids(p)
     if recruitment is None or not ids:
         return {}
-    out: dict[str, Any] = {"panel": recruitment.panel_name,
-                           "redirect_after_s": recruitment.redirect_after_s}
+    out: dict[str, Any] = {
+        "panel": recruitment.panel_name,
+        "redirect_after_s": recruitment.redirect_after_s,
+    }
     if p.status == "withdrawn":
         out["return_url"] = recruitment.render(recruitment.return_url, ids)
     elif p.excluded or p.status == "excluded":  # screened out (system check) or excluded
         check = getattr(p, "system_check", None) or {}
-        out["redirect_url"] = recruitment.render(recruitment.screen_out_url, ids,
-                                                 screen_out_code=check.get("screen_out_code"))
+        out["redirect_url"] = recruitment.render(
+            recruitment.screen_out_url, ids, screen_out_code=check.get("screen_out_code")
+        )
     elif p.status == "completed" and p.completion_code:
-        out["redirect_url"] = recruitment.render(recruitment.completion_url, ids,
-                                                 completion_code=p.completion_code)
+        out["redirect_url"] = recruitment.render(
+            recruitment.completion_url, ids, completion_code=p.completion_code
+        )
     return out

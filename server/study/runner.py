@@ -25,6 +25,7 @@ import numpy as np
 
 from server.sim import vehicle
 from server.sim.vehicle import STEER, VX, VY, YAW, YAW_RATE, X, Y
+from server.storage.models import SampleRow
 
 log = logging.getLogger(__name__)
 
@@ -36,12 +37,19 @@ SWITCH_INTERVAL_S = 0.0005  # the interpreter's thread switch interval while tri
 
 
 class Scene(Protocol):
-    def update(self, state: np.ndarray, goal: Any = None, *, seq: int | None = None,
-               tick: int | None = None, dt: float = 1 / 60) -> None: ...
+    def update(
+        self,
+        state: np.ndarray,
+        goal: Any = None,
+        *,
+        seq: int | None = None,
+        tick: int | None = None,
+        dt: float = 1 / 60,
+    ) -> None: ...
 
 
 class SampleSink(Protocol):
-    def add(self, row: tuple) -> None: ...
+    def add(self, row: SampleRow) -> None: ...
 
     @property
     def overflowed(self) -> bool: ...
@@ -161,8 +169,10 @@ def lock_memory() -> bool:
             if libc.mlockall(_MCL_ALL_ON_FAULT) == 0:
                 _memory_locked = True
             else:
-                log.info("memory not locked (mlockall: %s): ticks may wait for page faults",
-                         os.strerror(ctypes.get_errno()))
+                log.info(
+                    "memory not locked (mlockall: %s): ticks may wait for page faults",
+                    os.strerror(ctypes.get_errno()),
+                )
         except (OSError, AttributeError):
             log.info("memory not locked: no mlockall on this platform")
     return _memory_locked
@@ -194,20 +204,29 @@ class TrialRunner:
     last one clears, it counts down `countdown_s` with the car frozen, then ticks on from the
     same state: a resume is never a jump in time or speed."""
 
-    def __init__(self, sim: Any, policy: Any, cfg: RunnerConfig, sink: SampleSink,
-                 on_end: Callable[[TrialResult], None], scene: Scene | None = None,
-                 on_event: Callable[[RunnerEvent], None] | None = None) -> None:
+    def __init__(
+        self,
+        sim: Any,
+        policy: Any,
+        cfg: RunnerConfig,
+        sink: SampleSink,
+        on_end: Callable[[TrialResult], None],
+        scene: Scene | None = None,
+        on_event: Callable[[RunnerEvent], None] | None = None,
+    ) -> None:
         self.sim, self.policy, self.cfg, self.sink, self.scene = sim, policy, cfg, sink, scene
         self.on_end = on_end
         self.on_event = on_event or (lambda event: None)
         self.control = Control(received=time.monotonic())
-        self.status = LiveStatus(phase="paused" if cfg.holds else "countdown",
-                                 countdown=cfg.countdown_s, holds=tuple(sorted(cfg.holds)))
+        self.status = LiveStatus(
+            phase="paused" if cfg.holds else "countdown",
+            countdown=cfg.countdown_s,
+            holds=tuple(sorted(cfg.holds)),
+        )
         self._holds: set[str] = set(cfg.holds)
         self._holds_lock = threading.Lock()
         self._stop_reason: str | None = None
-        self._thread = threading.Thread(target=self._run, name=f"trial-{cfg.trial_id}",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"trial-{cfg.trial_id}", daemon=True)
         self.late_ticks = 0
         self.max_lateness = 0.0
         self.watchdog_trips = 0
@@ -309,8 +328,13 @@ class TrialRunner:
                 info = self.sim.step(decision.applied)
                 self._record(info, raw, decision)
                 if self.scene is not None:
-                    self.scene.update(info.state, decision.goal if cfg.show_goal else None,
-                                      seq=seq, tick=info.tick, dt=dt)
+                    self.scene.update(
+                        info.state,
+                        decision.goal if cfg.show_goal else None,
+                        seq=seq,
+                        tick=info.tick,
+                        dt=dt,
+                    )
                 self._publish_status(info, decision, raw, "driving", tripped, seq)
                 # The task's own clock or the runner's, whichever ends first, is a time limit.
                 if info.outcome.get("timed_out") or info.t >= cfg.time_limit_s:
@@ -352,8 +376,12 @@ class TrialRunner:
                 self._event("countdown", info, seconds=self.cfg.countdown_s)
             if self._countdown(info, period):
                 if reasons:
-                    self._event("resumed", info, reasons=sorted(reasons),
-                                paused_s=round(time.monotonic() - paused_at, 3))
+                    self._event(
+                        "resumed",
+                        info,
+                        reasons=sorted(reasons),
+                        paused_s=round(time.monotonic() - paused_at, 3),
+                    )
                 return
 
     def _countdown(self, info: Any, period: float) -> bool:
@@ -370,37 +398,82 @@ class TrialRunner:
         """Status and scene of the frozen car (countdown or paused)."""
         s = info.state
         self.status = LiveStatus(
-            tick=int(info.tick), t=float(info.t), phase=phase, countdown=countdown,
-            speed=float(math.hypot(s[VX], s[VY])), x=float(s[X]), y=float(s[Y]),
-            yaw=float(s[YAW]), collisions=int(info.collisions), seq=self.control.seq,
-            outcome=dict(info.outcome), beam=self._beam, holds=holds)
+            tick=int(info.tick),
+            t=float(info.t),
+            phase=phase,
+            countdown=countdown,
+            speed=float(math.hypot(s[VX], s[VY])),
+            x=float(s[X]),
+            y=float(s[Y]),
+            yaw=float(s[YAW]),
+            collisions=int(info.collisions),
+            seq=self.control.seq,
+            outcome=dict(info.outcome),
+            beam=self._beam,
+            holds=holds,
+        )
         if self.scene is not None:
             self.scene.update(s, None, seq=self.control.seq, tick=int(info.tick))
 
     def _event(self, kind: str, info: Any, **payload: Any) -> None:
         try:
-            self.on_event(RunnerEvent(self.cfg.trial_id, kind, int(info.tick), float(info.t),
-                                      payload))
+            self.on_event(
+                RunnerEvent(self.cfg.trial_id, kind, int(info.tick), float(info.t), payload)
+            )
         except Exception:  # a lost event must not stop the trial
             log.exception("trial %s: event %s not delivered", self.cfg.trial_id, kind)
 
     def _record(self, info: Any, raw: np.ndarray, d: Any) -> None:
         s = info.state
-        paper = vehicle.paper_state(s)  # x, y, z, yaw, pitch, roll, vx, vy, vz, yaw_rate
+        # the paper's 10-vector as Python floats (tolist: one list, no numpy scalars)
+        x, y, z, yaw, pitch, roll, vx, vy, vz, yaw_rate = vehicle.paper_state(s).tolist()
         a = d.applied
         goal = d.goal
         phi = d.phi_zpd
-        self.sink.add((
-            self.cfg.trial_id, int(info.tick), float(info.t),
-            *(float(v) for v in paper),
-            float(raw[0]), float(raw[1]), float(raw[2]), float(a[0]), float(a[1]), float(a[2]),
-            float(d.alpha), None if phi is None else float(phi), bool(info.collision),
-            None if d.candidate is None else int(d.candidate),
-            None if goal is None else float(goal[0]), None if goal is None else float(goal[1]),
-        ))
+        self.sink.add(
+            SampleRow(
+                trial_id=self.cfg.trial_id,
+                tick=int(info.tick),
+                t=float(info.t),
+                x=x,
+                y=y,
+                z=z,
+                yaw=yaw,
+                pitch=pitch,
+                roll=roll,
+                vx=vx,
+                vy=vy,
+                vz=vz,
+                yaw_rate=yaw_rate,
+                steer_raw=float(raw[0]),
+                throttle_raw=float(raw[1]),
+                brake_raw=float(raw[2]),
+                steer=float(a[0]),
+                throttle=float(a[1]),
+                brake=float(a[2]),
+                alpha=float(d.alpha),
+                phi_zpd=None if phi is None else float(phi),
+                collision=bool(info.collision),
+                candidate=None if d.candidate is None else int(d.candidate),
+                goal_x=None if goal is None else float(goal[0]),
+                goal_y=None if goal is None else float(goal[1]),
+            )
+        )
         if self._n < len(self._rec):
-            self._rec[self._n] = (info.t, s[X], s[Y], s[YAW], s[VX], s[VY], s[YAW_RATE],
-                                  s[STEER], a[0], a[1], a[2], float(info.collision))
+            self._rec[self._n] = (
+                info.t,
+                s[X],
+                s[Y],
+                s[YAW],
+                s[VX],
+                s[VY],
+                s[YAW_RATE],
+                s[STEER],
+                a[0],
+                a[1],
+                a[2],
+                float(info.collision),
+            )
             self._n += 1
         beam = getattr(d, "beam", None)  # only on the tick of a new PSN beam search
         if beam is not None:
@@ -410,31 +483,66 @@ class TrialRunner:
             else:
                 self.decisions_dropped += 1
 
-    def _publish_status(self, info: Any, d: Any, raw: np.ndarray, phase: str, tripped: bool,
-                        seq: int = -1) -> None:
+    def _publish_status(
+        self, info: Any, d: Any, raw: np.ndarray, phase: str, tripped: bool, seq: int = -1
+    ) -> None:
         s = info.state
         self.status = LiveStatus(
-            tick=int(info.tick), t=float(info.t), phase=phase,
-            speed=float(math.hypot(s[VX], s[VY])), x=float(s[X]), y=float(s[Y]),
-            yaw=float(s[YAW]), collisions=int(info.collisions),
+            tick=int(info.tick),
+            t=float(info.t),
+            phase=phase,
+            speed=float(math.hypot(s[VX], s[VY])),
+            x=float(s[X]),
+            y=float(s[Y]),
+            yaw=float(s[YAW]),
+            collisions=int(info.collisions),
             raw=(float(raw[0]), float(raw[1]), float(raw[2])),
             applied=tuple(float(v) for v in d.applied) if d else (0.0, 0.0, 0.0),
             alpha=float(d.alpha) if d else 0.0,
             phi_zpd=None if d is None or d.phi_zpd is None else float(d.phi_zpd),
             goal=None if d is None or d.goal is None else (float(d.goal[0]), float(d.goal[1])),
-            seq=seq, outcome=dict(info.outcome), watchdog=tripped, beam=self._beam)
+            seq=seq,
+            outcome=dict(info.outcome),
+            watchdog=tripped,
+            beam=self._beam,
+        )
 
     def _result(self, info: Any, status: str, end_reason: str) -> TrialResult:
         r = self._rec[: self._n]
-        names = ("t", "x", "y", "yaw", "vx", "vy", "yaw_rate", "steer_state", "steer",
-                 "throttle", "brake", "collision")
+        names = (
+            "t",
+            "x",
+            "y",
+            "yaw",
+            "vx",
+            "vy",
+            "yaw_rate",
+            "steer_state",
+            "steer",
+            "throttle",
+            "brake",
+            "collision",
+        )
         arrays = {k: r[:, i].copy() for i, k in enumerate(names)}
         if self.decisions_dropped:
-            log.warning("trial %s: %d PSN decisions beyond the first %d were not kept",
-                        self.cfg.trial_id, self.decisions_dropped, MAX_DECISIONS)
-        return TrialResult(self.cfg.trial_id, status, end_reason, int(info.tick), float(info.t),
-                           dict(info.outcome), arrays, self.late_ticks,
-                           self.max_lateness * 1000.0, list(self._decisions))
+            log.warning(
+                "trial %s: %d PSN decisions beyond the first %d were not kept",
+                self.cfg.trial_id,
+                self.decisions_dropped,
+                MAX_DECISIONS,
+            )
+        return TrialResult(
+            self.cfg.trial_id,
+            status,
+            end_reason,
+            int(info.tick),
+            float(info.t),
+            dict(info.outcome),
+            arrays,
+            self.late_ticks,
+            self.max_lateness * 1000.0,
+            list(self._decisions),
+        )
 
 
 def _json_safe(v: Any) -> Any:

@@ -50,20 +50,36 @@ def withdraw(live: Live, code: str, reason: str = "") -> dict[str, Any]:
             return {"participant_id": pid, "already": True}
         ctx = engine.context(session, p)
         rule = ctx.protocol.withdrawal.data
-        running = session.scalar(select(Trial.id).where(
-            Trial.participant_id == pid, Trial.status == "running").order_by(Trial.id.desc()))
+        running = session.scalar(
+            select(Trial.id)
+            .where(Trial.participant_id == pid, Trial.status == "running")
+            .order_by(Trial.id.desc())
+        )
         step = ctx.step
         p.status, p.withdrawn_at = "withdrawn", utcnow()
-        repo.log_event(session, engine.actor(p), "participant.withdrawn", study_id=study_id,
-                       participant_id=pid, trial_id=running,
-                       payload={"step": step, "data": rule, "reason": reason[:500]})
+        repo.log_event(
+            session,
+            engine.actor(p),
+            "participant.withdrawn",
+            study_id=study_id,
+            participant_id=pid,
+            trial_id=running,
+            payload={"step": step, "data": rule, "reason": reason[:500]},
+        )
     trial_id = _end_running(live, pid, running)
     deleted = _delete_data(pid) if rule == "delete" else None
-    log.info("participant withdrew", extra={"fields": {
-        "participant_id": pid, "data": rule, "trial_id": trial_id}})
+    log.info(
+        "participant withdrew",
+        extra={"fields": {"participant_id": pid, "data": rule, "trial_id": trial_id}},
+    )
     live.broadcast({"type": "participant", "participant_id": pid, "status": "withdrawn"})
-    return {"participant_id": pid, "already": False, "data": rule, "trial_id": trial_id,
-            "deleted": deleted}
+    return {
+        "participant_id": pid,
+        "already": False,
+        "data": rule,
+        "trial_id": trial_id,
+        "deleted": deleted,
+    }
 
 
 def _end_running(live: Live, pid: int, running: int | None) -> int | None:
@@ -85,8 +101,9 @@ def _end_running(live: Live, pid: int, running: int | None) -> int | None:
         time.sleep(0.05)
     with db.session_scope() as session:
         if session.scalar(select(Trial.status).where(Trial.id == running)) == "running":
-            engine.finish_trial(session, running, "interrupted", "withdrawn", {},
-                                actor_name=f"participant:{pid}")
+            engine.finish_trial(
+                session, running, "interrupted", "withdrawn", {}, actor_name=f"participant:{pid}"
+            )
     return running
 
 
@@ -97,30 +114,57 @@ def _delete_data(pid: int) -> dict[str, int]:
         tids = list(session.scalars(select(Trial.id).where(Trial.participant_id == pid)))
         counts = {"trials": len(tids), "samples": 0, "decisions": 0}
         if tids:
-            counts["samples"] = session.scalar(select(func.count()).select_from(Sample).where(
-                Sample.trial_id.in_(tids))) or 0
-            counts["decisions"] = session.scalar(select(func.count()).select_from(
-                PsnDecision).where(PsnDecision.trial_id.in_(tids))) or 0
+            counts["samples"] = (
+                session.scalar(
+                    select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))
+                )
+                or 0
+            )
+            counts["decisions"] = (
+                session.scalar(
+                    select(func.count())
+                    .select_from(PsnDecision)
+                    .where(PsnDecision.trial_id.in_(tids))
+                )
+                or 0
+            )
             session.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
             session.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
-        counts["answers"] = session.execute(delete(QuestionnaireResponse).where(
-            QuestionnaireResponse.participant_id == pid)).rowcount
-        for ev in session.scalars(select(Event).where(Event.participant_id == pid,
-                                                      Event.trial_id.is_not(None))):
+        counts["answers"] = session.execute(
+            delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid)
+        ).rowcount
+        for ev in session.scalars(
+            select(Event).where(Event.participant_id == pid, Event.trial_id.is_not(None))
+        ):
             if isinstance(ev.payload, dict) and "metrics" in ev.payload:
                 ev.payload = {k: v for k, v in ev.payload.items() if k != "metrics"}
-        session.execute(update(Event).where(Event.participant_id == pid)
-                        .values(trial_id=None))
+        session.execute(update(Event).where(Event.participant_id == pid).values(trial_id=None))
         session.execute(delete(Trial).where(Trial.participant_id == pid))
         p = session.get(Participant, pid)
-        repo.log_event(session, engine.actor(p), "participant.withdrawal_data_deleted",
-                       study_id=p.study_id, participant_id=pid, payload=counts)
+        repo.log_event(
+            session,
+            engine.actor(p),
+            "participant.withdrawal_data_deleted",
+            study_id=p.study_id,
+            participant_id=pid,
+            payload=counts,
+        )
     return counts
 
 
 def final_view(p: Participant, message: str, urls: dict[str, Any]) -> dict[str, Any]:
     """The participant page's state after a withdrawal: the final message only."""
-    return {"step": "withdrawn", "step_index": p.current_step, "n_steps": p.current_step + 1,
-            "status": "withdrawn", "withdrawn": True, "text": message, "study": p.study.name,
-            "task": p.study.task, "excluded": p.excluded, "view_url": None,
-            "paused_by_experimenter": False, **urls}
+    return {
+        "step": "withdrawn",
+        "step_index": p.current_step,
+        "n_steps": p.current_step + 1,
+        "status": "withdrawn",
+        "withdrawn": True,
+        "text": message,
+        "study": p.study.name,
+        "task": p.study.task,
+        "excluded": p.excluded,
+        "view_url": None,
+        "paused_by_experimenter": False,
+        **urls,
+    }

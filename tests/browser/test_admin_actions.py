@@ -37,8 +37,9 @@ def count(url: str, sql: str) -> int:
         return int(c.execute(sa.text(sql)).scalar())
 
 
-def test_double_clicks_new_accounts_and_driving_now(browser: Browser, live_server: LiveServer,
-                                                    tmp_path: Path) -> None:
+def test_double_clicks_new_accounts_and_driving_now(
+    browser: Browser, live_server: LiveServer, tmp_path: Path
+) -> None:
     url = live_server.db_url
     db.upgrade(url)
     with db.session_scope(url) as s:
@@ -65,8 +66,10 @@ def test_double_clicks_new_accounts_and_driving_now(browser: Browser, live_serve
     expect(page.locator("#participants tbody tr")).to_have_count(3, timeout=T)
     page.wait_for_timeout(1500)  # a second batch would have arrived by now
     assert count(url, "select count(*) from participants") == 3
-    page.evaluate("() => { const b = document.querySelector('#links-form button');"
-                  " b.click(); b.click(); b.click(); }")
+    page.evaluate(
+        "() => { const b = document.querySelector('#links-form button');"
+        " b.click(); b.click(); b.click(); }"
+    )
     expect(page.locator("#participants tbody tr")).to_have_count(6, timeout=T)
     page.wait_for_timeout(1500)
     assert count(url, "select count(*) from participants") == 6
@@ -79,8 +82,10 @@ def test_double_clicks_new_accounts_and_driving_now(browser: Browser, live_serve
     sp = Scripted(base, code)
     sp.to_first_trial()
     seen = page.locator(f"#p-{pid} td.seen")
-    driver = threading.Thread(target=lambda: asyncio.run(
-        sp.drive(60, throttle=0.5, until_end=True, start=False)), daemon=True)
+    driver = threading.Thread(
+        target=lambda: asyncio.run(sp.drive(60, throttle=0.5, until_end=True, start=False)),
+        daemon=True,
+    )
     driver.start()
     sp.start_trial()
     expect(seen).to_have_text("driving now", timeout=T)
@@ -101,7 +106,9 @@ def test_double_clicks_new_accounts_and_driving_now(browser: Browser, live_serve
     expect(page.locator("#accounts tbody tr")).to_have_count(2)
     assert count(url, "select count(*) from experimenters where username = 'newbie'") == 1
     page.locator("#accounts tbody tr", has_text="newbie").get_by_role(
-        "button", name="Deactivate").click()
-    expect(page.locator("#accounts tbody tr", has_text="newbie")).to_contain_text("Activate",
-                                                                                  timeout=T)
+        "button", name="Deactivate"
+    ).click()
+    expect(page.locator("#accounts tbody tr", has_text="newbie")).to_contain_text(
+        "Activate", timeout=T
+    )
     assert not errors, errors

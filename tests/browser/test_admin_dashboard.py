@@ -45,9 +45,12 @@ def shot(page: Page, artifacts: Path, name: str) -> None:
 
 def drive_in_background(sp: Scripted) -> threading.Thread:
     """The participant holds the control socket and steers a little until the trial ends."""
-    th = threading.Thread(target=lambda: asyncio.run(
-        sp.drive(180, steer=0.15, throttle=0.8, until_end=True, start=False)),
-        daemon=True)
+    th = threading.Thread(
+        target=lambda: asyncio.run(
+            sp.drive(180, steer=0.15, throttle=0.8, until_end=True, start=False)
+        ),
+        daemon=True,
+    )
     th.start()
     return th
 
@@ -57,8 +60,9 @@ def intervene(page: Page, button: str, reason: str) -> None:
     page.locator(button).click()
 
 
-def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, artifacts: Path,
-                                   tmp_path: Path) -> None:
+def test_experimenter_runs_a_study(
+    browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path
+) -> None:
     url = live_server.db_url
     db.upgrade(url)
     with db.session_scope(url) as s:
@@ -99,8 +103,9 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
     page.get_by_label("Protocol file (YAML)").set_input_files(str(tmp_path / "study.yaml"))
     page.get_by_role("button", name="Create study").click()
     expect(page.get_by_role("heading", level=1)).to_contain_text("Dashboard test")
-    expect(page.locator("#protocol-yaml")).to_contain_text("time_limit_s: 120",
-                                                           use_inner_text=False)
+    expect(page.locator("#protocol-yaml")).to_contain_text(
+        "time_limit_s: 120", use_inner_text=False
+    )
     study_url = page.url
 
     # -- links: generate two, download them as CSV ----------------------------------------------
@@ -156,8 +161,9 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
 
     # The redo: attempt 2 of the same trial, sped up (a bot may run faster than real time).
     with sa.create_engine(url).begin() as c:
-        c.execute(sa.text("update participants set is_bot = :t where id = :i"),
-                  {"t": True, "i": pid})
+        c.execute(
+            sa.text("update participants set is_bot = :t where id = :i"), {"t": True, "i": pid}
+        )
     driver = drive_in_background(sp)
     sp.http.post(f"/api/p/{code}/trial", json={"time_scale": 50}).raise_for_status()
     driver.join(120)
@@ -191,8 +197,12 @@ def test_experimenter_runs_a_study(browser: Browser, live_server: LiveServer, ar
         page.locator("#export-parquet").click()
     with zipfile.ZipFile(dl.value.path()) as z:
         names = set(z.namelist())
-        assert {"manifest.json", "samples.parquet", "trials.parquet",
-                "participants_wide.parquet"} <= names
+        assert {
+            "manifest.json",
+            "samples.parquet",
+            "trials.parquet",
+            "participants_wide.parquet",
+        } <= names
         trials = pd.read_parquet(io.BytesIO(z.read("trials.parquet")))
         samples = pd.read_parquet(io.BytesIO(z.read("samples.parquet")))
     mine = trials[trials["participant_id"] == pid].sort_values("attempt")

@@ -43,21 +43,25 @@ def shot(page: Page, artifacts: Path, name: str) -> None:
     page.screenshot(path=str(artifacts / f"gamepad-{name}.png"), full_page=True)
 
 
-def set_pad(page: Page, axes: list[float | None] | None = None,
-            buttons: dict[int, float] | None = None) -> None:
+def set_pad(
+    page: Page, axes: list[float | None] | None = None, buttons: dict[int, float] | None = None
+) -> None:
     page.evaluate("([a, b]) => window.__setPad(a, b)", [axes, buttons or {}])
 
 
 def sent_control(page: Page, steer: float, throttle: float, brake: float) -> None:
     """Wait until the page sends this control and the server applies it (status seq)."""
-    js = (f"(() => {{ const s = window.psn.sent.find((c) => c[2] === {steer} && "
-          f"c[3] === {throttle} && c[4] === {brake}); return !!s && !!window.psn.status && "
-          "window.psn.status.seq >= s[0]; })()")
+    js = (
+        f"(() => {{ const s = window.psn.sent.find((c) => c[2] === {steer} && "
+        f"c[3] === {throttle} && c[4] === {brake}); return !!s && !!window.psn.status && "
+        "window.psn.status.seq >= s[0]; })()"
+    )
     wait_until(page, js, timeout=20_000)
 
 
 def test_wheel_is_calibrated_and_drives_and_client_conditions_are_recorded(
-        browser: Browser, live_server: LiveServer, artifacts: Path) -> None:
+    browser: Browser, live_server: LiveServer, artifacts: Path
+) -> None:
     code = live_server.create_study(PROTOCOL, 1)[0]
     live_server.start()
     page = browser.new_page(viewport={"width": 1000, "height": 700})
@@ -73,8 +77,12 @@ def test_wheel_is_calibrated_and_drives_and_client_conditions_are_recorded(
     # uncalibrated: the standard gamepad mapping (stick x, triggers)
     expect(page.locator("#device-name")).to_have_text("gamepad: PSN test wheel (stub)")
     expect(page.locator("#calibration")).to_be_visible()
-    for axes, buttons, item in (([-1.0], {}, "left"), ([1.0], {}, "right"),
-                                ([0.0], {7: 1.0}, "throttle"), ([0.0], {7: 0.0, 6: 1.0}, "brake")):
+    for axes, buttons, item in (
+        ([-1.0], {}, "left"),
+        ([1.0], {}, "right"),
+        ([0.0], {7: 1.0}, "throttle"),
+        ([0.0], {7: 0.0, 6: 1.0}, "brake"),
+    ):
         set_pad(page, axes, buttons)
         expect(page.locator(f"#c-{item}")).to_have_class("done")
     set_pad(page, [0.0], {6: 0.0})
@@ -85,9 +93,12 @@ def test_wheel_is_calibrated_and_drives_and_client_conditions_are_recorded(
     page.locator("#calibrate").click()
     for axes in ([-1.0, 1, 1], [1.0, 1, 1], [0.0, -1.0, 1], [0.0, 1, -1.0], [0.0, 1, 1]):
         set_pad(page, axes)
-        wait_until(page, f"""(() => {{ const r = PsnInput.calibrationRanges() || [];
+        wait_until(
+            page,
+            f"""(() => {{ const r = PsnInput.calibrationRanges() || [];
             const want = {axes};
-            return want.every((v, i) => r[i] && r[i].min <= v && r[i].max >= v); }})()""")
+            return want.every((v, i) => r[i] && r[i].min <= v && r[i].max >= v); }})()""",
+        )
     expect(page.locator("#axes")).to_contain_text("axis 1: -1.00 … 1.00")
     shot(page, artifacts, "1-calibrating")
     page.locator("#calibrate-done").click()
@@ -117,10 +128,17 @@ def test_wheel_is_calibrated_and_drives_and_client_conditions_are_recorded(
     eng = sa.create_engine(live_server.db_url)
     with eng.connect() as c:
         tid, client = c.execute(sa.text("select id, client from trials")).one()
-        raw = set(c.execute(sa.text("select steer_raw, throttle_raw, brake_raw from samples "
-                                    "where trial_id = :i"), {"i": tid}).all())
-        device = c.execute(sa.text("select payload from events where action = "
-                                   "'step.controls.done'")).scalar()
+        raw = set(
+            c.execute(
+                sa.text(
+                    "select steer_raw, throttle_raw, brake_raw from samples where trial_id = :i"
+                ),
+                {"i": tid},
+            ).all()
+        )
+        device = c.execute(
+            sa.text("select payload from events where action = 'step.controls.done'")
+        ).scalar()
     # exactly the calibrated mapping reached the simulation
     assert {(0.5, 0.5, 0.0), (-0.25, 0.0, 1.0), (0.0, 0.5, 0.0)} <= raw, sorted(raw)[:10]
     assert "wheel / gamepad (calibrated)" in device

@@ -21,8 +21,14 @@ from tests.browser.test_participant import consent_to_controls, drive_until_tria
 PROTOCOL = Path("tests/data/panel_racing.yaml")
 PID, STUDY, SESSION = "5f1a2b3c4d5e6f7a8b9c0d1e", "60aa11bb22cc33dd44ee55ff", "sessA1"
 PANEL = "https://app.prolific.com/"
-TLX = {"tlx_mental": 70, "tlx_physical": 20, "tlx_temporal": 55, "tlx_performance": 35,
-       "tlx_effort": 80, "tlx_frustration": 10}
+TLX = {
+    "tlx_mental": 70,
+    "tlx_physical": 20,
+    "tlx_temporal": 55,
+    "tlx_performance": 35,
+    "tlx_effort": 80,
+    "tlx_frustration": 10,
+}
 
 
 def shot(page: Page, artifacts: Path, name: str) -> None:
@@ -32,10 +38,15 @@ def shot(page: Page, artifacts: Path, name: str) -> None:
 def _panel(page: Page, seen: list[str]) -> None:
     """Prolific stands in: its completion page answered here, so the redirect is observed
     without the network."""
+
     def answer(route: Route) -> None:
         seen.append(route.request.url)
-        route.fulfill(status=200, content_type="text/html",
-                      body="<!doctype html><title>Prolific</title><h1>Submission received</h1>")
+        route.fulfill(
+            status=200,
+            content_type="text/html",
+            body="<!doctype html><title>Prolific</title><h1>Submission received</h1>",
+        )
+
     page.route(f"{PANEL}**", answer)
 
 
@@ -47,8 +58,9 @@ def _open_link(server: LiveServer, protocol: Path) -> str:
     return f"{server.base}/s/{token}?PROLIFIC_PID={PID}&STUDY_ID={STUDY}&SESSION_ID={SESSION}"
 
 
-def test_a_prolific_link_runs_to_the_completion_redirect(browser: Browser, live_server: LiveServer,
-                                                        artifacts: Path, tmp_path: Path) -> None:
+def test_a_prolific_link_runs_to_the_completion_redirect(
+    browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path
+) -> None:
     link = _open_link(live_server, PROTOCOL)
     live_server.start()
     page = browser.new_page(viewport={"width": 960, "height": 600})
@@ -99,8 +111,9 @@ def test_a_prolific_link_runs_to_the_completion_redirect(browser: Browser, live_
     assert row["status"] == "completed" and row["completion_code"] == completion
     assert '"SESSION_ID": "sessA1"' in row["panel_params"] and STUDY in row["panel_params"]
     answers = pd.read_csv(out / "answers.csv")
-    assert dict(zip(answers["item_id"], answers["value_num"], strict=True)) == \
-        {k: float(v) for k, v in TLX.items()}
+    assert dict(zip(answers["item_id"], answers["value_num"], strict=True)) == {
+        k: float(v) for k, v in TLX.items()
+    }
     data = analysis.load(out)
     assert data.participants["tlx_raw_tlx"].item() == pytest.approx(sum(TLX.values()) / 6)
     # the identifiers went to the database, not to the server's log
@@ -109,11 +122,13 @@ def test_a_prolific_link_runs_to_the_completion_redirect(browser: Browser, live_
 
 
 @pytest.mark.parametrize("rule", ["keep", "delete"])
-def test_withdrawing_in_the_middle_of_a_trial(browser: Browser, live_server: LiveServer,
-                                              artifacts: Path, tmp_path: Path, rule: str) -> None:
+def test_withdrawing_in_the_middle_of_a_trial(
+    browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path, rule: str
+) -> None:
     protocol = tmp_path / "panel.yaml"
-    protocol.write_text(PROTOCOL.read_text().replace("withdrawal: {data: keep}",
-                                                     f"withdrawal: {{data: {rule}}}"))
+    protocol.write_text(
+        PROTOCOL.read_text().replace("withdrawal: {data: keep}", f"withdrawal: {{data: {rule}}}")
+    )
     link = _open_link(live_server, protocol)
     live_server.start()
     page = browser.new_page(viewport={"width": 960, "height": 600})
@@ -125,16 +140,20 @@ def test_withdrawing_in_the_middle_of_a_trial(browser: Browser, live_server: Liv
     page.locator("#trial-start").click()
     expect(page.locator("#drive")).to_be_visible(timeout=20000)
     page.keyboard.down("ArrowUp")
-    wait_until(page, "window.psn.status && window.psn.status.phase === 'driving' "
-                     "&& window.psn.status.t > 1", timeout=30000)
+    wait_until(
+        page,
+        "window.psn.status && window.psn.status.phase === 'driving' && window.psn.status.t > 1",
+        timeout=30000,
+    )
     page.keyboard.up("ArrowUp")
 
     # the confirmation holds the trial; "Continue the study" takes it up again
     page.locator("#hud-withdraw").click()
     expect(page.locator("#withdraw-dialog")).to_be_visible()
     expect(page.locator("#withdraw-data")).to_contain_text(
-        "deleted" if rule == "delete" else "kept")
-    wait_until(page, "window.psn.status.phase === 'paused'", timeout=5000)
+        "deleted" if rule == "delete" else "kept"
+    )
+    wait_until(page, "window.psn.status.phase === 'paused'", timeout=15000)
     held_t = page.evaluate("window.psn.status.t")
     shot(page, artifacts, f"3-withdraw-confirm-{rule}")
     page.locator("#withdraw-cancel").click()
@@ -147,7 +166,8 @@ def test_withdrawing_in_the_middle_of_a_trial(browser: Browser, live_server: Liv
     expect(page.locator("#h-withdrawn")).to_be_visible(timeout=20000)
     expect(page.locator("#withdrawn-text")).to_contain_text("Thank you")
     expect(page.locator("#withdrawn-return-link")).to_have_attribute(
-        "href", f"{PANEL}submissions/complete?cc=RETURNED")
+        "href", f"{PANEL}submissions/complete?cc=RETURNED"
+    )
     expect(page.locator("#drive")).to_be_hidden()
     expect(page.locator("#withdraw-open")).to_be_hidden()
     shot(page, artifacts, f"4-withdrawn-{rule}")
@@ -158,8 +178,10 @@ def test_withdrawing_in_the_middle_of_a_trial(browser: Browser, live_server: Liv
     with eng.connect() as c:
         p = c.execute(sa.text("select id, status, withdrawn_at, panel_pid from participants")).one()
         assert p.status == "withdrawn" and p.withdrawn_at is not None and p.panel_pid == PID
-        actions = c.execute(sa.text("select action, payload from events where "
-                                    "participant_id = :p order by id"), {"p": p.id}).all()
+        actions = c.execute(
+            sa.text("select action, payload from events where participant_id = :p order by id"),
+            {"p": p.id},
+        ).all()
         names = [a.action for a in actions]
         assert "participant.withdrawn" in names and "trial.started" in names
         trials = c.execute(sa.text("select id, status, end_reason from trials")).all()

@@ -29,8 +29,18 @@ from server.stream.viser_host import ViserHost
 pytestmark = pytest.mark.browser
 
 WEB = Path(__file__).resolve().parents[2] / "web"
-CAMERA_KEYS = ["ArrowUp", "ArrowLeft", "ArrowDown", "ArrowRight", "KeyW", "KeyA", "KeyS", "KeyD",
-               "KeyQ", "KeyE"]
+CAMERA_KEYS = [
+    "ArrowUp",
+    "ArrowLeft",
+    "ArrowDown",
+    "ArrowRight",
+    "KeyW",
+    "KeyA",
+    "KeyS",
+    "KeyD",
+    "KeyQ",
+    "KeyE",
+]
 # Page sizes the road test's frames cycle through. Whether the grass covered the road depended
 # on the canvas size (viser's adaptive resolution changes it during a session), so frames at
 # one size could all miss it.
@@ -114,14 +124,17 @@ def stack() -> Iterator[tuple[Driver, LiveApp]]:
 
     @app.get("/worker-test")
     def worker_test() -> HTMLResponse:  # a page with only the script the proxy injects
-        return HTMLResponse(f"<!doctype html><html><head><script>{INJECT_JS}</script></head>"
-                            "<body></body></html>")
+        return HTMLResponse(
+            f"<!doctype html><html><head><script>{INJECT_JS}</script></head><body></body></html>"
+        )
 
     @app.get("/echo-worker.js")
     def echo_worker() -> Response:  # answers each message with a batch, as viser's worker does
-        return Response("self.onmessage = (e) => self.postMessage("
-                        "{type: 'message_batch', messages: [], echo: e.data});",
-                        media_type="text/javascript")
+        return Response(
+            "self.onmessage = (e) => self.postMessage("
+            "{type: 'message_batch', messages: [], echo: e.data});",
+            media_type="text/javascript",
+        )
 
     with LiveApp(app) as live:
         yield driver, live
@@ -136,8 +149,7 @@ def context(browser: Browser) -> Iterator[BrowserContext]:
     ctx.close()
 
 
-def _open_view(context: BrowserContext, live: LiveApp, query: str = "",
-               token: str = "tok") -> Page:
+def _open_view(context: BrowserContext, live: LiveApp, query: str = "", token: str = "tok") -> Page:
     page = context.new_page()
     page.goto(f"{live.url}/view-test?token={token}{query}")
     page.wait_for_function("window.psnPoses && window.psnPoses.length > 30", timeout=60_000)
@@ -162,8 +174,9 @@ def _changed_pixels(a: np.ndarray, b: np.ndarray) -> float:
     return float((np.abs(a - b).max(axis=2) > 8).mean())
 
 
-def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], context: BrowserContext,
-                                     artifacts: Path) -> None:
+def test_view_renders_the_moving_car(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     driver, live = stack
     page = _open_view(context, live)
     try:
@@ -175,8 +188,9 @@ def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], context: Bro
         assert later["x"] != first["x"]  # ... of a car that moves
         assert later["receivedAt"] > first["receivedAt"]
         # The WebGL canvas drew a scene: sky, grass, road and car colours, not one flat fill.
-        pixels = np.asarray(Image.open(artifacts / "stream_view_racing.png").convert("RGB"),
-                            dtype=np.float64)
+        pixels = np.asarray(
+            Image.open(artifacts / "stream_view_racing.png").convert("RGB"), dtype=np.float64
+        )
         assert pixels.std() > 20.0
         quantised = {tuple(p) for p in (pixels[::8, ::8].reshape(-1, 3) // 32).astype(int)}
         assert len(quantised) > 12
@@ -187,8 +201,9 @@ def test_view_renders_the_moving_car(stack: tuple[Driver, LiveApp], context: Bro
         page.close()
 
 
-def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], context: BrowserContext,
-                                 artifacts: Path) -> None:
+def test_keys_stay_with_our_page(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """With the car standing still, holding every viser camera key in our page (after a click
     on the view) leaves the rendered view exactly as it was, and our page gets every key."""
     driver, live = stack
@@ -212,8 +227,9 @@ def test_keys_stay_with_our_page(stack: tuple[Driver, LiveApp], context: Browser
         page.close()
 
 
-def test_same_keys_do_move_a_bare_viser_page(stack: tuple[Driver, LiveApp],
-                                             context: BrowserContext, artifacts: Path) -> None:
+def test_same_keys_do_move_a_bare_viser_page(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """The control for the test above: viser's own page, focused, moves its camera on W."""
     driver, _live = stack
     page = context.new_page()
@@ -233,8 +249,9 @@ def test_same_keys_do_move_a_bare_viser_page(stack: tuple[Driver, LiveApp],
         page.close()
 
 
-def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
-                                              context: BrowserContext, artifacts: Path) -> None:
+def test_view_comes_back_after_viser_restarts(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """The runner's viser server is replaced (new port): the unfocused view reconnects through
     the proxy by itself, or at worst our page reloads it; either way new poses flow."""
     driver, live = stack
@@ -247,11 +264,14 @@ def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
         restarted = time.time()
         page.wait_for_function(  # a pose published by the new server
             f"() => {{ const p = window.psnView.latestPose();"
-            f" return p !== null && p.serverT > {restarted}; }}", timeout=30_000)
+            f" return p !== null && p.serverT > {restarted}; }}",
+            timeout=30_000,
+        )
         n = page.evaluate("window.psnPoses.length")
         page.wait_for_function(f"window.psnPoses.length > {n + 30}", timeout=30_000)
         connects = page.evaluate(
-            "document.querySelector('iframe').contentWindow.__psnView.connects")
+            "document.querySelector('iframe').contentWindow.__psnView.connects"
+        )
         reloads = page.evaluate("window.psnView.reloads()")
         # Came back on its own (a second connection of the same page), without a reload.
         assert (connects, reloads) == (2, reloads_before), log
@@ -260,8 +280,9 @@ def test_view_comes_back_after_viser_restarts(stack: tuple[Driver, LiveApp],
         page.close()
 
 
-def test_a_stalled_live_view_is_reloaded(stack: tuple[Driver, LiveApp],
-                                         context: BrowserContext) -> None:
+def test_a_stalled_live_view_is_reloaded(
+    stack: tuple[Driver, LiveApp], context: BrowserContext
+) -> None:
     """Live with no pose yet (a countdown) is no stall; poses that stop while live are."""
     driver, live = stack
     driver.paused.set()
@@ -282,8 +303,9 @@ def test_a_stalled_live_view_is_reloaded(stack: tuple[Driver, LiveApp],
         page.close()
 
 
-def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserContext,
-                               artifacts: Path) -> None:
+def test_parking_scene_renders(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """The parking street: parked cars, the spot outline and the nudge target on it."""
     driver, live = stack
     task = make_task("parking")
@@ -313,8 +335,9 @@ def test_parking_scene_renders(stack: tuple[Driver, LiveApp], context: BrowserCo
 
 
 @pytest.mark.parametrize("kind", ["module", "classic"])
-def test_the_hooked_worker_gets_its_first_message(stack: tuple[Driver, LiveApp],
-                                                  context: BrowserContext, kind: str) -> None:
+def test_the_hooked_worker_gets_its_first_message(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, kind: str
+) -> None:
     """viser's page posts to its worker the moment it creates it. Our hook loads viser's worker
     script from a small one of its own; a message sent before viser's handler is set would be
     lost, and the view would never connect (it was, about one load in ten). And each batch the
@@ -323,12 +346,15 @@ def test_the_hooked_worker_gets_its_first_message(stack: tuple[Driver, LiveApp],
     page = context.new_page()
     try:
         page.goto(f"{live.url}/worker-test")
-        reply = page.evaluate("""(kind) => new Promise((resolve) => {
+        reply = page.evaluate(
+            """(kind) => new Promise((resolve) => {
             const w = new Worker("/echo-worker.js", kind === "module" ? {type: "module"} : {});
             w.onmessage = (e) => resolve(e.data);
             w.postMessage("hello");
             setTimeout(() => resolve(null), 5000);
-        })""", kind)
+        })""",
+            kind,
+        )
         assert reply is not None, "the worker's first message was lost"
         assert reply["echo"] == "hello"
         assert reply["psnAt"] > page.evaluate("performance.timeOrigin")  # stamped in the worker
@@ -341,14 +367,15 @@ def _road_share(frame: np.ndarray) -> float:
     patch just below the car: x 430..530, y 445..535 of a 960 x 540 frame (the car's box is
     410..550, 295..430), scaled to the frame's size."""
     h, w = frame.shape[:2]
-    patch = frame[int(445 * h / 540):int(535 * h / 540), int(430 * w / 960):int(530 * w / 960)]
+    patch = frame[int(445 * h / 540) : int(535 * h / 540), int(430 * w / 960) : int(530 * w / 960)]
     patch = patch.astype(np.int16)
     grey = (patch.max(axis=2) - patch.min(axis=2) < 20) & (patch.max(axis=2) < 110)
     return float(grey.mean())
 
 
-def _frames_without_road(page: Page, artifacts: Path, name: str,
-                         count: int = 30) -> list[tuple[int, float]]:
+def _frames_without_road(
+    page: Page, artifacts: Path, name: str, count: int = 30
+) -> list[tuple[int, float]]:
     """`count` consecutive screenshots, each at the next of ROAD_SIZES: (index, road share) of
     those without road below the car. Kept in artifacts: the first and every one without road."""
     for old in artifacts.glob(f"{name}_*.png"):
@@ -384,8 +411,9 @@ def _drive(seconds: float) -> dict[str, np.ndarray]:
     return {"t": t, "x": x, "y": y, "yaw": yaw}
 
 
-def test_road_stays_under_the_live_car(stack: tuple[Driver, LiveApp], context: BrowserContext,
-                                       artifacts: Path) -> None:
+def test_road_stays_under_the_live_car(
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """The road (not the grass under it) shows below the car in every one of 30 consecutive
     frames of a live view, from the moment a freshly opened view has its first poses: a trial
     of its own, the car held at 12 m/s on the centreline."""
@@ -403,7 +431,8 @@ def test_road_stays_under_the_live_car(stack: tuple[Driver, LiveApp], context: B
 
 
 def test_road_stays_under_the_car_after_a_replay_seek(
-        stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path) -> None:
+    stack: tuple[Driver, LiveApp], context: BrowserContext, artifacts: Path
+) -> None:
     """A paused replay, seeked to 0 s and then to 5 s: 30 consecutive frames after each seek
     all show the road below the car."""
     driver, live = stack
@@ -423,7 +452,9 @@ def test_road_stays_under_the_car_after_a_replay_seek(
             # -1, is not re-sent; viser skips a value within 1e-5 of the last one.)
             page.wait_for_function(
                 "Math.abs(document.querySelector('iframe').contentWindow.__psnView.pose.x"
-                f" - {x}) < 1e-3", timeout=30_000)
+                f" - {x}) < 1e-3",
+                timeout=30_000,
+            )
             missing[t] = _frames_without_road(page, artifacts, f"road_replay_{t:.0f}s")
         page.close()
         assert missing == {0.0: [], 5.0: []}, f"frames without road (index, share): {missing}"

@@ -40,8 +40,9 @@ def shot(page: Page, artifacts: Path, name: str) -> None:
     page.screenshot(path=str(artifacts / f"syscheck-{name}.png"))
 
 
-def test_a_throttled_renderer_is_screened_out_kindly(browser: Browser, live_server: LiveServer,
-                                                     artifacts: Path) -> None:
+def test_a_throttled_renderer_is_screened_out_kindly(
+    browser: Browser, live_server: LiveServer, artifacts: Path
+) -> None:
     """tests/data/screening_racing.yaml asks for 90 frames a second and `below: exclude`; the
     browser's main thread is slowed six-fold (CDP CPU throttling) and it renders in software,
     its frames capped at 60 a second: it cannot pass."""
@@ -57,7 +58,8 @@ def test_a_throttled_renderer_is_screened_out_kindly(browser: Browser, live_serv
     expect(page.locator("#h-screenout")).to_be_visible(timeout=60_000)
     expect(page.locator("#h-screenout")).to_have_text("Thank you for your interest")
     expect(page.locator("#screenout-reasons li").first).to_contain_text(
-        re.compile(r"the 3D test drew about \d+ frames a second; this study asks for 90"))
+        re.compile(r"the 3D test drew about \d+ frames a second; this study asks for 90")
+    )
     expect(page.locator("#screenout-code")).to_have_text(re.compile(r"^S[0-9A-F]{8}$"))
     expect(page.locator("canvas.psn-render-test")).to_have_count(0)  # the test scene is gone
     shot(page, artifacts, "2-screened-out")
@@ -71,10 +73,16 @@ def test_a_throttled_renderer_is_screened_out_kindly(browser: Browser, live_serv
     expect(page.locator("#h-screenout")).to_be_visible(timeout=30_000)
     expect(page.locator("#screenout-code")).to_have_text(code_shown)
     with sa.create_engine(live_server.db_url).connect() as c:
-        status, excluded, why = c.execute(sa.text(
-            "select status, excluded, exclusion_reason from participants")).one()
-        actions = c.execute(sa.text("select action from events where participant_id is not "
-                                    "null order by id")).scalars().all()
+        status, excluded, why = c.execute(
+            sa.text("select status, excluded, exclusion_reason from participants")
+        ).one()
+        actions = (
+            c.execute(
+                sa.text("select action from events where participant_id is not null order by id")
+            )
+            .scalars()
+            .all()
+        )
     assert status == "excluded" and excluded
     assert why.startswith("system check: fps ")
     assert actions.count("system_check.done") == 1 and "participant.screened_out" in actions
@@ -82,7 +90,8 @@ def test_a_throttled_renderer_is_screened_out_kindly(browser: Browser, live_serv
 
 
 def test_texts_render_as_safe_paragraphs_and_a_taken_over_tab_is_reassured(
-        browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path) -> None:
+    browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path
+) -> None:
     (tmp_path / "hostile.yaml").write_text(HOSTILE)
     code = live_server.create_study(str(tmp_path / "hostile.yaml"), 1)[0]
     live_server.start()
@@ -95,7 +104,8 @@ def test_texts_render_as_safe_paragraphs_and_a_taken_over_tab_is_reassured(
     # paragraphs (wrapped lines joined), bold, italics, lists; http(s) links only
     expect(text.locator("p").first).to_have_text(
         "Welcome to the study. This sentence is wrapped over two lines of YAML, and this is "
-        "in italics.")
+        "in italics."
+    )
     expect(text.locator("strong")).to_have_text("the study")
     expect(text.locator("em")).to_have_text("this")
     expect(text.locator("ul > li")).to_have_count(2)
@@ -109,10 +119,12 @@ def test_texts_render_as_safe_paragraphs_and_a_taken_over_tab_is_reassured(
     expect(text).to_contain_text('<img src=x onerror="window.pwned = 1">')
     expect(text).to_contain_text("[bad link](javascript:window.pwned=3)")
     expect(text.locator("ol > li")).to_have_text(
-        'numbered <b onclick="window.pwned=4">not bold</b>')
+        'numbered <b onclick="window.pwned=4">not bold</b>'
+    )
     # the check passes here (thresholds a software renderer meets), and says so
-    expect(page.locator("#check-status")).to_have_text("Your computer is ready for this study.",
-                                                       timeout=60_000)
+    expect(page.locator("#check-status")).to_have_text(
+        "Your computer is ready for this study.", timeout=60_000
+    )
     shot(page, artifacts, "3-hostile-consent")
     text.locator("ol > li").click()  # clicking the injected markup does nothing either
     assert page.evaluate("window.pwned") is None and not dialogs
@@ -128,11 +140,13 @@ def test_texts_render_as_safe_paragraphs_and_a_taken_over_tab_is_reassured(
     other = browser.new_page(viewport={"width": 960, "height": 700})
     other.goto(f"{live_server.base}/p/{code}")
     expect(other.locator("#h-instr")).to_be_visible()
-    expect(page.locator("#h-debrief")).to_have_text("The study continues in your other tab",
-                                                    timeout=30_000)
+    expect(page.locator("#h-debrief")).to_have_text(
+        "The study continues in your other tab", timeout=30_000
+    )
     expect(page.locator("#debrief-text")).to_contain_text("nothing is lost")
     shot(page, artifacts, "5-taken-over")
     with sa.create_engine(live_server.db_url).connect() as c:
-        action = c.execute(sa.text("select payload from events where action = "
-                                   "'system_check.done'")).scalar()
+        action = c.execute(
+            sa.text("select payload from events where action = 'system_check.done'")
+        ).scalar()
     assert '"action": "passed"' in action or '"action":"passed"' in action

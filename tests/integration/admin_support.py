@@ -59,7 +59,7 @@ class AdminEnv:
             self.clients[user], self.csrf[user] = c, r.json()["csrf_token"]
         return self.clients[user]
 
-    def post(self, user: str, path: str, json: object = None, **kw: object):  # noqa: ANN201
+    def post(self, user: str, path: str, json: object = None, **kw: object):
         c = self.client(user)
         return c.post(path, json=json, headers={"X-CSRF-Token": self.csrf[user]}, **kw)
 

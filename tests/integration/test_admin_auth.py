@@ -18,8 +18,14 @@ from server.config import get_settings
 from server.security import HashBusy
 from tests.integration.admin_support import PASSWORD, PROTOCOL_YAML, AdminEnv, make_env
 
-PAGES = ["/admin", "/admin/studies/1", "/admin/participants/1", "/admin/trials/1/replay",
-         "/admin/audit", "/admin/accounts"]
+PAGES = [
+    "/admin",
+    "/admin/studies/1",
+    "/admin/participants/1",
+    "/admin/trials/1/replay",
+    "/admin/audit",
+    "/admin/accounts",
+]
 
 
 @pytest.fixture
@@ -83,8 +89,9 @@ def test_a_participant_code_reaches_no_admin_route(env: AdminEnv) -> None:
     headers = {"Authorization": f"Bearer {code}", "X-CSRF-Token": code}
     for method, path in admin_api_routes(env.app):
         for client in (as_cookie, env.anon):
-            r = client.request(method, path, headers=headers, params={"code": code},
-                               json={"reason": "x", "n": 1})
+            r = client.request(
+                method, path, headers=headers, params={"code": code}, json={"reason": "x", "n": 1}
+            )
             assert r.status_code == 401, (method, path, r.status_code)
     for path in PAGES + [f"/admin/participants/{pid}"]:
         r = as_cookie.get(path, headers=headers, follow_redirects=False)
@@ -95,13 +102,21 @@ def test_an_analyst_reads_and_exports_but_cannot_intervene(env: AdminEnv) -> Non
     pid, _ = env.participants[0]
     sid = env.study_id
     ana = env.client("ana")
-    for path in ("/api/admin/studies", f"/api/admin/studies/{sid}/participants",
-                 f"/api/admin/participants/{pid}", "/api/admin/events",
-                 f"/api/admin/studies/{sid}/export/participants.csv", f"/admin/studies/{sid}",
-                 f"/admin/participants/{pid}", "/admin/audit"):
+    for path in (
+        "/api/admin/studies",
+        f"/api/admin/studies/{sid}/participants",
+        f"/api/admin/participants/{pid}",
+        "/api/admin/events",
+        f"/api/admin/studies/{sid}/export/participants.csv",
+        f"/admin/studies/{sid}",
+        f"/admin/participants/{pid}",
+        "/admin/audit",
+    ):
         assert ana.get(path).status_code == 200, path
-    before = (count(env, "select count(*) from participants"),
-              count(env, "select count(*) from events"))
+    before = (
+        count(env, "select count(*) from participants"),
+        count(env, "select count(*) from events"),
+    )
     for path, body in [
         (f"/api/admin/participants/{pid}/pause", {"reason": "r"}),
         (f"/api/admin/participants/{pid}/resume", {"reason": "r"}),
@@ -118,11 +133,19 @@ def test_an_analyst_reads_and_exports_but_cannot_intervene(env: AdminEnv) -> Non
         assert r.status_code == 403, (path, r.status_code, r.text)
         assert "analyst" in r.json()["detail"]
     assert ana.get(f"/api/admin/studies/{sid}/links.csv").status_code == 403
-    assert env.post("ana", "/api/admin/studies", files={
-        "protocol": ("p.yaml", PROTOCOL_YAML.encode())},
-        json=None).status_code == 403
-    assert (count(env, "select count(*) from participants"),
-            count(env, "select count(*) from events")) == before
+    assert (
+        env.post(
+            "ana",
+            "/api/admin/studies",
+            files={"protocol": ("p.yaml", PROTOCOL_YAML.encode())},
+            json=None,
+        ).status_code
+        == 403
+    )
+    assert (
+        count(env, "select count(*) from participants"),
+        count(env, "select count(*) from events"),
+    ) == before
     assert count(env, "select count(*) from participants where excluded") == 0
     # An experimenter may run studies but not manage accounts.
     assert env.client("eve").get("/api/admin/accounts").status_code == 403
@@ -134,18 +157,19 @@ def test_a_request_without_the_csrf_token_changes_nothing(env: AdminEnv) -> None
     sid = env.study_id
     eve = env.client("eve")
     env.client("ana")  # another session's token is not this session's
-    changes = [(f"/api/admin/participants/{pid}/exclude", {"reason": "r"}),
-               (f"/api/admin/participants/{pid}/condition", {"reason": "r", "condition": "none"}),
-               (f"/api/admin/studies/{sid}/links", {"n": 2}),
-               (f"/api/admin/studies/{sid}/status", {"status": "closed"})]
+    changes = [
+        (f"/api/admin/participants/{pid}/exclude", {"reason": "r"}),
+        (f"/api/admin/participants/{pid}/condition", {"reason": "r", "condition": "none"}),
+        (f"/api/admin/studies/{sid}/links", {"n": 2}),
+        (f"/api/admin/studies/{sid}/status", {"status": "closed"}),
+    ]
     events = count(env, "select count(*) from events")
     for path, body in changes:
         for headers in ({}, {"X-CSRF-Token": "wrong"}, {"X-CSRF-Token": env.csrf["ana"]}):
             r = eve.post(path, json=body, headers=headers)
             assert r.status_code == 403 and "CSRF" in r.json()["detail"], (path, headers)
     # The form routes: a missing form field is refused just the same.
-    r = eve.post("/admin/studies", files={"protocol": (
-        "p.yaml", PROTOCOL_YAML.encode())})
+    r = eve.post("/admin/studies", files={"protocol": ("p.yaml", PROTOCOL_YAML.encode())})
     assert r.status_code == 403
     assert eve.post("/admin/logout", data={}).status_code == 403
     assert eve.get("/api/admin/me").status_code == 200  # still logged in
@@ -154,14 +178,16 @@ def test_a_request_without_the_csrf_token_changes_nothing(env: AdminEnv) -> None
     assert count(env, "select count(*) from studies") == 1
     with sa.create_engine(env.url).connect() as c:
         assert c.execute(sa.text("select status from studies")).scalar() == "open"
-        assert not c.execute(sa.text("select excluded from participants where id = :i"),
-                             {"i": pid}).scalar()
+        assert not c.execute(
+            sa.text("select excluded from participants where id = :i"), {"i": pid}
+        ).scalar()
     # With the token, the same request works.
-    assert env.post("eve", f"/api/admin/studies/{sid}/status", {"status": "closed"}
-                    ).status_code == 200
+    assert (
+        env.post("eve", f"/api/admin/studies/{sid}/status", {"status": "closed"}).status_code == 200
+    )
 
 
-def login(c: TestClient, user: str, password: str = PASSWORD, **kw: object):  # noqa: ANN201
+def login(c: TestClient, user: str, password: str = PASSWORD, **kw: object):
     return c.post("/api/admin/login", json={"username": user, "password": password}, **kw)
 
 
@@ -175,8 +201,9 @@ def test_failed_logins_never_lock_the_owner_out(env: AdminEnv) -> None:
     for password in ("nope", PASSWORD):  # now even the right password waits: 429 at once
         r = login(attacker, "eve", password)
         assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1, r.text
-    assert count(env, "select count(*) from events where action = 'auth.login_failed'") \
-        == free + 1  # the waiting attempts were not even checked
+    assert (
+        count(env, "select count(*) from events where action = 'auth.login_failed'") == free + 1
+    )  # the waiting attempts were not even checked
     owner = TestClient(env.app, client=("198.51.100.7", 40000))
     r = login(owner, "eve")
     assert r.status_code == 200, r.text
@@ -187,8 +214,9 @@ def test_failed_logins_never_lock_the_owner_out(env: AdminEnv) -> None:
     # The browser's form shows the wait as a message, with its Retry-After.
     r = attacker.get("/admin/login")
     token = re.search(r'name="csrf_token" value="([^"]+)"', r.text).group(1)
-    r = attacker.post("/admin/login", data={"username": "eve", "password": PASSWORD,
-                                            "csrf_token": token})
+    r = attacker.post(
+        "/admin/login", data={"username": "eve", "password": PASSWORD, "csrf_token": token}
+    )
     assert r.status_code == 429 and "too many failed logins" in r.text
     assert int(r.headers["Retry-After"]) >= 1
 
@@ -202,7 +230,8 @@ def test_one_client_guessing_many_names_waits(env: AdminEnv) -> None:
 
 
 def test_an_unknown_user_costs_a_hash_and_a_busy_hasher_answers_503(
-        env: AdminEnv, monkeypatch: pytest.MonkeyPatch) -> None:
+    env: AdminEnv, monkeypatch: pytest.MonkeyPatch
+) -> None:
     calls: list[str] = []
     real = auth.verify_login
 
@@ -228,8 +257,10 @@ def test_an_unknown_user_costs_a_hash_and_a_busy_hasher_answers_503(
 
 def _login_ips(env: AdminEnv, action: str) -> list[str]:
     with sa.create_engine(env.url).connect() as c:
-        rows = c.execute(sa.text("select actor, payload from events where action = :a "
-                                 "order by id"), {"a": action}).all()
+        rows = c.execute(
+            sa.text("select actor, payload from events where action = :a order by id"),
+            {"a": action},
+        ).all()
     if action == "auth.login_failed":
         return [actor.removeprefix("ip:") for actor, _ in rows]
     return [(p if isinstance(p, dict) else json.loads(p))["ip"] for _, p in rows]
@@ -251,8 +282,9 @@ def test_a_forged_forwarded_for_changes_nothing_without_trusted_proxies(env: Adm
 
     from server.commands import UVICORN_OPTIONS
 
-    server = uvicorn.Server(uvicorn.Config(env.app, host="127.0.0.1", port=0, lifespan="off",
-                                           **UVICORN_OPTIONS))  # type: ignore[arg-type]
+    server = uvicorn.Server(
+        uvicorn.Config(env.app, host="127.0.0.1", port=0, lifespan="off", **UVICORN_OPTIONS)
+    )  # type: ignore[arg-type]
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
@@ -260,9 +292,12 @@ def test_a_forged_forwarded_for_changes_nothing_without_trusted_proxies(env: Adm
         while not server.started and time.monotonic() < deadline:
             time.sleep(0.05)
         port = server.servers[0].sockets[0].getsockname()[1]
-        r = httpx.post(f"http://127.0.0.1:{port}/api/admin/login", timeout=60,
-                       json={"username": "eli", "password": PASSWORD},
-                       headers={"X-Forwarded-For": "192.0.2.77"})
+        r = httpx.post(
+            f"http://127.0.0.1:{port}/api/admin/login",
+            timeout=60,
+            json={"username": "eli", "password": PASSWORD},
+            headers={"X-Forwarded-For": "192.0.2.77"},
+        )
         assert r.status_code == 200, r.text
     finally:
         server.should_exit = True
@@ -271,7 +306,8 @@ def test_a_forged_forwarded_for_changes_nothing_without_trusted_proxies(env: Adm
 
 
 def test_forwarded_for_is_honoured_from_a_trusted_proxy(
-        env: AdminEnv, monkeypatch: pytest.MonkeyPatch) -> None:
+    env: AdminEnv, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("PSNLAB_TRUSTED_PROXIES", "10.0.0.0/8, 192.0.2.1")
     get_settings.cache_clear()
     proxy = TestClient(env.app, client=("10.1.2.3", 40000))
@@ -310,27 +346,37 @@ def test_a_password_change_ends_the_other_sessions(env: AdminEnv) -> None:
     phone = TestClient(env.app)
     assert login(phone, "eve").status_code == 200
     assert count(env, "select count(*) from admin_sessions") == 2
-    r = env.post("eve", "/api/admin/password", {"current": PASSWORD,
-                                                "new": "a-new-long-password"})
+    r = env.post("eve", "/api/admin/password", {"current": PASSWORD, "new": "a-new-long-password"})
     assert r.status_code == 200, r.text
     assert phone.get("/api/admin/me").status_code == 401  # the other session is gone
     assert laptop.get("/api/admin/me").status_code == 200  # the one that changed it stays
     assert count(env, "select count(*) from admin_sessions") == 1
     # The form route does the same.
     assert login(phone, "eve", "a-new-long-password").status_code == 200
-    r = laptop.post("/admin/password", data={
-        "current": "a-new-long-password", "new": "a-third-long-password",
-        "repeat": "a-third-long-password", "csrf_token": env.csrf["eve"]},
-        follow_redirects=False)
+    r = laptop.post(
+        "/admin/password",
+        data={
+            "current": "a-new-long-password",
+            "new": "a-third-long-password",
+            "repeat": "a-third-long-password",
+            "csrf_token": env.csrf["eve"],
+        },
+        follow_redirects=False,
+    )
     assert r.status_code == 303
     assert phone.get("/api/admin/me").status_code == 401
     assert laptop.get("/api/admin/me").status_code == 200
     # Deactivating an account ends its sessions: reactivation does not bring them back.
-    eve_id = next(a["id"] for a in env.client("ada").get("/api/admin/accounts").json()
-                  if a["username"] == "eve")
+    eve_id = next(
+        a["id"]
+        for a in env.client("ada").get("/api/admin/accounts").json()
+        if a["username"] == "eve"
+    )
     for active in (False, True):
-        assert env.post("ada", f"/api/admin/accounts/{eve_id}/active",
-                        {"active": active}).status_code == 200
+        assert (
+            env.post("ada", f"/api/admin/accounts/{eve_id}/active", {"active": active}).status_code
+            == 200
+        )
     assert laptop.get("/api/admin/me").status_code == 401
 
 
@@ -344,8 +390,7 @@ def test_pages_carry_a_content_security_policy(env: AdminEnv) -> None:
         assert "unsafe" not in h["content-security-policy"]
         assert "frame-ancestors 'none'" in h["content-security-policy"]
         assert h["x-content-type-options"] == "nosniff" and h["x-frame-options"] == "DENY"
-    assert env.client("eve").get("/admin").headers["content-security-policy"] \
-        == app_module.PAGE_CSP
+    assert env.client("eve").get("/admin").headers["content-security-policy"] == app_module.PAGE_CSP
     # The proxied viser views have their own, framed by our pages only.
     for path in ("/view/not-a-token/", "/admin/replay-view/not-a-token/"):
         h = env.anon.get(path).headers
@@ -361,8 +406,11 @@ def test_our_pages_need_no_inline_script_or_style() -> None:
 
     pages = [*(ROOT / "web" / "admin").glob("*.html"), ROOT / "web" / "participant" / "index.html"]
     assert len(pages) >= 9
-    inline = re.compile(r"<script(?![^>]*\bsrc=)[^>]*>|\son[a-z]+\s*=|\sstyle\s*=|<style|"
-                        r"javascript:", re.I)
+    inline = re.compile(
+        r"<script(?![^>]*\bsrc=)[^>]*>|\son[a-z]+\s*=|\sstyle\s*=|<style|"
+        r"javascript:",
+        re.I,
+    )
     for page in pages:
         assert not inline.findall(page.read_text(encoding="utf-8")), page
 
@@ -381,8 +429,7 @@ def test_the_api_schema_and_docs_are_for_staff_only(env: AdminEnv) -> None:
         assert "cdn.jsdelivr.net" in r.headers["content-security-policy"]
 
 
-def test_session_cookie_flags_and_logout(env: AdminEnv, monkeypatch: pytest.MonkeyPatch
-                                         ) -> None:
+def test_session_cookie_flags_and_logout(env: AdminEnv, monkeypatch: pytest.MonkeyPatch) -> None:
     c = TestClient(env.app)
     r = c.post("/api/admin/login", json={"username": "eve", "password": PASSWORD})
     cookie = r.headers["set-cookie"].lower()
@@ -390,8 +437,12 @@ def test_session_cookie_flags_and_logout(env: AdminEnv, monkeypatch: pytest.Monk
     assert count(env, "select count(*) from admin_sessions") == 1
     token = c.cookies["psn_admin"]
     with sa.create_engine(env.url).connect() as conn:  # only the token's hash is stored
-        assert conn.execute(sa.text("select count(*) from admin_sessions where token_hash = :t"),
-                            {"t": token}).scalar() == 0
+        assert (
+            conn.execute(
+                sa.text("select count(*) from admin_sessions where token_hash = :t"), {"t": token}
+            ).scalar()
+            == 0
+        )
     r = c.post("/api/admin/logout", headers={"X-CSRF-Token": r.json()["csrf_token"]})
     assert r.status_code == 200
     assert count(env, "select count(*) from admin_sessions") == 0
@@ -399,8 +450,7 @@ def test_session_cookie_flags_and_logout(env: AdminEnv, monkeypatch: pytest.Monk
     assert stolen.get("/api/admin/me").status_code == 401
     monkeypatch.setenv("PSNLAB_SECURE_COOKIES", "true")
     get_settings.cache_clear()
-    r = TestClient(env.app).post("/api/admin/login", json={"username": "eve",
-                                                           "password": PASSWORD})
+    r = TestClient(env.app).post("/api/admin/login", json={"username": "eve", "password": PASSWORD})
     assert "secure" in r.headers["set-cookie"].lower()
 
 
@@ -414,20 +464,30 @@ def test_a_one_time_password_must_be_replaced_first(env: AdminEnv) -> None:
     csrf = r.json()["csrf_token"]
     assert c.get("/api/admin/studies").status_code == 403
     assert c.get("/admin", follow_redirects=False).headers["location"] == "/admin/password"
-    r = c.post("/api/admin/password", json={"current": otp, "new": "short"},
-               headers={"X-CSRF-Token": csrf})
+    r = c.post(
+        "/api/admin/password", json={"current": otp, "new": "short"}, headers={"X-CSRF-Token": csrf}
+    )
     assert r.status_code == 422 and "12 characters" in r.json()["detail"]
-    r = c.post("/api/admin/password", json={"current": otp, "new": "a-long-new-password"},
-               headers={"X-CSRF-Token": csrf})
+    r = c.post(
+        "/api/admin/password",
+        json={"current": otp, "new": "a-long-new-password"},
+        headers={"X-CSRF-Token": csrf},
+    )
     assert r.status_code == 200
     assert c.get("/api/admin/studies").status_code == 200
-    assert TestClient(env.app).post("/api/admin/login", json={
-        "username": "newbie", "password": otp}).status_code == 401
+    assert (
+        TestClient(env.app)
+        .post("/api/admin/login", json={"username": "newbie", "password": otp})
+        .status_code
+        == 401
+    )
     # A deactivated account's sessions stop working at once.
     r = env.post("ada", "/api/admin/accounts")  # missing body: 422, nothing created
     assert r.status_code == 422
     accounts = env.client("ada").get("/api/admin/accounts").json()
     newbie = next(a for a in accounts if a["username"] == "newbie")
-    assert env.post("ada", f"/api/admin/accounts/{newbie['id']}/active",
-                    {"active": False}).status_code == 200
+    assert (
+        env.post("ada", f"/api/admin/accounts/{newbie['id']}/active", {"active": False}).status_code
+        == 200
+    )
     assert c.get("/api/admin/studies").status_code == 401

@@ -26,13 +26,12 @@ def count(env: AdminEnv, sql: str) -> int:
         return int(c.execute(sa.text(sql)).scalar())
 
 
-def links(env: AdminEnv, user: str, n: int, key: str | None):  # noqa: ANN201
+def links(env: AdminEnv, user: str, n: int, key: str | None):
     client = env.client(user)  # logs in: the CSRF token is known from here on
     headers = {"X-CSRF-Token": env.csrf[user]}
     if key:
         headers[HEADER] = key
-    return client.post(f"/api/admin/studies/{env.study_id}/links", json={"n": n},
-                       headers=headers)
+    return client.post(f"/api/admin/studies/{env.study_id}/links", json={"n": n}, headers=headers)
 
 
 def test_generate_links_twice_with_one_key_makes_one_batch(env: AdminEnv) -> None:
@@ -43,8 +42,14 @@ def test_generate_links_twice_with_one_key_makes_one_batch(env: AdminEnv) -> Non
     assert again.json() == first.json() and len(first.json()) == 4  # the first batch, again
     assert REPLAYED_HEADER not in first.headers and again.headers[REPLAYED_HEADER] == "true"
     assert count(env, "select count(*) from participants") == before + 4
-    assert count(env, "select count(*) from events where action = 'participant.created'"
-                 f" and participant_id > {first.json()[0]['id'] - 1}") == 4  # audited once
+    assert (
+        count(
+            env,
+            "select count(*) from events where action = 'participant.created'"
+            f" and participant_id > {first.json()[0]['id'] - 1}",
+        )
+        == 4
+    )  # audited once
     # a new key is a new batch; no key, as before, always makes one
     assert len(links(env, "eve", 4, "links-key-0002").json()) == 4
     assert len(links(env, "eve", 1, None).json()) == 1
@@ -106,14 +111,17 @@ def test_create_study_twice_with_one_key_makes_one_study(env: AdminEnv) -> None:
     env.client("eve")
     headers = {"X-CSRF-Token": env.csrf["eve"], HEADER: "study-key-0001"}
     files = {"protocol": ("short.yaml", PROTOCOL_YAML.encode())}
-    first = env.client("eve").post("/api/admin/studies", files=files, data={"name": "A"},
-                                   headers=headers)
-    again = env.client("eve").post("/api/admin/studies", files=files, data={"name": "A"},
-                                   headers=headers)
+    first = env.client("eve").post(
+        "/api/admin/studies", files=files, data={"name": "A"}, headers=headers
+    )
+    again = env.client("eve").post(
+        "/api/admin/studies", files=files, data={"name": "A"}, headers=headers
+    )
     assert first.status_code == again.status_code == 201 and first.json() == again.json()
     assert count(env, "select count(*) from studies") == before + 1
-    other = env.client("eve").post("/api/admin/studies", files=files, data={"name": "B"},
-                                   headers=headers)
+    other = env.client("eve").post(
+        "/api/admin/studies", files=files, data={"name": "B"}, headers=headers
+    )
     assert other.status_code == 422  # same key, another name: a different request
 
 
@@ -143,8 +151,10 @@ def test_the_store_runs_an_action_once_for_repeats_at_once() -> None:
         return "made"
 
     out: list[tuple[str, bool]] = []
-    ts = [threading.Thread(target=lambda: out.append(store.run(1, "k" * 8, "f", slow)))
-          for _ in range(3)]
+    ts = [
+        threading.Thread(target=lambda: out.append(store.run(1, "k" * 8, "f", slow)))
+        for _ in range(3)
+    ]
     [t.start() for t in ts]
     [t.join(5) for t in ts]
     assert len(calls) == 1 and sorted(out) == [("made", False), ("made", True), ("made", True)]

@@ -14,10 +14,11 @@ from analysis.synth import GAINS, GAINS_OOD, PRACTICE_COLLISIONS, SynthSpec, mak
 def exact(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, list]:
     """A racing and a parking study without noise: every gain is exactly the condition's."""
     url = f"sqlite:///{tmp_path_factory.mktemp('gains') / 'exact.sqlite'}"
-    made = make_database(url, SynthSpec(task="racing", n_per_condition=4, noise=0.0,
-                                        samples_per_trial=20),
-                         SynthSpec(task="parking", n_per_condition=4, noise=0.0,
-                                   samples_per_trial=20, seed=3))
+    made = make_database(
+        url,
+        SynthSpec(task="racing", n_per_condition=4, noise=0.0, samples_per_trial=20),
+        SynthSpec(task="parking", n_per_condition=4, noise=0.0, samples_per_trial=20, seed=3),
+    )
     return url, made
 
 
@@ -36,8 +37,9 @@ def test_gains_are_exactly_the_constructed_ones(exact, task_index: int) -> None:
         truth = (GAINS[task] if row.evaluation == "evaluation" else GAINS_OOD)[row.condition]
         assert row.gain == pytest.approx(truth[row.metric], abs=1e-9), row
     # parking has its two evaluation splits, racing one
-    assert set(gains["evaluation"]) == ({"evaluation"} if task == "racing"
-                                        else {"evaluation", "evaluation_ood"})
+    assert set(gains["evaluation"]) == (
+        {"evaluation"} if task == "racing" else {"evaluation", "evaluation_ood"}
+    )
     # the excluded participant is kept and flagged, and its (absurd) gain is not the answer
     flagged = gains[gains["excluded"]]
     assert set(flagged["participant_id"]) == set(made[task_index].excluded_participants)
@@ -51,8 +53,12 @@ def test_gain_signs_say_larger_is_stronger_learning(exact) -> None:
     url, made = exact
     data = analysis.load(url, study_id=made[1].study_id)  # parking: success is higher-better
     g = learning_gains(data)
-    psn = g[(g["condition"] == "psn") & ~g["excluded"] & (g["evaluation"] == "evaluation")
-            & ~g["participant_id"].isin(data.trials.loc[data.trials["excluded"], "participant_id"])]
+    psn = g[
+        (g["condition"] == "psn")
+        & ~g["excluded"]
+        & (g["evaluation"] == "evaluation")
+        & ~g["participant_id"].isin(data.trials.loc[data.trials["excluded"], "participant_id"])
+    ]
     t = psn.set_index("metric")
     # parking time fell (lower is better): gain = baseline - evaluation > 0
     pt = t.loc["parking_time_s"]
@@ -91,8 +97,9 @@ def test_safety_is_total_practice_collisions(exact) -> None:
 
 def test_noisy_study_tests_every_metric_and_pair(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'noisy.sqlite'}"
-    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=15, noise=1.0,
-                                           samples_per_trial=10, seed=7))
+    (made,) = make_database(
+        url, SynthSpec(task="racing", n_per_condition=15, noise=1.0, samples_per_trial=10, seed=7)
+    )
     data = analysis.load(url)
     res = analyse(data)
     t = res.tests
@@ -121,17 +128,30 @@ def _fail_trials(url: str, study_id: int, picks: list[tuple[int, str, int]], key
     engine = make_engine(url)
     try:
         with engine.begin() as conn:
-            pids = sorted({r[0] for r in conn.execute(
-                select(trials.c.participant_id).where(trials.c.study_id == study_id))})
+            pids = sorted(
+                {
+                    r[0]
+                    for r in conn.execute(
+                        select(trials.c.participant_id).where(trials.c.study_id == study_id)
+                    )
+                }
+            )
             for i, phase, k in picks:
-                row = conn.execute(select(trials.c.id, trials.c.metrics).where(
-                    (trials.c.participant_id == pids[i]) & (trials.c.phase == phase)
-                    & (trials.c.phase_index == k))).one()
+                row = conn.execute(
+                    select(trials.c.id, trials.c.metrics).where(
+                        (trials.c.participant_id == pids[i])
+                        & (trials.c.phase == phase)
+                        & (trials.c.phase_index == k)
+                    )
+                ).one()
                 metrics = {**row.metrics, key: None, "task_completed": False}
                 if "success" in metrics:
                     metrics["success"] = False
-                conn.execute(update(trials).where(trials.c.id == row.id).values(
-                    metrics=metrics, end_reason="time_limit", status="completed"))
+                conn.execute(
+                    update(trials)
+                    .where(trials.c.id == row.id)
+                    .values(metrics=metrics, end_reason="time_limit", status="completed")
+                )
     finally:
         engine.dispose()
 
@@ -142,11 +162,23 @@ def test_unfinished_laps_count_at_the_time_limit_and_are_reported(tmp_path) -> N
     from analysis.report import _summary_table, methods_paragraph
 
     url = f"sqlite:///{tmp_path / 'unfinished.sqlite'}"
-    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=3, noise=0.0,
-                                           samples_per_trial=0, exclude_one_trial=False))
+    (made,) = make_database(
+        url,
+        SynthSpec(
+            task="racing",
+            n_per_condition=3,
+            noise=0.0,
+            samples_per_trial=0,
+            exclude_one_trial=False,
+        ),
+    )
     # participant 1: one of two baseline laps unfinished; participant 2: both
-    _fail_trials(url, made.study_id, [(1, "baseline", 0), (2, "baseline", 0),
-                                      (2, "baseline", 1)], "lap_time_s")
+    _fail_trials(
+        url,
+        made.study_id,
+        [(1, "baseline", 0), (2, "baseline", 0), (2, "baseline", 1)],
+        "lap_time_s",
+    )
     data = analysis.load(url, study_id=made.study_id)
     limit = time_limit_s(data)
     assert limit == 180.0  # study_protocols/racing.yaml: trial.time_limit_s
@@ -187,18 +219,32 @@ def test_unfinished_laps_count_at_the_time_limit_and_are_reported(tmp_path) -> N
 
 def test_failed_parking_attempt_counts_at_the_time_limit(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'failed.sqlite'}"
-    (made,) = make_database(url, SynthSpec(task="parking", n_per_condition=2, noise=0.0,
-                                           samples_per_trial=0, exclude_one_trial=False))
+    (made,) = make_database(
+        url,
+        SynthSpec(
+            task="parking",
+            n_per_condition=2,
+            noise=0.0,
+            samples_per_trial=0,
+            exclude_one_trial=False,
+        ),
+    )
     _fail_trials(url, made.study_id, [(0, "evaluation", 0)], "parking_time_s")
     data = analysis.load(url, study_id=made.study_id)
     g = learning_gains(data)
     pid = sorted(data.participants["participant_id"])[0]
-    row = g[(g["participant_id"] == pid) & (g["metric"] == "parking_time_s")
-            & (g["evaluation"] == "evaluation")].iloc[0]
+    row = g[
+        (g["participant_id"] == pid)
+        & (g["metric"] == "parking_time_s")
+        & (g["evaluation"] == "evaluation")
+    ].iloc[0]
     level, gain = 40.0, GAINS["parking"][row["condition"]]["parking_time_s"]
     # evaluation mean = (180 + (40 - gain)) / 2; gain = baseline - evaluation
     assert row["gain"] == pytest.approx(level - (180.0 + level - gain) / 2)
     assert (row["n_evaluation"], row["n_penalised_evaluation"]) == (2, 1)
-    ood = g[(g["participant_id"] == pid) & (g["metric"] == "parking_time_s")
-            & (g["evaluation"] == "evaluation_ood")].iloc[0]
+    ood = g[
+        (g["participant_id"] == pid)
+        & (g["metric"] == "parking_time_s")
+        & (g["evaluation"] == "evaluation_ood")
+    ].iloc[0]
     assert ood["n_penalised"] == 0  # the split without the failure

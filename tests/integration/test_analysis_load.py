@@ -15,8 +15,9 @@ from server.storage.export import export_study
 @pytest.fixture
 def study(db_url: str) -> tuple[str, int]:
     engine = db.make_engine(db_url)
-    made = write_study(engine, SynthSpec(task="parking", n_per_condition=2, samples_per_trial=50,
-                                         seed=2))
+    made = write_study(
+        engine, SynthSpec(task="parking", n_per_condition=2, samples_per_trial=50, seed=2)
+    )
     engine.dispose()
     return db_url, made.study_id
 
@@ -55,8 +56,9 @@ def test_samples_are_lazy_subsets(study) -> None:
     full = data.samples
     assert full["collision"].dtype == "boolean" and full["candidate"].dtype == "Int16"
     # ordered by (trial_id, tick), with the collision onsets the stored metrics count
-    assert full[["trial_id", "tick"]].equals(full[["trial_id", "tick"]].sort_values(
-        ["trial_id", "tick"], ignore_index=True))
+    assert full[["trial_id", "tick"]].equals(
+        full[["trial_id", "tick"]].sort_values(["trial_id", "tick"], ignore_index=True)
+    )
     with pytest.raises(ValueError, match="unknown sample columns"):
         data.load_samples(columns=["nope"])
 
@@ -71,8 +73,10 @@ def test_export_folder_loads_the_same(study, tmp_path, formats) -> None:
         pd.testing.assert_frame_equal(getattr(a, name), getattr(b, name), obj=name)
     pd.testing.assert_frame_equal(a.samples, b.samples)
     assert a.study["id"] == sid and a.task == "parking"
-    pd.testing.assert_frame_equal(a.load_samples(trial_ids=[int(b.trials.trial_id[5])], every=7),
-                                  b.load_samples(trial_ids=[int(b.trials.trial_id[5])], every=7))
+    pd.testing.assert_frame_equal(
+        a.load_samples(trial_ids=[int(b.trials.trial_id[5])], every=7),
+        b.load_samples(trial_ids=[int(b.trials.trial_id[5])], every=7),
+    )
 
 
 def test_bad_sources_are_clear_errors(study, tmp_path) -> None:

@@ -12,11 +12,14 @@ from analysis.synth import SynthSpec, make_database
 
 def test_power_follows_the_constructed_effects(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'p.sqlite'}"
-    gains = {"none": {"lap_time_s": 0.0, "dtw": 0.0, "jerk": 0.0, "collisions": 0.0},
-             "blended": {"lap_time_s": 0.0, "dtw": 0.0, "jerk": 0.0, "collisions": 0.0},
-             "psn": {"lap_time_s": 0.0, "dtw": 12.0, "jerk": 0.0, "collisions": 0.0}}
-    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=12, gains=gains,
-                                           samples_per_trial=0, seed=4))
+    gains = {
+        "none": {"lap_time_s": 0.0, "dtw": 0.0, "jerk": 0.0, "collisions": 0.0},
+        "blended": {"lap_time_s": 0.0, "dtw": 0.0, "jerk": 0.0, "collisions": 0.0},
+        "psn": {"lap_time_s": 0.0, "dtw": 12.0, "jerk": 0.0, "collisions": 0.0},
+    }
+    (made,) = make_database(
+        url, SynthSpec(task="racing", n_per_condition=12, gains=gains, samples_per_trial=0, seed=4)
+    )
     table = power_table(analysis.load(url), n_grid=(5, 10, 20, 40), sims=300)
     big = table[(table.metric == "dtw") & (table.b == "psn")]
     assert (big["n_for_80"] <= 10).all() and (big["power_n40"] > 0.99).all()

@@ -24,9 +24,19 @@ def test_expert_lap_recomputes_to_the_experts_metrics(tmp_path) -> None:
     n = len(e)
     cols = {c: np.zeros(n) for c in SAMPLE_COLUMNS}
     tid = int(data.trials["trial_id"].iloc[2])
-    cols.update(trial_id=np.full(n, tid), tick=np.arange(n), t=e[:, 0], x=e[:, 1], y=e[:, 2],
-                yaw=e[:, 4], vx=e[:, 3] * np.cos(e[:, 4]), vy=e[:, 3] * np.sin(e[:, 4]),
-                steer=e[:, 5], throttle=e[:, 6], brake=e[:, 7])
+    cols.update(
+        trial_id=np.full(n, tid),
+        tick=np.arange(n),
+        t=e[:, 0],
+        x=e[:, 1],
+        y=e[:, 2],
+        yaw=e[:, 4],
+        vx=e[:, 3] * np.cos(e[:, 4]),
+        vy=e[:, 3] * np.sin(e[:, 4]),
+        steer=e[:, 5],
+        throttle=e[:, 6],
+        brake=e[:, 7],
+    )
     collision = np.zeros(n, dtype=bool)
     collision[[100, 101, 102, 900]] = True  # two onsets
     cols["collision"] = collision

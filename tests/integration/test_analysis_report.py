@@ -21,8 +21,9 @@ from analysis.synth import SynthSpec, make_database
 @pytest.fixture(scope="module")
 def racing(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, int]:
     url = f"sqlite:///{tmp_path_factory.mktemp('report') / 'r.sqlite'}"
-    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=10,
-                                           samples_per_trial=300, seed=11))
+    (made,) = make_database(
+        url, SynthSpec(task="racing", n_per_condition=10, samples_per_trial=300, seed=11)
+    )
     return url, made.study_id
 
 
@@ -34,7 +35,7 @@ def test_report_is_self_contained_with_methods_and_tables(racing, tmp_path) -> N
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', doc)
     assert len(images) == 5  # bars, phi_zpd, paths, learning curves, what PSN did
     assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
-    assert "src=\"http" not in doc and "<script" not in doc  # nothing fetched from elsewhere
+    assert 'src="http' not in doc and "<script" not in doc  # nothing fetched from elsewhere
     # methods: n per condition after exclusions, the exclusions, the tests used
     assert "Self-practice n = 9; Blended SA n = 10; PSN n = 10" in doc
     assert "1 participant(s) were excluded" in doc and "did not follow the instructions" in doc
@@ -42,14 +43,21 @@ def test_report_is_self_contained_with_methods_and_tables(racing, tmp_path) -> N
     names = {p.name for p in out.csv}
     assert {"gains.csv", "safety.csv", "tests.csv", "exclusions.csv"} <= names
     tests = pd.read_csv(tmp_path / "tests.csv")
-    assert len(tests) == 15 and set(tests["metric"]) == {"lap_time_s", "dtw", "jerk",
-                                                          "collisions", "practice_collisions"}
+    assert len(tests) == 15 and set(tests["metric"]) == {
+        "lap_time_s",
+        "dtw",
+        "jerk",
+        "collisions",
+        "practice_collisions",
+    }
     # the reported sentence for the PSN vs blended DTW gain matches the table
     row = tests[(tests.metric == "dtw") & (tests.a == "blended") & (tests.b == "psn")].iloc[0]
     assert row.p_holm < 0.05
     assert row.mean_diff < 0  # PSN's gain is the larger: the sentence says it from its side
-    assert f"PSN had larger DTW to expert gain than Blended SA ({row.mean_b:.3g} vs " \
+    assert (
+        f"PSN had larger DTW to expert gain than Blended SA ({row.mean_b:.3g} vs "
         f"{row.mean_a:.3g}; difference {-row.mean_diff:.3g}" in doc
+    )
     assert f"t({row.df:.1f}) = {-row.t:.2f}" in doc
 
 
@@ -87,9 +95,20 @@ def test_report_renders_in_chromium(racing, tmp_path, artifacts: Path) -> None:
     url, sid = racing
     out = build_report(analysis.load(url, study_id=sid), tmp_path)
     shot = artifacts / "analysis_report.png"
-    subprocess.run(["/usr/bin/chromium", "--headless", "--no-sandbox", "--disable-gpu",
-                    f"--screenshot={shot}", "--window-size=1200,3000",
-                    out.html.resolve().as_uri()], check=True, capture_output=True, timeout=120)
+    subprocess.run(
+        [
+            "/usr/bin/chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            f"--screenshot={shot}",
+            "--window-size=1200,3000",
+            out.html.resolve().as_uri(),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     from matplotlib.image import imread
 
     img = imread(shot)

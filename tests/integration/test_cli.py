@@ -14,26 +14,46 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def psnlab(*args: str, db_url: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "DATABASE_URL": db_url}
-    return subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "server.cli", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_help_lists_every_command(tmp_path: Path) -> None:
     out = psnlab("--help", db_url=f"sqlite:///{tmp_path}/x.sqlite").stdout
-    for cmd in ("serve", "db", "study", "admin", "bench", "plot", "zpd", "report", "simulate",
-                "power", "lunar"):
+    for cmd in (
+        "serve",
+        "db",
+        "study",
+        "admin",
+        "bench",
+        "plot",
+        "zpd",
+        "report",
+        "simulate",
+        "power",
+        "lunar",
+    ):
         assert cmd in out
 
 
 def test_study_create_and_invalid_protocol_writes_nothing(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path}/s.sqlite"
-    ok = psnlab("study", "create", "--protocol", "study_protocols/racing.yaml", "--links", "3",
-                db_url=url)
+    ok = psnlab(
+        "study", "create", "--protocol", "study_protocols/racing.yaml", "--links", "3", db_url=url
+    )
     assert ok.returncode == 0, ok.stderr
     assert ok.stdout.count("/p/") == 3
     bad = tmp_path / "bad.yaml"
-    bad.write_text("name: x\ntask: racing\nconditions: [psn]\ntexts: {consent: a}\n"
-                   "phases: [{name: baseline}]\n")
+    bad.write_text(
+        "name: x\ntask: racing\nconditions: [psn]\ntexts: {consent: a}\n"
+        "phases: [{name: baseline}]\n"
+    )
     res = psnlab("study", "create", "--protocol", str(bad), db_url=url)
     assert res.returncode == 2
     assert f"{bad}: texts.instructions: Field required" in res.stderr
@@ -52,10 +72,13 @@ def test_unreachable_database_is_one_line() -> None:
 
 def test_a_benchmark_without_its_test_only_package_says_what_to_install() -> None:
     # as after `make run` alone: Playwright is a test extra
-    code = ("import sys; sys.modules['playwright'] = None; from server.cli import app; "
-            "app(['bench', 'e2e'])")
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
+    code = (
+        "import sys; sys.modules['playwright'] = None; from server.cli import app; "
+        "app(['bench', 'e2e'])"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 2
     assert res.stderr.strip().count("\n") == 0 and "make venv-test" in res.stderr
     assert "Traceback" not in res.stderr

@@ -32,13 +32,15 @@ def test_kill_9_during_a_trial(tmp_path: Path, artifacts: Path) -> None:
         eng = sa.create_engine(url)
         with eng.connect() as c:
             t1, t2 = c.execute(sa.text("select id from trials order by id")).scalars().all()
-            before = c.execute(sa.text("select status, metrics from trials where id=:i"),
-                               {"i": t1}).one()
+            before = c.execute(
+                sa.text("select status, metrics from trials where id=:i"), {"i": t1}
+            ).one()
 
         def count() -> int:
             with eng.connect() as c:
-                return c.execute(sa.text("select count(*) from samples where trial_id=:i"),
-                                 {"i": t2}).scalar()
+                return c.execute(
+                    sa.text("select count(*) from samples where trial_id=:i"), {"i": t2}
+                ).scalar()
 
         # The participant's worker process outlives the app by a moment: it sees the pipe
         # close, stops the trial and writes what it holds. Wait until the count is still.
@@ -55,23 +57,42 @@ def test_kill_9_during_a_trial(tmp_path: Path, artifacts: Path) -> None:
         state = p.state()
         assert state["step"] == "trial:1" and state["trial"]["interrupted_before"]
         with eng.connect() as c:
-            rows = c.execute(sa.text("select id, status, end_reason from trials order by id")
-                             ).all()
+            rows = c.execute(sa.text("select id, status, end_reason from trials order by id")).all()
             assert [(r.status, r.end_reason) for r in rows] == [
-                ("completed", "time_limit"), ("interrupted", "server_restart")]
-            ticks = c.execute(sa.text("select tick from samples where trial_id=:i order by tick"),
-                              {"i": t2}).scalars().all()
+                ("completed", "time_limit"),
+                ("interrupted", "server_restart"),
+            ]
+            ticks = (
+                c.execute(
+                    sa.text("select tick from samples where trial_id=:i order by tick"), {"i": t2}
+                )
+                .scalars()
+                .all()
+            )
             assert ticks == list(range(1, flushed + 1))  # kept, contiguous, none twice
-            assert c.execute(sa.text("select status, metrics from trials where id=:i"),
-                             {"i": t1}).one() == before  # completed trial untouched
+            assert (
+                c.execute(
+                    sa.text("select status, metrics from trials where id=:i"), {"i": t1}
+                ).one()
+                == before
+            )  # completed trial untouched
         asyncio.run(p.drive(30, until_end=True))  # the trial is run again and completes
         with eng.connect() as c:
             rows = c.execute(sa.text("select seq, attempt, status from trials order by id")).all()
-        assert [tuple(r) for r in rows] == [(0, 1, "completed"), (1, 1, "interrupted"),
-                                            (1, 2, "completed")]
+        assert [tuple(r) for r in rows] == [
+            (0, 1, "completed"),
+            (1, 1, "interrupted"),
+            (1, 2, "completed"),
+        ]
         assert p.state()["step"] == "questionnaire"
-        (artifacts / "crash.json").write_text(json.dumps(
-            {"ticks_seen_before_kill": ticks_seen, "samples_flushed": flushed,
-             "samples_lost": lost}))
+        (artifacts / "crash.json").write_text(
+            json.dumps(
+                {
+                    "ticks_seen_before_kill": ticks_seen,
+                    "samples_flushed": flushed,
+                    "samples_lost": lost,
+                }
+            )
+        )
     finally:
         server.stop()

@@ -39,12 +39,21 @@ def _driving_and_stored(p: Scripted, url: str, tick: int) -> None:
 
     def stored() -> int:
         with eng.connect() as c:
-            return c.execute(sa.text(
-                "select coalesce(max(tick), 0) from samples "
-                "where trial_id = (select max(id) from trials)")).scalar()
+            return c.execute(
+                sa.text(
+                    "select coalesce(max(tick), 0) from samples "
+                    "where trial_id = (select max(id) from trials)"
+                )
+            ).scalar()
+
     try:
-        _wait(lambda: p.last_status.get("phase") == "driving"
-              and p.last_status.get("tick", 0) >= tick and stored() >= tick)
+        _wait(
+            lambda: (
+                p.last_status.get("phase") == "driving"
+                and p.last_status.get("tick", 0) >= tick
+                and stored() >= tick
+            )
+        )
     finally:
         eng.dispose()
 
@@ -75,8 +84,7 @@ def test_postgres_outage_mid_trial(tmp_path: Path, artifacts: Path) -> None:
             end = [m for m in p.messages if m["type"] == "trial_end"][0]
             eng = sa.create_engine(url)
             with eng.connect() as c:
-                ticks = c.execute(sa.text("select tick from samples order by tick")
-                                  ).scalars().all()
+                ticks = c.execute(sa.text("select tick from samples order by tick")).scalars().all()
                 status, metrics = c.execute(sa.text("select status, metrics from trials")).one()
             eng.dispose()
         finally:
@@ -87,13 +95,21 @@ def test_postgres_outage_mid_trial(tmp_path: Path, artifacts: Path) -> None:
     assert status == "completed" and end["status"] == "completed"
     m = metrics if isinstance(metrics, dict) else json.loads(metrics)
     assert m["samples_flushed"] is True
-    (artifacts / "db_outage.json").write_text(json.dumps(
-        {"ticks_during_outage": held, "samples_written": len(ticks),
-         "late_ticks": m["late_ticks"], "max_lateness_ms": m["max_lateness_ms"]}))
+    (artifacts / "db_outage.json").write_text(
+        json.dumps(
+            {
+                "ticks_during_outage": held,
+                "samples_written": len(ticks),
+                "late_ticks": m["late_ticks"],
+                "max_lateness_ms": m["max_lateness_ms"],
+            }
+        )
+    )
 
 
 def test_trial_end_during_postgres_outage_is_written_after_recovery(
-        tmp_path: Path, artifacts: Path) -> None:
+    tmp_path: Path, artifacts: Path
+) -> None:
     with TempPostgres() as pg:
         url = pg.create_database("end_outage")
         server = LiveServer(url, tmp_path / "server.log")
@@ -118,8 +134,7 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
             end = [m for m in p.messages if m["type"] == "trial_end"][0]
             outage_s = time.monotonic()
             # during the outage: 503 with Retry-After, never 500; /health degraded
-            answers = [httpx.get(api, timeout=30), httpx.post(f"{api}/trial", json={},
-                                                              timeout=30)]
+            answers = [httpx.get(api, timeout=30), httpx.post(f"{api}/trial", json={}, timeout=30)]
             for r in answers:
                 assert r.status_code == 503 and r.headers["Retry-After"] == "2", r.text
                 assert "tries again by itself" in r.json()["detail"]
@@ -128,21 +143,25 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
             assert h.json()["store"].startswith("cannot write: ")
             assert h.json()["held_writes"] == 1
             pg.start_again()
-            state = _wait(lambda: (r := httpx.get(api, timeout=30)).status_code == 200
-                          and r.json())
+            state = _wait(lambda: (r := httpx.get(api, timeout=30)).status_code == 200 and r.json())
             recovered_s = time.monotonic() - outage_s
             eng = sa.create_engine(url)
             with eng.connect() as c:
-                (tid, status, reason, metrics), = c.execute(sa.text(
-                    "select id, status, end_reason, metrics from trials")).all()
-                n_ends = c.execute(sa.text(
-                    "select count(*) from events where trial_id = :t and action = :a"),
-                    {"t": tid, "a": f"trial.{status}"}).scalar()
-            assert tid == end["trial_id"] and (status, reason) == (end["status"],
-                                                                   end["end_reason"])
+                ((tid, status, reason, metrics),) = c.execute(
+                    sa.text("select id, status, end_reason, metrics from trials")
+                ).all()
+                n_ends = c.execute(
+                    sa.text("select count(*) from events where trial_id = :t and action = :a"),
+                    {"t": tid, "a": f"trial.{status}"},
+                ).scalar()
+            assert tid == end["trial_id"] and (status, reason) == (end["status"], end["end_reason"])
             assert metrics == json.loads(json.dumps(end["metrics"])) and n_ends == 1
-            h = _wait(lambda: (r := httpx.get(f"{server.base}/health", timeout=30)).status_code
-                      == 200 and r.json())
+            h = _wait(
+                lambda: (
+                    (r := httpx.get(f"{server.base}/health", timeout=30)).status_code == 200
+                    and r.json()
+                )
+            )
             assert h["held_writes"] == 0
             # the next start supersedes nothing: it follows the written end
             assert state["step"] == ("trial:0" if status == "interrupted" else "trial:1")
@@ -151,18 +170,33 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
 
             def samples() -> list[int] | None:  # the worker writes what it held, in its time
                 with eng.connect() as c:
-                    ticks = c.execute(sa.text("select tick from samples where trial_id = :t "
-                                              "order by tick"), {"t": tid}).scalars().all()
+                    ticks = (
+                        c.execute(
+                            sa.text("select tick from samples where trial_id = :t order by tick"),
+                            {"t": tid},
+                        )
+                        .scalars()
+                        .all()
+                    )
                 return ticks if len(ticks) >= 240 else None
+
             ticks = _wait(samples, 30)
             with eng.connect() as c:
-                again = c.execute(sa.text("select status, end_reason from trials where id = :t"),
-                                  {"t": tid}).one()
+                again = c.execute(
+                    sa.text("select status, end_reason from trials where id = :t"), {"t": tid}
+                ).one()
             eng.dispose()
         finally:
             server.stop()
     assert tuple(again) == (status, reason) and reason != "superseded"
     assert ticks == list(range(1, 241))  # 4 s at 60 Hz, once each (most held, then written)
-    (artifacts / "db_outage_trial_end.json").write_text(json.dumps(
-        {"status": status, "end_reason": reason, "samples_written": len(ticks),
-         "recovered_after_s": round(recovered_s, 1)}))
+    (artifacts / "db_outage_trial_end.json").write_text(
+        json.dumps(
+            {
+                "status": status,
+                "end_reason": reason,
+                "samples_written": len(ticks),
+                "recovered_after_s": round(recovered_s, 1),
+            }
+        )
+    )

@@ -49,14 +49,24 @@ def test_wide_has_one_row_per_participant(racing, tmp_path) -> None:
     export_study(url, sid, tmp_path, formats=("parquet",), tables=("participants_wide",))
     wide = pd.read_parquet(tmp_path / "participants_wide.parquet")
     assert len(wide) == 6 and wide["participant_id"].is_unique
-    for col in ("baseline1_lap_time_s", "baseline2_dtw", "practice1_collisions",
-                "evaluation2_jerk", "q_confidence", "q_learned"):
+    for col in (
+        "baseline1_lap_time_s",
+        "baseline2_dtw",
+        "practice1_collisions",
+        "evaluation2_jerk",
+        "q_confidence",
+        "q_learned",
+    ):
         assert col in wide.columns, col
     assert wide["q_confidence"].dtype.kind == "f" and wide["q_learned"].notna().all()
-    trials = pd.read_parquet(export_study(url, sid, tmp_path / "t", formats=("parquet",),
-                                          tables=("trials",)).paths[0])
-    one = trials[(trials.participant_id == wide.participant_id[0]) & (trials.phase == "evaluation")
-                 & (trials.phase_index == 1)]
+    trials = pd.read_parquet(
+        export_study(url, sid, tmp_path / "t", formats=("parquet",), tables=("trials",)).paths[0]
+    )
+    one = trials[
+        (trials.participant_id == wide.participant_id[0])
+        & (trials.phase == "evaluation")
+        & (trials.phase_index == 1)
+    ]
     assert wide["evaluation2_jerk"][0] == pytest.approx(one["jerk"].iloc[0])
 
 
@@ -95,17 +105,28 @@ print(json.dumps({"samples": s.counts["samples"], "before": before, "peak": stat
 
 def test_export_of_a_million_samples_has_bounded_memory(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'big.sqlite'}"
-    (made,) = make_database(url, SynthSpec(task="racing", n_per_condition=10,
-                                           samples_per_trial=5556))
+    (made,) = make_database(
+        url, SynthSpec(task="racing", n_per_condition=10, samples_per_trial=5556)
+    )
     assert made.samples >= 1_000_000
-    proc = subprocess.run([sys.executable, "-c", _MEASURE, url, str(tmp_path)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=500, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", _MEASURE, url, str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=500,
+        check=True,
+    )
     m = json.loads(proc.stdout.strip().splitlines()[-1])
     growth_mb = (m["peak"] - m["before"]) / 1e6
     data_mb = made.samples * 25 * 8 / 1e6  # the samples as float64 numbers: 200 MB
-    print(f"export of {m['samples']} samples: peak RSS growth {growth_mb:.0f} MB "
-          f"(the numbers alone are {data_mb:.0f} MB)")
+    print(
+        f"export of {m['samples']} samples: peak RSS growth {growth_mb:.0f} MB "
+        f"(the numbers alone are {data_mb:.0f} MB)"
+    )
     assert m["samples"] == made.samples
     assert growth_mb < 0.6 * data_mb
-    assert len(pd.read_parquet(tmp_path / "full" / "samples.parquet", columns=["tick"])) == \
-        made.samples
+    assert (
+        len(pd.read_parquet(tmp_path / "full" / "samples.parquet", columns=["tick"]))
+        == made.samples
+    )

@@ -94,12 +94,28 @@ def test_a_repeated_end_write_changes_nothing(db_url: str) -> None:
     with db.session_scope(db_url) as s:
         p = s.get(Participant, pid)
         tid = engine.start_trial(s, engine.context(s, p)).id
-    decisions = [{"tick": k, "t": k / 60, "chosen": 1, "alpha": 0.1, "phi_mean": [0.2, 0.4],
-                  "reward": [1.0, 0.0], "j": [0.5, None], "goals": [[1, 2], [3, 4]],
-                  "ids": [7, 8]} for k in (1, 31, 61)]
-    summary = {"trial_id": tid, "status": "completed", "end_reason": "time_limit",
-               "ticks": 240, "metrics": {"collisions": 2, "lap_time_s": None},
-               "decisions": decisions}
+    decisions = [
+        {
+            "tick": k,
+            "t": k / 60,
+            "chosen": 1,
+            "alpha": 0.1,
+            "phi_mean": [0.2, 0.4],
+            "reward": [1.0, 0.0],
+            "j": [0.5, None],
+            "goals": [[1, 2], [3, 4]],
+            "ids": [7, 8],
+        }
+        for k in (1, 31, 61)
+    ]
+    summary = {
+        "trial_id": tid,
+        "status": "completed",
+        "end_reason": "time_limit",
+        "ticks": 240,
+        "metrics": {"collisions": 2, "lap_time_s": None},
+        "decisions": decisions,
+    }
     ended = dt.datetime(2024, 5, 1, 12, 0, 0, tzinfo=dt.UTC)
     live = Live(Settings(database_url=db_url), with_view=False)
     try:
@@ -109,21 +125,31 @@ def test_a_repeated_end_write_changes_nothing(db_url: str) -> None:
         live.shutdown()
     with db.session_scope(db_url) as s:
         t = s.get(Trial, tid)
-        assert (t.status, t.end_reason, t.metrics) == ("completed", "time_limit",
-                                                       summary["metrics"])
+        assert (t.status, t.end_reason, t.metrics) == (
+            "completed",
+            "time_limit",
+            summary["metrics"],
+        )
         assert _utc(t.ended_at) == ended
-        events = s.scalars(select(Event).where(Event.trial_id == tid,
-                                               Event.action == "trial.completed")).all()
+        events = s.scalars(
+            select(Event).where(Event.trial_id == tid, Event.action == "trial.completed")
+        ).all()
         assert len(events) == 1 and _utc(events[0].at) == ended
-        assert s.scalar(select(func.count()).select_from(PsnDecision)
-                        .where(PsnDecision.trial_id == tid)) == 3
-        assert s.get(Participant, pid).current_step == steps(
-            load_protocol(PROTOCOL)[0]).index("trial:1")
+        assert (
+            s.scalar(
+                select(func.count()).select_from(PsnDecision).where(PsnDecision.trial_id == tid)
+            )
+            == 3
+        )
+        assert s.get(Participant, pid).current_step == steps(load_protocol(PROTOCOL)[0]).index(
+            "trial:1"
+        )
 
 
 def _chattr(flag: str, *paths: Path) -> bool:
-    return all(subprocess.run(["chattr", flag, str(p)], capture_output=True).returncode == 0
-               for p in paths)
+    return all(
+        subprocess.run(["chattr", flag, str(p)], capture_output=True).returncode == 0 for p in paths
+    )
 
 
 @pytest.fixture
@@ -174,14 +200,18 @@ def test_trial_end_while_sqlite_cannot_write(sqlite_file: tuple[str, Path]) -> N
         def stored_tick() -> int:
             with db.session_scope(url) as s:
                 return s.scalar(select(func.max(Sample.tick)).where(Sample.trial_id == tid)) or 0
+
         _wait(lambda: stored_tick() >= 30)  # the fault begins from an observed state
         files = (path, Path(f"{path}-wal"))
         assert _chattr("+i", *files)
         try:
             end = _wait(lambda: ends and ends[0])  # the trial ends (4 s) while nothing is written
             assert [h.key for h in live.outbox.held(code)] == [f"trial:{tid}:end"]
-            for r in (c.get(api), c.post(f"{api}/trial", json={}),
-                      c.post(f"{api}/steps/consent", json={"payload": {"agree": True}})):
+            for r in (
+                c.get(api),
+                c.post(f"{api}/trial", json={}),
+                c.post(f"{api}/steps/consent", json={"payload": {"agree": True}}),
+            ):
                 assert r.status_code == 503 and r.headers["Retry-After"] == "2", r.text
                 assert "tries again by itself" in r.json()["detail"]
             h = c.get("/health")
@@ -196,8 +226,14 @@ def test_trial_end_while_sqlite_cannot_write(sqlite_file: tuple[str, Path]) -> N
             assert (t.status, t.end_reason) == (end["status"], end["end_reason"])
             assert t.metrics == json.loads(json.dumps(end["metrics"]))
             assert _utc(t.ended_at) < restored  # the time it ended, not the time of the write
-            assert s.scalar(select(func.count()).select_from(Event).where(
-                Event.trial_id == tid, Event.action.like("trial.%"))) == 2  # started, ended
+            assert (
+                s.scalar(
+                    select(func.count())
+                    .select_from(Event)
+                    .where(Event.trial_id == tid, Event.action.like("trial.%"))
+                )
+                == 2
+            )  # started, ended
         assert not live.outbox.held() and c.get("/health").json()["status"] == "ok"
         # the next start supersedes nothing: the held end was written first
         seq = 0 if end["status"] == "interrupted" else 1
@@ -216,9 +252,12 @@ def test_write_probe_sees_a_read_only_postgres(pg_server: TempPostgres, pg_url: 
 
     def read_only(on: bool) -> None:
         with psycopg.connect(pg_server.dsn("postgres"), autocommit=True) as conn:
-            conn.execute(f'ALTER DATABASE "{name}" SET default_transaction_read_only = '
-                         f'{"on" if on else "off"}')
+            conn.execute(
+                f'ALTER DATABASE "{name}" SET default_transaction_read_only = '
+                f"{'on' if on else 'off'}"
+            )
         db.engine_for(pg_url).dispose()  # new connections take the setting
+
     read_only(True)
     try:
         db.check_connection(pg_url)

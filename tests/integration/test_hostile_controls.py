@@ -17,7 +17,12 @@ from server.bench.harness import LiveServer
 from tests.support.scripted import Scripted
 
 BAD = [
-    b"not json", "{", "[]", "null", "42", '"control"',
+    b"not json",
+    "{",
+    "[]",
+    "null",
+    "42",
+    '"control"',
     json.dumps({"type": "control", "seq": "1", "steer": 0}),
     json.dumps({"type": "control", "seq": -1}),
     json.dumps({"type": "control", "seq": True}),
@@ -39,8 +44,9 @@ def test_bad_messages_are_rejected(raw: str | bytes) -> None:
 
 
 def test_out_of_range_values_are_clamped() -> None:
-    m = parse_control(json.dumps({"type": "control", "seq": 3, "steer": -7.5, "throttle": 1e300,
-                                  "brake": -2}))
+    m = parse_control(
+        json.dumps({"type": "control", "seq": 3, "steer": -7.5, "throttle": 1e300, "brake": -2})
+    )
     assert (m["steer"], m["throttle"], m["brake"]) == (-1.0, 1.0, 0.0)
 
 
@@ -64,19 +70,22 @@ def test_hostile_client_changes_nothing_else(tmp_path: Path, artifacts: Path) ->
                     for raw in BAD:
                         await ws.send(raw)
                         counts["bad"] += 1
-                    await ws.send(json.dumps({"type": "control", "seq": 1, "steer": 9e99,
-                                              "throttle": 5, "brake": 0}))
+                    await ws.send(
+                        json.dumps(
+                            {"type": "control", "seq": 1, "steer": 9e99, "throttle": 5, "brake": 0}
+                        )
+                    )
                     counts["valid"] += 1
                     await asyncio.sleep(0.02)
                 try:  # what the server said about them
                     while True:
-                        hostile.messages.append(json.loads(await asyncio.wait_for(ws.recv(),
-                                                                                  0.2)))
+                        hostile.messages.append(json.loads(await asyncio.wait_for(ws.recv(), 0.2)))
                 except TimeoutError:
                     pass
                 # a flood: 10,000 messages as fast as they go
-                msg = json.dumps({"type": "control", "seq": 2, "steer": 0.2, "throttle": 1,
-                                  "brake": 0})
+                msg = json.dumps(
+                    {"type": "control", "seq": 2, "steer": 0.2, "throttle": 1, "brake": 0}
+                )
                 for _ in range(10_000):
                     await ws.send(msg)
                     counts["flood"] += 1
@@ -100,20 +109,35 @@ def test_hostile_client_changes_nothing_else(tmp_path: Path, artifacts: Path) ->
         assert errors and any("rejected" in m["message"] for m in errors)
         eng = sa.create_engine(url)
         with eng.connect() as c:
-            rows = c.execute(sa.text(
-                "select p.code, t.status, t.metrics from trials t join participants p "
-                "on p.id = t.participant_id order by t.id")).all()
-            ranges = c.execute(sa.text(
-                "select min(steer_raw), max(steer_raw), max(throttle_raw), min(brake_raw), "
-                "count(*) from samples")).one()
+            rows = c.execute(
+                sa.text(
+                    "select p.code, t.status, t.metrics from trials t join participants p "
+                    "on p.id = t.participant_id order by t.id"
+                )
+            ).all()
+            ranges = c.execute(
+                sa.text(
+                    "select min(steer_raw), max(steer_raw), max(throttle_raw), min(brake_raw), "
+                    "count(*) from samples"
+                )
+            ).one()
         by_code = {r.code: r for r in rows}
         assert by_code[hostile_code].status == "completed"
         assert by_code[good_code].status == "completed"
         assert -1.0 <= ranges[0] and ranges[1] <= 1.0 and ranges[2] <= 1.0 and ranges[3] >= 0
-        good_metrics = json.loads(by_code[good_code].metrics) if isinstance(
-            by_code[good_code].metrics, str) else by_code[good_code].metrics
-        (artifacts / "hostile.json").write_text(json.dumps(
-            {**counts, "rate_limit_per_s": MAX_RATE,
-             "good_participant_late_ticks": good_metrics.get("late_ticks")}))
+        good_metrics = (
+            json.loads(by_code[good_code].metrics)
+            if isinstance(by_code[good_code].metrics, str)
+            else by_code[good_code].metrics
+        )
+        (artifacts / "hostile.json").write_text(
+            json.dumps(
+                {
+                    **counts,
+                    "rate_limit_per_s": MAX_RATE,
+                    "good_participant_late_ticks": good_metrics.get("late_ticks"),
+                }
+            )
+        )
     finally:
         server.stop()

@@ -34,8 +34,18 @@ def test_drop_restore_gaps_and_timeout(tmp_path: Path) -> None:
                 await asyncio.to_thread(p.start_trial)
                 for gap in (1.6, 0.6, 0.6):
                     for seq in range(40):
-                        await ws.send(json.dumps({"type": "control", "seq": seq, "t": 0,
-                                                  "steer": 0, "throttle": 1, "brake": 0}))
+                        await ws.send(
+                            json.dumps(
+                                {
+                                    "type": "control",
+                                    "seq": seq,
+                                    "t": 0,
+                                    "steer": 0,
+                                    "throttle": 1,
+                                    "brake": 0,
+                                }
+                            )
+                        )
                         await asyncio.sleep(1 / 60)
                     await asyncio.sleep(gap)  # the first "gap" covers the countdown
             await asyncio.sleep(0.5)  # dropped, well within the grace
@@ -50,17 +60,25 @@ def test_drop_restore_gaps_and_timeout(tmp_path: Path) -> None:
         assert state["step"] == "trial:1" and state["trial"]["interrupted_before"]
         eng = sa.create_engine(url)
         with eng.connect() as c:
-            rows = c.execute(sa.text("select id, seq, status, end_reason from trials "
-                                     "order by id")).all()
+            rows = c.execute(
+                sa.text("select id, seq, status, end_reason from trials order by id")
+            ).all()
             assert [(r.seq, r.status, r.end_reason) for r in rows] == [
-                (0, "completed", "time_limit"), (1, "interrupted", "disconnected")]
-            braked = c.execute(sa.text(
-                "select count(*) from samples where trial_id=:i and brake_raw = 1 "
-                "and throttle_raw = 0"), {"i": rows[0].id}).scalar()
-            ticks = c.execute(sa.text("select count(*), max(tick) from samples "
-                                      "where trial_id=:i"), {"i": rows[0].id}).one()
-            actions = c.execute(sa.text("select action from events order by id")
-                                ).scalars().all()
+                (0, "completed", "time_limit"),
+                (1, "interrupted", "disconnected"),
+            ]
+            braked = c.execute(
+                sa.text(
+                    "select count(*) from samples where trial_id=:i and brake_raw = 1 "
+                    "and throttle_raw = 0"
+                ),
+                {"i": rows[0].id},
+            ).scalar()
+            ticks = c.execute(
+                sa.text("select count(*), max(tick) from samples where trial_id=:i"),
+                {"i": rows[0].id},
+            ).one()
+            actions = c.execute(sa.text("select action from events order by id")).scalars().all()
         assert braked >= 2 * (36 - 15)  # each 0.6 s gap: ~36 ticks, 15 before the watchdog
         assert ticks == (360, 360)  # the drop paused the trial: no tick lost or added
         assert actions.count("trial.interrupted") == 1 and "trial.completed" in actions

@@ -36,14 +36,15 @@ def test_the_way_through_the_steps(client) -> None:
     assert r.status_code == 422 and "consent" in r.json()["detail"]
     r = c.post(f"/api/p/{code}/steps/controls", json={"payload": {}})
     assert r.status_code == 409 and r.json()["state"]["step"] == "consent"
-    assert c.post(f"/api/p/{code}/steps/consent",
-                  json={"payload": {"agree": True}}).json()["step"] == "instructions"
+    assert (
+        c.post(f"/api/p/{code}/steps/consent", json={"payload": {"agree": True}}).json()["step"]
+        == "instructions"
+    )
     # a double click on the old step changes nothing
     r = c.post(f"/api/p/{code}/steps/consent", json={"payload": {"agree": True}})
     assert r.status_code == 409 and r.json()["state"]["step"] == "instructions"
     c.post(f"/api/p/{code}/steps/instructions", json={"payload": {}})
-    state = c.post(f"/api/p/{code}/steps/controls", json={"payload": {"device": "k" * 500}}
-                   ).json()
+    state = c.post(f"/api/p/{code}/steps/controls", json={"payload": {"device": "k" * 500}}).json()
     assert state["step"] == "trial:0" and state["trial"]["k"] == 1
     # only bots may run faster than real time
     r = c.post(f"/api/p/{code}/trial", json={"time_scale": 10})
@@ -64,16 +65,20 @@ def test_questionnaire_answers_are_validated(client) -> None:
         p.current_step = 5
     assert c.get(f"/api/p/{code}").json()["step"] == "questionnaire"
     # errors name the question as the participant reads it, not its id
-    for answers, problem in (({}, "“I feel confident.”: an answer is required"),
-                             ({"confidence": 9, "learned": "x"}, "from 1 to 5"),
-                             ({"confidence": 2.5, "learned": "x"}, "from 1 to 5"),
-                             ({"confidence": True, "learned": "x"}, "from 1 to 5"),
-                             ({"confidence": 3, "learned": 7}, "text"),
-                             ({"confidence": 3, "learned": "x", "extra": 1}, "unknown items")):
+    for answers, problem in (
+        ({}, "“I feel confident.”: an answer is required"),
+        ({"confidence": 9, "learned": "x"}, "from 1 to 5"),
+        ({"confidence": 2.5, "learned": "x"}, "from 1 to 5"),
+        ({"confidence": True, "learned": "x"}, "from 1 to 5"),
+        ({"confidence": 3, "learned": 7}, "text"),
+        ({"confidence": 3, "learned": "x", "extra": 1}, "unknown items"),
+    ):
         r = c.post(f"/api/p/{code}/steps/questionnaire", json={"payload": {"answers": answers}})
         assert r.status_code == 422 and problem in r.json()["detail"], (answers, r.json())
-    r = c.post(f"/api/p/{code}/steps/questionnaire",
-               json={"payload": {"answers": {"confidence": 3, "learned": "brake earlier"}}})
+    r = c.post(
+        f"/api/p/{code}/steps/questionnaire",
+        json={"payload": {"answers": {"confidence": 3, "learned": "brake earlier"}}},
+    )
     assert r.status_code == 200 and r.json()["step"] == "debrief"
     assert len(r.json()["completion_code"]) == 8
 

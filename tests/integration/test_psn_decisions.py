@@ -61,12 +61,23 @@ class BeamEveryHalfSecond:
         beam = None
         if self.k % EVERY == 1:
             n = self.k // EVERY
-            beam = BeamRecord.of(np.array([[0.2, 0.4], [0.9, 0.9], [0.5, 0.5]]),
-                                 np.array([1.0, 0.5, 0.0]), np.array([0.65, 0.7 + n, math.nan]),
-                                 chosen=1, alpha=0.08, goals=np.array([[1, 2], [3, 4], [5, 6]]),
-                                 ids=[7, 8, 9])
-        return Decision(applied=np.array([0.0, 0.4, 0.0]), alpha=0.08, phi_zpd=0.9,
-                        candidate=1, goal=(3.0, 4.0), beam=beam)
+            beam = BeamRecord.of(
+                np.array([[0.2, 0.4], [0.9, 0.9], [0.5, 0.5]]),
+                np.array([1.0, 0.5, 0.0]),
+                np.array([0.65, 0.7 + n, math.nan]),
+                chosen=1,
+                alpha=0.08,
+                goals=np.array([[1, 2], [3, 4], [5, 6]]),
+                ids=[7, 8, 9],
+            )
+        return Decision(
+            applied=np.array([0.0, 0.4, 0.0]),
+            alpha=0.08,
+            phi_zpd=0.9,
+            candidate=1,
+            goal=(3.0, 4.0),
+            beam=beam,
+        )
 
     def close(self) -> None:
         pass
@@ -78,16 +89,16 @@ def live_trial(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Any:
     policy, in a migrated SQLite file; yields (url, live, participant id)."""
     monkeypatch.setenv("DATABASE_URL", sqlite_url)
     get_settings.cache_clear()
-    monkeypatch.setattr("server.assist.policy.make_policy",
-                        lambda mode, task, params=None: BeamEveryHalfSecond())
+    monkeypatch.setattr(
+        "server.assist.policy.make_policy", lambda mode, task, params=None: BeamEveryHalfSecond()
+    )
     proto = parse_protocol(PROTOCOL)
     with db.session_scope(sqlite_url) as s:
         study = repo.create_study(s, proto, PROTOCOL, seed=1)
         (p,) = repo.create_participants(s, study, 1)
         p.status, p.current_step = "active", steps(proto).index("trial:0")
         pid = p.id
-    live = Live(Settings(database_url=sqlite_url, process_per_participant=False),
-                with_view=False)
+    live = Live(Settings(database_url=sqlite_url, process_per_participant=False), with_view=False)
     with db.session_scope(sqlite_url) as s:
         live.session(s.get(Participant, pid), proto.task, proto.task_kwargs())
     yield sqlite_url, live, pid
@@ -117,6 +128,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
     def monitor() -> dict[str, Any] | None:
         st = live_status(pid, request, None)
         return st if st.get("beam") else None
+
     seen = _wait(monitor)
     assert seen["running"] and seen["beam"]["chosen"] == 1
     assert seen["beam"]["phi_mean"] == pytest.approx([0.3, 0.9, 0.5])
@@ -126,6 +138,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
         with db.session_scope(url) as s:
             status = s.get(Trial, tid).status
         return None if status == "running" else status
+
     assert _wait(ended) == "completed"
 
     with db.session_scope(url) as s:
@@ -170,8 +183,15 @@ def test_decisions_cross_the_worker_pipe() -> None:
     the decisions."""
     from server.study import runner
 
-    beam = {"tick": 31, "t": 0.5, **runner._json_safe(BeamRecord.of(
-        np.ones((2, 3)), np.array([0.0, np.inf]), np.array([0.5, 1.0]), 1, 0.4).to_dict())}
+    beam = {
+        "tick": 31,
+        "t": 0.5,
+        **runner._json_safe(
+            BeamRecord.of(
+                np.ones((2, 3)), np.array([0.0, np.inf]), np.array([0.5, 1.0]), 1, 0.4
+            ).to_dict()
+        ),
+    }
     assert beam["reward"] == [0.0, None]
     st = LiveStatus(**pickle.loads(pickle.dumps(asdict(LiveStatus(tick=31, beam=beam)))))
     assert st.beam == beam
@@ -182,14 +202,19 @@ def test_decisions_cross_the_worker_pipe() -> None:
 def test_export_loads_and_deletes_decisions(db_url: str, tmp_path: Path) -> None:
     engine = db.make_engine(db_url)
     made = write_study(engine, SynthSpec(task="racing", n_per_condition=2, samples_per_trial=90))
-    other = write_study(engine, SynthSpec(task="racing", n_per_condition=1, samples_per_trial=30,
-                                          seed=4))
+    other = write_study(
+        engine, SynthSpec(task="racing", n_per_condition=1, samples_per_trial=30, seed=4)
+    )
     sid = made.study_id
     with engine.connect() as conn:
-        psn_trials = conn.execute(select(func.count()).select_from(Trial).where(
-            Trial.study_id == sid, Trial.assistance == "psn")).scalar()
-        stored = conn.execute(select(func.count()).select_from(PsnDecision).join(Trial).where(
-            Trial.study_id == sid)).scalar()
+        psn_trials = conn.execute(
+            select(func.count())
+            .select_from(Trial)
+            .where(Trial.study_id == sid, Trial.assistance == "psn")
+        ).scalar()
+        stored = conn.execute(
+            select(func.count()).select_from(PsnDecision).join(Trial).where(Trial.study_id == sid)
+        ).scalar()
     assert psn_trials == 4 and stored == 4 * 3  # 90 ticks: searches at 0, 30, 60
 
     s = export_study(db_url, sid, tmp_path, chunk_rows=7)
@@ -201,10 +226,14 @@ def test_export_loads_and_deletes_decisions(db_url: str, tmp_path: Path) -> None
     best = dec.loc[dec.groupby(["trial_id", "tick"])["j"].idxmax()]
     assert best["chosen"].all()  # the chosen candidate is the argmax of J
     assert dec["j"].to_numpy() == pytest.approx(0.5 * dec["phi_mean"] + 0.5 * dec["reward"])
-    assert b"".join(stream_csv(db_url, sid, "decisions", chunk_rows=4)) == \
-        (tmp_path / "decisions.csv").read_bytes()
-    assert "candidate_id" in json.loads((tmp_path / "manifest.json").read_text())[
-        "codebook"]["decisions"]
+    assert (
+        b"".join(stream_csv(db_url, sid, "decisions", chunk_rows=4))
+        == (tmp_path / "decisions.csv").read_bytes()
+    )
+    assert (
+        "candidate_id"
+        in json.loads((tmp_path / "manifest.json").read_text())["codebook"]["decisions"]
+    )
 
     from_db = analysis.load(engine, study_id=sid).decisions
     from_folder = analysis.load(tmp_path).decisions
@@ -213,19 +242,22 @@ def test_export_loads_and_deletes_decisions(db_url: str, tmp_path: Path) -> None
 
     # deleting a participant deletes its decisions; deleting the study deletes the rest
     with db.session_scope(db_url) as ss:
-        pid = ss.scalar(select(Trial.participant_id).where(
-            Trial.study_id == sid, Trial.assistance == "psn").limit(1))
+        pid = ss.scalar(
+            select(Trial.participant_id)
+            .where(Trial.study_id == sid, Trial.assistance == "psn")
+            .limit(1)
+        )
         ss.execute(delete(Participant).where(Participant.id == pid))
     with engine.connect() as conn:
-        left = conn.execute(select(func.count()).select_from(PsnDecision).join(Trial).where(
-            Trial.study_id == sid)).scalar()
+        left = conn.execute(
+            select(func.count()).select_from(PsnDecision).join(Trial).where(Trial.study_id == sid)
+        ).scalar()
         assert left == stored - 2 * 3  # the participant's 2 practice trials
     with db.session_scope(db_url) as ss:
         ss.execute(delete(Study).where(Study.id == sid))
     with engine.connect() as conn:
         remaining = set(conn.execute(select(PsnDecision.trial_id)).scalars())
-        kept = set(conn.execute(select(Trial.id).where(Trial.study_id == other.study_id))
-                   .scalars())
+        kept = set(conn.execute(select(Trial.id).where(Trial.study_id == other.study_id)).scalars())
     assert remaining and remaining <= kept  # only the other study's decisions are left
     engine.dispose()
 
@@ -236,17 +268,23 @@ def report_dbs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[str,
     no PSN condition at all."""
     folder = tmp_path_factory.mktemp("psn_report")
     no_psn = folder / "no_psn.yaml"
-    no_psn.write_text((ROOT / "study_protocols" / "racing.yaml").read_text().replace(
-        "conditions: [psn, blended, none]", "conditions: [blended, none]"))
+    no_psn.write_text(
+        (ROOT / "study_protocols" / "racing.yaml")
+        .read_text()
+        .replace("conditions: [psn, blended, none]", "conditions: [blended, none]")
+    )
     url = f"sqlite:///{folder / 'r.sqlite'}"
     made = make_database(
-        url, SynthSpec(task="racing", n_per_condition=3, samples_per_trial=120, seed=5),
-        SynthSpec(task="racing", n_per_condition=3, samples_per_trial=120, seed=6,
-                  psn_decisions=False),
-        SynthSpec(task="racing", n_per_condition=3, samples_per_trial=120, seed=7,
-                  protocol_path=no_psn))
-    return {k: (url, m.study_id) for k, m in zip(("with", "without", "no_psn"), made,
-                                                  strict=True)}
+        url,
+        SynthSpec(task="racing", n_per_condition=3, samples_per_trial=120, seed=5),
+        SynthSpec(
+            task="racing", n_per_condition=3, samples_per_trial=120, seed=6, psn_decisions=False
+        ),
+        SynthSpec(
+            task="racing", n_per_condition=3, samples_per_trial=120, seed=7, protocol_path=no_psn
+        ),
+    )
+    return {k: (url, m.study_id) for k, m in zip(("with", "without", "no_psn"), made, strict=True)}
 
 
 def test_report_summarises_psn_decisions(report_dbs, tmp_path) -> None:

@@ -66,22 +66,26 @@ def test_the_open_link_gives_one_place_per_panel_participant(app, caplog) -> Non
     again = c.get(f"/s/{token}?{QUERY}&extra=ignored", follow_redirects=False)
     # their place back; a parameter that is not the panel's goes along to the page
     assert again.headers["location"] == first.headers["location"] + "?extra=ignored"
-    other = c.get(f"/s/{token}?PROLIFIC_PID=otherpid0000000000000000&STUDY_ID=x&SESSION_ID=y",
-                  follow_redirects=False)
+    other = c.get(
+        f"/s/{token}?PROLIFIC_PID=otherpid0000000000000000&STUDY_ID=x&SESSION_ID=y",
+        follow_redirects=False,
+    )
     assert other.status_code == 303 and other.headers["location"] != first.headers["location"]
     with db.session_scope(url) as s:
         ps = list(s.scalars(select(Participant).order_by(Participant.id)))
         assert [p.assignment_index for p in ps] == [0, 1]
         assert ps[0].panel == "prolific" and ps[0].panel_pid == PID
-        assert ps[0].panel_params == {"PROLIFIC_PID": PID, "STUDY_ID": "60aa11bb22cc33dd44ee55ff",
-                                      "SESSION_ID": "sess01"}  # `extra` was not kept
+        assert ps[0].panel_params == {
+            "PROLIFIC_PID": PID,
+            "STUDY_ID": "60aa11bb22cc33dd44ee55ff",
+            "SESSION_ID": "sess01",
+        }  # `extra` was not kept
         events = [json.dumps(e.payload) for e in s.scalars(select(Event))]
     # the identifiers are in the participant row only: not in the audit log, not in a log line
     assert not [e for e in events if PID in e or "sess01" in e]
-    assert "participant.panel_ids" in " ".join(
-        e.action for e in _events(url)) and not [r for r in caplog.records
-                                                 if PID in r.getMessage() or PID in str(
-                                                     getattr(r, "fields", ""))]
+    assert "participant.panel_ids" in " ".join(e.action for e in _events(url)) and not [
+        r for r in caplog.records if PID in r.getMessage() or PID in str(getattr(r, "fields", ""))
+    ]
     page = c.get(first.headers["location"])
     assert page.status_code == 200
     state = c.get("/api" + first.headers["location"]).json()
@@ -89,12 +93,14 @@ def test_the_open_link_gives_one_place_per_panel_participant(app, caplog) -> Non
 
     # bad parameters: a clear page, and nothing is created
     n = _count(url)
-    for query, problem in (("STUDY_ID=x&SESSION_ID=y", "has no PROLIFIC_PID"),
-                           ("PROLIFIC_PID=", "PROLIFIC_PID is empty"),
-                           ("PROLIFIC_PID=" + "a" * 129, "longer than 128"),
-                           ("PROLIFIC_PID=abc%3Cscript%3E", "only letters, digits"),
-                           ("PROLIFIC_PID=a%20b", "only letters, digits"),
-                           ("PROLIFIC_PID=a&PROLIFIC_PID=b", "more than once")):
+    for query, problem in (
+        ("STUDY_ID=x&SESSION_ID=y", "has no PROLIFIC_PID"),
+        ("PROLIFIC_PID=", "PROLIFIC_PID is empty"),
+        ("PROLIFIC_PID=" + "a" * 129, "longer than 128"),
+        ("PROLIFIC_PID=abc%3Cscript%3E", "only letters, digits"),
+        ("PROLIFIC_PID=a%20b", "only letters, digits"),
+        ("PROLIFIC_PID=a&PROLIFIC_PID=b", "more than once"),
+    ):
         r = c.get(f"/s/{token}?{query}", follow_redirects=False)
         assert r.status_code == 400 and problem in r.text, (query, r.text)
         assert "<script>" not in r.text
@@ -131,8 +137,9 @@ def test_a_per_participant_link_keeps_the_panel_ids_once(app) -> None:
     _, _, codes = _study(url, PROTOCOL.read_text(), 2)
     r = c.get(f"/p/{codes[0]}?{QUERY}&dpr=0.5", follow_redirects=False)
     assert r.status_code == 303 and r.headers["location"] == f"/p/{codes[0]}?dpr=0.5"
-    r = c.get(f"/p/{codes[0]}?PROLIFIC_PID=someoneelse&STUDY_ID=x&SESSION_ID=y",
-              follow_redirects=False)
+    r = c.get(
+        f"/p/{codes[0]}?PROLIFIC_PID=someoneelse&STUDY_ID=x&SESSION_ID=y", follow_redirects=False
+    )
     assert r.status_code == 303  # not stored again: the first link's identifiers stay
     r = c.get(f"/p/{codes[1]}?{QUERY}", follow_redirects=False)  # that PID has a place
     assert r.status_code == 400 and "already taking part" in r.text
@@ -155,15 +162,18 @@ def test_the_end_urls_of_a_panel_participant(app) -> None:
         plain.status, plain.completion_code, plain.current_step = "completed", "EEEE0000", 6
     state = c.get(f"/api/p/{code}").json()
     assert state["step"] == "debrief" and state["panel"] == "Prolific"
-    assert state["redirect_url"] == ("https://app.prolific.com/submissions/complete?cc=C1TEST"
-                                     "&code=AB12CD34")
+    assert state["redirect_url"] == (
+        "https://app.prolific.com/submissions/complete?cc=C1TEST&code=AB12CD34"
+    )
     assert state["redirect_after_s"] == 2
     assert "redirect_url" not in c.get(f"/api/p/{codes[0]}").json()
     with db.session_scope(url) as s:
         p = repo.participant_by_code(s, code)
         p.status, p.excluded = "excluded", True
-    assert c.get(f"/api/p/{code}").json()["redirect_url"] == \
-        "https://app.prolific.com/submissions/complete?cc=SCREENED"
+    assert (
+        c.get(f"/api/p/{code}").json()["redirect_url"]
+        == "https://app.prolific.com/submissions/complete?cc=SCREENED"
+    )
 
 
 def _skip_to(url: str, code: str, step: int) -> None:
@@ -181,26 +191,39 @@ def test_nasa_tlx_is_six_answers_in_the_export_and_the_analysis(app, tmp_path: P
     tlx = state["items"][0]
     assert tlx["type"] == "nasa_tlx" and (tlx["min"], tlx["max"], tlx["step"]) == (0, 100, 5)
     assert [x["id"] for x in tlx["subscales"]] == [
-        "tlx_mental", "tlx_physical", "tlx_temporal", "tlx_performance", "tlx_effort",
-        "tlx_frustration"]
+        "tlx_mental",
+        "tlx_physical",
+        "tlx_temporal",
+        "tlx_performance",
+        "tlx_effort",
+        "tlx_frustration",
+    ]
     assert tlx["subscales"][3]["labels"] == ["Perfect", "Failure"]
-    good = {"tlx_mental": 70, "tlx_physical": 20, "tlx_temporal": 55, "tlx_performance": 35,
-            "tlx_effort": 80, "tlx_frustration": 0}
-    for change, problem in (({"tlx_effort": None}, "Effort: please mark the scale"),
-                            ({"tlx_mental": 72}, "Mental demand: choose a value from 0 to 100"),
-                            ({"tlx_physical": 105}, "from 0 to 100"),
-                            ({"tlx_temporal": -5}, "from 0 to 100"),
-                            ({"tlx_frustration": True}, "from 0 to 100"),
-                            ({"tlx_performance": "35"}, "from 0 to 100"),
-                            ({"tlx": 50}, "unknown items")):
+    good = {
+        "tlx_mental": 70,
+        "tlx_physical": 20,
+        "tlx_temporal": 55,
+        "tlx_performance": 35,
+        "tlx_effort": 80,
+        "tlx_frustration": 0,
+    }
+    for change, problem in (
+        ({"tlx_effort": None}, "Effort: please mark the scale"),
+        ({"tlx_mental": 72}, "Mental demand: choose a value from 0 to 100"),
+        ({"tlx_physical": 105}, "from 0 to 100"),
+        ({"tlx_temporal": -5}, "from 0 to 100"),
+        ({"tlx_frustration": True}, "from 0 to 100"),
+        ({"tlx_performance": "35"}, "from 0 to 100"),
+        ({"tlx": 50}, "unknown items"),
+    ):
         answers = {k: v for k, v in {**good, **change}.items() if v is not None}
-        r = c.post(f"/api/p/{codes[0]}/steps/questionnaire",
-                   json={"payload": {"answers": answers}})
+        r = c.post(f"/api/p/{codes[0]}/steps/questionnaire", json={"payload": {"answers": answers}})
         assert r.status_code == 422 and problem in r.json()["detail"], (change, r.json())
     with db.session_scope(url) as s:
         assert s.scalar(select(func.count()).select_from(QuestionnaireResponse)) == 0
-    r = c.post(f"/api/p/{codes[0]}/steps/questionnaire",
-               json={"payload": {"answers": {**good, "fun": 4}}})
+    r = c.post(
+        f"/api/p/{codes[0]}/steps/questionnaire", json={"payload": {"answers": {**good, "fun": 4}}}
+    )
     assert r.status_code == 200 and r.json()["step"] == "debrief"
 
     out = export.export_study(url, sid, tmp_path / "export")
@@ -223,19 +246,36 @@ def _with_data(url: str, code: str) -> tuple[int, int]:
     with db.session_scope(url) as s:
         p = repo.participant_by_code(s, code)
         p.status, p.current_step = "active", 5  # the questionnaire: no worker is warmed
-        t = Trial(participant_id=p.id, study_id=p.study_id, task="racing", phase="baseline",
-                  phase_index=0, seq=0, attempt=1, assistance="none", status="completed",
-                  end_reason="finished", started_at=utcnow(), ended_at=utcnow(),
-                  metrics={"lap_time_s": 61.5, "collisions": 1})
+        t = Trial(
+            participant_id=p.id,
+            study_id=p.study_id,
+            task="racing",
+            phase="baseline",
+            phase_index=0,
+            seq=0,
+            attempt=1,
+            assistance="none",
+            status="completed",
+            end_reason="finished",
+            started_at=utcnow(),
+            ended_at=utcnow(),
+            metrics={"lap_time_s": 61.5, "collisions": 1},
+        )
         s.add(t)
         s.flush()
         row = {c: 0.0 for c in SAMPLE_COLUMNS}
         row.update(trial_id=t.id, collision=False, candidate=None, phi_zpd=None)
         s.execute(insert(Sample), [{**row, "tick": k, "t": k / 60} for k in range(1, 121)])
         s.add(QuestionnaireResponse(participant_id=p.id, item_id="fun", value_num=3.0))
-        repo.log_event(s, "system", "trial.completed", study_id=p.study_id,
-                       participant_id=p.id, trial_id=t.id,
-                       payload={"end_reason": "finished", "metrics": t.metrics})
+        repo.log_event(
+            s,
+            "system",
+            "trial.completed",
+            study_id=p.study_id,
+            participant_id=p.id,
+            trial_id=t.id,
+            payload={"end_reason": "finished", "metrics": t.metrics},
+        )
         return p.id, t.id
 
 
@@ -265,17 +305,23 @@ def test_withdrawal_applies_the_protocol_data_rule(app, rule: str) -> None:
         assert p.status == "withdrawn" and p.withdrawn_at is not None
         trials = s.scalar(select(func.count()).select_from(Trial).where(Trial.id == tid))
         samples = s.scalar(select(func.count()).select_from(Sample).where(Sample.trial_id == tid))
-        answers = s.scalar(select(func.count()).select_from(QuestionnaireResponse).where(
-            QuestionnaireResponse.participant_id == pid))
+        answers = s.scalar(
+            select(func.count())
+            .select_from(QuestionnaireResponse)
+            .where(QuestionnaireResponse.participant_id == pid)
+        )
         withdrawn = list(s.scalars(select(Event).where(Event.action == "participant.withdrawn")))
         assert len(withdrawn) == 1 and withdrawn[0].participant_id == pid  # pseudonymous id
         assert withdrawn[0].payload["data"] == rule
         assert withdrawn[0].payload["step"] == "questionnaire"
-        completed = s.scalar(select(Event).where(Event.action == "trial.completed",
-                                                 Event.participant_id == pid))
+        completed = s.scalar(
+            select(Event).where(Event.action == "trial.completed", Event.participant_id == pid)
+        )
         # someone else's data is untouched whatever the rule
-        assert s.scalar(select(func.count()).select_from(Sample).where(
-            Sample.trial_id == other_tid)) == 120
+        assert (
+            s.scalar(select(func.count()).select_from(Sample).where(Sample.trial_id == other_tid))
+            == 120
+        )
         assert s.get(Participant, other).status == "active"
         if rule == "keep":
             assert (trials, samples, answers) == (1, 120, 1)
@@ -284,10 +330,10 @@ def test_withdrawal_applies_the_protocol_data_rule(app, rule: str) -> None:
             assert (trials, samples, answers) == (0, 0, 0)
             assert completed is not None and completed.trial_id is None  # the audit stays...
             assert "metrics" not in completed.payload  # ...without the data
-            deleted = s.scalar(select(Event).where(
-                Event.action == "participant.withdrawal_data_deleted"))
-            assert deleted.payload == {"trials": 1, "samples": 120, "decisions": 0,
-                                       "answers": 1}
+            deleted = s.scalar(
+                select(Event).where(Event.action == "participant.withdrawal_data_deleted")
+            )
+            assert deleted.payload == {"trials": 1, "samples": 120, "decisions": 0, "answers": 1}
     # the export: the participant is there, withdrawn, with (keep) or without (delete) data
     data = analysis.load(url, sid)
     row = data.participants.set_index("participant_id").loc[pid]
@@ -298,22 +344,29 @@ def test_withdrawal_applies_the_protocol_data_rule(app, rule: str) -> None:
 def test_recruitment_sections_are_checked() -> None:
     base = Path("tests/data/short_racing.yaml").read_text()
     for section, problem in (
-            ("recruitment: {panel: custom}", "a custom panel names the query parameters"),
-            ("recruitment: {panel: ebay}", "panel"),
-            ("recruitment: {panel: sona, id_param: nope}", "id_param 'nope' is not one of"),
-            ("recruitment: {panel: prolific, params: [a, a]}", "must not repeat"),
-            ("recruitment: {panel: prolific, params: ['1x']}", "params.0"),
-            ("recruitment: {panel: prolific, completion_url: 'http://panel.example/{x}'}",
-             "unknown placeholder {x}"),
-            ("recruitment: {panel: prolific, completion_url: 'http://panel.example/c'}",
-             "https://"),
-            ("recruitment: {panel: prolific, completion_url: 'javascript:alert(1)'}",
-             "absolute https:// URL"),
-            ("recruitment: {panel: prolific, completion_url: 'https://p.example/{a!r}'}",
-             "plain {name}"),
-            ("recruitment: {panel: prolific, return_url: 'https://p.example/{completion_code}'}",
-             "unknown placeholder {completion_code}"),
-            ("withdrawal: {data: shred}", "withdrawal.data"),
+        ("recruitment: {panel: custom}", "a custom panel names the query parameters"),
+        ("recruitment: {panel: ebay}", "panel"),
+        ("recruitment: {panel: sona, id_param: nope}", "id_param 'nope' is not one of"),
+        ("recruitment: {panel: prolific, params: [a, a]}", "must not repeat"),
+        ("recruitment: {panel: prolific, params: ['1x']}", "params.0"),
+        (
+            "recruitment: {panel: prolific, completion_url: 'http://panel.example/{x}'}",
+            "unknown placeholder {x}",
+        ),
+        ("recruitment: {panel: prolific, completion_url: 'http://panel.example/c'}", "https://"),
+        (
+            "recruitment: {panel: prolific, completion_url: 'javascript:alert(1)'}",
+            "absolute https:// URL",
+        ),
+        (
+            "recruitment: {panel: prolific, completion_url: 'https://p.example/{a!r}'}",
+            "plain {name}",
+        ),
+        (
+            "recruitment: {panel: prolific, return_url: 'https://p.example/{completion_code}'}",
+            "unknown placeholder {completion_code}",
+        ),
+        ("withdrawal: {data: shred}", "withdrawal.data"),
     ):
         with pytest.raises(Exception) as exc:
             parse_protocol(base + section + "\n", "p.yaml")
@@ -324,18 +377,20 @@ def test_recruitment_sections_are_checked() -> None:
     sona = parse_protocol(base + "recruitment: {panel: sona, params: [survey_code]}\n", "p.yaml")
     assert sona.recruitment.id_param == "survey_code"
     with pytest.raises(Exception, match="preview of the HIT"):
-        p.recruitment.require_id(p.recruitment.parse(
-            [("workerId", "A1"), ("assignmentId", "ASSIGNMENT_ID_NOT_AVAILABLE")]))
+        p.recruitment.require_id(
+            p.recruitment.parse(
+                [("workerId", "A1"), ("assignmentId", "ASSIGNMENT_ID_NOT_AVAILABLE")]
+            )
+        )
     # the protocol files in the repository still load
     model, _ = load_protocol(PROTOCOL)
     assert model.recruitment.panel_name == "Prolific"
-    assert model.recruitment.render(model.recruitment.completion_url, {"PROLIFIC_PID": "a"},
-                                    completion_code="X/&Y") == (
-        "https://app.prolific.com/submissions/complete?cc=C1TEST&code=X%2F%26Y")
+    assert model.recruitment.render(
+        model.recruitment.completion_url, {"PROLIFIC_PID": "a"}, completion_code="X/&Y"
+    ) == ("https://app.prolific.com/submissions/complete?cc=C1TEST&code=X%2F%26Y")
 
 
-def test_the_dashboard_shows_the_open_link_and_the_panel_ids(sqlite_url: str,
-                                                             monkeypatch) -> None:
+def test_the_dashboard_shows_the_open_link_and_the_panel_ids(sqlite_url: str, monkeypatch) -> None:
     from tests.integration.admin_support import make_env
 
     for env in make_env(sqlite_url, monkeypatch):
@@ -347,7 +402,10 @@ def test_the_dashboard_shows_the_open_link_and_the_panel_ids(sqlite_url: str,
         assert page.status_code == 200 and f"/s/{token}</code>" in page.text
         assert "<code>PROLIFIC_PID</code>" in page.text
         assert staff.get(f"/api/admin/studies/{sid}").json()["open_link"]["params"] == [
-            "PROLIFIC_PID", "STUDY_ID", "SESSION_ID"]
+            "PROLIFIC_PID",
+            "STUDY_ID",
+            "SESSION_ID",
+        ]
         assert "Open link" not in staff.get(f"/admin/studies/{env.study_id}").text
         with db.session_scope(sqlite_url) as s:
             pid = repo.participant_by_code(s, code).id

@@ -26,8 +26,12 @@ from tests.integration.admin_support import AdminEnv, make_env
 # What must hold of every answer. Not checked: that a schema-valid request is accepted — a
 # protocol upload or a step's payload is validated beyond the schema, and rejecting it with a
 # clear 4xx is the point.
-CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
-          response_schema_conformance]
+CHECKS = [
+    not_a_server_error,
+    status_code_conformance,
+    content_type_conformance,
+    response_schema_conformance,
+]
 EXCLUDE = r"^/api/admin/(logout|password|login|studies/\{study_id\}/stream)$"
 
 
@@ -46,11 +50,16 @@ def test_no_server_errors_and_schema_conformance(env: AdminEnv, artifacts: Path)
     operations = [r.ok() for r in schema.get_all_operations()]
     assert len(operations) >= 25
 
-    def fuzzer(op):  # noqa: ANN001, ANN202 - one hypothesis test per operation
+    def fuzzer(op):  # one hypothesis test per operation
         @given(case=op.as_strategy())
-        @settings(max_examples=40, deadline=None, derandomize=True, database=None,
-                  suppress_health_check=list(HealthCheck))
-        def fuzz(case) -> None:  # noqa: ANN001 - a schemathesis Case
+        @settings(
+            max_examples=40,
+            deadline=None,
+            derandomize=True,
+            database=None,
+            suppress_health_check=list(HealthCheck),
+        )
+        def fuzz(case) -> None:  # a schemathesis Case
             case.call_and_validate(headers=headers, cookies=dict(client.cookies), checks=CHECKS)
             counts[op.label] = counts.get(op.label, 0) + 1
 
@@ -58,5 +67,6 @@ def test_no_server_errors_and_schema_conformance(env: AdminEnv, artifacts: Path)
 
     for op in operations:
         fuzzer(op)()
-    (artifacts / "schema_fuzz.json").write_text(json.dumps(
-        {"requests": sum(counts.values()), "operations": len(counts)}))
+    (artifacts / "schema_fuzz.json").write_text(
+        json.dumps({"requests": sum(counts.values()), "operations": len(counts)})
+    )

@@ -32,26 +32,33 @@ PASSWORD = "a long test password"
 
 
 def _hosts(url: str, tmp_path: Path, n: int, **env: str) -> list[LiveServer]:
-    return [LiveServer(url, tmp_path / f"host{i}.log", {"PSNLAB_VIEWS": "false", **env})
-            for i in range(n)]
+    return [
+        LiveServer(url, tmp_path / f"host{i}.log", {"PSNLAB_VIEWS": "false", **env})
+        for i in range(n)
+    ]
 
 
 def _trials(eng: sa.Engine, code: str) -> list[sa.Row]:
     with eng.connect() as c:
-        return c.execute(sa.text(
-            "select t.id, t.status, t.end_reason, t.host, t.metrics from trials t "
-            "join participants p on p.id = t.participant_id where p.code = :c order by t.id"),
-            {"c": code}).all()
+        return c.execute(
+            sa.text(
+                "select t.id, t.status, t.end_reason, t.host, t.metrics from trials t "
+                "join participants p on p.id = t.participant_id where p.code = :c order by t.id"
+            ),
+            {"c": code},
+        ).all()
 
 
 def _samples(eng: sa.Engine, trial_id: int) -> int:
     with eng.connect() as c:
-        return c.execute(sa.text("select count(*) from samples where trial_id = :i"),
-                         {"i": trial_id}).scalar()
+        return c.execute(
+            sa.text("select count(*) from samples where trial_id = :i"), {"i": trial_id}
+        ).scalar()
 
 
 def _drive_in_thread(p: Scripted, seconds: float) -> threading.Thread:
     """Drive until the trial ends, or until the host's socket closes (a killed host)."""
+
     def drive() -> None:
         try:
             asyncio.run(p.drive(seconds, until_end=True))
@@ -64,7 +71,8 @@ def _drive_in_thread(p: Scripted, seconds: float) -> threading.Thread:
 
 
 def test_restarting_one_host_leaves_the_other_hosts_trial_running(
-        pg_url: str, tmp_path: Path) -> None:
+    pg_url: str, tmp_path: Path
+) -> None:
     a, b = _hosts(pg_url, tmp_path, 2)
     code_a, code_b = a.create_study(PROTOCOL, 2)
     a.start(), b.start()
@@ -75,15 +83,24 @@ def test_restarting_one_host_leaves_the_other_hosts_trial_running(
         drive_a = _drive_in_thread(pa, 60)
         drive_b = _drive_in_thread(pb, 60)
         # Both trials run and have stored ticks; then host B is killed and started again.
-        wait_until(lambda: len(_trials(eng, code_a)) == 1 and len(_trials(eng, code_b)) == 1
-                   and _samples(eng, _trials(eng, code_a)[0].id) > 60
-                   and _samples(eng, _trials(eng, code_b)[0].id) > 60, 60)
+        wait_until(
+            lambda: (
+                len(_trials(eng, code_a)) == 1
+                and len(_trials(eng, code_b)) == 1
+                and _samples(eng, _trials(eng, code_a)[0].id) > 60
+                and _samples(eng, _trials(eng, code_b)[0].id) > 60
+            ),
+            60,
+        )
         b.kill()
         b.start()  # its start-up sweep runs before it answers /health
         drive_b.join(30)
         (ta,), (tb,) = _trials(eng, code_a), _trials(eng, code_b)
-        assert (tb.status, tb.end_reason, tb.host) == ("interrupted", "server_restart",
-                                                        f"{_hostname()}:{b.port}")
+        assert (tb.status, tb.end_reason, tb.host) == (
+            "interrupted",
+            "server_restart",
+            f"{_hostname()}:{b.port}",
+        )
         assert ta.status == "running" and ta.host == f"{_hostname()}:{a.port}"
         drive_a.join(60)
         (ta,) = _trials(eng, code_a)
@@ -102,8 +119,10 @@ def test_a_dead_hosts_participant_resumes_on_another_host(pg_url: str, tmp_path:
         pa = Scripted(a.base, code)
         pa.to_first_trial()
         _drive_in_thread(pa, 60)
-        wait_until(lambda: len(_trials(eng, code)) == 1
-                   and _samples(eng, _trials(eng, code)[0].id) > 60, 60)
+        wait_until(
+            lambda: len(_trials(eng, code)) == 1 and _samples(eng, _trials(eng, code)[0].id) > 60,
+            60,
+        )
         a.kill()
         # Host B refuses to start the trial while A's lease holds (it might only be slow),
         # then takes A's trial for lost and starts the next attempt.
@@ -120,7 +139,9 @@ def test_a_dead_hosts_participant_resumes_on_another_host(pg_url: str, tmp_path:
         asyncio.run(pb.drive(60, until_end=True, start=answers[0] != 200))
         rows = _trials(eng, code)
         assert [(r.status, r.host) for r in rows] == [
-            ("interrupted", f"{_hostname()}:{a.port}"), ("completed", f"{_hostname()}:{b.port}")]
+            ("interrupted", f"{_hostname()}:{a.port}"),
+            ("completed", f"{_hostname()}:{b.port}"),
+        ]
         assert _samples(eng, lost.id) == flushed  # the flushed samples of the lost trial stay
         assert pb.state()["step"] == "debrief"
     finally:
@@ -128,15 +149,19 @@ def test_a_dead_hosts_participant_resumes_on_another_host(pg_url: str, tmp_path:
 
 
 def test_nginx_routes_each_participant_to_one_host_and_falls_through(
-        pg_url: str, tmp_path: Path) -> None:
+    pg_url: str, tmp_path: Path
+) -> None:
     hosts = _hosts(pg_url, tmp_path, 2)
     codes = hosts[0].create_study(PROTOCOL, 12)
     for h in hosts:
         h.start()
     names = {f"{_hostname()}:{h.port}": h for h in hosts}
     try:
-        with Nginx([f"127.0.0.1:{h.port}" for h in hosts]) as proxy, \
-                httpx.Client(base_url=proxy.base, timeout=10) as http:
+        with (
+            Nginx([f"127.0.0.1:{h.port}" for h in hosts]) as proxy,
+            httpx.Client(base_url=proxy.base, timeout=10) as http,
+        ):
+
             def host_of(path: str, **kw: object) -> str:
                 r = http.get(path, **kw)
                 assert r.status_code in (200, 404), (path, r.status_code, r.text[:200])
@@ -144,8 +169,12 @@ def test_nginx_routes_each_participant_to_one_host_and_falls_through(
 
             home: dict[str, str] = {}
             for code in codes:
-                seen = {host_of(f"/p/{code}"), host_of(f"/api/p/{code}"),
-                        host_of(f"/api/p/{code}"), host_of(f"/p/{code}")}
+                seen = {
+                    host_of(f"/p/{code}"),
+                    host_of(f"/api/p/{code}"),
+                    host_of(f"/api/p/{code}"),
+                    host_of(f"/p/{code}"),
+                }
                 assert len(seen) == 1, (code, seen)  # sticky
                 home[code] = seen.pop()
                 # a view token and the dashboard's `route` reach the same host
@@ -159,14 +188,16 @@ def test_nginx_routes_each_participant_to_one_host_and_falls_through(
             names[down].kill()
             for code in codes:
                 assert host_of(f"/api/p/{code}") == (
-                    home[code] if home[code] != down else next(n for n in names if n != down))
+                    home[code] if home[code] != down else next(n for n in names if n != down)
+                )
     finally:
         for h in hosts:
             h.stop()
 
 
 def test_the_dashboard_reaches_a_participant_on_any_host_through_nginx(
-        pg_url: str, tmp_path: Path) -> None:
+    pg_url: str, tmp_path: Path
+) -> None:
     hosts_ = _hosts(pg_url, tmp_path, 2)
     codes = hosts_[0].create_study(PROTOCOL, 8)
     with db.session_scope(pg_url) as s:
@@ -177,8 +208,10 @@ def test_the_dashboard_reaches_a_participant_on_any_host_through_nginx(
     for h in hosts_:
         h.start()
     try:
-        with Nginx([f"127.0.0.1:{h.port}" for h in hosts_]) as proxy, \
-                httpx.Client(base_url=proxy.base, timeout=10) as http:
+        with (
+            Nginx([f"127.0.0.1:{h.port}" for h in hosts_]) as proxy,
+            httpx.Client(base_url=proxy.base, timeout=10) as http,
+        ):
             homes = {c: http.get(f"/api/p/{c}").headers["x-psnlab-host"] for c in codes}
             code = codes[0]
             p = Scripted(proxy.base, code)  # its socket goes through nginx too
@@ -195,18 +228,27 @@ def test_the_dashboard_reaches_a_participant_on_any_host_through_nginx(
                 assert row["host"] == homes[code]
                 live = http.get(f"/api/admin/participants/{pids[code]}/live", params=route)
                 assert live.json()["running"], live.json()  # the monitor, on its host
-            r = http.post(f"/api/admin/participants/{pids[code]}/pause", params=route,
-                          json={"reason": "check"}, headers={"X-CSRF-Token": csrf})
+            r = http.post(
+                f"/api/admin/participants/{pids[code]}/pause",
+                params=route,
+                json={"reason": "check"},
+                headers={"X-CSRF-Token": csrf},
+            )
             assert r.status_code == 200, r.text
             wait_until(lambda: p.last_status.get("phase") == "paused", 10, "paused")
-            r = http.post(f"/api/admin/participants/{pids[code]}/abort", params=route,
-                          json={"reason": "done"}, headers={"X-CSRF-Token": csrf})
+            r = http.post(
+                f"/api/admin/participants/{pids[code]}/abort",
+                params=route,
+                json={"reason": "done"},
+                headers={"X-CSRF-Token": csrf},
+            )
             assert r.status_code == 200 and r.json()["aborted"], r.text
             driving.join(30)
             (t,) = _trials(sa.create_engine(pg_url), code)
             assert (t.status, t.end_reason, t.host) == ("interrupted", "aborted", homes[code])
-            r = http.post(f"/api/admin/trials/{t.id}/replay", params=route,
-                          headers={"X-CSRF-Token": csrf})
+            r = http.post(
+                f"/api/admin/trials/{t.id}/replay", params=route, headers={"X-CSRF-Token": csrf}
+            )
             assert r.status_code == 200, r.text
             token = r.json()["token"]
             for _ in range(10):  # the replay lives on the host that opened it: its token
@@ -227,8 +269,9 @@ def _running_trial(url: str, host: str) -> int:
         study = repo.create_study(s, proto, text)
         (p,) = repo.create_participants(s, study, 1)
         for step in ("consent", "instructions", "controls"):
-            engine.complete_step(s, engine.context(s, p), step,
-                                 {"agree": True} if step == "consent" else {})
+            engine.complete_step(
+                s, engine.context(s, p), step, {"agree": True} if step == "consent" else {}
+            )
         return engine.start_trial(s, engine.context(s, p), host).id
 
 
@@ -282,14 +325,21 @@ def test_hosts_adding_participants_at_once_take_distinct_positions(pg_url: str) 
 
     def b_waits() -> bool:  # a new transaction each time: activity is a snapshot per one
         with eng.connect() as c:
-            return c.execute(sa.text(
-                "select count(*) from pg_stat_activity where wait_event_type = 'Lock' "
-                "and datname = current_database()")).scalar() >= 1
+            return (
+                c.execute(
+                    sa.text(
+                        "select count(*) from pg_stat_activity where wait_event_type = 'Lock' "
+                        "and datname = current_database()"
+                    )
+                ).scalar()
+                >= 1
+            )
 
     wait_until(b_waits, 30, "b waits on a's uncommitted positions")  # an observed state
     release.set()
     a.join(30), b.join(30)
     assert results["a"] == [0, 1, 2] and results["b"] == [3, 4, 5]
     with db.session_scope(pg_url) as s:
-        assert sorted(s.scalars(sa.select(Participant.assignment_index)
-                                .where(Participant.study_id == sid))) == list(range(6))
+        assert sorted(
+            s.scalars(sa.select(Participant.assignment_index).where(Participant.study_id == sid))
+        ) == list(range(6))

@@ -33,15 +33,20 @@ def test_migrations_round_trip(db_url: str) -> None:
     db.upgrade(db_url, "head")
     assert db.current_revision(db_url) is not None
     assert {"studies", "participants", "trials", "samples", "events"} <= set(
-        inspect(eng).get_table_names())
+        inspect(eng).get_table_names()
+    )
 
 
 def test_models_match_migrations(db_url: str) -> None:
     """Alembic's autogenerate finds no difference between the models and the migrated schema."""
     with _engine(db_url).connect() as conn:
-        ctx = MigrationContext.configure(conn, opts={
-            "compare_type": True,
-            "include_object": schema_comparison_filter(conn.dialect.name)})
+        ctx = MigrationContext.configure(
+            conn,
+            opts={
+                "compare_type": True,
+                "include_object": schema_comparison_filter(conn.dialect.name),
+            },
+        )
         diff = compare_metadata(ctx, Base.metadata)
     assert diff == []
 
@@ -64,8 +69,16 @@ def _study_with_trial(url: str) -> int:
     with db.session_scope(url) as s:
         study = repo.create_study(s, model, text_, seed=7)
         p = repo.create_participants(s, study, 1)[0]
-        t = Trial(participant_id=p.id, study_id=study.id, task="racing", phase="baseline",
-                  phase_index=0, seq=0, assistance="none", status="running")
+        t = Trial(
+            participant_id=p.id,
+            study_id=study.id,
+            task="racing",
+            phase="baseline",
+            phase_index=0,
+            seq=0,
+            assistance="none",
+            status="running",
+        )
         s.add(t)
         s.flush()
         return t.id
@@ -92,8 +105,9 @@ def test_sample_writer_batches_and_never_duplicates(db_url: str) -> None:
     writer.close()
     with db.session_scope(db_url) as s:
         n = s.scalar(select(func.count()).select_from(Sample).where(Sample.trial_id == trial_id))
-        ticks = s.scalars(select(Sample.tick).where(Sample.trial_id == trial_id)
-                          .order_by(Sample.tick)).all()
+        ticks = s.scalars(
+            select(Sample.tick).where(Sample.trial_id == trial_id).order_by(Sample.tick)
+        ).all()
         first = s.get(Sample, (trial_id, 50))
     assert n == 3010
     assert ticks == list(range(3010))
@@ -110,12 +124,28 @@ def test_written_samples_read_back_exactly_with_nulls_and_nan(db_url: str) -> No
         cand = None if k & 2 else k % 3
         gx = None if k & 4 else -1e300 * k
         gy = None if k & 8 else 5e-324 * (k % 2 + 1)
-        rows.append((trial_id, k, k / 60.0, *[(-1) ** j * (k + j / 7) for j in range(16)],
-                     0.25, phi, k % 3 == 0, cand, gx, gy))
+        rows.append(
+            (
+                trial_id,
+                k,
+                k / 60.0,
+                *[(-1) ** j * (k + j / 7) for j in range(16)],
+                0.25,
+                phi,
+                k % 3 == 0,
+                cand,
+                gx,
+                gy,
+            )
+        )
     assert write_rows(_engine(db_url), rows) == 64
     with _engine(db_url).connect() as c:
-        got = c.execute(text(f"select {', '.join(SAMPLE_COLUMNS)} from samples "
-                             "where trial_id = :t order by tick"), {"t": trial_id}).all()
+        got = c.execute(
+            text(
+                f"select {', '.join(SAMPLE_COLUMNS)} from samples where trial_id = :t order by tick"
+            ),
+            {"t": trial_id},
+        ).all()
     assert len(got) == 64
     for want, row in zip(rows, got, strict=True):
         for w, g in zip(want, row, strict=True):
@@ -136,15 +166,27 @@ def test_samples_belong_to_a_trial_and_go_with_it(db_url: str) -> None:
     with pytest.raises(Exception, match="(?i)foreign key|does not exist"):
         write_rows(eng, _rows(keep, 50, 10) + _rows(987654, 0, 10))
     with eng.begin() as c:
-        counts = dict(c.execute(text("select trial_id, count(*) from samples "
-                                     "where trial_id in (:a, :b) group by trial_id"),
-                                {"a": keep, "b": gone}).all())
+        counts = dict(
+            c.execute(
+                text(
+                    "select trial_id, count(*) from samples "
+                    "where trial_id in (:a, :b) group by trial_id"
+                ),
+                {"a": keep, "b": gone},
+            ).all()
+        )
         assert counts == {keep: 50, gone: 50}  # the refused batch left nothing behind
         c.execute(text("delete from trials where id = :b"), {"b": gone})
     with eng.connect() as c:
-        left = dict(c.execute(text("select trial_id, count(*) from samples "
-                                   "where trial_id in (:a, :b) group by trial_id"),
-                              {"a": keep, "b": gone}).all())
+        left = dict(
+            c.execute(
+                text(
+                    "select trial_id, count(*) from samples "
+                    "where trial_id in (:a, :b) group by trial_id"
+                ),
+                {"a": keep, "b": gone},
+            ).all()
+        )
     assert left == {keep: 50}
 
 
@@ -177,8 +219,9 @@ def test_participants_codes_and_events(db_url: str) -> None:
         sid = study.id
     assert len(set(codes)) == 6 and all(len(c) >= 32 for c in codes)
     with db.session_scope(db_url) as s:
-        conds = sorted(p.condition for p in s.scalars(select(Participant)
-                                                      .where(Participant.study_id == sid)))
+        conds = sorted(
+            p.condition for p in s.scalars(select(Participant).where(Participant.study_id == sid))
+        )
         assert conds == sorted(["psn", "blended", "none"] * 2)
         assert repo.participant_by_code(s, codes[0]).id is not None
         assert repo.participant_by_code(s, "nope") is None

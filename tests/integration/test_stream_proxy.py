@@ -34,7 +34,7 @@ def view() -> Iterator[dict]:
     host.stop()
 
 
-def _wait(cond, timeout: float = 5.0) -> bool:  # noqa: ANN001
+def _wait(cond, timeout: float = 5.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if cond():
@@ -90,11 +90,13 @@ def test_unknown_view_and_wrong_version_are_refused(view: dict) -> None:
 
     async def run() -> tuple[int | None, int | None]:
         with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
-            async with ws_connect(f"ws://127.0.0.1:{port}/view/nope",
-                                  subprotocols=["viser-v1.1.1"]):
+            async with ws_connect(
+                f"ws://127.0.0.1:{port}/view/nope", subprotocols=["viser-v1.1.1"]
+            ):
                 pass
-        async with ws_connect(f"ws://127.0.0.1:{port}/view/tok",
-                              subprotocols=["viser-v0.0.1"]) as ws:
+        async with ws_connect(
+            f"ws://127.0.0.1:{port}/view/tok", subprotocols=["viser-v0.0.1"]
+        ) as ws:
             with pytest.raises(websockets.exceptions.ConnectionClosed):
                 await asyncio.wait_for(ws.recv(), 5.0)
             return refused.value.response.status_code, ws.close_code

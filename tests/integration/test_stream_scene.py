@@ -43,9 +43,18 @@ def test_host_is_local_only_and_never_shares() -> None:
 
 
 def test_world_is_built_from_the_geometry(racing: ParticipantScene) -> None:
-    names = set(racing.server.scene._handle_from_node_name)  # noqa: SLF001 -- inspect the tree
-    for node in ("/world/ground", "/world/road", "/world/barriers", "/world/kerbs_red",
-                 "/world/start_white", "/car/body", "/world/goal", "/psn_pose", "/psn_tag"):
+    names = set(racing.server.scene._handle_from_node_name)  # inspect the tree
+    for node in (
+        "/world/ground",
+        "/world/road",
+        "/world/barriers",
+        "/world/kerbs_red",
+        "/world/start_white",
+        "/car/body",
+        "/world/goal",
+        "/psn_pose",
+        "/psn_tag",
+    ):
         assert node in names, node
 
 
@@ -124,8 +133,14 @@ def test_replay_plays_pauses_seeks_and_changes_speed(racing: ParticipantScene) -
 
     t = np.arange(0, 601) / 60.0  # ten seconds along +x at 10 m/s, goal from second 5
     goal_x = np.where(t >= 5.0, 100.0, np.nan)
-    samples = {"t": t, "x": 10.0 * t, "y": np.zeros_like(t), "yaw": np.zeros_like(t),
-               "goal_x": goal_x, "goal_y": np.zeros_like(t)}
+    samples = {
+        "t": t,
+        "x": 10.0 * t,
+        "y": np.zeros_like(t),
+        "yaw": np.zeros_like(t),
+        "goal_x": goal_x,
+        "goal_y": np.zeros_like(t),
+    }
     replay = Replay(racing, samples)
     assert replay.duration == pytest.approx(10.0)
     assert np.allclose(racing.pose_tag.position, (0.0, 0.0, 0.0))

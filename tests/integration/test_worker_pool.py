@@ -38,8 +38,10 @@ def pool(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[Liv
         for p in people:
             p.status, p.current_step = "active", steps(proto).index("trial:0")
         pids = [p.id for p in people]
-    live = Live(Settings(database_url=sqlite_url, process_per_participant=False, max_workers=1),
-                with_view=False)
+    live = Live(
+        Settings(database_url=sqlite_url, process_per_participant=False, max_workers=1),
+        with_view=False,
+    )
     with db.session_scope(sqlite_url) as s:
         for pid in pids:
             live.session(s.get(Participant, pid), proto.task, proto.task_kwargs())

@@ -14,8 +14,15 @@ from server.sim.vehicle import clamp_control
 
 
 class NoisyNovice:
-    def __init__(self, expert: Any, seed: int = 0, steer_noise: float = 0.25,
-                 steer_gain: float = 0.8, lag: float = 0.25, dt: float = 1 / 60) -> None:
+    def __init__(
+        self,
+        expert: Any,
+        seed: int = 0,
+        steer_noise: float = 0.25,
+        steer_gain: float = 0.8,
+        lag: float = 0.25,
+        dt: float = 1 / 60,
+    ) -> None:
         self.expert, self.rng = expert, np.random.default_rng(seed)
         self.steer_noise, self.steer_gain, self.lag, self.dt = steer_noise, steer_gain, lag, dt
         self._ou = 0.0
@@ -28,8 +35,10 @@ class NoisyNovice:
     def control(self, sim: Any) -> np.ndarray:
         u = np.asarray(self.expert.control(sim), float).copy()
         theta = 1.5  # 1/s: the wobble's reversion rate
-        self._ou += -theta * self._ou * self.dt + self.steer_noise * np.sqrt(
-            2 * theta * self.dt) * self.rng.normal()
+        self._ou += (
+            -theta * self._ou * self.dt
+            + self.steer_noise * np.sqrt(2 * theta * self.dt) * self.rng.normal()
+        )
         u[0] = self.steer_gain * u[0] + self._ou
         k = min(self.dt / max(self.lag, 1e-6), 1.0)
         self._u = self._u + k * (u - self._u)

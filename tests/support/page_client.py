@@ -35,8 +35,9 @@ class PageClient:
         s = self.statuses
         return s[-1] if s else {}
 
-    async def wait_for(self, check: Callable[[dict[str, Any]], bool], timeout: float = 30.0,
-                       since: int = 0) -> tuple[float, dict[str, Any]]:
+    async def wait_for(
+        self, check: Callable[[dict[str, Any]], bool], timeout: float = 30.0, since: int = 0
+    ) -> tuple[float, dict[str, Any]]:
         """The first message from index `since` on that passes `check`, with its arrival."""
         deadline = time.monotonic() + timeout
         i = since
@@ -48,15 +49,25 @@ class PageClient:
                     return at, m
             left = deadline - time.monotonic()
             if left <= 0:
-                raise AssertionError(f"no such message in {timeout} s; last: "
-                                     f"{self.messages[-1][1] if self.messages else None}")
+                raise AssertionError(
+                    f"no such message in {timeout} s; last: "
+                    f"{self.messages[-1][1] if self.messages else None}"
+                )
             self._new.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._new.wait(), left)
 
     async def heartbeat(self) -> None:
-        await self._ws.send(json.dumps({"type": "heartbeat", "visible": self.visible,
-                                        "focused": True, "view": self.view_ok}))
+        await self._ws.send(
+            json.dumps(
+                {
+                    "type": "heartbeat",
+                    "visible": self.visible,
+                    "focused": True,
+                    "view": self.view_ok,
+                }
+            )
+        )
         self.last_heartbeat = time.monotonic()
 
     async def send(self, message: dict[str, Any]) -> None:
@@ -83,8 +94,16 @@ class PageClient:
         while True:
             if self.controls:
                 steer, throttle, brake = self.control
-                await self.send({"type": "control", "seq": seq, "t": 0, "steer": steer,
-                                 "throttle": throttle, "brake": brake})
+                await self.send(
+                    {
+                        "type": "control",
+                        "seq": seq,
+                        "t": 0,
+                        "steer": steer,
+                        "throttle": throttle,
+                        "brake": brake,
+                    }
+                )
                 seq += 1
             if self.heartbeats and k % 15 == 0:
                 await self.heartbeat()

@@ -33,8 +33,15 @@ class Scripted:
     def start_trial(self) -> dict[str, Any]:
         return self.http.post(f"/api/p/{self.code}/trial", json={}).raise_for_status().json()
 
-    async def drive(self, seconds: float, steer: float = 0.0, throttle: float = 1.0,
-                    until_end: bool = False, start: bool = True, hz: float = 60.0) -> None:
+    async def drive(
+        self,
+        seconds: float,
+        steer: float = 0.0,
+        throttle: float = 1.0,
+        until_end: bool = False,
+        start: bool = True,
+        hz: float = 60.0,
+    ) -> None:
         """Open the control socket, start the trial, send controls for `seconds` (or until the
         trial ends), recording status messages."""
         url = self.base.replace("http", "ws") + f"/ws/p/{self.code}"
@@ -45,8 +52,18 @@ class Scripted:
             t_end = loop.time() + seconds
             seq = 0
             while loop.time() < t_end:
-                await ws.send(json.dumps({"type": "control", "seq": seq, "t": 0, "steer": steer,
-                                          "throttle": throttle, "brake": 0.0}))
+                await ws.send(
+                    json.dumps(
+                        {
+                            "type": "control",
+                            "seq": seq,
+                            "t": 0,
+                            "steer": steer,
+                            "throttle": throttle,
+                            "brake": 0.0,
+                        }
+                    )
+                )
                 seq += 1
                 try:
                     while True:

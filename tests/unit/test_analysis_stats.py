@@ -25,12 +25,33 @@ B3 = [80, 85, 78, 83]
 #   b <- c(7.2, 9.9, 6.1, 8.8, 5.0, 7.7, 10.4, 6.6, 9.1); r <- t.test(a, b, var.equal=FALSE);
 #   print(sprintf("%.17g", c(r$statistic, r$parameter, r$p.value, r$conf.int)))'
 R_VALUES = [
-    (A1, B1, 3.5603487673837177, 11.838866399261203, 0.0040010809982838477,
-     1.3899049815253439, 5.7910473994270362),
-    (A2, B2, -0.2328320255809001, 13.862772251561754, 0.81929436946130108,
-     -2.6275452404447015, 2.113363422262883),
-    (A3, B3, 11.547005383792516, 4.4669117647058831, 0.00017044769655442737,
-     15.382955039832423, 24.617044960167579),
+    (
+        A1,
+        B1,
+        3.5603487673837177,
+        11.838866399261203,
+        0.0040010809982838477,
+        1.3899049815253439,
+        5.7910473994270362,
+    ),
+    (
+        A2,
+        B2,
+        -0.2328320255809001,
+        13.862772251561754,
+        0.81929436946130108,
+        -2.6275452404447015,
+        2.113363422262883,
+    ),
+    (
+        A3,
+        B3,
+        11.547005383792516,
+        4.4669117647058831,
+        0.00017044769655442737,
+        15.382955039832423,
+        24.617044960167579,
+    ),
 ]
 
 
@@ -95,19 +116,26 @@ def test_pairwise_table_every_metric_and_pair() -> None:
     rows = []
     for cond, shift in (("none", 0.0), ("blended", 0.1), ("psn", 3.0)):
         for metric in ("lap_time_s", "dtw"):
-            rows += [{"condition": cond, "metric": metric, "value": v}
-                     for v in rng.normal(shift, 1.0, 12)]
+            rows += [
+                {"condition": cond, "metric": metric, "value": v}
+                for v in rng.normal(shift, 1.0, 12)
+            ]
     table = pairwise_welch(pd.DataFrame(rows), groups=["none", "blended", "psn"])
     assert len(table) == 2 * 3
-    assert set(zip(table.a, table.b, strict=True)) == {("none", "blended"), ("none", "psn"),
-                                                       ("blended", "psn")}
+    assert set(zip(table.a, table.b, strict=True)) == {
+        ("none", "blended"),
+        ("none", "psn"),
+        ("blended", "psn"),
+    }
     psn = table[(table.b == "psn")]
     assert (psn.p_holm < 0.001).all() and (psn.mean_diff < -2).all()
     assert (table.p_holm >= table.p).all()
     one = table.iloc[0]
     cell = pd.DataFrame(rows)
-    ref = welch_ttest(cell[(cell.metric == one.metric) & (cell.condition == one.a)].value,
-                      cell[(cell.metric == one.metric) & (cell.condition == one.b)].value)
+    ref = welch_ttest(
+        cell[(cell.metric == one.metric) & (cell.condition == one.a)].value,
+        cell[(cell.metric == one.metric) & (cell.condition == one.b)].value,
+    )
     assert one.t == pytest.approx(ref.t) and one.ci_low == pytest.approx(ref.ci95[0])
     with pytest.raises(ValueError, match="missing columns"):
         pairwise_welch(pd.DataFrame({"x": [1]}))

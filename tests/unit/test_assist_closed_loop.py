@@ -42,10 +42,12 @@ def test_assistance_reduces_the_novices_collisions() -> None:
     default phi_zpd) helps less where phi says the state is learnable, and still collides less
     than the novice alone over the runs."""
     sim = Simulation(RacingTask(), seed=0)
-    runs = {"none": [_run("none", s, sim) for s in SEEDS],
-            "blended": [_run("blended", s, sim) for s in SEEDS],
-            "psn_full_alpha": [_run("psn", s, sim, adaptive_alpha=False) for s in SEEDS],
-            "psn": [_run("psn", s, sim) for s in SEEDS]}
+    runs = {
+        "none": [_run("none", s, sim) for s in SEEDS],
+        "blended": [_run("blended", s, sim) for s in SEEDS],
+        "psn_full_alpha": [_run("psn", s, sim, adaptive_alpha=False) for s in SEEDS],
+        "psn": [_run("psn", s, sim) for s in SEEDS],
+    }
     counts = {m: [c for c, _ in r] for m, r in runs.items()}
     none = counts["none"]
     assert sum(none) >= 2 * len(SEEDS), counts  # the novice alone does crash

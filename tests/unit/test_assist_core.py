@@ -58,9 +58,9 @@ def _racing_like_data(rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     s[:, 3] = rng.uniform(10, 40, n)
     helps = (s[:, 0] > 100).astype(float)
     base = -s[:, 3] * 0.1
-    sa, ua = s[: n // 2], s[n // 2:]
+    sa, ua = s[: n // 2], s[n // 2 :]
     r_sa = base[: n // 2] + 5.0 * helps[: n // 2] + rng.normal(0, 0.1, n // 2)
-    r_ua = base[n // 2:] + rng.normal(0, 0.1, n - n // 2)
+    r_ua = base[n // 2 :] + rng.normal(0, 0.1, n - n // 2)
     return sa, r_sa, ua, r_ua
 
 
@@ -80,8 +80,10 @@ def test_phi_in_unit_interval_and_lowest_where_returns_are_equal(kind: str) -> N
     phi = est(probe)
     assert phi.shape == (400,)
     assert np.all((phi >= 0) & (phi <= 1))
-    equal, helps = probe[(probe[:, 0] > 10) & (probe[:, 0] < 80)], probe[(probe[:, 0] > 120)
-                                                                          & (probe[:, 0] < 190)]
+    equal, helps = (
+        probe[(probe[:, 0] > 10) & (probe[:, 0] < 80)],
+        probe[(probe[:, 0] > 120) & (probe[:, 0] < 190)],
+    )
     # where assisted and unassisted returns agree, phi is (near) the lowest value it takes
     assert est(equal).mean() < 0.15
     assert est(helps).mean() > 0.6
@@ -122,8 +124,18 @@ def test_racing_phi_tells_lines_and_headings_apart_at_the_same_place() -> None:
     assert probe(0.6, 0.2) > probe(-0.6, 0.2) + 0.3  # the lateral offset matters
     assert probe(0.6, 0.2) > probe(0.6, -0.2) + 0.2  # and the heading relative to the track
     with pytest.raises(ValueError, match="retrain"):  # an artifact of the old features
-        from_dict({"kind": "linear", "scale": 1.0, "centres": [[0, 0]], "width": 1.0,
-                   "ridge": 0.01, "v_scale": 1.0, "w_sa": [0.0], "w_ua": [0.0]})
+        from_dict(
+            {
+                "kind": "linear",
+                "scale": 1.0,
+                "centres": [[0, 0]],
+                "width": 1.0,
+                "ridge": 0.01,
+                "v_scale": 1.0,
+                "w_sa": [0.0],
+                "w_ua": [0.0],
+            }
+        )
 
 
 def test_equal_returns_give_exactly_zero_in_the_table() -> None:
@@ -178,8 +190,16 @@ def test_discrete_psn_scores_its_beam_and_returns_the_best_first_action() -> Non
     params = DiscretePSNParams(alpha=0.5, beam=3, horizon=3, w1=1.0, w2=0.0)
     lefts = 0
     for seed in range(200):
-        d = psn_discrete_action(0.0, np.array([0.0]), step_fn, q_student, q_expert, phi,
-                                np.random.default_rng(seed), params)
+        d = psn_discrete_action(
+            0.0,
+            np.array([0.0]),
+            step_fn,
+            q_student,
+            q_expert,
+            phi,
+            np.random.default_rng(seed),
+            params,
+        )
         assert d.action == d.first_actions[int(np.argmax(d.scores))]
         assert d.alpha == pytest.approx(0.5)  # phi(0) = 0
         assert d.scores.shape == (3,)
@@ -194,11 +214,24 @@ def test_discrete_psn_handles_episode_end_and_bad_params() -> None:
     def step_fn(snap: int, a: int) -> tuple[int, np.ndarray, float, bool]:
         return snap + 1, np.array([float(snap + 1)]), 1.0, True  # ends at once
 
-    d = psn_discrete_action(0, np.array([0.0]), step_fn, lambda o: np.zeros(2),
-                            lambda o: np.zeros(2), lambda o: np.zeros(len(o)),
-                            np.random.default_rng(0))
+    d = psn_discrete_action(
+        0,
+        np.array([0.0]),
+        step_fn,
+        lambda o: np.zeros(2),
+        lambda o: np.zeros(2),
+        lambda o: np.zeros(len(o)),
+        np.random.default_rng(0),
+    )
     assert d.action in (0, 1)
     with pytest.raises(ValueError):
-        psn_discrete_action(0, np.array([0.0]), step_fn, lambda o: np.zeros(2),
-                            lambda o: np.zeros(2), lambda o: np.zeros(len(o)),
-                            np.random.default_rng(0), DiscretePSNParams(beam=0))
+        psn_discrete_action(
+            0,
+            np.array([0.0]),
+            step_fn,
+            lambda o: np.zeros(2),
+            lambda o: np.zeros(2),
+            lambda o: np.zeros(len(o)),
+            np.random.default_rng(0),
+            DiscretePSNParams(beam=0),
+        )

@@ -72,7 +72,8 @@ def test_psn_racing_steers_for_a_planted_learnable_line_and_else_the_shortest() 
         assert beam is not None and len(beam.j) == 5
         if expect == "planted":
             assert beam.chosen_id == lap and beam.phi_mean[lap] > max(
-                p for i, p in enumerate(beam.phi_mean) if i != lap)
+                p for i, p in enumerate(beam.phi_mean) if i != lap
+            )
         else:
             assert beam.chosen == int(np.argmax(beam.reward)) and max(beam.reward) == 1.0
     sim.close()

@@ -24,9 +24,20 @@ def _sample_rows(trial_id: int, assisted: bool, n: int = 900) -> list[tuple]:
         x = 20.0 * k / 60.0
         crash = (not assisted) and 150 <= x <= 250 and k % 30 == 0
         vals = dict.fromkeys(SAMPLE_COLUMNS, 0.0)
-        vals.update(trial_id=trial_id, tick=k, t=k / 60.0, x=x, y=0.0, vx=20.0,
-                    alpha=0.8 if assisted else 0.0, phi_zpd=None, collision=crash,
-                    candidate=None, goal_x=None, goal_y=None)
+        vals.update(
+            trial_id=trial_id,
+            tick=k,
+            t=k / 60.0,
+            x=x,
+            y=0.0,
+            vx=20.0,
+            alpha=0.8 if assisted else 0.0,
+            phi_zpd=None,
+            collision=crash,
+            candidate=None,
+            goal_x=None,
+            goal_y=None,
+        )
         rows.append(tuple(vals[c] for c in SAMPLE_COLUMNS))
     return rows
 
@@ -43,9 +54,17 @@ def calibration_study(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> int:
         p = repo.create_participants(s, study, 1)[0]
         ids = []
         for k, mode in enumerate(["blended", "none", "blended", "none"]):
-            t = Trial(participant_id=p.id, study_id=study.id, task="racing",
-                      phase="calibration", phase_index=k, seq=k, assistance=mode,
-                      status="completed", metrics={"collisions": 0 if mode == "blended" else 4})
+            t = Trial(
+                participant_id=p.id,
+                study_id=study.id,
+                task="racing",
+                phase="calibration",
+                phase_index=k,
+                seq=k,
+                assistance=mode,
+                status="completed",
+                metrics={"collisions": 0 if mode == "blended" else 4},
+            )
             s.add(t)
             s.flush()
             ids.append((t.id, mode))
@@ -57,8 +76,7 @@ def calibration_study(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> int:
     get_settings.cache_clear()
 
 
-def test_training_round_trips_through_the_database(calibration_study: int, sqlite_url: str
-                                                   ) -> None:
+def test_training_round_trips_through_the_database(calibration_study: int, sqlite_url: str) -> None:
     v1 = train.train_from_study(calibration_study, "racing")
     v2 = train.train_from_study(calibration_study, "racing")
     assert (v1, v2) == (1, 2)  # versioned per task
@@ -88,8 +106,9 @@ def test_training_needs_both_conditions(sqlite_url: str) -> None:
         train.train_from_study(1, "chess")
 
 
-def test_export_writes_the_shipped_default(calibration_study: int, tmp_path: Path,
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_export_writes_the_shipped_default(
+    calibration_study: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """`zpd train --export-default`: the estimator becomes the task's default, read back by
     `zpd.load_default` with the study named as its source."""
     monkeypatch.setattr(zpd, "DATA_DIR", tmp_path)

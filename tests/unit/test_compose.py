@@ -23,8 +23,9 @@ def test_services_ports_and_environment() -> None:
     assert db["image"].startswith("postgres:")
     assert {"POSTGRES_USER", "POSTGRES_DB", "POSTGRES_PASSWORD"} <= set(db["environment"])
     for svc in (mig, app):
-        url = make_url(svc["environment"]["DATABASE_URL"].replace(
-            "${POSTGRES_PASSWORD:-psnlab}", "pw"))
+        url = make_url(
+            svc["environment"]["DATABASE_URL"].replace("${POSTGRES_PASSWORD:-psnlab}", "pw")
+        )
         assert url.get_backend_name() == "postgresql" and url.host == "db"
         assert url.username == db["environment"]["POSTGRES_USER"]
         assert url.database == db["environment"]["POSTGRES_DB"]
@@ -47,8 +48,9 @@ def test_proxy_runs_the_shipped_nginx_configuration(tmp_path: Path) -> None:
     assert proxy["image"].startswith("nginx:")
     mounts = dict(v.removesuffix(":ro").split(":", 1) for v in proxy["volumes"])
     env = proxy["environment"]
-    assert mounts["./deploy/nginx/psnlab.conf.template"] == \
-        "/etc/nginx/templates/psnlab.conf.template"
+    assert (
+        mounts["./deploy/nginx/psnlab.conf.template"] == "/etc/nginx/templates/psnlab.conf.template"
+    )
     assert mounts["./deploy/nginx/upstreams.compose.conf"] == env["PSNLAB_UPSTREAMS"]
     for local in mounts:
         assert (ROOT / local).is_file()
@@ -60,10 +62,10 @@ def test_proxy_runs_the_shipped_nginx_configuration(tmp_path: Path) -> None:
     assert "${" not in conf
     ngx = nginx.Nginx(["127.0.0.1:9"])
     try:
-        (ngx.root / "psnlab.conf").write_text(conf.replace(
-            f"listen {env['PSNLAB_LISTEN']};", f"listen 127.0.0.1:{ngx.port};"))
-        (tmp_path / "upstreams.conf").write_text(upstreams.replace("app:8000",
-                                                                   "127.0.0.1:8000"))
+        (ngx.root / "psnlab.conf").write_text(
+            conf.replace(f"listen {env['PSNLAB_LISTEN']};", f"listen 127.0.0.1:{ngx.port};")
+        )
+        (tmp_path / "upstreams.conf").write_text(upstreams.replace("app:8000", "127.0.0.1:8000"))
         assert "successful" in ngx.check()
     finally:
         ngx.stop()
@@ -72,8 +74,21 @@ def test_proxy_runs_the_shipped_nginx_configuration(tmp_path: Path) -> None:
 def test_against_the_compose_schema_subset() -> None:
     """Every key is one the Compose specification defines for its level."""
     top = {"name", "services", "volumes", "networks", "configs", "secrets", "version"}
-    service = {"image", "build", "command", "environment", "volumes", "ports", "depends_on",
-               "healthcheck", "restart", "networks", "entrypoint", "env_file", "expose"}
+    service = {
+        "image",
+        "build",
+        "command",
+        "environment",
+        "volumes",
+        "ports",
+        "depends_on",
+        "healthcheck",
+        "restart",
+        "networks",
+        "entrypoint",
+        "env_file",
+        "expose",
+    }
     health = {"test", "interval", "timeout", "retries", "start_period"}
     c = _compose()
     assert set(c) <= top

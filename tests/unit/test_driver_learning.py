@@ -24,8 +24,13 @@ def racing() -> tuple[object, ExpertReference]:
     return task, ExpertReference(task)
 
 
-def _statuses(task: object, ref: ExpertReference, alpha: float, pace: float,
-              collide_at: set[int] | None = None) -> list[dict]:
+def _statuses(
+    task: object,
+    ref: ExpertReference,
+    alpha: float,
+    pace: float,
+    collide_at: set[int] | None = None,
+) -> list[dict]:
     """A clean lap along the expert line at `pace` x expert speed, as 20 Hz statuses."""
     tr = task.track
     out, t, i, collisions = [], 0.0, 0, 0
@@ -34,18 +39,34 @@ def _statuses(task: object, ref: ExpertReference, alpha: float, pace: float,
         v = pace * ref.v[i]
         if collide_at and ref.segment(i) in collide_at and collisions == 0:
             collisions = 1
-        out.append({"type": "status", "phase": "driving", "t": t, "x": xy[0], "y": xy[1],
-                    "yaw": tr.heading[i], "speed": v, "collisions": collisions, "alpha": alpha,
-                    "outcome": {"off_track": False}})
+        out.append(
+            {
+                "type": "status",
+                "phase": "driving",
+                "t": t,
+                "x": xy[0],
+                "y": xy[1],
+                "yaw": tr.heading[i],
+                "speed": v,
+                "collisions": collisions,
+                "alpha": alpha,
+                "outcome": {"off_track": False},
+            }
+        )
         t += 0.05
         i += max(1, int(round(v * 0.05 / tr.ds)))
     return out
 
 
-def _practised(task: object, ref: ExpertReference, alpha: float, laps: int,
-               collide_at: set[int] | None = None) -> RacingDriver:
-    d = RacingDriver(task, draw_racing_driver(np.random.default_rng(7), ref.n_segments),
-                     np.random.default_rng(0), ref=ref)
+def _practised(
+    task: object, ref: ExpertReference, alpha: float, laps: int, collide_at: set[int] | None = None
+) -> RacingDriver:
+    d = RacingDriver(
+        task,
+        draw_racing_driver(np.random.default_rng(7), ref.n_segments),
+        np.random.default_rng(0),
+        ref=ref,
+    )
     for _ in range(laps):
         d.reset()
         for s in _statuses(task, ref, alpha, 0.85, collide_at):
@@ -109,16 +130,24 @@ def test_parking_driver_learns_its_manoeuvre_less_under_assistance() -> None:
     sim = Simulation(task)
     out = {}
     for alpha in (0.0, 0.8):
-        d = ParkingDriver(task, draw_parking_driver(np.random.default_rng(4)),
-                          np.random.default_rng(0))
+        d = ParkingDriver(
+            task, draw_parking_driver(np.random.default_rng(4)), np.random.default_rng(0)
+        )
         for k in range(4):
-            drive(sim, d, reported_alpha=alpha, options={"start": "in_distribution"}, seed=k,
-                  time_limit=90.0)
+            drive(
+                sim,
+                d,
+                reported_alpha=alpha,
+                options={"start": "in_distribution"},
+                seed=k,
+                time_limit=90.0,
+            )
         out[alpha] = d.skill
     start = draw_parking_driver(np.random.default_rng(4))
     for name in ("b_x", "b_2"):
-        assert abs(getattr(out[0.0], name)) < abs(getattr(out[0.8], name)) < abs(
-            getattr(start, name))
+        assert (
+            abs(getattr(out[0.0], name)) < abs(getattr(out[0.8], name)) < abs(getattr(start, name))
+        )
     assert start.lock < out[0.8].lock < out[0.0].lock
 
 
@@ -127,7 +156,8 @@ def test_novices_differ_and_are_reproducible(racing) -> None:
     a = [make_driver("racing", task, np.random.default_rng(s), ref).skill for s in range(5)]
     b = [make_driver("racing", task, np.random.default_rng(s), ref).skill for s in range(5)]
     assert len({round(s.pace.mean(), 6) for s in a}) == 5
-    assert all(np.array_equal(x.pace, y.pace) and x.delay == y.delay
-               for x, y in zip(a, b, strict=True))
+    assert all(
+        np.array_equal(x.pace, y.pace) and x.delay == y.delay for x, y in zip(a, b, strict=True)
+    )
     with pytest.raises(ValueError, match="no synthetic driver"):
         make_driver("lunar", task, np.random.default_rng(0))

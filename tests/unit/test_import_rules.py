@@ -10,8 +10,15 @@ from pathlib import Path
 
 SERVER = Path(__file__).resolve().parents[2] / "server"
 LOWER = ("server.sim", "server.control", "server.assist", "server.learners")
-WEB_OR_DB = ("server.api", "server.app", "server.storage", "fastapi", "starlette", "sqlalchemy",
-             "uvicorn")
+WEB_OR_DB = (
+    "server.api",
+    "server.app",
+    "server.storage",
+    "fastapi",
+    "starlette",
+    "sqlalchemy",
+    "uvicorn",
+)
 # docs/architecture.md: the bots are HTTP clients of a running server; a simulated study creates
 # its rows and starts that server; training phi_zpd from a study reads it through the storage
 # layer (`train_from_study`, the thin database wrapper of a pure core).

@@ -21,10 +21,12 @@ def test_forwarded_for_only_from_trusted_peers() -> None:
     assert forwarded_client("10.0.0.2", [], trusted) == "10.0.0.2"
     # The right-most address that is not a trusted proxy; the left part is the client's own.
     assert forwarded_client("10.0.0.2", ["6.6.6.6, 198.51.100.1"], trusted) == "198.51.100.1"
-    assert forwarded_client("10.0.0.2", ["6.6.6.6, 198.51.100.1, 10.9.9.9"], trusted) \
-        == "198.51.100.1"  # two proxies of ours in a row
-    assert forwarded_client("10.0.0.2", ["6.6.6.6", "198.51.100.1"], trusted) \
-        == "198.51.100.1"  # several headers: one list
+    assert (
+        forwarded_client("10.0.0.2", ["6.6.6.6, 198.51.100.1, 10.9.9.9"], trusted) == "198.51.100.1"
+    )  # two proxies of ours in a row
+    assert (
+        forwarded_client("10.0.0.2", ["6.6.6.6", "198.51.100.1"], trusted) == "198.51.100.1"
+    )  # several headers: one list
     assert forwarded_client("::1", ["2001:db8::7"], trusted) == "2001:db8::7"
     assert forwarded_client("::ffff:10.0.0.2", ["198.51.100.3"], trusted) == "198.51.100.3"
     # Not an address: the proxy that handed it over is the last one we can vouch for.
@@ -112,8 +114,10 @@ def test_hashing_runs_one_at_a_time_in_a_bounded_low_priority_thread() -> None:
     second.join(10)
     assert len(results) == 2 and results[0] == results[1] != threading.get_native_id()
     if sys.platform == "linux":  # that thread only is niced, not the process
-        assert worker.run(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())) \
+        assert (
+            worker.run(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
             == security.HASH_NICE
+        )
         assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own_nice
     assert security.verify_password(security.hash_password("a password"), "a password")
     assert not security.verify_password("not a hash", "a password")

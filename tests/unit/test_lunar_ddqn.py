@@ -20,8 +20,9 @@ def test_network_is_the_papers_three_layer_mlp_of_width_128() -> None:
 def test_double_dqn_target_uses_online_argmax_and_target_value() -> None:
     """On one repeated transition, Q(s, a) converges to r + gamma * Q_target(s', argmax_online)."""
     torch.manual_seed(0)
-    cfg = DDQNConfig(batch_size=8, learning_starts=0, train_every=1, target_every=10 ** 9,
-                     lr=1e-2, buffer_size=8)
+    cfg = DDQNConfig(
+        batch_size=8, learning_starts=0, train_every=1, target_every=10**9, lr=1e-2, buffer_size=8
+    )
     agent = DDQN(cfg, seed=0)
     s, s2 = np.full((1, 8), 0.1, np.float32), np.full((1, 8), -0.2, np.float32)
     for _ in range(8):

@@ -30,8 +30,9 @@ def test_blended_samples_the_eq1_mixture() -> None:
     f = frequencies(lambda: methods.blended_action(Q_EXPERT, q_student, 0.2, rng, alpha=0.1))
     expected = 0.1 * np.array([0, 0, 1, 0]) + 0.9 * np.array([0.85, 0.05, 0.05, 0.05])
     np.testing.assert_allclose(f, expected, atol=0.01)
-    only_student = frequencies(lambda: methods.blended_action(Q_EXPERT, q_student, 0.0, rng,
-                                                              alpha=0.0), 2000)
+    only_student = frequencies(
+        lambda: methods.blended_action(Q_EXPERT, q_student, 0.0, rng, alpha=0.0), 2000
+    )
     np.testing.assert_allclose(only_student, [1, 0, 0, 0])
 
 
@@ -45,8 +46,7 @@ def test_bragg_bumps_only_above_the_threshold_with_probability_proportional_to_d
     rng = np.random.default_rng(1)
     f = frequencies(lambda: methods.bragg_action(Q_EXPERT, 1, rng, 1.0, 10.0))
     np.testing.assert_allclose(f, [0, 0.2, 0.8, 0], atol=0.01)  # override goes to argmax Q*
-    assert set(frequencies(lambda: methods.bragg_action(Q_EXPERT, 3, rng), 500).nonzero()[0]) \
-        == {3}
+    assert set(frequencies(lambda: methods.bragg_action(Q_EXPERT, 3, rng), 500).nonzero()[0]) == {3}
 
 
 def test_reddy_keeps_a_near_optimal_pilot_action_even_with_negative_q() -> None:
@@ -60,8 +60,13 @@ def test_reddy_keeps_a_near_optimal_pilot_action_even_with_negative_q() -> None:
 
 
 def _psn_student(alpha: float) -> Student:
-    cfg = StudentConfig(episodes=1, n_envs=1, eval_episodes=1, final_eval_episodes=1,
-                        psn=DiscretePSNParams(alpha=alpha, temperature=0.01))
+    cfg = StudentConfig(
+        episodes=1,
+        n_envs=1,
+        eval_episodes=1,
+        final_eval_episodes=1,
+        psn=DiscretePSNParams(alpha=alpha, temperature=0.01),
+    )
     s = Student("psn", 0, q_network(), cfg)
     s.q_student = lambda o: np.tile([5.0, 0.0, 0.0, 0.0], (len(o), 1))  # student: no-op
     s.q_expert = lambda o: np.tile([0.0, 0.0, 5.0, 0.0], (len(o), 1))  # expert: main engine
@@ -69,13 +74,17 @@ def _psn_student(alpha: float) -> Student:
     return s
 
 
-@pytest.mark.parametrize(("alpha", "phi", "expected"), [
-    (1.0, 0.0, 2),  # alpha' = 1: every beam follows the expert
-    (1.0, 1.0, 0),  # phi = 1 tapers alpha' to 0 (Algorithm 1, line 13): the student's action
-    (0.0, 0.0, 0),  # no assistance at all
-])
-def test_psn_beams_sample_from_the_adaptive_mixture(alpha: float, phi: float,
-                                                    expected: int) -> None:
+@pytest.mark.parametrize(
+    ("alpha", "phi", "expected"),
+    [
+        (1.0, 0.0, 2),  # alpha' = 1: every beam follows the expert
+        (1.0, 1.0, 0),  # phi = 1 tapers alpha' to 0 (Algorithm 1, line 13): the student's action
+        (0.0, 0.0, 0),  # no assistance at all
+    ],
+)
+def test_psn_beams_sample_from_the_adaptive_mixture(
+    alpha: float, phi: float, expected: int
+) -> None:
     torch.manual_seed(0)
     s = _psn_student(alpha)
     s.phi = lambda states: np.full(len(states), phi)
@@ -88,8 +97,13 @@ def test_psn_prefers_the_beam_through_learnable_states() -> None:
     """With the reward left out of the score (w2 = 0), J is the mean phi of the beam's states, so
     PSN picks the first action of a beam that reaches the high-phi states (moving left, which
     in this state only action 1 does)."""
-    cfg = StudentConfig(episodes=1, n_envs=1, eval_episodes=1, final_eval_episodes=1,
-                        psn=DiscretePSNParams(alpha=0.0, w1=1.0, w2=0.0, beam=3, horizon=3))
+    cfg = StudentConfig(
+        episodes=1,
+        n_envs=1,
+        eval_episodes=1,
+        final_eval_episodes=1,
+        psn=DiscretePSNParams(alpha=0.0, w1=1.0, w2=0.0, beam=3, horizon=3),
+    )
     s = Student("psn", 0, q_network(), cfg)
     s.q_student = lambda o: np.zeros((len(o), 4))  # uniform beams over the 4 actions
     s.q_expert = lambda o: np.zeros((len(o), 4))

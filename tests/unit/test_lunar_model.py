@@ -33,8 +33,11 @@ def test_restored_model_reproduces_the_next_three_observations() -> None:
     for seed in range(12):
         snaps, actions, rewards = _episode(seed, rng)
         for k in range(0, len(actions), 3):
-            kind = "contact" if any(s.ground_contact != (False, False)
-                                    for s in snaps[k:k + 4]) else "flight"
+            kind = (
+                "contact"
+                if any(s.ground_contact != (False, False) for s in snaps[k : k + 4])
+                else "flight"
+            )
             snap = snaps[k]
             for j in range(min(3, len(actions) - k)):  # T = 3, as PSN's beam
                 snap, obs, r, done = model.step(snap, actions[k + j])
@@ -84,6 +87,7 @@ def test_a_snapshot_from_another_episode_brings_its_terrain() -> None:
         _, o, _, _ = model.step(snapshot(envs[seed], seed, obs[seed]), 0)
         ref = envs[seed].unwrapped
         assert model.env.helipad_y == ref.helipad_y
-        assert [tuple(v) for f in model.env.moon.fixtures for v in f.shape.vertices] == \
-            [tuple(v) for f in ref.moon.fixtures for v in f.shape.vertices]
+        assert [tuple(v) for f in model.env.moon.fixtures for v in f.shape.vertices] == [
+            tuple(v) for f in ref.moon.fixtures for v in f.shape.vertices
+        ]
     model.close()

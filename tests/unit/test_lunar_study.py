@@ -13,8 +13,15 @@ from server.learners.lunar import study
 from server.learners.lunar.methods import METHODS
 from server.learners.lunar.student import StudentConfig
 
-SMOKE = StudentConfig(n_envs=2, eval_every=2, eval_episodes=2, final_eval_episodes=2,
-                      max_episode_steps=150, heatmap_at=2, zpd_epochs=50)
+SMOKE = StudentConfig(
+    n_envs=2,
+    eval_every=2,
+    eval_episodes=2,
+    final_eval_episodes=2,
+    max_episode_steps=150,
+    heatmap_at=2,
+    zpd_epochs=50,
+)
 
 
 def test_smoke_study_writes_results_and_figures(tmp_path: Path) -> None:
@@ -47,14 +54,26 @@ def test_welch_tests_compare_methods_over_seeds() -> None:
     from server.learners.lunar.plots import welch_tests
 
     rng = np.random.default_rng(3)
-    rows = [{"method": m, "seed": s, "unassisted_return": base + rng.normal(0, 10),
-             "landing_rate": rng.uniform(), "assisted_return": rng.normal(), "crashes": s}
-            for m, base in (("psn", 150.0), ("none", 20.0), ("reddy", 0.0)) for s in range(4)]
+    rows = [
+        {
+            "method": m,
+            "seed": s,
+            "unassisted_return": base + rng.normal(0, 10),
+            "landing_rate": rng.uniform(),
+            "assisted_return": rng.normal(),
+            "crashes": s,
+        }
+        for m, base in (("psn", 150.0), ("none", 20.0), ("reddy", 0.0))
+        for s in range(4)
+    ]
     r = pd.DataFrame(rows)
     t = welch_tests(r)
     row = t[(t.metric == "unassisted_return") & (t.a == "psn") & (t.b == "none")].iloc[0]
-    ref = sps.ttest_ind(r[r.method == "psn"].unassisted_return,
-                        r[r.method == "none"].unassisted_return, equal_var=False)
+    ref = sps.ttest_ind(
+        r[r.method == "psn"].unassisted_return,
+        r[r.method == "none"].unassisted_return,
+        equal_var=False,
+    )
     assert row.p == pytest.approx(ref.pvalue, rel=1e-10) and row.mean_diff > 100
     assert set(t.metric) == {"unassisted_return", "landing_rate", "assisted_return", "crashes"}
     assert len(t) == 4 * 3  # every metric x every pair of the three methods

@@ -15,8 +15,9 @@ from server.study.protocol import ProtocolError, load_protocol, parse_protocol
 PROTOCOLS = Path(__file__).resolve().parents[2] / "study_protocols"
 
 
-@pytest.mark.parametrize("name", ["racing", "parking", "zpd_calibration",
-                                  "zpd_calibration_parking", "demo"])
+@pytest.mark.parametrize(
+    "name", ["racing", "parking", "zpd_calibration", "zpd_calibration_parking", "demo"]
+)
 def test_shipped_protocols_are_valid(name: str) -> None:
     protocol, text = load_protocol(PROTOCOLS / f"{name}.yaml")
     assert text.startswith("#") and protocol.n_trials() >= 3
@@ -25,15 +26,19 @@ def test_shipped_protocols_are_valid(name: str) -> None:
 def test_racing_and_parking_follow_the_paper() -> None:
     racing, _ = load_protocol(PROTOCOLS / "racing.yaml")
     plan = trial_plan(racing, "psn")
-    assert [(t.phase, t.assistance) for t in plan] == [
-        ("baseline", "none")] * 2 + [("practice", "psn")] * 2 + [("evaluation", "none")] * 2
+    assert [(t.phase, t.assistance) for t in plan] == [("baseline", "none")] * 2 + [
+        ("practice", "psn")
+    ] * 2 + [("evaluation", "none")] * 2
     assert racing.trial.time_limit_s == 180 and racing.assist.psn.beam == 5
     parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
     plan = trial_plan(parking, "blended")
-    assert Counter(t.phase for t in plan) == {"baseline": 2, "practice": 4, "evaluation": 2,
-                                              "evaluation_ood": 2}
-    assert {t.start_variant for t in plan if t.phase == "evaluation_ood"} == {
-        "out_of_distribution"}
+    assert Counter(t.phase for t in plan) == {
+        "baseline": 2,
+        "practice": 4,
+        "evaluation": 2,
+        "evaluation_ood": 2,
+    }
+    assert {t.start_variant for t in plan if t.phase == "evaluation_ood"} == {"out_of_distribution"}
     assert parking.assist.psn.beam == 8 and parking.assist.blended.alpha == 0.8
 
 
@@ -62,13 +67,23 @@ def test_parking_calibration_starts_from_every_candidate_once() -> None:
     assert state.tolist() == task.parking_start_candidates[cells[5]].tolist()
     parking, _ = load_protocol(PROTOCOLS / "parking.yaml")
     assert {tuple(reset_options(t).items()) for t in trial_plan(parking, "psn")} == {
-        (("start", "in_distribution"),), (("start", "out_of_distribution"),)}
+        (("start", "in_distribution"),),
+        (("start", "out_of_distribution"),),
+    }
 
 
 def test_steps_cover_the_whole_way() -> None:
     demo, _ = load_protocol(PROTOCOLS / "demo.yaml")
-    assert steps(demo) == ["consent", "instructions", "controls", "trial:0", "trial:1",
-                           "trial:2", "questionnaire", "debrief"]
+    assert steps(demo) == [
+        "consent",
+        "instructions",
+        "controls",
+        "trial:0",
+        "trial:1",
+        "trial:2",
+        "questionnaire",
+        "debrief",
+    ]
 
 
 def test_assignment_balanced_and_reproducible() -> None:
@@ -78,7 +93,7 @@ def test_assignment_balanced_and_reproducible() -> None:
     assert seq != permuted_blocks(["psn", "blended", "none"], 60, seed=12)
     # every block of 6 is balanced, so any prefix is within 2 of balance
     for k in range(0, 60, 6):
-        assert Counter(seq[k:k + 6]) == {"psn": 2, "blended": 2, "none": 2}
+        assert Counter(seq[k : k + 6]) == {"psn": 2, "blended": 2, "none": 2}
     assert [condition_for(["psn", "blended", "none"], i, 11) for i in range(60)] == seq
 
 
@@ -93,9 +108,13 @@ BAD = [
 
 @pytest.mark.parametrize(("override", "expected"), BAD)
 def test_invalid_protocol_names_field_and_problem(override: str, expected: str) -> None:
-    base = {"name": "name: t", "task": "task: racing", "conditions": "conditions: [psn]",
-            "texts": "texts: {consent: a, instructions: b}",
-            "phases": "phases: [{name: baseline, trials: 1}]"}
+    base = {
+        "name": "name: t",
+        "task": "task: racing",
+        "conditions": "conditions: [psn]",
+        "texts": "texts: {consent: a, instructions: b}",
+        "phases": "phases: [{name: baseline, trials: 1}]",
+    }
     key = override.split(":")[0]
     base[key] = override
     text = "\n".join(base.values())
@@ -111,9 +130,12 @@ def test_broken_yaml_names_the_line() -> None:
 
 # -- every protocol field reaches the trial it governs, or is refused at load ----------------
 
+
 def _protocol(task: str = "racing", extra: str = "", phases: str = "[{name: baseline}]") -> str:
-    return (f"name: t\ntask: {task}\nconditions: [none]\ntexts: {{consent: a, instructions: b}}\n"
-            f"phases: {phases}\n{extra}")
+    return (
+        f"name: t\ntask: {task}\nconditions: [none]\ntexts: {{consent: a, instructions: b}}\n"
+        f"phases: {phases}\n{extra}"
+    )
 
 
 def _refused(text: str) -> str:
@@ -174,9 +196,16 @@ def test_parking_refuses_laps() -> None:
     assert "laps" not in parse_protocol(_protocol("parking", "trial: {laps: 1}")).task_kwargs()
 
 
-@pytest.mark.parametrize(("task", "start"), [
-    ("parking", "default"), ("parking", "in_distribution"), ("parking", "out_of_distribution"),
-    ("parking", "candidates"), ("racing", "default")])
+@pytest.mark.parametrize(
+    ("task", "start"),
+    [
+        ("parking", "default"),
+        ("parking", "in_distribution"),
+        ("parking", "out_of_distribution"),
+        ("parking", "candidates"),
+        ("racing", "default"),
+    ],
+)
 def test_each_start_variant_reaches_a_reset_the_task_accepts(task: str, start: str) -> None:
     import numpy as np
 
@@ -200,6 +229,7 @@ def test_racing_refuses_parking_start_variants(start: str) -> None:
 
 # -- task_options: a strict per-task schema; no paths, no aliases, bounded -------------------
 
+
 def test_a_shipped_track_by_name_builds_the_task() -> None:
     from server.sim import make_task
 
@@ -208,17 +238,23 @@ def test_a_shipped_track_by_name_builds_the_task() -> None:
     assert make_task(proto.task, **proto.task_kwargs()).track.name == "psn_park"
 
 
-@pytest.mark.parametrize(("task", "options", "expected"), [
-    ("racing", "{foo: 1}", "unknown key 'foo' for the racing task (allowed: track)"),
-    ("parking", "{track: psn_park}", "unknown key 'track' for the parking task (allowed: none)"),
-    ("racing", "{track_csv: /etc/passwd}", "unknown key 'track_csv'"),
-    ("racing", "{track: /etc/passwd}", "unknown track (shipped: psn_park)"),
-    ("racing", "{time_limit: 90}", "set trial.time_limit_s instead"),
-    ("racing", "{laps: 3}", "set trial.laps instead"),
-    ("parking", "{time_limit: 90}", "set trial.time_limit_s instead"),
-])
-def test_hostile_task_options_are_refused_at_load(task: str, options: str, expected: str
-                                                  ) -> None:
+@pytest.mark.parametrize(
+    ("task", "options", "expected"),
+    [
+        ("racing", "{foo: 1}", "unknown key 'foo' for the racing task (allowed: track)"),
+        (
+            "parking",
+            "{track: psn_park}",
+            "unknown key 'track' for the parking task (allowed: none)",
+        ),
+        ("racing", "{track_csv: /etc/passwd}", "unknown key 'track_csv'"),
+        ("racing", "{track: /etc/passwd}", "unknown track (shipped: psn_park)"),
+        ("racing", "{time_limit: 90}", "set trial.time_limit_s instead"),
+        ("racing", "{laps: 3}", "set trial.laps instead"),
+        ("parking", "{time_limit: 90}", "set trial.time_limit_s instead"),
+    ],
+)
+def test_hostile_task_options_are_refused_at_load(task: str, options: str, expected: str) -> None:
     msg = _refused(_protocol(task, f"task_options: {options}"))
     assert "task_options" in msg and expected in msg
     assert "/etc/passwd" not in msg and "root:" not in msg  # a path's name or content is not echoed
@@ -241,19 +277,24 @@ def test_protocol_text_is_bounded() -> None:
 
 
 def test_system_check_and_trial_exclusions_are_protocol_fields() -> None:
-    base = ("name: x\ntask: racing\nconditions: [none]\ntexts: {consent: c, instructions: i}\n"
-            "phases: [{name: baseline}]\n")
+    base = (
+        "name: x\ntask: racing\nconditions: [none]\ntexts: {consent: c, instructions: i}\n"
+        "phases: [{name: baseline}]\n"
+    )
     p = parse_protocol(base)
     # defaults: the thresholds, and only a flag below them (the demo runs anywhere)
     assert (p.system_check.min_fps, p.system_check.max_rtt_ms) == (30.0, 150.0)
     assert p.system_check.below == "allow" and p.exclude_trials_if is None
-    p = parse_protocol(base + "system_check: {min_fps: 20, below: exclude}\n"
-                       "exclude_trials_if: {fps_p5_below: 20, latency_ms_above: 250}\n")
+    p = parse_protocol(
+        base + "system_check: {min_fps: 20, below: exclude}\n"
+        "exclude_trials_if: {fps_p5_below: 20, latency_ms_above: 250}\n"
+    )
     assert p.system_check.below == "exclude" and p.exclude_trials_if.fps_p5_below == 20
-    for extra, problem in (("system_check: {below: maybe}", "system_check.below"),
-                           ("system_check: {min_fps: -1}", "system_check.min_fps"),
-                           ("exclude_trials_if: {fps_below: 3}", "exclude_trials_if.fps_below"),
-                           ("exclude_trials_if: {focus_losses_above: -1}",
-                            "exclude_trials_if.focus_losses_above")):
+    for extra, problem in (
+        ("system_check: {below: maybe}", "system_check.below"),
+        ("system_check: {min_fps: -1}", "system_check.min_fps"),
+        ("exclude_trials_if: {fps_below: 3}", "exclude_trials_if.fps_below"),
+        ("exclude_trials_if: {focus_losses_above: -1}", "exclude_trials_if.focus_losses_above"),
+    ):
         with pytest.raises(ProtocolError, match=problem.replace(".", r"\.")):
             parse_protocol(base + extra + "\n", "t.yaml")

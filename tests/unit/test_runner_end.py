@@ -41,8 +41,13 @@ def run_trial(task_limit_s: float | None, runner_limit_s: float) -> tuple[TrialR
     if task_limit_s is not None:
         kwargs["time_limit"] = task_limit_s
     sim = Simulation(make_task(proto.task, **kwargs))
-    cfg = RunnerConfig(trial_id=1, time_limit_s=runner_limit_s, countdown_s=0.0,
-                       time_scale=20.0, reset_options=reset_options(trial_plan(proto, "none")[0]))
+    cfg = RunnerConfig(
+        trial_id=1,
+        time_limit_s=runner_limit_s,
+        countdown_s=0.0,
+        time_scale=20.0,
+        reset_options=reset_options(trial_plan(proto, "none")[0]),
+    )
     ended = threading.Event()
     results: list[TrialResult] = []
 
@@ -63,13 +68,17 @@ def _no_mlockall(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
 
 
-@pytest.mark.parametrize(("task_limit_s", "runner_limit_s"), [
-    (None, 1.5),  # as a study builds it: both clocks at the protocol's limit
-    (1.0, 5.0),  # the task's clock first: its timed_out makes `done`
-    (60.0, 1.0),  # the runner's clock first
-])
-def test_a_trial_that_hits_the_limit_ends_time_limit(task_limit_s: float | None,
-                                                     runner_limit_s: float) -> None:
+@pytest.mark.parametrize(
+    ("task_limit_s", "runner_limit_s"),
+    [
+        (None, 1.5),  # as a study builds it: both clocks at the protocol's limit
+        (1.0, 5.0),  # the task's clock first: its timed_out makes `done`
+        (60.0, 1.0),  # the runner's clock first
+    ],
+)
+def test_a_trial_that_hits_the_limit_ends_time_limit(
+    task_limit_s: float | None, runner_limit_s: float
+) -> None:
     result, task = run_trial(task_limit_s, runner_limit_s)
     assert (result.status, result.end_reason) == ("completed", "time_limit")
     limit = min(task_limit_s or runner_limit_s, runner_limit_s)

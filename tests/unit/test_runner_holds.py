@@ -52,8 +52,14 @@ class Trial:
         self.result: TrialResult | None = None
         self.control = (0.0, 1.0, 0.0)
         self.sending = True
-        self.r = TrialRunner(self.sim, make_policy("none", self.sim.task), cfg, self.sink,
-                             self._end, on_event=self.events.append)
+        self.r = TrialRunner(
+            self.sim,
+            make_policy("none", self.sim.task),
+            cfg,
+            self.sink,
+            self._end,
+            on_event=self.events.append,
+        )
         self._sender = threading.Thread(target=self._send, daemon=True)
 
     def _end(self, result: TrialResult) -> None:
@@ -130,9 +136,14 @@ def test_a_hold_freezes_the_clock_then_counts_down_from_the_same_state() -> None
     t = np.array([row[2] for row in trial.sink.rows])
     assert np.allclose(np.diff(t), 1 / 60)  # no jump in simulated time
     kinds = [(e.kind, e.tick) for e in trial.events]
-    assert kinds == [("paused", 0), ("countdown", 0), ("resumed", 0),
-                     ("paused", frozen.tick), ("countdown", frozen.tick),
-                     ("resumed", frozen.tick)]
+    assert kinds == [
+        ("paused", 0),
+        ("countdown", 0),
+        ("resumed", 0),
+        ("paused", frozen.tick),
+        ("countdown", frozen.tick),
+        ("resumed", frozen.tick),
+    ]
     resumed: RunnerEvent = trial.events[-1]
     assert resumed.payload["reasons"] == ["hidden"] and resumed.payload["paused_s"] >= 0.4
 
@@ -145,5 +156,4 @@ def test_a_hold_during_the_countdown_waits_again() -> None:
     _wait(lambda: trial.r.status.phase == "paused")
     trial.r.hold("experimenter", False)
     res = trial.finish()
-    assert res.ticks == 60 and [e.kind for e in trial.events] == [
-        "paused", "countdown", "resumed"]
+    assert res.ticks == 60 and [e.kind for e in trial.events] == ["paused", "countdown", "resumed"]

@@ -24,10 +24,13 @@ print(locked, int(re.search(r"VmLck:\\s+(\\d+) kB", status).group(1)))
 
 
 def test_touched_memory_is_locked_where_it_may_be() -> None:
-    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True,
-                         check=True, timeout=60).stdout.split()
-    may = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == \
-        resource.RLIM_INFINITY
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD], capture_output=True, text=True, check=True, timeout=60
+    ).stdout.split()
+    may = (
+        os.geteuid() == 0
+        or resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == resource.RLIM_INFINITY
+    )
     if may:
         assert out[0] == "True"
         assert int(out[1]) >= 32 * 1024  # kB: the touched block at least

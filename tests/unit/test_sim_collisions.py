@@ -79,8 +79,9 @@ def test_driving_into_a_parked_car_is_one_collision(parking: Simulation) -> None
 
 
 @pytest.mark.parametrize("task_name", ["racing", "parking"])
-def test_rollout_check_agrees_with_pybullet(task_name: str, racing: Simulation,
-                                            parking: Simulation) -> None:
+def test_rollout_check_agrees_with_pybullet(
+    task_name: str, racing: Simulation, parking: Simulation
+) -> None:
     sim = racing if task_name == "racing" else parking
     rng = np.random.default_rng(7)
     if task_name == "racing":

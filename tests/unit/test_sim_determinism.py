@@ -35,7 +35,7 @@ def trajectory(sim: Simulation, us: np.ndarray) -> tuple[np.ndarray, list[int]]:
     return np.array(states), coll
 
 
-def test_same_seed_and_controls_give_bit_identical_trajectories(sims) -> None:  # noqa: ANN001
+def test_same_seed_and_controls_give_bit_identical_trajectories(sims) -> None:
     us = controls(1500)
     a, ca = trajectory(sims[0], us)
     b, cb = trajectory(sims[1], us)
@@ -44,7 +44,7 @@ def test_same_seed_and_controls_give_bit_identical_trajectories(sims) -> None:  
     assert ca == cb
 
 
-def test_snapshot_restore_returns_exactly_the_same_future(sims) -> None:  # noqa: ANN001
+def test_snapshot_restore_returns_exactly_the_same_future(sims) -> None:
     sim = sims[0]
     us = controls(1200, seed=5)
     sim.reset(seed=3)
@@ -60,7 +60,7 @@ def test_snapshot_restore_returns_exactly_the_same_future(sims) -> None:  # noqa
     assert first[-1].collisions > snap.collisions  # the future had contacts to reproduce
 
 
-def test_rollout_matches_the_live_sim_and_does_not_touch_it(sims) -> None:  # noqa: ANN001
+def test_rollout_matches_the_live_sim_and_does_not_touch_it(sims) -> None:
     sim = sims[0]
     sim.reset(seed=3, options={"s": 100.0, "speed": 30.0})
     before = sim.snapshot()
@@ -75,7 +75,7 @@ def test_rollout_matches_the_live_sim_and_does_not_touch_it(sims) -> None:  # no
     assert closed.states.shape == (3, 11, 7) and closed.controls.shape == (3, 10, 3)
 
 
-def test_rollout_flags_collisions_and_holds_the_candidate(sims) -> None:  # noqa: ANN001
+def test_rollout_flags_collisions_and_holds_the_candidate(sims) -> None:
     sim = sims[0]
     sim.reset(seed=3, options={"s": 100.0, "speed": 30.0})
     straight = np.tile([0.0, 0.5, 0.0], (90, 1))
@@ -88,7 +88,7 @@ def test_rollout_flags_collisions_and_holds_the_candidate(sims) -> None:  # noqa
     assert np.array_equal(roll.states[1, k + 1, :2], roll.states[1, -1, :2])
 
 
-def test_bad_input_gets_a_clear_error(sims) -> None:  # noqa: ANN001
+def test_bad_input_gets_a_clear_error(sims) -> None:
     sim = sims[0]
     with pytest.raises(ValueError, match="unknown racing reset options"):
         sim.reset(options={"speedd": 3})

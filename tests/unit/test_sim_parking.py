@@ -23,8 +23,7 @@ def sim() -> Simulation:
 def test_two_parked_cars_leave_a_13_m_gap() -> None:
     task = ParkingTask()
     geo = task.geometry()
-    cars = sorted((b for b in geo.boxes if b.kind == "parked_car" and b.y < 3),
-                  key=lambda b: b.x)
+    cars = sorted((b for b in geo.boxes if b.kind == "parked_car" and b.y < 3), key=lambda b: b.x)
     rear = max((b for b in cars if b.x < 0), key=lambda b: b.x)
     front = min((b for b in cars if b.x > 0), key=lambda b: b.x)
     assert (front.x - front.length / 2) - (rear.x + rear.length / 2) == pytest.approx(GAP)
@@ -74,8 +73,7 @@ def test_scripted_manoeuvre_parks_from_every_candidate(sim: Simulation, k: int) 
     assert 0 < info.outcome["parking_time"] < 20
     arr = np.array(rows).T
     assert metrics.parking_success(*arr, task=sim.task)
-    assert metrics.parking_time(*arr, task=sim.task) == pytest.approx(
-        info.outcome["parking_time"])
+    assert metrics.parking_time(*arr, task=sim.task) == pytest.approx(info.outcome["parking_time"])
 
 
 def test_the_approach_phase_ends_beside_the_gap(sim: Simulation) -> None:

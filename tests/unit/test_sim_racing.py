@@ -56,7 +56,7 @@ def test_the_circuit_is_about_3_km_and_12_m_wide(task: RacingTask) -> None:
 def test_following_the_centreline_counts_a_lap(task: RacingTask) -> None:
     tr = task.track
     start = tr.length - 8.0
-    path = np.vstack([tr.centerline[int(start / tr.ds):], tr.centerline, tr.centerline[:10]])
+    path = np.vstack([tr.centerline[int(start / tr.ds) :], tr.centerline, tr.centerline[:10]])
     out = replay(task, path)
     assert out["laps"] == 1
 
@@ -68,7 +68,7 @@ def test_a_shortcut_across_the_infield_does_not_count(task: RacingTask) -> None:
     # drive from the start to 1.2 km, then straight across the infield back to the line
     path = np.vstack([tr.centerline[i0:], tr.centerline[:i_far]])
     cut = densify(np.array([tr.centerline[i_far], tr.centerline[i0 - 40]]))
-    again = tr.centerline[i0 - 40:]
+    again = tr.centerline[i0 - 40 :]
     out = replay(task, np.vstack([path, cut, again, tr.centerline[:20]]))
     assert out["started"]
     assert out["laps"] == 0
@@ -95,8 +95,9 @@ def test_off_track_is_detected(task: RacingTask) -> None:
 
 def test_a_racetrack_database_csv_loads(tmp_path: Path) -> None:
     theta = np.linspace(0, 2 * np.pi, 60, endpoint=False)
-    rows = np.column_stack((300 * np.cos(theta), 200 * np.sin(theta), np.full(60, 5.0),
-                            np.full(60, 7.0)))
+    rows = np.column_stack(
+        (300 * np.cos(theta), 200 * np.sin(theta), np.full(60, 5.0), np.full(60, 7.0))
+    )
     path = tmp_path / "oval.csv"
     np.savetxt(path, rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m")
     task = make_task("racing", track_csv=path)

@@ -18,14 +18,17 @@ HEIGHT = ChaseParams().height_m
 
 
 def _mesh(scene: S.ParticipantScene, name: str) -> tuple[np.ndarray, np.ndarray]:
-    handle = scene.server.scene._handle_from_node_name[name]  # noqa: SLF001 -- inspect the tree
+    handle = scene.server.scene._handle_from_node_name[name]  # inspect the tree
     return np.asarray(handle.vertices), np.asarray(handle.faces)
 
 
 def _longest_edge(v: np.ndarray, f: np.ndarray) -> float:
     tri = v[f][:, :, :2].astype(np.float64)
-    return float(max(np.linalg.norm(tri[:, a] - tri[:, b], axis=1).max()
-                     for a, b in ((0, 1), (1, 2), (2, 0))))
+    return float(
+        max(
+            np.linalg.norm(tri[:, a] - tri[:, b], axis=1).max() for a, b in ((0, 1), (1, 2), (2, 0))
+        )
+    )
 
 
 def test_depth_gap_is_one_step_of_the_buffer() -> None:
@@ -36,9 +39,11 @@ def test_depth_gap_is_one_step_of_the_buffer() -> None:
     assert z * gap / HEIGHT == pytest.approx(step)
     # 16 bits need 256 times the gap of 24; twice the distance, twice the gap.
     assert S.depth_gap(z, height=HEIGHT, bits=16) == pytest.approx(
-        256 * S.depth_gap(z, height=HEIGHT, bits=24))
+        256 * S.depth_gap(z, height=HEIGHT, bits=24)
+    )
     assert S.depth_gap(2 * z, height=HEIGHT, bits=24) == pytest.approx(
-        2 * S.depth_gap(z, height=HEIGHT, bits=24))
+        2 * S.depth_gap(z, height=HEIGHT, bits=24)
+    )
 
 
 @pytest.mark.parametrize("kind", ["racing", "parking"])

@@ -53,8 +53,10 @@ class DDQNConfig:
 def q_network(hidden: int = 128) -> nn.Sequential:
     """The 3-layer MLP: 8 -> hidden -> hidden -> 4 Q-values."""
     return nn.Sequential(
-        nn.Linear(OBS_DIM, hidden), nn.ReLU(),
-        nn.Linear(hidden, hidden), nn.ReLU(),
+        nn.Linear(OBS_DIM, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
         nn.Linear(hidden, N_ACTIONS),
     )
 
@@ -78,8 +80,14 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size if self.full else self.pos
 
-    def add(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-            next_obs: np.ndarray, terminated: np.ndarray) -> None:
+    def add(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
         """Add a batch of N transitions (arrays with leading dimension N)."""
         idx = (self.pos + np.arange(len(actions))) % self.size
         self.obs[idx], self.next_obs[idx] = obs, next_obs
@@ -89,9 +97,13 @@ class ReplayBuffer:
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
         idx = rng.integers(0, len(self), size=n)
-        return (torch.from_numpy(self.obs[idx]), torch.from_numpy(self.actions[idx]),
-                torch.from_numpy(self.rewards[idx]), torch.from_numpy(self.next_obs[idx]),
-                torch.from_numpy(self.terminated[idx]))
+        return (
+            torch.from_numpy(self.obs[idx]),
+            torch.from_numpy(self.actions[idx]),
+            torch.from_numpy(self.rewards[idx]),
+            torch.from_numpy(self.next_obs[idx]),
+            torch.from_numpy(self.terminated[idx]),
+        )
 
 
 # -- agent -------------------------------------------------------------------------------------
@@ -129,8 +141,14 @@ class DDQN:
         explore = self.rng.random(len(greedy)) < self.epsilon()
         return np.where(explore, self.rng.integers(0, N_ACTIONS, len(greedy)), greedy)
 
-    def observe(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-                next_obs: np.ndarray, terminated: np.ndarray) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
         """Store N transitions; run one gradient update per `train_every` env steps."""
         self.buffer.add(obs, actions, rewards, next_obs, terminated)
         self.env_steps += len(actions)
@@ -192,9 +210,16 @@ def evaluate_greedy(q: nn.Module, episodes: int, seed: int) -> list[float]:
     return returns
 
 
-def train_expert(seed: int, out: Path, minutes: float, max_steps: int = 600_000,
-                 n_envs: int = 4, target_return: float = 230.0, eval_every: int = 20_000,
-                 log: Path | None = None) -> dict:
+def train_expert(
+    seed: int,
+    out: Path,
+    minutes: float,
+    max_steps: int = 600_000,
+    n_envs: int = 4,
+    target_return: float = 230.0,
+    eval_every: int = 20_000,
+    log: Path | None = None,
+) -> dict:
     """Train a Double-DQN expert until its greedy mean return over 20 evaluation episodes
     exceeds `target_return` (or the step / time budget runs out); keep the best checkpoint."""
     torch.set_num_threads(1)
@@ -202,7 +227,8 @@ def train_expert(seed: int, out: Path, minutes: float, max_steps: int = 600_000,
     envs = [gym.make(ENV_ID) for _ in range(n_envs)]
     obs = np.stack([e.reset(seed=seed * 1000 + i)[0] for i, e in enumerate(envs)])
     t0, next_eval, best, episodes = time.time(), eval_every, -np.inf, 0
-    ep_ret, recent = np.zeros(n_envs), []
+    ep_ret = np.zeros(n_envs)
+    recent: list[float] = []
     record: dict = {"seed": seed, "config": asdict(agent.cfg), "evals": []}
 
     def say(msg: str) -> None:
@@ -226,15 +252,18 @@ def train_expert(seed: int, out: Path, minutes: float, max_steps: int = 600_000,
                 ep_ret[i] = 0.0
         agent.observe(obs, actions, rew, nxt, term)
         obs = nxt.copy()
-        for i in np.flatnonzero(done):  # reset finished envs after storing the final transition
+        # reset finished envs after storing the final transition
+        for i in np.flatnonzero(done).tolist():
             obs[i] = envs[i].reset()[0]
         if agent.env_steps >= next_eval:
             next_eval += eval_every
             rets = evaluate_greedy(agent.q, 20, seed=10_000 + agent.env_steps)
             mean = float(np.mean(rets))
             record["evals"].append({"env_steps": agent.env_steps, "mean_return": mean})
-            say(f"steps {agent.env_steps} episodes {episodes} eps {agent.epsilon():.2f} "
-                f"train50 {np.mean(recent):.1f} greedy20 {mean:.1f}")
+            say(
+                f"steps {agent.env_steps} episodes {episodes} eps {agent.epsilon():.2f} "
+                f"train50 {np.mean(recent):.1f} greedy20 {mean:.1f}"
+            )
             if mean > best:
                 best = mean
                 torch.save(agent.q.state_dict(), out)

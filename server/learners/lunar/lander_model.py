@@ -17,6 +17,7 @@ ground 83 % identical, max 5e-6; leg-contact flags always equal; rewards within 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,13 +35,18 @@ class LanderSnapshot:
     ground_contact: tuple[bool, bool]
     game_over: bool
     prev_shaping: float | None
-    rng_state: dict[str, Any]
+    rng_state: Mapping[str, Any]
     obs: np.ndarray  # the observation of this state (8,)
 
 
 def _body(b: Any) -> _BODY:
-    return ((b.position[0], b.position[1]), b.angle,
-            (b.linearVelocity[0], b.linearVelocity[1]), b.angularVelocity, b.awake)
+    return (
+        (b.position[0], b.position[1]),
+        b.angle,
+        (b.linearVelocity[0], b.linearVelocity[1]),
+        b.angularVelocity,
+        b.awake,
+    )
 
 
 def snapshot(env: gym.Env, reset_seed: int, obs: np.ndarray) -> LanderSnapshot:
@@ -89,12 +95,13 @@ class LanderModel:
         u.world.contactManager.FindNewContacts()
         u.legs[0].ground_contact, u.legs[1].ground_contact = snap.ground_contact
         u.game_over = snap.game_over
-        u.prev_shaping = snap.prev_shaping
+        u.prev_shaping = snap.prev_shaping  # type: ignore[assignment]  # gymnasium types it None
         u.np_random.bit_generator.state = snap.rng_state
         self._last = snap
 
-    def step(self, snap: LanderSnapshot, action: int) -> tuple[LanderSnapshot, np.ndarray,
-                                                               float, bool]:
+    def step(
+        self, snap: LanderSnapshot, action: int
+    ) -> tuple[LanderSnapshot, np.ndarray, float, bool]:
         self.restore(snap)
         obs, reward, terminated, _, _ = self.env.step(int(action))
         nxt = snapshot(self.env, snap.reset_seed, obs)

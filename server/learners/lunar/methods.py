@@ -47,16 +47,25 @@ def greedy_probs(q: np.ndarray) -> np.ndarray:
     return epsilon_greedy_probs(q, 0.0)
 
 
-def blended_action(q_expert: np.ndarray, q_student: np.ndarray, epsilon: float,
-                   rng: np.random.Generator, alpha: float = ALPHA) -> int:
+def blended_action(
+    q_expert: np.ndarray,
+    q_student: np.ndarray,
+    epsilon: float,
+    rng: np.random.Generator,
+    alpha: float = ALPHA,
+) -> int:
     """Eq. 1: sample from alpha * pi_expert + (1 - alpha) * pi_student (the platform's mixture)."""
-    return sample_mixture(greedy_probs(q_expert), epsilon_greedy_probs(q_student, epsilon),
-                          alpha, rng)
+    return sample_mixture(
+        greedy_probs(q_expert), epsilon_greedy_probs(q_student, epsilon), alpha, rng
+    )
 
 
-def bragg_override_probability(q_expert: np.ndarray, a_student: int,
-                               threshold: float = BRAGG_THRESHOLD,
-                               scale: float = BRAGG_SCALE) -> float:
+def bragg_override_probability(
+    q_expert: np.ndarray,
+    a_student: int,
+    threshold: float = BRAGG_THRESHOLD,
+    scale: float = BRAGG_SCALE,
+) -> float:
     """Stochastic Q-bumpers: P(override) = min(1, dQ / scale) if dQ > threshold else 0."""
     q = np.asarray(q_expert, dtype=float)
     dq = float(q.max() - q[a_student])
@@ -65,14 +74,18 @@ def bragg_override_probability(q_expert: np.ndarray, a_student: int,
     return min(1.0, dq / scale)
 
 
-def bragg_action(q_expert: np.ndarray, a_student: int, rng: np.random.Generator,
-                 threshold: float = BRAGG_THRESHOLD, scale: float = BRAGG_SCALE) -> int:
+def bragg_action(
+    q_expert: np.ndarray,
+    a_student: int,
+    rng: np.random.Generator,
+    threshold: float = BRAGG_THRESHOLD,
+    scale: float = BRAGG_SCALE,
+) -> int:
     p = bragg_override_probability(q_expert, a_student, threshold, scale)
     return int(np.argmax(q_expert)) if p > 0 and rng.random() < p else int(a_student)
 
 
-def reddy_action(q_assistant: np.ndarray, a_pilot: int,
-                 tolerance: float = REDDY_TOLERANCE) -> int:
+def reddy_action(q_assistant: np.ndarray, a_pilot: int, tolerance: float = REDDY_TOLERANCE) -> int:
     """Keep the pilot's action when it is within `tolerance` of optimal, else the assistant's."""
     q = np.asarray(q_assistant, dtype=float)
     q = q - q.min()

@@ -9,17 +9,24 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
 
-LABELS = {"none": "No AI assistance", "blended": "Blended (α=0.1)", "bragg": "Bragg et al. 2020",
-          "reddy": "Reddy et al. 2018", "psn": "PSN (ours)"}
+LABELS = {
+    "none": "No AI assistance",
+    "blended": "Blended (α=0.1)",
+    "bragg": "Bragg et al. 2020",
+    "reddy": "Reddy et al. 2018",
+    "psn": "PSN (ours)",
+}
 COLORS = {"blended": "#8da0cb", "bragg": "#66c2a5", "reddy": "#fc8d62", "psn": "#e5c494"}
-METRICS = [("unassisted_return", "Unassisted return"),
-           ("landing_rate", "Successful landings (unassisted, %)"),
-           ("assisted_return", "Assisted return"),
-           ("crashes", "Crashes during learning")]
+METRICS = [
+    ("unassisted_return", "Unassisted return"),
+    ("landing_rate", "Successful landings (unassisted, %)"),
+    ("assisted_return", "Assisted return"),
+    ("crashes", "Crashes during learning"),
+]
 
 
 def summary_table(results: pd.DataFrame) -> pd.DataFrame:
@@ -40,8 +47,7 @@ def welch_tests(results: pd.DataFrame) -> pd.DataFrame:
 
     cols = [m for m, _ in METRICS]
     long = results.melt(id_vars=["method", "seed"], value_vars=cols, var_name="metric")
-    return pairwise_welch(long, group="method",
-                          groups=["psn", *[m for m in LABELS if m != "psn"]])
+    return pairwise_welch(long, group="method", groups=["psn", *[m for m in LABELS if m != "psn"]])
 
 
 def plot_results(results: pd.DataFrame, path: Path) -> None:
@@ -52,19 +58,31 @@ def plot_results(results: pd.DataFrame, path: Path) -> None:
         scale = 100.0 if col == "landing_rate" else 1.0
         g = results.groupby("method")[col]
         mean, se = g.mean() * scale, g.sem().fillna(0.0) * scale
-        ax.bar(range(len(bars)), [mean[m] for m in bars], yerr=[se[m] for m in bars],
-               color=[COLORS[m] for m in bars], capsize=4, edgecolor="black", linewidth=0.6)
+        ax.bar(
+            range(len(bars)),
+            [mean[m] for m in bars],
+            yerr=[se[m] for m in bars],
+            color=[COLORS[m] for m in bars],
+            capsize=4,
+            edgecolor="black",
+            linewidth=0.6,
+        )
         if "none" in mean:
-            ax.axhline(mean["none"], color="navy", linestyle="--", linewidth=1.5,
-                       label=LABELS["none"])
-        ax.set_xticks(range(len(bars)), [LABELS[m] for m in bars], rotation=30, ha="right",
-                      fontsize=8)
+            ax.axhline(
+                mean["none"], color="navy", linestyle="--", linewidth=1.5, label=LABELS["none"]
+            )
+        ax.set_xticks(
+            range(len(bars)), [LABELS[m] for m in bars], rotation=30, ha="right", fontsize=8
+        )
         ax.set_title(title, fontsize=10)
         ax.axhline(0, color="grey", linewidth=0.5)
     axes[0].legend(fontsize=8, loc="best")
     seeds = ", ".join(f"{m} {n}" for m, n in n_seeds.items())
-    fig.suptitle(f"LunarLander, {int(results.episodes.iloc[0])} training episodes; mean ± SE "
-                 f"over seeds ({seeds})", fontsize=10)
+    fig.suptitle(
+        f"LunarLander, {int(results.episodes.iloc[0])} training episodes; mean ± SE "
+        f"over seeds ({seeds})",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -81,15 +99,23 @@ def plot_heatmap(files: list[Path], path: Path, bins: tuple[int, int] = (24, 16)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(n > 0, s / np.maximum(n, 1), np.nan)
     fig, ax = plt.subplots(figsize=(6, 4.2))
-    im = ax.imshow(mean.T, origin="lower", extent=(-1, 1, -0.2, 1.6), aspect="auto",
-                   cmap="viridis", vmin=0, vmax=1)
+    im = ax.imshow(
+        mean.T,
+        origin="lower",
+        extent=(-1, 1, -0.2, 1.6),
+        aspect="auto",
+        cmap="viridis",
+        vmin=0,
+        vmax=1,
+    )
     fig.colorbar(im, ax=ax, label="φ_zpd (mean per cell)")
     ax.plot([-0.2, 0.2], [0, 0], color="yellow", linewidth=3, label="landing pad")
     ax.plot(0, 1.4, marker="v", color="red", markersize=9, linestyle="none", label="start")
     ax.set_xlabel("x (observation units)")
     ax.set_ylabel("y (observation units)")
-    ax.set_title(f"φ_zpd after {episode} episodes, {len(files)} PSN seed(s), "
-                 f"{len(phi)} states", fontsize=10)
+    ax.set_title(
+        f"φ_zpd after {episode} episodes, {len(files)} PSN seed(s), {len(phi)} states", fontsize=10
+    )
     ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -106,8 +132,13 @@ def plot_curves(curves: pd.DataFrame, path: Path) -> None:
             g = c.groupby("episode")[col]
             mean, se = g.mean(), g.sem().fillna(0.0)
             color = "navy" if m == "none" else COLORS[m]
-            ax.plot(mean.index, mean.values, label=LABELS[m], color=color,
-                    linestyle="--" if m == "none" else "-")
+            ax.plot(
+                mean.index,
+                mean.values,
+                label=LABELS[m],
+                color=color,
+                linestyle="--" if m == "none" else "-",
+            )
             ax.fill_between(mean.index, mean - se, mean + se, color=color, alpha=0.2)
         ax.set_xlabel("training episode")
         ax.set_title(col.replace("_", " "), fontsize=10)

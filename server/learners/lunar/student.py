@@ -51,8 +51,11 @@ class StudentConfig:
 
 def numpy_q(net: nn.Sequential) -> QFn:
     """Q(s, .) of a torch MLP through numpy views of its weights (they follow its updates)."""
-    layers = [(m.weight.detach().numpy(), m.bias.detach().numpy())
-              for m in net if isinstance(m, nn.Linear)]
+    layers = [
+        (m.weight.detach().numpy(), m.bias.detach().numpy())
+        for m in net
+        if isinstance(m, nn.Linear)
+    ]
 
     def q(obs: np.ndarray) -> np.ndarray:
         h = np.asarray(obs, np.float32)
@@ -98,18 +101,20 @@ class _Slot:
 def _outcome(env: gym.Env, obs: np.ndarray, terminated: bool) -> tuple[bool, bool]:
     """(crashed, landed): a crash is the body touching ground or leaving the screen; a landing
     is coming to rest on the pad (|x| <= 0.2) without a crash."""
-    u = env.unwrapped
+    u: Any = env.unwrapped  # a LunarLander: game_over and lander are its own
     crashed = bool(terminated and (u.game_over or abs(float(obs[0])) >= 1.0))
-    landed = bool(terminated and not crashed and not u.lander.awake
-                  and abs(float(obs[0])) <= PAD_HALF_WIDTH)
+    landed = bool(
+        terminated and not crashed and not u.lander.awake and abs(float(obs[0])) <= PAD_HALF_WIDTH
+    )
     return crashed, landed
 
 
 class Student:
     """A Double-DQN student and the assistance it learns under."""
 
-    def __init__(self, method: str, seed: int, expert: nn.Sequential,
-                 cfg: StudentConfig = StudentConfig()) -> None:
+    def __init__(
+        self, method: str, seed: int, expert: nn.Sequential, cfg: StudentConfig = StudentConfig()
+    ) -> None:
         if method not in methods.METHODS:
             raise ValueError(f"unknown method {method!r}; known: {', '.join(methods.METHODS)}")
         if cfg.episodes < 1 or cfg.n_envs < 1 or cfg.eval_every < 1:
@@ -123,8 +128,9 @@ class Student:
         self.phi_fitted: MLPZPD | None = None
         psn = method == "psn"
         self.slots = [self._slot(psn) for _ in range(cfg.n_envs)]
-        self.eval_slots = [self._slot(psn) for _ in range(max(cfg.eval_episodes,
-                                                              cfg.final_eval_episodes))]
+        self.eval_slots = [
+            self._slot(psn) for _ in range(max(cfg.eval_episodes, cfg.final_eval_episodes))
+        ]
 
     def _slot(self, psn: bool) -> _Slot:
         env = gym.make(ENV_ID, max_episode_steps=self.cfg.max_episode_steps)
@@ -136,8 +142,9 @@ class Student:
         obs = np.stack([s.obs for s in slots])
         q_s = self.q_student(obs)
         explore = self.rng.random(len(slots)) < epsilon
-        proposal = np.where(explore, self.rng.integers(0, N_ACTIONS, len(slots)),
-                            q_s.argmax(axis=1))
+        proposal = np.where(
+            explore, self.rng.integers(0, N_ACTIONS, len(slots)), q_s.argmax(axis=1)
+        )
         m = self.method if assisted else "none"
         if m == "none":
             return proposal
@@ -148,16 +155,22 @@ class Student:
             if m == "blended":  # Eq. 1, sampled from the mixture
                 out[i] = methods.blended_action(q_e[i], q_s[i], epsilon, self.rng, c.alpha)
             elif m == "bragg":
-                out[i] = methods.bragg_action(q_e[i], int(proposal[i]), self.rng,
-                                              c.bragg_threshold, c.bragg_scale)
+                out[i] = methods.bragg_action(
+                    q_e[i], int(proposal[i]), self.rng, c.bragg_threshold, c.bragg_scale
+                )
             elif m == "reddy":
                 out[i] = methods.reddy_action(q_e[i], int(proposal[i]), c.reddy_tolerance)
             else:  # psn: Algorithm 1, lines 13-18, through the platform's discrete beam search
                 assert slot.model is not None
                 dec = psn_discrete_action(
-                    snapshot(slot.env, slot.seed, slot.obs), slot.obs, slot.model.step,
-                    lambda o: self.q_student(o[None])[0], lambda o: self.q_expert(o[None])[0],
-                    self.phi, self.rng, c.psn,
+                    snapshot(slot.env, slot.seed, slot.obs),
+                    slot.obs,
+                    slot.model.step,
+                    lambda o: self.q_student(o[None])[0],
+                    lambda o: self.q_expert(o[None])[0],
+                    self.phi,
+                    self.rng,
+                    c.psn,
                 )
                 out[i] = dec.action
             slot.overrides += int(out[i] != proposal[i])
@@ -165,8 +178,15 @@ class Student:
 
     # -- episodes on a set of environments -------------------------------------------------
 
-    def run(self, slots: list[_Slot], seeds: Iterator[int], n_episodes: int, assisted: bool,
-            learn: bool, on_episode: Callable[[Episode], None] | None = None) -> list[Episode]:
+    def run(
+        self,
+        slots: list[_Slot],
+        seeds: Iterator[int],
+        n_episodes: int,
+        assisted: bool,
+        learn: bool,
+        on_episode: Callable[[Episode], None] | None = None,
+    ) -> list[Episode]:
         """Run `n_episodes` episodes on `slots` (as many at once as there are slots), acting
         with the student's epsilon (learning) or greedily (evaluation)."""
         done_eps: list[Episode] = []
@@ -194,9 +214,16 @@ class Student:
                 self.agent.observe(obs, actions, rew, nxt, term)
             for slot, o, te in finished:
                 crashed, landed = _outcome(slot.env, o, te)
-                ep = Episode(slot.seed, float(np.sum(slot.rewards)), len(slot.rewards), crashed,
-                             landed, slot.overrides, np.asarray(slot.states, np.float32),
-                             np.asarray(slot.rewards, np.float32))
+                ep = Episode(
+                    slot.seed,
+                    float(np.sum(slot.rewards)),
+                    len(slot.rewards),
+                    crashed,
+                    landed,
+                    slot.overrides,
+                    np.asarray(slot.states, np.float32),
+                    np.asarray(slot.rewards, np.float32),
+                )
                 done_eps.append(ep)
                 if on_episode:
                     on_episode(ep)
@@ -217,6 +244,7 @@ class Student:
 
     def update_zpd(self, sa: list[Episode], ua: list[Episode]) -> MLPZPD:
         """UpdateZPD (Algorithm 1): rho_sa, rho_ua fitted to returns-to-go of visited states."""
+
         def data(eps: list[Episode]) -> tuple[np.ndarray, np.ndarray]:
             states = np.concatenate([e.states for e in eps])
             rtg = np.concatenate([np.cumsum(e.rewards[::-1])[::-1] for e in eps])
@@ -240,9 +268,13 @@ class Student:
         def checkpoint(n_done: int) -> None:
             nonlocal heatmap
             sa, ua = self.evaluate(c.eval_episodes, seed_base + 500_000 + n_done * 100)
-            curve.append({"episode": n_done,
-                          "unassisted_return": float(np.mean([e.ret for e in ua])),
-                          "assisted_return": float(np.mean([e.ret for e in sa]))})
+            curve.append(
+                {
+                    "episode": n_done,
+                    "unassisted_return": float(np.mean([e.ret for e in ua])),
+                    "assisted_return": float(np.mean([e.ret for e in sa])),
+                }
+            )
             if self.method == "psn":
                 est = self.update_zpd(sa, ua)
                 self.phi, self.phi_fitted = est, est
@@ -257,24 +289,40 @@ class Student:
             if len(train) % c.eval_every == 0 and len(train) < c.episodes:
                 checkpoint(len(train))
 
-        self.run(self.slots, iter(range(seed_base, seed_base + c.episodes)), c.episodes,
-                 assisted=True, learn=True, on_episode=on_episode)
+        self.run(
+            self.slots,
+            iter(range(seed_base, seed_base + c.episodes)),
+            c.episodes,
+            assisted=True,
+            learn=True,
+            on_episode=on_episode,
+        )
         steps = sum(e.steps for e in train)
         sa, ua = self.evaluate(c.final_eval_episodes, seed_base + 900_000)
-        curve.append({"episode": c.episodes,
-                      "unassisted_return": float(np.mean([e.ret for e in ua])),
-                      "assisted_return": float(np.mean([e.ret for e in sa]))})
+        curve.append(
+            {
+                "episode": c.episodes,
+                "unassisted_return": float(np.mean([e.ret for e in ua])),
+                "assisted_return": float(np.mean([e.ret for e in sa])),
+            }
+        )
         summary = {
-            "method": self.method, "seed": self.seed, "episodes": c.episodes,
+            "method": self.method,
+            "seed": self.seed,
+            "episodes": c.episodes,
             "unassisted_return": float(np.mean([e.ret for e in ua])),
             "landing_rate": float(np.mean([e.landed for e in ua])),
             "assisted_return": float(np.mean([e.ret for e in sa])),
             "assisted_landing_rate": float(np.mean([e.landed for e in sa])),
             "crashes": int(sum(e.crashed for e in train)),
             "training_return": float(np.mean([e.ret for e in train])),
-            "override_rate": (float(sum(e.overrides for e in train) / steps)
-                              if self.method in ("bragg", "reddy") else float("nan")),
-            "env_steps": int(steps), "wall_s": time.time() - t0,
+            "override_rate": (
+                float(sum(e.overrides for e in train) / steps)
+                if self.method in ("bragg", "reddy")
+                else float("nan")
+            ),
+            "env_steps": int(steps),
+            "wall_s": time.time() - t0,
         }
         return {"summary": summary, "curve": curve, "heatmap": heatmap}
 

@@ -26,12 +26,19 @@ from server.learners.lunar.methods import METHODS
 from server.learners.lunar.student import StudentConfig
 
 EXPERT_PATH = Path(__file__).resolve().parent / "data" / "expert.pt"
-TRAIN_EXPERT = ("python -m server.learners.lunar.ddqn --seed 1 --minutes 30 "
-                "--out server/learners/lunar/data/expert.pt")
+TRAIN_EXPERT = (
+    "python -m server.learners.lunar.ddqn --seed 1 --minutes 30 "
+    "--out server/learners/lunar/data/expert.pt"
+)
 
 
-def run_student(method: str, seed: int, cfg: StudentConfig, expert_path: Path = EXPERT_PATH,
-                progress: Any = None) -> dict[str, Any]:
+def run_student(
+    method: str,
+    seed: int,
+    cfg: StudentConfig,
+    expert_path: Path = EXPERT_PATH,
+    progress: Any = None,
+) -> dict[str, Any]:
     """Train one student; `progress` (a queue) receives 1 per finished training episode."""
     import torch
 
@@ -54,17 +61,32 @@ def _append_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 def _save(out: Path, res: dict[str, Any]) -> None:
     s = res["summary"]
     _append_csv(out / "results.csv", [s])
-    _append_csv(out / "curves.csv", [{"method": s["method"], "seed": s["seed"],
-                                      "episodes": s["episodes"], **c} for c in res["curve"]])
+    _append_csv(
+        out / "curves.csv",
+        [
+            {"method": s["method"], "seed": s["seed"], "episodes": s["episodes"], **c}
+            for c in res["curve"]
+        ],
+    )
     if res["heatmap"] is not None:
         h = res["heatmap"]
-        np.savez_compressed(out / f"phi_heatmap_seed{s['seed']}_ep{s['episodes']}.npz",
-                            xy=h["xy"], phi=h["phi"], episode=h["episode"])
+        np.savez_compressed(
+            out / f"phi_heatmap_seed{s['seed']}_ep{s['episodes']}.npz",
+            xy=h["xy"],
+            phi=h["phi"],
+            episode=h["episode"],
+        )
 
 
-def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
-         out: Path = Path("results/lunar"), methods: tuple[str, ...] = METHODS,
-         config: StudentConfig | None = None, quiet: bool = False) -> pd.DataFrame:
+def main(
+    seeds: int = 10,
+    episodes: int = 300,
+    workers: int = 2,
+    out: Path = Path("results/lunar"),
+    methods: tuple[str, ...] = METHODS,
+    config: StudentConfig | None = None,
+    quiet: bool = False,
+) -> pd.DataFrame:
     """Run the study and write its CSV files and figures under `out`; returns results.csv."""
     if seeds < 1 or episodes < 1 or workers < 1:
         raise ValueError("--seeds, --episodes and --workers must be at least 1")
@@ -79,8 +101,11 @@ def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
     done: set[tuple[str, int]] = set()
     if (out / "results.csv").exists():
         prev = pd.read_csv(out / "results.csv")
-        done = {(m, int(s)) for m, s, e in zip(prev.method, prev.seed, prev.episodes,
-                                                strict=True) if e == episodes}
+        done = {
+            (m, int(s))
+            for m, s, e in zip(prev.method, prev.seed, prev.episodes, strict=True)
+            if e == episodes
+        }
     jobs = [(m, s) for s in range(seeds) for m in methods if (m, s) not in done]
     # Longest first (PSN plans ahead at every step; Reddy and Bragg consult the expert's Q* at
     # every step, Reddy's copilot being Q* itself, nothing trained: methods.py), so that both
@@ -99,8 +124,7 @@ def main(seeds: int = 10, episodes: int = 300, workers: int = 2,
         ctx = mp.get_context("spawn")  # a clean torch in every worker
         with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             q = manager.Queue()
-            futures = {pool.submit(run_student, m, s, cfg, EXPERT_PATH, q): (m, s)
-                       for m, s in jobs}
+            futures = {pool.submit(run_student, m, s, cfg, EXPERT_PATH, q): (m, s) for m, s in jobs}
             with typer.progressbar(length=total, label="students", hidden=quiet) as bar:
                 stop = threading.Event()
                 pump = threading.Thread(target=_pump, args=(q, bar, stop), daemon=True)

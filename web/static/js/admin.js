@@ -112,8 +112,9 @@
   // One line per trial: the main metrics of its task.
   function trialResult(t) {
     var m = t.metrics || {}, out = [];
-    if (m.lap_time_s !== undefined) out.push("lap " + fmt(m.lap_time_s, 1) + " s");
-    if (m.parking_time_s !== undefined) out.push("park " + fmt(m.parking_time_s, 1) + " s");
+    // A lap or park time is NA when the task was not done (time limit, cut short): say so.
+    if (m.lap_time_s !== undefined) out.push(m.lap_time_s === null ? "no lap" : "lap " + fmt(m.lap_time_s, 1) + " s");
+    if (m.parking_time_s !== undefined && m.parking_time_s !== null) out.push("park " + fmt(m.parking_time_s, 1) + " s");
     if (m.success !== undefined) out.push(m.success ? "parked" : "not parked");
     if (m.dtw !== undefined) out.push("DTW " + fmt(m.dtw, 1));
     if (m.collisions !== undefined) out.push(m.collisions + " coll.");

@@ -1,0 +1,48 @@
+"""Loaded once by the participant workers' fork server (`server.study.host`), before it forks
+any worker: the modules a worker runs and the machine code numba loads on a kernel's first call
+(a simulation of each task is built, stepped and rolled out once, then closed). A forked worker
+starts with all of it in pages it shares with the fork server and every other worker, instead
+of loading its own copy; `gc.freeze()` keeps the collector from writing into those pages (which
+would copy them into each worker). Figures: docs/performance.md ("Worker memory")."""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+
+import server.assist.policy
+import server.storage.samples
+import server.stream.scene
+import server.stream.viser_host
+import server.study.host
+from server.sim import make_task
+from server.sim.simulation import Simulation
+
+# the worker's own module and what it imports, its view and its policies
+LOADED = (
+    server.study.host,
+    server.stream.scene,
+    server.stream.viser_host,
+    server.assist.policy,
+    server.storage.samples,
+)
+
+
+def _warm() -> None:
+    for task in ("racing", "parking"):
+        sim = Simulation(make_task(task))
+        sim.rollout_open_loop(np.zeros((5, 60, 3)))
+        sim.step(np.zeros(3))
+        if task == "racing":  # PSN's expert and rollout kernels (parking's solver is a
+            # process of its own, started by the trial)
+            policy = server.assist.policy.make_policy("psn", sim.task, None)
+            policy.reset(sim)
+            for _ in range(3):
+                sim.step(policy.act(sim, np.array([0.0, 1.0, 0.0])).applied)
+        sim.close()
+
+
+_warm()
+gc.collect()
+gc.freeze()
