@@ -47,10 +47,10 @@ class Settings(BaseSettings):
         "process of its own (False: threads of the app's process).",
     )
     worker_start: Literal["forkserver", "spawn"] = Field(
-        default="forkserver",
-        description="How participants' workers start: forked from a "
-        "server that has loaded their libraries once (shared memory), or each a fresh "
-        "interpreter.",
+        default="spawn",
+        description="How participants' workers start: each a fresh interpreter, or forked "
+        "from a server that has loaded their libraries once (about half the memory per "
+        "worker, more late ticks in the runs so far: docs/performance.md, 'Worker memory').",
     )
     max_workers: int = Field(
         default=8,

@@ -2,10 +2,11 @@
 on this machine, each with its control WebSocket at 60 Hz and a live viser client, under PSN
 (the costliest condition). For each N: the achieved tick rate, the share of late ticks (a tick
 starting more than 5 ms behind schedule), server CPU per participant (the server's process
-tree), the app process's own CPU (`app_cpu`, cores: it relays every participant's controls,
-status and view), the workers' memory (largest of each: `worker_rss_mb`, `worker_pss_mb`,
-`worker_uss_mb`, sampled every second while they drive), and `max_participants_60hz`, the
-largest N with under 1 % late ticks."""
+tree, over the window in which all N workers are alive and driving: start-up excluded), the
+app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
+view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
+`worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
+`max_participants_60hz`, the largest N with under 1 % late ticks."""
 
 from __future__ import annotations
 
@@ -97,26 +98,41 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     try:
         assert server.proc is not None
         root = server.proc.pid
-        cpu0, app0 = procs.cpu_seconds(root), procs.cpu_seconds(root, tree=False)
-        wall0 = time.monotonic()
+        # Sampled every 0.5 s while all n workers are alive (they drive): CPU over that window
+        # (a worker's time is lost from /proc once it exits, and start-up is not the steady
+        # cost), and the workers' memory.
+        steady: list[tuple[float, float, float]] = []  # (wall, CPU of the tree, of the app)
         mem: list[dict[str, float]] = []
         done = threading.Event()
 
-        def sample_memory() -> None:  # the workers at their largest, while they drive
-            while not done.wait(1.0):
-                mem.extend(procs.memory_mb(p) for p in procs.workers(root))
+        def sample() -> None:
+            while not done.wait(0.5):
+                ws = procs.workers(root)
+                if len(ws) == n:
+                    steady.append(
+                        (
+                            time.monotonic(),
+                            procs.cpu_seconds(root),
+                            procs.cpu_seconds(root, tree=False),
+                        )
+                    )
+                    mem.extend(procs.memory_mb(p) for p in ws)
 
-        sampler = threading.Thread(target=sample_memory, daemon=True)
+        sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
 
         async def everyone() -> None:
             await asyncio.gather(*(_participant(server.base, c, seconds) for c in codes))
 
         asyncio.run(everyone())
-        cpu, wall = procs.cpu_seconds(root) - cpu0, time.monotonic() - wall0
-        app_cpu = procs.cpu_seconds(root, tree=False) - app0
         done.set()
         sampler.join(5)
+        if len(steady) >= 2:
+            (w0, c0, a0), (w1, c1, a1) = steady[0], steady[-1]
+            cpu, app_cpu, wall = c1 - c0, a1 - a0, w1 - w0
+        else:  # never all alive at once: no steady figure
+            cpu = app_cpu = float("nan")
+            wall = 1.0
         time.sleep(1.0)
         eng = sa.create_engine(url)
         with eng.connect() as c:

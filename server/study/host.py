@@ -306,10 +306,11 @@ _contexts: dict[str, Any] = {}
 
 
 def worker_context(start: str) -> Any:
-    """The multiprocessing context workers start in. `forkserver` (the default): a server
-    process loads `server.study.preload` once and forks each worker from it, so the libraries,
-    numba's machine code and the tasks' data are shared pages (docs/performance.md, "Worker
-    memory"); `spawn`: each worker a fresh interpreter loading everything itself."""
+    """The multiprocessing context workers start in (`Settings.worker_start`). `spawn` (the
+    default): each worker a fresh interpreter loading everything itself; `forkserver`: a
+    server process loads `server.study.preload` once and forks each worker from it, so the
+    libraries, numba's machine code and the tasks' data are shared pages (docs/performance.md,
+    "Worker memory")."""
     if start not in _contexts:
         ctx = mp.get_context(start)
         if start == "forkserver":
@@ -403,7 +404,7 @@ class RemoteHost:
         max_held: int,
         label: str = "psnlab",
         start_timeout: float = 60.0,
-        start: str = "forkserver",
+        start: str = "spawn",
         log_json: bool = True,
     ) -> None:
         # Never a fork of the app's process (its threads and sockets): a fork server's child
