@@ -36,7 +36,7 @@ import httpx
 import sqlalchemy as sa
 
 from server.bench import nginx
-from server.bench.harness import LiveServer
+from server.bench.harness import LiveServer, bot_study
 from server.bench.report import emit
 
 HOSTS = 3
@@ -54,17 +54,6 @@ phases:
 trial: {time_limit_s: 12, countdown_s: 1, reconnect_grace_s: 20}
 questionnaire: []
 """
-
-
-def _bot_study(url: str, protocol: Path, n: int) -> list[str]:
-    from server.storage import db, repo
-    from server.study.protocol import load_protocol
-
-    model, text = load_protocol(protocol)
-    db.upgrade(url)
-    with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text, name="Cluster (bench)", seed=0, actor="bench")
-        return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
 
 
 class Chaos:
@@ -177,7 +166,7 @@ def main(
         url = pg.create_database("cluster")
         proto = Path(tmp) / "cluster.yaml"
         proto.write_text(PROTOCOL)
-        created = _bot_study(url, proto, participants * 4)
+        created = bot_study(url, proto, participants * 4, "Cluster (bench)")
         servers = [
             LiveServer(
                 url,

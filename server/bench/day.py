@@ -33,7 +33,7 @@ from typing import Any
 import sqlalchemy as sa
 
 from server.bench import procs
-from server.bench.harness import LiveServer
+from server.bench.harness import LiveServer, bot_study
 from server.bench.report import emit
 
 PARTICIPANTS = 24
@@ -111,18 +111,6 @@ class Day:
             time.sleep(0.25)
 
 
-def _bot_study(url: str, protocol: Path, n: int) -> list[str]:
-    """The study and its participants, marked as bots (only they may run faster than real)."""
-    from server.storage import db, repo
-    from server.study.protocol import load_protocol
-
-    model, text = load_protocol(protocol)
-    db.upgrade(url)
-    with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text, name="Study day (bench)", seed=0, actor="bench")
-        return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
-
-
 async def _bots(base: str, codes: list[str]) -> list[Any]:
     from server.learners.bot import run_bot
 
@@ -147,7 +135,7 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
         url = pg.create_database("day")
         proto = Path(tmp) / "day.yaml"
         proto.write_text(PROTOCOL)
-        codes = _bot_study(url, proto, participants)
+        codes = bot_study(url, proto, participants, "Study day (bench)")
         # no 3D views: bots do not watch (as `psnlab simulate`)
         server = LiveServer(url, Path(tmp) / "server.log", {"PSNLAB_VIEWS": "false"})
         server.start()

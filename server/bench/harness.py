@@ -18,6 +18,19 @@ from server.storage.tempserver import free_port
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: protocols, migrations
 
 
+def bot_study(url: str, protocol: Path, n: int, name: str) -> list[str]:
+    """Migrate `url`, create a study from `protocol` and `n` participants marked as bots (only
+    they may run faster than real time); their link codes."""
+    from server.storage import db, repo
+    from server.study.protocol import load_protocol
+
+    model, text = load_protocol(protocol)
+    db.upgrade(url)
+    with db.session_scope(url) as s:
+        study = repo.create_study(s, model, text, name=name, seed=0, actor="bench")
+        return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
+
+
 def psnlab(*args: str, env: dict[str, str]) -> str:
     res = subprocess.run(
         [sys.executable, "-m", "server.cli", *args],

@@ -147,16 +147,7 @@ class HostLease:
         with db.session_scope(self.url) as session:
             session.execute(delete(AppHost).where(AppHost.name == self.name))
             now = utcnow()
-            session.add(
-                AppHost(
-                    name=self.name,
-                    started_at=now,
-                    heartbeat_at=now,
-                    lease_until=self._until(now),
-                    pid=os.getpid(),
-                    version=__version__,
-                )
-            )
+            session.add(self._row(now))
             swept = sweep_own(session, self.name)
         self.renew()
         self._thread = threading.Thread(target=self._loop, name="host-lease", daemon=True)
@@ -175,16 +166,7 @@ class HostLease:
                 log.warning(
                     "host lease lost and taken again", extra={"fields": {"host": self.name}}
                 )
-                session.add(
-                    AppHost(
-                        name=self.name,
-                        started_at=now,
-                        heartbeat_at=now,
-                        lease_until=self._until(now),
-                        pid=os.getpid(),
-                        version=__version__,
-                    )
-                )
+                session.add(self._row(now))
             n = reap_orphans(session, self.name, now)
         if n:
             self.reaped += n
@@ -203,6 +185,16 @@ class HostLease:
                 session.execute(delete(AppHost).where(AppHost.name == self.name))
         except Exception as exc:  # the lease then expires by itself
             log.warning("host lease not given up: %s", db.reason(exc))
+
+    def _row(self, now: dt.datetime) -> AppHost:
+        return AppHost(
+            name=self.name,
+            started_at=now,
+            heartbeat_at=now,
+            lease_until=self._until(now),
+            pid=os.getpid(),
+            version=__version__,
+        )
 
     def _until(self, now: dt.datetime) -> dt.datetime:
         return now + dt.timedelta(seconds=self.lease_s)
