@@ -152,6 +152,21 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     return out
 
 
+def _step_conflict(request: Request, session: Any, p: Participant, step: str) -> JSONResponse:
+    """409 with the participant's state: the page follows the server to its current step."""
+    return JSONResponse(
+        {"detail": f"the current step is {step}", "state": _view(request, session, p)},
+        status_code=409,
+    )
+
+
+def _announce(request: Request, pid: int, out: dict[str, Any]) -> None:
+    """Tell the dashboards that a participant's step or status may have changed."""
+    _live(request).broadcast(
+        {"type": "participant", "participant_id": pid, "step": out["step"], "status": out["status"]}
+    )
+
+
 @router.get("/p/{code}", response_class=HTMLResponse, include_in_schema=False)
 def participant_page(code: str, request: Request) -> Any:
     with db.session_scope() as session:
@@ -196,22 +211,12 @@ def complete_step(code: str, step: str, body: StepBody, request: Request) -> Any
         try:
             engine.complete_step(session, ctx, step, body.payload)
         except engine.StepConflict:
-            return JSONResponse(
-                {"detail": f"the current step is {ctx.step}", "state": _view(request, session, p)},
-                status_code=409,
-            )
+            return _step_conflict(request, session, p, ctx.step)
         except engine.BadAnswer as exc:
             raise HTTPException(422, str(exc)) from None
         session.flush()
         out = _view(request, session, p)
-    _live(request).broadcast(
-        {
-            "type": "participant",
-            "participant_id": p.id,
-            "step": out["step"],
-            "status": out["status"],
-        }
-    )
+    _announce(request, p.id, out)
     return out
 
 
@@ -224,10 +229,7 @@ def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
         p = _lookup(session, code)
         ctx = engine.context(session, p)
         if ctx.step != "consent":
-            return JSONResponse(
-                {"detail": f"the current step is {ctx.step}", "state": _view(request, session, p)},
-                status_code=409,
-            )
+            return _step_conflict(request, session, p, ctx.step)
         try:
             client_record.record_system_check(session, p, ctx.protocol.system_check, body)
         except client_record.CheckConflict as exc:
@@ -236,14 +238,7 @@ def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
             raise HTTPException(422, f"system check: {exc}") from None
         session.flush()
         out = _view(request, session, p)
-    _live(request).broadcast(
-        {
-            "type": "participant",
-            "participant_id": p.id,
-            "step": out["step"],
-            "status": out["status"],
-        }
-    )
+    _announce(request, p.id, out)
     return out
 
 

@@ -63,34 +63,24 @@ def live_hosts(session: Session, now: dt.datetime | None = None) -> set[str]:
 
 def sweep_own(session: Session, name: str) -> int:
     """At start-up: this host's running trials (and any of no host) were cut by its stop."""
-    stmt = select(Trial.id).where(
+    stmt = select(Trial).where(
         Trial.status == "running", or_(Trial.host == name, Trial.host.is_(None))
     )
-    return sum(
-        engine.finish_trial(session, tid, "interrupted", "server_restart", _metrics(session, tid))
-        for tid in session.scalars(stmt).all()
-    )
+    return sum(_interrupt(session, t, "server_restart") for t in session.scalars(stmt).all())
 
 
 def reap_orphans(session: Session, name: str, now: dt.datetime | None = None) -> int:
     """Interrupt the running trials of hosts without a live lease (never this host's own);
     forget hosts whose lease expired."""
+    now = now or utcnow()
     alive = live_hosts(session, now) | {name}
-    stmt = select(Trial.id, Trial.host).where(Trial.status == "running", Trial.host.is_not(None))
-    n = 0
-    for tid, host in session.execute(stmt).all():
-        if host not in alive:
-            n += engine.finish_trial(
-                session,
-                tid,
-                "interrupted",
-                HOST_LOST,
-                _metrics(session, tid),
-                actor_name=f"host:{name}",
-            )
-    session.execute(
-        delete(AppHost).where(AppHost.lease_until < (now or utcnow()), AppHost.name != name)
+    stmt = select(Trial).where(Trial.status == "running", Trial.host.is_not(None))
+    n = sum(
+        _interrupt(session, t, HOST_LOST, name)
+        for t in session.scalars(stmt).all()
+        if t.host not in alive
     )
+    session.execute(delete(AppHost).where(AppHost.lease_until < now, AppHost.name != name))
     return n
 
 
@@ -110,19 +100,16 @@ def claim(session: Session, participant_id: int, name: str, lease_s: float) -> N
         if row is not None and _aware(row.lease_until) >= now:
             left = (_aware(row.lease_until) - now).total_seconds()
             raise RunningElsewhere(trial.host, max(1, min(int(left) + 1, int(lease_s) + 1)))
-        engine.finish_trial(
-            session,
-            trial.id,
-            "interrupted",
-            HOST_LOST,
-            trial.metrics or {},
-            actor_name=f"host:{name}",
-        )
+        _interrupt(session, trial, HOST_LOST, name)
 
 
-def _metrics(session: Session, trial_id: int) -> dict:
-    t = session.get(Trial, trial_id)
-    return (t.metrics or {}) if t is not None else {}
+def _interrupt(session: Session, trial: Trial, reason: str, by: str | None = None) -> bool:
+    """End a running trial `interrupted` (once: `engine.finish_trial`), keeping its metrics;
+    `by`: the host that found another host's trial lost (else the system's own sweep)."""
+    actor = f"host:{by}" if by else "system"
+    return engine.finish_trial(
+        session, trial.id, "interrupted", reason, trial.metrics or {}, actor_name=actor
+    )
 
 
 def _aware(t: dt.datetime) -> dt.datetime:
