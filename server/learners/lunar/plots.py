@@ -35,7 +35,7 @@ def summary_table(results: pd.DataFrame) -> pd.DataFrame:
     g = results.groupby("method")[cols]
     mean, se = g.mean(), g.sem()
     table = pd.concat({"mean": mean, "se": se}, axis=1).swaplevel(axis=1).sort_index(axis=1)
-    table["seeds"] = results.groupby("method").seed.nunique()
+    table[("seeds", "")] = results.groupby("method").seed.nunique()
     order = [m for m in LABELS if m in table.index]
     return table.loc[order]
 
