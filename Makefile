@@ -51,8 +51,9 @@ format: venv-test  ## ruff format (line length 100; the excluded files are in py
 	$(BIN)/ruff format .
 
 # mypy with the pydantic plugin on pyproject's [tool.mypy] files: server/sim, control, stream,
-# assist, learners, analysis, and the clean modules of server/ and server/storage. Not yet
-# covered (errors with mypy 2.4.1 on 2026-12-14): server/study 38, server/api 34,
+# assist, learners, testing, api, analysis, and the clean modules of server/, server/storage
+# and server/bench. Not yet
+# covered (errors with mypy 2.4.1 on 2026-12-14): server/study 38,
 # server/commands.py 19, server/bench 18, server/storage/repo.py and samples.py 12; add each
 # to that list once it is clean.
 typecheck: venv-test

@@ -1,5 +1,5 @@
 """Trial exclusions by the client conditions the participant's page recorded (trials'
-`client_*` columns; server/study/client_conditions.py CLIENT_CODEBOOK).
+`client_*` columns; server/storage/client_columns.py CLIENT_CODEBOOK).
 
 Criteria (`ExcludeTrialsIf`, the protocol's `exclude_trials_if:` or the report's option):
 fps_median_below, fps_p5_below, latency_ms_above (median), dropped_controls_above

@@ -1,9 +1,11 @@
-"""The `psnlab` command. Every capability registers its subcommand here; implementations are
-imported lazily so that `psnlab --help` stays fast and a missing optional part fails alone."""
+"""The `psnlab` command. Every capability registers its subcommand here; each command imports
+what it calls inside its function, so that `psnlab --help` stays fast and a missing optional
+part fails alone."""
 
 from __future__ import annotations
 
-import importlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -35,9 +37,12 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object on 
 TEST_ONLY = {"playwright": "make venv-test system-deps (Playwright and Debian chromium)"}
 
 
-def _call(module: str, func: str = "main", /, **kwargs: object) -> object:
+@contextmanager
+def _needs_packages() -> Iterator[None]:
+    """Around a command's import and call: a missing test-only package is one line saying what
+    to install, not a traceback."""
     try:
-        return getattr(importlib.import_module(module), func)(**kwargs)
+        yield
     except ModuleNotFoundError as exc:  # a test-only package: say in one line what to install
         top = (exc.name or "").split(".")[0]
         if top not in TEST_ONLY:
@@ -59,7 +64,10 @@ def serve(
     demo: Annotated[bool, typer.Option(help="Create the demo study and an admin if none.")] = False,
 ) -> None:
     """Serve the platform (participant pages, admin dashboard, APIs)."""
-    _call("server.commands", "serve", host=host, port=port, demo=demo)
+    with _needs_packages():
+        from server import commands
+
+        commands.serve(host=host, port=port, demo=demo)
 
 
 @db_app.command("upgrade")
@@ -73,13 +81,19 @@ def db_upgrade(
     ] = False,
 ) -> None:
     """Apply migrations up to REVISION (default: head)."""
-    _call("server.commands", "db_upgrade", revision=revision, demo=demo)
+    with _needs_packages():
+        from server import commands
+
+        commands.db_upgrade(revision=revision, demo=demo)
 
 
 @db_app.command("downgrade")
 def db_downgrade(revision: str = "base") -> None:
     """Revert migrations down to REVISION (default: base)."""
-    _call("server.commands", "db_downgrade", revision=revision)
+    with _needs_packages():
+        from server import commands
+
+        commands.db_downgrade(revision=revision)
 
 
 @study_app.command("create")
@@ -89,13 +103,19 @@ def study_create(
     links: Annotated[int, typer.Option(help="Participant links to generate.")] = 0,
 ) -> None:
     """Create a study from a protocol file (validated; nothing is written if it is invalid)."""
-    _call("server.commands", "study_create", protocol=protocol, name=name, links=links)
+    with _needs_packages():
+        from server import commands
+
+        commands.study_create(protocol=protocol, name=name, links=links)
 
 
 @study_app.command("list")
 def study_list() -> None:
     """List the studies."""
-    _call("server.commands", "study_list")
+    with _needs_packages():
+        from server import commands
+
+        commands.study_list()
 
 
 @admin_app.command("create")
@@ -105,7 +125,10 @@ def admin_create(
     password: Annotated[str | None, typer.Option(help="Password (default: generated).")] = None,
 ) -> None:
     """Create an experimenter account; prints a generated password when none is given."""
-    _call("server.commands", "admin_create", username=username, role=role, password=password)
+    with _needs_packages():
+        from server import commands
+
+        commands.admin_create(username=username, role=role, password=password)
 
 
 # -- benchmarks --------------------------------------------------------------------------------
@@ -114,31 +137,46 @@ def admin_create(
 @bench_app.command("sim")
 def bench_sim(json_out: JsonOpt = False) -> None:
     """Simulation: ticks/s, snapshot/restore, batch rollouts, pybullet's racecar."""
-    _call("server.bench.sim", json_out=json_out)
+    with _needs_packages():
+        from server.bench.sim import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("stream")
 def bench_stream(json_out: JsonOpt = False) -> None:
     """The 3D view: per-tick scene update cost with 0, 1 and 4 viewers."""
-    _call("server.stream.bench", json_out=json_out)
+    with _needs_packages():
+        from server.bench.stream import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("admin-export")
 def bench_admin_export(json_out: JsonOpt = False) -> None:
     """Streamed study export through the admin routes: time and the server's peak memory."""
-    _call("server.bench.admin_export", json_out=json_out)
+    with _needs_packages():
+        from server.bench.admin_export import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("assist")
 def bench_assist(json_out: JsonOpt = False) -> None:
     """Assistance: PSN decision time, NMPC solve time, ticks missed at real-time pace."""
-    _call("server.bench.assist", json_out=json_out)
+    with _needs_packages():
+        from server.bench.assist import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("db")
 def bench_db(json_out: JsonOpt = False) -> None:
     """Sample writer throughput on SQLite and PostgreSQL against the naive ORM way."""
-    _call("server.bench.db", json_out=json_out)
+    with _needs_packages():
+        from server.bench.db import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("e2e")
@@ -149,10 +187,26 @@ def bench_e2e(
     dpr: Annotated[
         float, typer.Option(help="Fixed render resolution of the view (0: the page's own).")
     ] = 0.0,
+    presses: Annotated[int, typer.Option(help="Key presses in the rendering browser.")] = 80,
+    headless_presses: Annotated[
+        int, typer.Option(help="Key presses of the non-rendering client.")
+    ] = 200,
     json_out: JsonOpt = False,
 ) -> None:
-    """Input-to-pose latency in a real browser."""
-    _call("server.bench.e2e", json_out=json_out, browser_nice=browser_nice, dpr=dpr or None)
+    """Input-to-pose latency: a non-rendering client, then a real browser (without Playwright
+    the browser part is skipped, and says what to install)."""
+    if presses < 1 or headless_presses < 1:
+        raise typer.BadParameter("--presses and --headless-presses must be at least 1")
+    with _needs_packages():
+        from server.bench.e2e import main
+
+        main(
+            json_out=json_out,
+            presses=presses,
+            dpr=dpr or None,
+            browser_nice=browser_nice,
+            headless_presses=headless_presses,
+        )
 
 
 @bench_app.command("load")
@@ -162,7 +216,10 @@ def bench_load(
     json_out: JsonOpt = False,
 ) -> None:
     """N bot participants at once under PSN: tick rate, late ticks, CPU per participant."""
-    _call("server.bench.load", participants=participants, seconds=seconds, json_out=json_out)
+    with _needs_packages():
+        from server.bench.load import main
+
+        main(participants=participants, seconds=seconds, json_out=json_out)
 
 
 @bench_app.command("analysis")
@@ -171,14 +228,20 @@ def bench_analysis(
     json_out: JsonOpt = False,
 ) -> None:
     """Load, analyse and plot a generated study."""
-    _call("server.bench.analysis", samples=samples, json_out=json_out)
+    with _needs_packages():
+        from server.bench.analysis import main
+
+        main(samples=samples, json_out=json_out)
 
 
 @bench_app.command("nudge")
 def bench_nudge(json_out: JsonOpt = False) -> None:
     """PSN's mechanism: a planted phi_zpd under psn vs blended; the beam's spread with the
     shipped estimators."""
-    _call("server.bench.nudge", json_out=json_out)
+    with _needs_packages():
+        from server.bench.nudge import main
+
+        main(json_out=json_out)
 
 
 @bench_app.command("day")
@@ -188,7 +251,10 @@ def bench_day(
 ) -> None:
     """A study day through one server: bots arriving over time, a worker killed, PostgreSQL
     restarted."""
-    _call("server.bench.day", json_out=json_out, participants=participants)
+    with _needs_packages():
+        from server.bench.day import main
+
+        main(json_out=json_out, participants=participants)
 
 
 @bench_app.command("cluster")
@@ -198,13 +264,19 @@ def bench_cluster(
     participants: Annotated[int, typer.Option(help="Bot participants.")] = 6,
 ) -> None:
     """Several app hosts behind nginx with one PostgreSQL; one host killed with SIGKILL."""
-    _call("server.bench.cluster", json_out=json_out, hosts=hosts, participants=participants)
+    with _needs_packages():
+        from server.bench.cluster import main
+
+        main(json_out=json_out, hosts=hosts, participants=participants)
 
 
 @bench_app.command("lunar")
 def bench_lunar(json_out: JsonOpt = False) -> None:
     """LunarLander students: environment steps per second."""
-    _call("server.bench.lunar", json_out=json_out)
+    with _needs_packages():
+        from server.bench.lunar import main
+
+        main(json_out=json_out)
 
 
 # -- figures, estimators, studies by simulation, analysis --------------------------------------
@@ -213,13 +285,19 @@ def bench_lunar(json_out: JsonOpt = False) -> None:
 @plot_app.command("track")
 def plot_track(out: Path = Path("track.png")) -> None:
     """Top-down racing track with the expert trajectories coloured by speed."""
-    _call("server.sim.plot", "plot_track", out=out)
+    with _needs_packages():
+        from server.sim import plot
+
+        plot.plot_track(out=out)
 
 
 @plot_app.command("parking")
 def plot_parking(out: Path = Path("parking.png")) -> None:
     """Top-down parking street with the expert manoeuvres."""
-    _call("server.sim.plot", "plot_parking", out=out)
+    with _needs_packages():
+        from server.sim import plot
+
+        plot.plot_parking(out=out)
 
 
 @plot_app.command("zpd")
@@ -228,7 +306,10 @@ def plot_zpd(
     out: Annotated[Path | None, typer.Option(help="PNG path.")] = None,
 ) -> None:
     """Heatmap of phi_zpd over the track or the parking approach grid."""
-    _call("server.assist.plot", "plot_zpd", task=task, out=out)
+    with _needs_packages():
+        from server.assist import plot
+
+        plot.plot_zpd(task=task, out=out)
 
 
 @zpd_app.command("train")
@@ -240,13 +321,10 @@ def zpd_train(
     ] = False,
 ) -> None:
     """Train a phi_zpd estimator from recorded trials and store it, versioned, in the database."""
-    _call(
-        "server.assist.train",
-        "train_from_study",
-        study_id=study,
-        task=task,
-        export_default=export_default,
-    )
+    with _needs_packages():
+        from server.assist.train import train_from_study
+
+        train_from_study(study_id=study, task=task, export_default=export_default)
 
 
 @app.command()
@@ -270,7 +348,10 @@ def report(
             crit = parse_option(exclude_trials_if)
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint="--exclude-trials-if") from None
-    _call("analysis.report", "main", study_id=study, out=out, exclude_trials_if=crit)
+    with _needs_packages():
+        from analysis.report import main
+
+        main(study_id=study, out=out, exclude_trials_if=crit)
 
 
 @app.command()
@@ -281,19 +362,19 @@ def simulate(
     seed: int = 0,
 ) -> None:
     """Run a whole study with simulated, learning participants through the real server."""
-    _call(
-        "server.learners.simulate",
-        protocol=protocol,
-        participants=participants,
-        workers=workers,
-        seed=seed,
-    )
+    with _needs_packages():
+        from server.learners.simulate import main
+
+        main(protocol=protocol, participants=participants, workers=workers, seed=seed)
 
 
 @app.command()
 def power(study: Annotated[int, typer.Option(help="Study id.")]) -> None:
     """Participants per condition for 80 % power per learning metric (resampling, Welch)."""
-    _call("analysis.power", "main", study_id=study)
+    with _needs_packages():
+        from analysis.power import main
+
+        main(study_id=study)
 
 
 @app.command()
@@ -304,7 +385,10 @@ def lunar(
     out: Path = Path("results/lunar"),
 ) -> None:
     """The LunarLander simulated-student study (PSN, Bragg, Reddy, blended, none)."""
-    _call("server.learners.lunar.study", seeds=seeds, episodes=episodes, workers=workers, out=out)
+    with _needs_packages():
+        from server.learners.lunar.study import main
+
+        main(seeds=seeds, episodes=episodes, workers=workers, out=out)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from server.storage import db
-from server.storage.tempserver import TempPostgres
+from server.testing.tempserver import TempPostgres
 
 TESTS = Path(__file__).parent
 ARTIFACTS = TESTS / "artifacts"

@@ -23,12 +23,13 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, HTTPException, Query, Request, Response, UploadFile
 from fastapi import Path as FastPath
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
-from pydantic import AfterValidator, BaseModel, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from server.api import errors, idempotency
 from server.api.auth import AdminOnly, Reader, Runner, Staff, end_sessions
+from server.api.deps import SessionDep
 from server.api.idempotency import IdempotencyKey
 from server.config import get_settings
 from server.security import hash_password, new_password
@@ -119,6 +120,39 @@ def open_link(st: Study) -> dict[str, Any] | None:
 # -- studies -----------------------------------------------------------------------------------
 
 
+class StudySummary(BaseModel):
+    id: int
+    name: str
+    task: str
+    status: str = Field(description="open | closed")
+    created_at: str | None
+    protocol_hash: str = Field(description="sha256 of the protocol file")
+    conditions: list[str]
+    participants: int
+    by_status: dict[str, int] = Field(description="participants by status")
+
+
+class OpenLink(BaseModel):
+    url: str
+    panel: str
+    params: list[Any] = Field(description="query parameters the panel must append")
+    id_param: str | None
+
+
+class StudyDetail(StudySummary):
+    protocol: dict[str, Any] = Field(description="the validated protocol")
+    protocol_yaml: str = Field(description="the protocol file as given")
+    seed: int
+    open_link: OpenLink | None
+
+
+class NewLink(BaseModel):
+    id: int
+    code: str
+    condition: str | None
+    link: str
+
+
 def study_summary(session: Any, st: Study) -> dict[str, Any]:
     counts = repo.participant_counts(session, st.id)
     return {
@@ -134,10 +168,9 @@ def study_summary(session: Any, st: Study) -> dict[str, Any]:
     }
 
 
-@router.get("/studies")
-def list_studies(staff: Reader) -> list[dict[str, Any]]:
-    with db.session_scope() as s:
-        return [study_summary(s, st) for st in repo.studies(s)]
+@router.get("/studies", response_model=list[StudySummary])
+def list_studies(staff: Reader, s: SessionDep) -> list[dict[str, Any]]:
+    return [study_summary(s, st) for st in repo.studies(s)]
 
 
 def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str | None) -> int:
@@ -149,6 +182,7 @@ def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str
     except UnicodeDecodeError:
         raise ProtocolError(f"{filename}: not a UTF-8 text file") from None
     model = parse_protocol(text, filename or "<upload>")
+    # its own session: the idempotency layer remembers the id only once it is committed
     with db.session_scope() as s:
         st = repo.create_study(
             s, model, text, name=clean_text(name or "")[:200] or None, actor=staff.actor
@@ -166,7 +200,11 @@ def _replayed(response: Response, replayed: bool) -> None:
         response.headers[idempotency.REPLAYED_HEADER] = "true"
 
 
-@router.post("/studies", status_code=201)
+class StudyCreated(BaseModel):
+    id: int = Field(description="the new study's id (a repeat with the same key: the first's)")
+
+
+@router.post("/studies", status_code=201, response_model=StudyCreated)
 async def create_study(
     staff: Runner,
     request: Request,
@@ -195,17 +233,16 @@ async def create_study(
     return res
 
 
-@router.get("/studies/{study_id}")
-def get_study(study_id: RowId, staff: Reader) -> dict[str, Any]:
-    with db.session_scope() as s:
-        st = _study(s, study_id)
-        return {
-            **study_summary(s, st),
-            "protocol": st.protocol,
-            "protocol_yaml": st.protocol_yaml,
-            "seed": st.seed,
-            "open_link": open_link(st),
-        }
+@router.get("/studies/{study_id}", response_model=StudyDetail)
+def get_study(study_id: RowId, staff: Reader, s: SessionDep) -> dict[str, Any]:
+    st = _study(s, study_id)
+    return {
+        **study_summary(s, st),
+        "protocol": st.protocol,
+        "protocol_yaml": st.protocol_yaml,
+        "seed": st.seed,
+        "open_link": open_link(st),
+    }
 
 
 class StatusBody(BaseModel):
@@ -213,28 +250,29 @@ class StatusBody(BaseModel):
     reason: Clean = Field("", max_length=500)
 
 
-@router.post("/studies/{study_id}/status")
-def set_study_status(study_id: RowId, body: StatusBody, staff: Runner) -> dict[str, Any]:
+@router.post("/studies/{study_id}/status", response_model=StudySummary)
+def set_study_status(
+    study_id: RowId, body: StatusBody, staff: Runner, s: SessionDep
+) -> dict[str, Any]:
     """Open or close recruitment (a closed study's unused links stop working)."""
-    with db.session_scope() as s:
-        st = _study(s, study_id)
-        before = st.status
-        st.status = body.status
-        repo.log_event(
-            s,
-            staff.actor,
-            f"study.{'opened' if body.status == 'open' else 'closed'}",
-            study_id=st.id,
-            payload={"from": before, "reason": body.reason.strip()},
-        )
-        return study_summary(s, st)
+    st = _study(s, study_id)
+    before = st.status
+    st.status = body.status
+    repo.log_event(
+        s,
+        staff.actor,
+        f"study.{'opened' if body.status == 'open' else 'closed'}",
+        study_id=st.id,
+        payload={"from": before, "reason": body.reason.strip()},
+    )
+    return study_summary(s, st)
 
 
 class LinksBody(BaseModel):
     n: int = Field(..., ge=1, le=MAX_LINKS)
 
 
-@router.post("/studies/{study_id}/links")
+@router.post("/studies/{study_id}/links", response_model=list[NewLink])
 def create_links(
     study_id: RowId,
     body: LinksBody,
@@ -247,6 +285,7 @@ def create_links(
     an `Idempotency-Key`, a repeat creates nothing and answers the first batch."""
 
     def make() -> list[dict[str, Any]]:
+        # its own session: the idempotency layer remembers the links only once committed
         with db.session_scope() as s:
             st = _study(s, study_id)
             if st.status != "open":
@@ -264,22 +303,28 @@ def create_links(
     return links
 
 
+def file_answer(media_type: str, description: str, binary: bool = False) -> dict[int | str, Any]:
+    """The OpenAPI `responses` of a route that answers a file (a string, not JSON)."""
+    schema = {"type": "string", **({"format": "binary"} if binary else {})}
+    return {200: {"content": {media_type: {"schema": schema}}, "description": description}}
+
+
 @router.get(
     "/studies/{study_id}/links.csv",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/csv": {}}, "description": "CSV"}},
+    responses=file_answer("text/csv", "participant_id, code, condition, status, link"),
 )
 def links_csv(
     study_id: RowId,
     staff: Runner,
+    s: SessionDep,
     unused: Annotated[bool, Query(description="only links not used yet")] = False,
 ) -> StreamingResponse:
-    with db.session_scope() as s:
-        _study(s, study_id)
-        rows = [
-            (p.id, p.code, p.condition, p.status, link(p.code))
-            for p in repo.study_participants(s, study_id, invited_only=unused)
-        ]
+    _study(s, study_id)
+    rows = [
+        (p.id, p.code, p.condition, p.status, link(p.code))
+        for p in repo.study_participants(s, study_id, invited_only=unused)
+    ]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(("participant_id", "code", "condition", "status", "link"))
@@ -328,7 +373,9 @@ def participant_rows(
     for p in repo.study_participants(session, study_id, only=only):
         ls = live.sessions.get(p.id)
         r = ls.trial_host if ls else None
-        running = r is not None and r.alive
+        if r is not None and not r.alive:
+            r = None
+        running = r is not None
         # A trial running on another app host is known from the database only.
         elsewhere = (
             None
@@ -361,9 +408,11 @@ def participant_rows(
                 "route": route_key(p.code),  # the app host that last served them
                 "live": {
                     "running": running or elsewhere is not None,
-                    "paused": bool(running and r.paused),
+                    "paused": bool(r is not None and r.paused),
                     "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
-                    "trial_id": ls.trial_id if running else (elsewhere.id if elsewhere else None),
+                    "trial_id": (
+                        ls.trial_id if ls and running else (elsewhere.id if elsewhere else None)
+                    ),
                     "host": live.host_name if running else (elsewhere.host if elsewhere else None),
                 },
             }
@@ -371,10 +420,59 @@ def participant_rows(
     return out
 
 
-@router.get("/studies/{study_id}/participants")
-def list_participants(study_id: RowId, request: Request, staff: Reader) -> list[dict[str, Any]]:
-    with db.session_scope() as s:
-        return participant_rows(s, _live(request), study_id)
+class RowLive(BaseModel):
+    running: bool
+    paused: bool
+    paused_by_experimenter: bool
+    trial_id: int | None
+    host: str | None = Field(description="the app host running the trial")
+
+
+class ParticipantRow(BaseModel):
+    """A row of the dashboard's participant table (also streamed as `row` events)."""
+
+    id: int
+    code: str
+    condition: str
+    status: str
+    excluded: bool
+    exclusion_reason: str | None
+    is_bot: bool
+    step_index: int
+    step: str
+    n_steps: int
+    last_seen_at: str | None
+    system_check: dict[str, Any] | None = Field(description="measurements and outcome")
+    trials: list[dict[str, Any]] = Field(description="id, seq, phase, status, metrics, ...")
+    host: str | None = Field(description="the app host that last served them")
+    route: str = Field(description="the proxy's key to the participant's host")
+    live: RowLive
+
+
+class ParticipantDetail(ParticipantRow):
+    study: dict[str, Any] = Field(description="id, name, task, conditions")
+    steps: list[str]
+    view_url: str | None = Field(description="the participant's own 3D view, while it runs")
+    can_change_condition: bool
+    panel: dict[str, Any] | None = Field(description="name, pid, params, withdrawn_at")
+
+
+class LiveStatus(BaseModel):
+    """The running trial's latest tick (fields of its status: tick, t, speed, pose, raw and
+    applied control, alpha, phi_zpd, goal, watchdog, beam, view_url) and the live workers."""
+
+    model_config = ConfigDict(extra="allow")
+
+    running: bool
+    workers: int = Field(description="live participant workers of this host")
+    max_workers: int = Field(description="their bound (0: none)")
+
+
+@router.get("/studies/{study_id}/participants", response_model=list[ParticipantRow])
+def list_participants(
+    study_id: RowId, request: Request, staff: Reader, s: SessionDep
+) -> list[dict[str, Any]]:
+    return participant_rows(s, _live(request), study_id)
 
 
 def _view_url(ls: Any) -> str | None:
@@ -384,38 +482,37 @@ def _view_url(ls: Any) -> str | None:
     return f"/view/{ls.view_token}/"
 
 
-@router.get("/participants/{pid}")
-def get_participant(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
+@router.get("/participants/{pid}", response_model=ParticipantDetail)
+def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) -> dict[str, Any]:
     live = _live(request)
-    with db.session_scope() as s:
-        p = _participant(s, pid)
-        row = participant_rows(s, live, p.study_id, only=[pid])[0]
-        st = s.get(Study, p.study_id)
-        ls = live.sessions.get(pid)
-        row["study"] = {
-            "id": st.id,
-            "name": st.name,
-            "task": st.task,
-            "conditions": st.protocol.get("conditions", []),
+    p = _participant(s, pid)
+    row = participant_rows(s, live, p.study_id, only=[pid])[0]
+    st = s.get_one(Study, p.study_id)
+    ls = live.sessions.get(pid)
+    row["study"] = {
+        "id": st.id,
+        "name": st.name,
+        "task": st.task,
+        "conditions": st.protocol.get("conditions", []),
+    }
+    row["steps"] = steps(repo.study_protocol(st))
+    row["view_url"] = _view_url(ls)
+    row["can_change_condition"] = not repo.started_practice(s, pid)
+    # staff only (never in the participant table's rows, which stream to every dashboard)
+    row["panel"] = (
+        {
+            "name": p.panel,
+            "pid": p.panel_pid,
+            "params": p.panel_params or {},
+            "withdrawn_at": iso(p.withdrawn_at),
         }
-        row["steps"] = steps(repo.study_protocol(st))
-        row["view_url"] = _view_url(ls)
-        row["can_change_condition"] = not repo.started_practice(s, pid)
-        # staff only (never in the participant table's rows, which stream to every dashboard)
-        row["panel"] = (
-            {
-                "name": p.panel,
-                "pid": p.panel_pid,
-                "params": p.panel_params or {},
-                "withdrawn_at": iso(p.withdrawn_at),
-            }
-            if p.panel or p.withdrawn_at
-            else None
-        )
-        return row
+        if p.panel or p.withdrawn_at
+        else None
+    )
+    return row
 
 
-@router.get("/participants/{pid}/live")
+@router.get("/participants/{pid}/live", response_model=LiveStatus)
 def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose) and
     its latest PSN decision (`beam`: tick, t, phi_mean, reward, j, chosen, alpha, goals);
@@ -450,6 +547,31 @@ def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     }
 
 
+class Done(BaseModel):
+    ok: bool
+
+
+class TrialDone(Done):
+    trial_id: int | None = Field(description="the running trial's id")
+
+
+class AbortDone(BaseModel):
+    aborted: bool = Field(description="this abort ended the trial (false: it had ended first)")
+    trial_id: int | None = Field(description="None: nothing was running")
+    outcome: str
+
+
+class ConditionDone(Done):
+    condition: str
+
+
+class DeleteDone(Done):
+    model_config = ConfigDict(extra="allow")  # whatever else the deletion counts
+
+    trials: int = Field(description="trials deleted")
+    samples: int = Field(description="samples deleted")
+
+
 _REFUSED = {interventions.NotFound: 404, interventions.Conflict: 409, interventions.Invalid: 422}
 
 
@@ -462,7 +584,7 @@ def _refusals() -> Iterator[None]:
         raise HTTPException(_REFUSED[type(exc)], str(exc)) from exc
 
 
-@router.post("/participants/{pid}/pause")
+@router.post("/participants/{pid}/pause", response_model=TrialDone)
 def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Pause the participant's running trial (the participant sees why it stopped)."""
     with _refusals():
@@ -470,14 +592,14 @@ def pause(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str
     return {"ok": True, "trial_id": tid}
 
 
-@router.post("/participants/{pid}/resume")
+@router.post("/participants/{pid}/resume", response_model=TrialDone)
 def resume(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     with _refusals():
         tid = interventions.resume(_live(request), pid, staff.actor, _reason(body))
     return {"ok": True, "trial_id": tid}
 
 
-@router.post("/participants/{pid}/abort")
+@router.post("/participants/{pid}/abort", response_model=AbortDone)
 def abort(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     """Abort the running trial: it is marked interrupted and the participant redoes it."""
     with _refusals():
@@ -485,7 +607,7 @@ def abort(pid: RowId, body: Reason, request: Request, staff: Runner) -> dict[str
     return {"aborted": out.aborted, "trial_id": out.trial_id, "outcome": out.outcome}
 
 
-@router.post("/participants/{pid}/exclude")
+@router.post("/participants/{pid}/exclude", response_model=Done)
 def exclude_participant(
     pid: RowId, body: Reason, request: Request, staff: Runner
 ) -> dict[str, Any]:
@@ -495,7 +617,7 @@ def exclude_participant(
     return {"ok": True}
 
 
-@router.post("/trials/{trial_id}/exclude")
+@router.post("/trials/{trial_id}/exclude", response_model=Done)
 def exclude_trial(trial_id: RowId, body: Reason, request: Request, staff: Runner) -> dict[str, Any]:
     with _refusals():
         interventions.exclude_trial(_live(request), trial_id, staff.actor, _reason(body))
@@ -506,7 +628,7 @@ class ConditionBody(Reason):
     condition: Clean = Field(..., min_length=1, max_length=32)
 
 
-@router.post("/participants/{pid}/condition")
+@router.post("/participants/{pid}/condition", response_model=ConditionDone)
 def change_condition(
     pid: RowId, body: ConditionBody, request: Request, staff: Runner
 ) -> dict[str, Any]:
@@ -525,7 +647,7 @@ class DeleteBody(Reason):
     )
 
 
-@router.post("/participants/{pid}/delete")
+@router.post("/participants/{pid}/delete", response_model=DeleteDone)
 def delete_participant(
     pid: RowId, body: DeleteBody, request: Request, staff: Runner
 ) -> dict[str, Any]:
@@ -578,9 +700,21 @@ def query_events(
     ]
 
 
-@router.get("/events")
+class AuditEvent(BaseModel):
+    id: int
+    at: str | None
+    actor: str
+    action: str
+    study_id: int | None
+    participant_id: int | None
+    trial_id: int | None
+    payload: dict[str, Any] | None
+
+
+@router.get("/events", response_model=list[AuditEvent])
 def list_events(
     staff: Reader,
+    s: SessionDep,
     study_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     participant_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     trial_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
@@ -591,23 +725,24 @@ def list_events(
 ) -> list[dict[str, Any]]:
     """The audit log, newest first; `action` is a prefix (e.g. `intervention.`), `actor` a
     substring; page with `before` = the last id seen."""
-    with db.session_scope() as s:
-        return query_events(
-            s,
-            study_id=study_id,
-            participant_id=participant_id,
-            trial_id=trial_id,
-            action=action,
-            actor=actor,
-            before=before,
-            limit=limit,
-        )
+    return query_events(
+        s,
+        study_id=study_id,
+        participant_id=participant_id,
+        trial_id=trial_id,
+        action=action,
+        actor=actor,
+        before=before,
+        limit=limit,
+    )
 
 
 # -- export ------------------------------------------------------------------------------------
 
 
 def _log_export(staff: Staff, study_id: int, what: str) -> None:
+    # committed at once, not SessionDep: no write transaction may stay open while the export
+    # reads (SQLite: it would hold the write lock against the sample writer)
     with db.session_scope() as s:
         _study(s, study_id)
         repo.log_event(s, staff.actor, "study.exported", study_id=study_id, payload={"what": what})
@@ -616,7 +751,7 @@ def _log_export(staff: Staff, study_id: int, what: str) -> None:
 @router.get(
     "/studies/{study_id}/export/{table}.csv",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/csv": {}}, "description": "CSV"}},
+    responses=file_answer("text/csv", "the table's CSV (header row first)"),
 )
 def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingResponse:
     """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
@@ -639,7 +774,7 @@ def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingRes
 @router.get(
     "/studies/{study_id}/export.zip",
     response_class=StreamingResponse,
-    responses={200: {"content": {"application/zip": {}}, "description": "zip"}},
+    responses=file_answer("application/zip", "manifest.json and every table", binary=True),
 )
 def export_zip(
     study_id: RowId,
@@ -674,19 +809,39 @@ def export_zip(
 # -- accounts (admin only) ---------------------------------------------------------------------
 
 
-@router.get("/accounts")
-def list_accounts(staff: AdminOnly) -> list[dict[str, Any]]:
-    with db.session_scope() as s:
-        return [
-            {
-                "id": e.id,
-                "username": e.username,
-                "role": e.role,
-                "active": e.active,
-                "created_at": iso(e.created_at),
-            }
-            for e in repo.experimenters(s)
-        ]
+class Account(BaseModel):
+    id: int
+    username: str
+    role: str
+    active: bool
+    created_at: str | None
+
+
+class NewAccount(BaseModel):
+    id: int
+    username: str
+    role: str
+    active: bool
+    one_time_password: str = Field(description="shown once; its owner must change it")
+
+
+class AccountActive(BaseModel):
+    id: int
+    active: bool
+
+
+@router.get("/accounts", response_model=list[Account])
+def list_accounts(staff: AdminOnly, s: SessionDep) -> list[dict[str, Any]]:
+    return [
+        {
+            "id": e.id,
+            "username": e.username,
+            "role": e.role,
+            "active": e.active,
+            "created_at": iso(e.created_at),
+        }
+        for e in repo.experimenters(s)
+    ]
 
 
 class AccountBody(BaseModel):
@@ -694,7 +849,7 @@ class AccountBody(BaseModel):
     role: str = Field(..., pattern="^(" + "|".join(ROLES) + ")$")
 
 
-@router.post("/accounts", status_code=201)
+@router.post("/accounts", status_code=201, response_model=NewAccount)
 def create_account(
     body: AccountBody,
     staff: AdminOnly,
@@ -708,6 +863,7 @@ def create_account(
 
     def make() -> dict[str, Any]:
         pw = new_password()
+        # its own session: the idempotency layer remembers the account only once committed
         with db.session_scope() as s:
             if repo.experimenter_exists(s, body.username):
                 raise HTTPException(409, f"an account named {body.username!r} exists already")
@@ -737,21 +893,22 @@ class ActiveBody(BaseModel):
     active: bool
 
 
-@router.post("/accounts/{account_id}/active")
-def set_account_active(account_id: RowId, body: ActiveBody, staff: AdminOnly) -> dict[str, Any]:
-    with db.session_scope() as s:
-        e = s.get(Experimenter, account_id)
-        if e is None:
-            raise HTTPException(404, f"no account {account_id}")
-        if e.id == staff.id and not body.active:
-            raise HTTPException(409, "you cannot deactivate your own account")
-        e.active = body.active
-        if not body.active:  # its sessions end now (they must not come back on reactivation)
-            end_sessions(s, e.id)
-        repo.log_event(
-            s,
-            staff.actor,
-            "account." + ("activated" if body.active else "deactivated"),
-            payload={"username": e.username},
-        )
-        return {"id": e.id, "active": e.active}
+@router.post("/accounts/{account_id}/active", response_model=AccountActive)
+def set_account_active(
+    account_id: RowId, body: ActiveBody, staff: AdminOnly, s: SessionDep
+) -> dict[str, Any]:
+    e = s.get(Experimenter, account_id)
+    if e is None:
+        raise HTTPException(404, f"no account {account_id}")
+    if e.id == staff.id and not body.active:
+        raise HTTPException(409, "you cannot deactivate your own account")
+    e.active = body.active
+    if not body.active:  # its sessions end now (they must not come back on reactivation)
+        end_sessions(s, e.id)
+    repo.log_event(
+        s,
+        staff.actor,
+        "account." + ("activated" if body.active else "deactivated"),
+        payload={"username": e.username},
+    )
+    return {"id": e.id, "active": e.active}

@@ -27,6 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from server.api import errors
 from server.api.admin import RowId, participant_rows
 from server.api.auth import READ_ROLES, Reader, require_connection
+from server.api.deps import SessionDep
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
 from server.study.hosts import routed_token
@@ -51,11 +52,22 @@ def _sse(event: str, data: Any) -> bytes:
     return f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n".encode()
 
 
-@router.get("/studies/{study_id}/stream")
+@router.get(
+    "/studies/{study_id}/stream",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "content": {"text/event-stream": {"schema": {"type": "string"}}},
+            "description": "server-sent events: `hello`, then `row` and `deleted` (JSON data)",
+        }
+    },
+)
 async def participant_stream(study_id: RowId, request: Request, staff: Reader) -> StreamingResponse:
     """`text/event-stream` of `row` events (a participant's table row, whenever its status,
     step, trial or live state changes) and `deleted` events, for one study."""
     live = request.app.state.live
+    # Short sessions of its own, not SessionDep: the stream outlives the request's handler
+    # and reads each burst of changes in a fresh one.
     with db.session_scope() as s:
         if s.get(Study, study_id) is None:
             raise HTTPException(404, f"no study {study_id}")
@@ -170,14 +182,15 @@ class Replays:
         from server.stream.scene import ParticipantScene
         from server.stream.viser_host import ViserHost
 
+        # its own session, closed before the replay's viser server starts (run off the loop)
         with db.session_scope() as s:
             t = s.get(Trial, trial_id)
             if t is None:
                 raise HTTPException(404, f"no trial {trial_id}")
             if t.status == "running":
                 raise HTTPException(409, "this trial is still running: watch it live instead")
-            st = s.get(Study, t.study_id)
-            code = s.get(Participant, t.participant_id).code
+            st = s.get_one(Study, t.study_id)
+            code = s.get_one(Participant, t.participant_id).code
             task_kwargs = repo.study_protocol(st).task_kwargs()
             samples = repo.samples_frame(s, [trial_id])
             decisions = repo.psn_decisions(s, trial_id)
@@ -269,24 +282,42 @@ def _state(r: ReplaySession) -> dict[str, Any]:
     }
 
 
-@router.post("/trials/{trial_id}/replay")
-async def open_replay(trial_id: RowId, request: Request, staff: Reader) -> dict[str, Any]:
+class ReplayState(BaseModel):
+    token: str
+    trial_id: int
+    url: str = Field(description="the replay's 3D view")
+    t: float = Field(description="seconds from the replay's start")
+    duration: float
+    playing: bool
+    speed: float
+    expert_index: int | None = Field(description="the nearest expert trajectory (racing)")
+    decision: dict[str, Any] | None = Field(description="the PSN decision in effect at `t`")
+    decisions: int = Field(description="PSN decisions of the trial")
+
+
+class ReplayClosed(BaseModel):
+    closed: bool
+
+
+@router.post("/trials/{trial_id}/replay", response_model=ReplayState)
+async def open_replay(
+    trial_id: RowId, request: Request, staff: Reader, s: SessionDep
+) -> dict[str, Any]:
     """Open a 3D replay of a finished trial; returns its view URL and state."""
     r = await run_in_threadpool(replays_of(request).open, trial_id)
-    with db.session_scope() as s:
-        t = s.get(Trial, trial_id)
-        repo.log_event(
-            s,
-            staff.actor,
-            "trial.replayed",
-            study_id=t.study_id,
-            participant_id=t.participant_id,
-            trial_id=trial_id,
-        )
+    t = s.get_one(Trial, trial_id)
+    repo.log_event(
+        s,
+        staff.actor,
+        "trial.replayed",
+        study_id=t.study_id,
+        participant_id=t.participant_id,
+        trial_id=trial_id,
+    )
     return _state(r)
 
 
-@router.get("/replays/{token}")
+@router.get("/replays/{token}", response_model=ReplayState)
 def replay_state(token: str, request: Request, staff: Reader) -> dict[str, Any]:
     return _state(replays_of(request).get(token))
 
@@ -296,7 +327,7 @@ class ReplayCommand(BaseModel):
     value: float | None = Field(None, ge=0.0, le=3600.0)
 
 
-@router.post("/replays/{token}")
+@router.post("/replays/{token}", response_model=ReplayState | ReplayClosed)
 def replay_command(
     token: str, body: ReplayCommand, request: Request, staff: Reader
 ) -> dict[str, Any]:

@@ -18,6 +18,7 @@ from server.api import admin as api
 from server.api import idempotency
 from server.api.admin import RowId
 from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
+from server.api.deps import SessionDep
 from server.api.templates import templates
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
@@ -92,10 +93,9 @@ def page(fn):
 
 @router.get("/admin", response_class=HTMLResponse)
 @page
-def studies_page(request: Request) -> Response:
+def studies_page(request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
-    with db.session_scope() as s:
-        studies = [api.study_summary(s, st) for st in repo.studies(s)]
+    studies = [api.study_summary(s, st) for st in repo.studies(s)]
     return _render(
         request,
         "studies.html",
@@ -128,7 +128,7 @@ async def create_study_form(
             lambda: api.create_study_from_upload(staff, filename, data, name),
         )
     except ProtocolError as exc:
-        with db.session_scope() as s:
+        with db.session_scope() as s:  # only on this path: the upload itself has its own
             studies = [api.study_summary(s, st) for st in repo.studies(s)]
         return _render(
             request,
@@ -146,21 +146,20 @@ async def create_study_form(
 
 @router.get("/admin/studies/{study_id}", response_class=HTMLResponse)
 @page
-def study_page(study_id: RowId, request: Request) -> Response:
+def study_page(study_id: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
-    with db.session_scope() as s:
-        st = s.get(Study, study_id)
-        if st is None:
-            return _render(
-                request, "error.html", staff, status=404, message=f"There is no study {study_id}."
-            )
-        study = {
-            **api.study_summary(s, st),
-            "protocol_yaml": st.protocol_yaml,
-            "seed": st.seed,
-            "steps": steps(repo.study_protocol(st)),
-            "open_link": api.open_link(st),
-        }
+    st = s.get(Study, study_id)
+    if st is None:
+        return _render(
+            request, "error.html", staff, status=404, message=f"There is no study {study_id}."
+        )
+    study = {
+        **api.study_summary(s, st),
+        "protocol_yaml": st.protocol_yaml,
+        "seed": st.seed,
+        "steps": steps(repo.study_protocol(st)),
+        "open_link": api.open_link(st),
+    }
     from server.storage.export import TABLES
 
     return _render(request, "study.html", staff, study=study, tables=TABLES)
@@ -168,50 +167,48 @@ def study_page(study_id: RowId, request: Request) -> Response:
 
 @router.get("/admin/participants/{pid}", response_class=HTMLResponse)
 @page
-def participant_page(pid: RowId, request: Request) -> Response:
+def participant_page(pid: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
-    with db.session_scope() as s:
-        p = s.get(Participant, pid)
-        if p is None:
-            return _render(
-                request, "error.html", staff, status=404, message=f"There is no participant {pid}."
-            )
-        st = s.get(Study, p.study_id)
-        info = {
-            "id": p.id,
-            "code": p.code,
-            "study_id": st.id,
-            "study_name": st.name,
-            "task": st.task,
-            "conditions": st.protocol.get("conditions", []),
-            "route": route_key(p.code),
-        }  # the proxy's key to the participant's host
+    p = s.get(Participant, pid)
+    if p is None:
+        return _render(
+            request, "error.html", staff, status=404, message=f"There is no participant {pid}."
+        )
+    st = s.get_one(Study, p.study_id)
+    info = {
+        "id": p.id,
+        "code": p.code,
+        "study_id": st.id,
+        "study_name": st.name,
+        "task": st.task,
+        "conditions": st.protocol.get("conditions", []),
+        "route": route_key(p.code),
+    }  # the proxy's key to the participant's host
     return _render(request, "participant.html", staff, p=info)
 
 
 @router.get("/admin/trials/{trial_id}/replay", response_class=HTMLResponse)
 @page
-def replay_page(trial_id: RowId, request: Request) -> Response:
+def replay_page(trial_id: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
-    with db.session_scope() as s:
-        t = s.get(Trial, trial_id)
-        if t is None:
-            return _render(
-                request, "error.html", staff, status=404, message=f"There is no trial {trial_id}."
-            )
-        p = s.get(Participant, t.participant_id)
-        info = {
-            "id": t.id,
-            "seq": t.seq,
-            "attempt": t.attempt,
-            "phase": t.phase,
-            "status": t.status,
-            "assistance": t.assistance,
-            "participant_id": p.id,
-            "code": p.code,
-            "study_id": t.study_id,
-            "route": route_key(p.code),
-        }
+    t = s.get(Trial, trial_id)
+    if t is None:
+        return _render(
+            request, "error.html", staff, status=404, message=f"There is no trial {trial_id}."
+        )
+    p = s.get_one(Participant, t.participant_id)
+    info = {
+        "id": t.id,
+        "seq": t.seq,
+        "attempt": t.attempt,
+        "phase": t.phase,
+        "status": t.status,
+        "assistance": t.assistance,
+        "participant_id": p.id,
+        "code": p.code,
+        "study_id": t.study_id,
+        "route": route_key(p.code),
+    }
     return _render(request, "replay.html", staff, trial=info)
 
 
@@ -219,6 +216,7 @@ def replay_page(trial_id: RowId, request: Request) -> Response:
 @page
 def audit_page(
     request: Request,
+    s: SessionDep,
     study_id: str = "",
     participant_id: str = "",
     trial_id: str = "",
@@ -239,17 +237,16 @@ def audit_page(
         "action": action[:64],
         "actor": actor[:120],
     }
-    with db.session_scope() as s:
-        events = api.query_events(
-            s,
-            study_id=num(study_id),
-            participant_id=num(participant_id),
-            trial_id=num(trial_id),
-            action=action[:64] or None,
-            actor=actor[:120] or None,
-            before=num(before),
-            limit=200,
-        )
+    events = api.query_events(
+        s,
+        study_id=num(study_id),
+        participant_id=num(participant_id),
+        trial_id=num(trial_id),
+        action=action[:64] or None,
+        actor=actor[:120] or None,
+        before=num(before),
+        limit=200,
+    )
     older = None
     if len(events) == 200:
         q = "&".join(f"{k}={quote(str(v))}" for k, v in filters.items() if v)
@@ -259,11 +256,10 @@ def audit_page(
 
 @router.get("/admin/accounts", response_class=HTMLResponse)
 @page
-def accounts_page(request: Request) -> Response:
+def accounts_page(request: Request, s: SessionDep) -> Response:
     staff = _staff(request, ADMIN_ROLES)
-    with db.session_scope() as s:
-        accounts = [
-            {"id": e.id, "username": e.username, "role": e.role, "active": e.active}
-            for e in repo.experimenters(s)
-        ]
+    accounts = [
+        {"id": e.id, "username": e.username, "role": e.role, "active": e.active}
+        for e in repo.experimenters(s)
+    ]
     return _render(request, "accounts.html", staff, accounts=accounts)

@@ -32,10 +32,13 @@ from fastapi import APIRouter, Depends, Form, HTTPException, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from pydantic import BaseModel, Field
 from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
 from server.api import errors
+from server.api.deps import SessionDep
 from server.api.templates import templates
 from server.config import get_settings
 from server.security import (
@@ -195,6 +198,8 @@ def _aware(t: dt.datetime) -> dt.datetime:
 def lookup_session(token: str | None) -> Staff | None:
     if not token or len(token) > 100:
         return None
+    # its own session, not the request's: an expired row's deletion is kept even when the
+    # request is then refused (and a refusal rolls the request's session back)
     with db.session_scope() as s:
         row = s.scalar(select(AdminSession).where(AdminSession.token_hash == token_hash(token)))
         if row is None:
@@ -209,9 +214,8 @@ def lookup_session(token: str | None) -> Staff | None:
 
 
 def optional_staff(conn: HTTPConnection) -> Staff | None:
-    cached = getattr(conn.state, "staff", False)
-    if cached is not False:
-        return cached
+    if hasattr(conn.state, "staff"):  # looked up once per request
+        return conn.state.staff
     staff = lookup_session(conn.cookies.get(COOKIE))
     conn.state.staff = staff
     return staff
@@ -220,7 +224,7 @@ def optional_staff(conn: HTTPConnection) -> Staff | None:
 async def _check_csrf(request: Request, staff: Staff) -> None:
     if request.method in SAFE_METHODS:
         return
-    sent = request.headers.get(CSRF_HEADER)
+    sent: object = request.headers.get(CSRF_HEADER)
     if sent is None and request.headers.get("content-type", "").startswith(
         ("application/x-www-form-urlencoded", "multipart/form-data")
     ):
@@ -441,13 +445,24 @@ def login_form(
         _set_cookie(response, LOGIN_COOKIE, csrf, 3600)
         return response
     target = "/admin/password" if staff.must_change_password else _safe_next(next)
-    response = RedirectResponse(target, status_code=303)
-    _set_cookie(response, COOKIE, token, SESSION_HOURS * 3600)
-    response.delete_cookie(LOGIN_COOKIE, path="/")
-    return response
+    redirect = RedirectResponse(target, status_code=303)
+    _set_cookie(redirect, COOKIE, token, SESSION_HOURS * 3600)
+    redirect.delete_cookie(LOGIN_COOKIE, path="/")
+    return redirect
 
 
-@router.post("/api/admin/login")
+class LoginAnswer(BaseModel):
+    csrf_token: str = Field(description="send it as X-CSRF-Token with every unsafe request")
+    role: str
+    username: str
+    must_change_password: bool
+
+
+class Ok(BaseModel):
+    ok: bool
+
+
+@router.post("/api/admin/login", response_model=LoginAnswer)
 def login_api(request: Request, body: dict[str, str]) -> JSONResponse:
     """For scripts: `{username, password}` -> the session cookie and `{csrf_token, role}`.
     (A JSON body cannot be sent cross-site without CORS, which the app does not allow.)"""
@@ -468,36 +483,32 @@ def login_api(request: Request, body: dict[str, str]) -> JSONResponse:
     return response
 
 
-def _end_session(request: Request) -> None:
+def _logout(request: Request, staff: Staff, s: Session) -> None:
     token = request.cookies.get(COOKIE)
     if token:
-        with db.session_scope() as s:
-            s.execute(delete(AdminSession).where(AdminSession.token_hash == token_hash(token)))
-
-
-def _logout(request: Request, staff: Staff) -> None:
-    _end_session(request)
-    with db.session_scope() as s:
-        repo.log_event(s, staff.actor, "auth.logout")
+        s.execute(delete(AdminSession).where(AdminSession.token_hash == token_hash(token)))
+    repo.log_event(s, staff.actor, "auth.logout")
 
 
 @router.post("/admin/logout", include_in_schema=False)
 def logout_form(
     request: Request,
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
+    s: SessionDep,
 ) -> Response:
-    _logout(request, staff)
+    _logout(request, staff, s)
     response = RedirectResponse("/admin/login", status_code=303)
     response.delete_cookie(COOKIE, path="/")
     return response
 
 
-@router.post("/api/admin/logout")
+@router.post("/api/admin/logout", response_model=Ok)
 def logout_api(
     request: Request,
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
+    s: SessionDep,
 ) -> JSONResponse:
-    _logout(request, staff)
+    _logout(request, staff, s)
     response = JSONResponse({"ok": True})
     response.delete_cookie(COOKIE, path="/")
     return response
@@ -533,7 +544,7 @@ def password_form(
     return RedirectResponse("/admin?password=changed", status_code=303)
 
 
-@router.post("/api/admin/password")
+@router.post("/api/admin/password", response_model=Ok)
 def password_api(
     body: dict[str, str],
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
@@ -546,7 +557,13 @@ def password_api(
     return {"ok": True}
 
 
-@router.get("/api/admin/me")
+class Me(BaseModel):
+    username: str
+    role: str
+    must_change_password: bool
+
+
+@router.get("/api/admin/me", response_model=Me)
 def me(
     staff: Annotated[Staff, Depends(require(READ_ROLES, allow_unchanged_password=True))],
 ) -> dict[str, Any]:

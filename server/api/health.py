@@ -44,7 +44,7 @@ def health(request: Request) -> JSONResponse:
             store = f"cannot write: {exc}"
     live = getattr(request.app.state, "live", None)
     held = len(live.outbox.held()) if live is not None else 0
-    if held and store == "ok":
+    if held and store == "ok" and live is not None:
         live.outbox.kick()  # the store takes writes again: no need to wait for the back-off
     ok = database == "ok" and store == "ok"
     return JSONResponse(

@@ -74,10 +74,11 @@ class IdempotencyStore:
         while True:
             with self._lock:
                 self._forget_old(time.monotonic())
-                entry = self._entries.get(slot)
-                mine = entry is None
-                if mine:
-                    entry = self._entries[slot] = _Entry(fingerprint, time.monotonic() + self.ttl_s)
+                found = self._entries.get(slot)
+                mine = found is None
+                if found is None:
+                    found = self._entries[slot] = _Entry(fingerprint, time.monotonic() + self.ttl_s)
+            entry = found
             if mine:
                 break
             if entry.fingerprint != fingerprint:

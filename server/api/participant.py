@@ -10,14 +10,16 @@ import logging
 import math
 import time
 from collections.abc import Callable, Coroutine
+from contextlib import AsyncExitStack
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from server.api import errors
+from server.api.deps import SessionDep
 from server.config import ROOT
 from server.storage import db, repo
 from server.storage.models import Participant, Trial
@@ -50,10 +52,20 @@ def _store_unavailable(request: Request, route: str, exc: BaseException | None) 
     return JSONResponse({"detail": SAVING}, status_code=503, headers=headers)
 
 
+FUNCTION_STACK = "fastapi_function_astack"  # FastAPI's exit stack of scope="function" deps
+
+
 class StoreRoute(APIRoute):
     """A store that cannot read or write (`db.unavailable`), or a write of this participant
     still held (a trial's end, `live.outbox`), answers 503 with Retry-After, never 500: the
-    page says it is saving and asks again."""
+    page says it is saving and asks again.
+
+    The route's function-scoped dependencies (`SessionDep`, server/api/deps.py) finish inside
+    this guard: a handler's error rolls the session back before the guard answers, and a
+    commit that fails answers 503 too. FastAPI keeps them on the request's
+    `fastapi_function_astack` and closes it after the route handler returns; this route gives
+    them a stack of its own, closed within the `try`
+    (tests/integration/test_session_dep.py checks both)."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -69,12 +81,18 @@ class StoreRoute(APIRoute):
             ):
                 if not await asyncio.to_thread(live.outbox.wait_idle, code, 1.0):
                     return _store_unavailable(request, self.path, None)
+            outer = request.scope.get(FUNCTION_STACK)
             try:
-                return await handler(request)
+                async with AsyncExitStack() as stack:
+                    request.scope[FUNCTION_STACK] = stack
+                    response = await handler(request)
+                return response
             except Exception as exc:
                 if not db.unavailable(exc):
                     raise
                 return _store_unavailable(request, self.path, exc)
+            finally:
+                request.scope[FUNCTION_STACK] = outer
 
         return route
 
@@ -168,105 +186,128 @@ def _announce(request: Request, pid: int, out: dict[str, Any]) -> None:
 
 
 @router.get("/p/{code}", response_class=HTMLResponse, include_in_schema=False)
-def participant_page(code: str, request: Request) -> Any:
-    with db.session_scope() as session:
-        p, why = _usable(session, code)
-        if p is None:
-            return HTMLResponse(
-                CLOSED if why == "closed" else NOT_FOUND,
-                status_code=410 if why == "closed" else 404,
-            )
-        try:  # a per-participant link with a panel's parameters: kept, then a plain address
-            moved = panel.take_link_ids(
-                session, p, request.url.path, request.query_params.multi_items()
-            )
-        except recruitment.RecruitmentError as exc:
-            return HTMLResponse(
-                _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
-            )
+def participant_page(code: str, request: Request, session: SessionDep) -> Any:
+    p, why = _usable(session, code)
+    if p is None:
+        return HTMLResponse(
+            CLOSED if why == "closed" else NOT_FOUND,
+            status_code=410 if why == "closed" else 404,
+        )
+    try:  # a per-participant link with a panel's parameters: kept, then a plain address
+        moved = panel.take_link_ids(
+            session, p, request.url.path, request.query_params.multi_items()
+        )
+    except recruitment.RecruitmentError as exc:
+        return HTMLResponse(
+            _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
+        )
     if moved is not None:
         return RedirectResponse(moved, status_code=303)
     return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
 
 
-@router.get("/api/p/{code}")
-def get_state(code: str, request: Request) -> dict[str, Any]:
+class ParticipantView(BaseModel):
+    """What the participant page shows: the fields every view has, and those of the current
+    step (consent text, trial, questionnaire items, debrief, panel end URLs, ...)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    step: str = Field(description="consent | instructions | controls | trial:K | ... | withdrawn")
+    step_index: int
+    n_steps: int
+    status: str = Field(description="the participant's status")
+    task: str
+    study: str = Field(description="the study's name")
+    paused_by_experimenter: bool
+
+
+class ClientStored(BaseModel):
+    trial_id: int
+    stored: bool = Field(description="whether this report was kept")
+
+
+@router.get("/api/p/{code}", response_model=ParticipantView)
+def get_state(code: str, request: Request, session: SessionDep) -> dict[str, Any]:
     """Where the participant is, and what the page shows."""
-    with db.session_scope() as session:
-        p = _lookup(session, code)
-        repo.touch(p, _live(request).host_name)
-        return _view(request, session, p)
+    p = _lookup(session, code)
+    repo.touch(p, _live(request).host_name)
+    return _view(request, session, p)
 
 
 class StepBody(BaseModel):
     payload: dict[str, Any] = Field(default_factory=dict)
 
 
-@router.post("/api/p/{code}/steps/{step}")
-def complete_step(code: str, step: str, body: StepBody, request: Request) -> Any:
+@router.post("/api/p/{code}/steps/{step}", response_model=ParticipantView)
+def complete_step(
+    code: str, step: str, body: StepBody, request: Request, session: SessionDep
+) -> Any:
     """Complete the current step (consent, instructions, controls, questionnaire)."""
-    with db.session_scope() as session:
-        p = _lookup(session, code)
-        ctx = engine.context(session, p)
-        try:
-            engine.complete_step(session, ctx, step, body.payload)
-        except engine.StepConflict:
-            return _step_conflict(request, session, p, ctx.step)
-        except engine.BadAnswer as exc:
-            raise HTTPException(422, str(exc)) from None
-        session.flush()
-        out = _view(request, session, p)
+    p = _lookup(session, code)
+    ctx = engine.context(session, p)
+    try:
+        engine.complete_step(session, ctx, step, body.payload)
+    except engine.StepConflict:
+        return _step_conflict(request, session, p, ctx.step)
+    except engine.BadAnswer as exc:
+        raise HTTPException(422, str(exc)) from None
+    session.flush()
+    out = _view(request, session, p)
+    session.commit()  # stored before the dashboards hear of it (they read it back at once)
     _announce(request, p.id, out)
     return out
 
 
-@router.post("/api/p/{code}/system-check")
-def system_check(code: str, body: dict[str, Any], request: Request) -> Any:
+@router.post("/api/p/{code}/system-check", response_model=ParticipantView)
+def system_check(code: str, body: dict[str, Any], request: Request, session: SessionDep) -> Any:
     """The page's system check (web/static/js/system-check.js), during consent: stored with the
     participant and held to the protocol's `system_check` thresholds; below them the protocol
     either screens the participant out or lets them go on, flagged. Answers with the view."""
-    with db.session_scope() as session:
-        p = _lookup(session, code)
-        ctx = engine.context(session, p)
-        if ctx.step != "consent":
-            return _step_conflict(request, session, p, ctx.step)
-        try:
-            client_record.record_system_check(session, p, ctx.protocol.system_check, body)
-        except client_record.CheckConflict as exc:
-            raise HTTPException(409, str(exc)) from None
-        except cc.BadReport as exc:
-            raise HTTPException(422, f"system check: {exc}") from None
-        session.flush()
-        out = _view(request, session, p)
+    p = _lookup(session, code)
+    ctx = engine.context(session, p)
+    if ctx.step != "consent":
+        return _step_conflict(request, session, p, ctx.step)
+    try:
+        client_record.record_system_check(session, p, ctx.protocol.system_check, body)
+    except client_record.CheckConflict as exc:
+        raise HTTPException(409, str(exc)) from None
+    except cc.BadReport as exc:
+        raise HTTPException(422, f"system check: {exc}") from None
+    session.flush()
+    out = _view(request, session, p)
+    session.commit()  # stored before the dashboards hear of it (they read it back at once)
     _announce(request, p.id, out)
     return out
 
 
-@router.post("/api/p/{code}/trials/{trial_id}/client")
-def trial_client(code: str, trial_id: int, body: dict[str, Any]) -> dict[str, Any]:
+@router.post("/api/p/{code}/trials/{trial_id}/client", response_model=ClientStored)
+def trial_client(
+    code: str, trial_id: int, body: dict[str, Any], session: SessionDep
+) -> dict[str, Any]:
     """A trial's client conditions (web/static/js/client-conditions.js), sent by the page at
     the trial's end, or what it had measured when it left (a reload). A complete report is
     never replaced by a partial one; `stored` says whether this one was kept."""
-    with db.session_scope() as session:
-        p = _lookup(session, code)
-        trial = session.get(Trial, trial_id)
-        if trial is None or trial.participant_id != p.id:
-            raise HTTPException(404, "no such trial of this participant")
-        try:
-            stored = client_record.record_client(session, trial, body)
-        except cc.BadReport as exc:
-            raise HTTPException(422, f"client conditions: {exc}") from None
-        return {"trial_id": trial_id, "stored": stored is not None}
+    p = _lookup(session, code)
+    trial = session.get(Trial, trial_id)
+    if trial is None or trial.participant_id != p.id:
+        raise HTTPException(404, "no such trial of this participant")
+    try:
+        stored = client_record.record_client(session, trial, body)
+    except cc.BadReport as exc:
+        raise HTTPException(422, f"client conditions: {exc}") from None
+    return {"trial_id": trial_id, "stored": stored is not None}
 
 
 class TrialBody(BaseModel):
     time_scale: float = Field(1.0, ge=1.0, le=50.0, description="bots only: faster than real")
 
 
-@router.post("/api/p/{code}/trial")
-def start_trial(code: str, request: Request, body: TrialBody | None = None) -> dict[str, Any]:
+@router.post("/api/p/{code}/trial", response_model=ParticipantView)
+def start_trial(code: str, request: Request, body: TrialBody | None = None) -> Any:
     """Start (or, after an interruption, restart) the current trial."""
     live = _live(request)
+    # Two short sessions around the start, not SessionDep: live.start_trial commits the
+    # trial's row in its own and waits for a worker, with no connection of ours held.
     with db.session_scope() as session:
         p = _lookup(session, code)
         ctx = engine.context(session, p)
@@ -293,11 +334,13 @@ def start_trial(code: str, request: Request, body: TrialBody | None = None) -> d
             503, f"The trial could not start: {exc}. Please tell the researcher."
         ) from None
     with db.session_scope() as session:
-        return _view(request, session, session.get(Participant, pid))
+        return _view(request, session, session.get_one(Participant, pid))
 
 
-def parse_control(raw: str | bytes) -> dict[str, Any]:
+def parse_control(raw: str | bytes | None) -> dict[str, Any]:
     """Validate one control message; raise ValueError with a reason people can read."""
+    if raw is None:
+        raise ValueError("not JSON")
     if len(raw) > MAX_MESSAGE:
         raise ValueError(f"message over {MAX_MESSAGE} bytes")
     try:
@@ -366,6 +409,8 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
         s, notify, websocket.query_params.get("view") == "1" and live.with_view
     )
     sender = asyncio.create_task(_send_loop(websocket, s, outbox))
+    from server.stream.proxy import SERVER_PATH  # control -> pose written (psnlab bench e2e)
+
     window, count, dropped, rejected = time.monotonic(), 0, 0, 0
     try:
         while True:
@@ -397,6 +442,7 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
                 continue
             r = s.trial_host
             if r is not None and s.connection == connection:
+                SERVER_PATH.control(s.view_token, msg["seq"], now)  # bench timing; off: a no-op
                 try:  # a host never raises here; a bug in one must not close the socket
                     r.set_control(msg["seq"], msg["steer"], msg["throttle"], msg["brake"])
                 except Exception:

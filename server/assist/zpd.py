@@ -16,10 +16,14 @@ Three implementations behind one interface: LinearZPD (racing), TableZPD (parkin
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
+
+from server.sim.track import project_point
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 SCALE_QUANTILE = 99.0
@@ -124,20 +128,46 @@ def _track(name: str) -> Any:
 COARSE = 8  # centreline samples (16 m) per sample of the coarse projection
 
 
-class _Subsampled:
-    """Every COARSE-th centreline sample, with the track's exhaustive nearest-sample search."""
-
-    def __init__(self, centerline: np.ndarray, normal_left: np.ndarray) -> None:
-        self.centerline = np.ascontiguousarray(centerline)
-        self.normal_left = np.ascontiguousarray(normal_left)
-
-    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from server.sim.track import _project_rows
-
-        p = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
-        idx, d = np.empty(len(p), dtype=np.int64), np.empty(len(p))
-        _project_rows(p, self.centerline, self.normal_left, np.zeros(len(p), np.int64), -1, idx, d)
-        return idx, d
+@njit(cache=True)
+def _feature_rows(
+    st: np.ndarray,
+    cl: np.ndarray,
+    nl: np.ndarray,
+    coarse_cl: np.ndarray,
+    coarse_nl: np.ndarray,
+    w_left: np.ndarray,
+    w_right: np.ndarray,
+    heading: np.ndarray,
+    ds: float,
+    centres: np.ndarray,
+    spacing: float,
+    length: float,
+    v_scale: float,
+    out: np.ndarray,
+) -> None:
+    """LinearZPD's feature rows f(s) of states st (N, 7) into out (N, 6 + 5 K), one state at a
+    time: the live tick asks for one state at 60 Hz, where numpy's per-call cost was ~0.3 ms
+    and a fifth of a PSN tick (docs/performance.md)."""
+    for i in range(st.shape[0]):
+        x, y = st[i, 0], st[i, 1]
+        # track frame, coarse to fine: the nearest of every COARSE-th centreline sample, then
+        # a window search around it (a tenth of an exhaustive search)
+        ci, _ = project_point(x, y, coarse_cl, coarse_nl, 0, -1)
+        idx, d = project_point(x, y, cl, nl, ci * COARSE, COARSE)
+        half = w_left[idx] if d >= 0 else w_right[idx]
+        u = d / max(half, 1e-6)
+        psi = (st[i, 2] - heading[idx] + math.pi) % (2 * math.pi) - math.pi
+        v = math.hypot(st[i, 3], st[i, 4]) / v_scale
+        s = idx * ds
+        out[i, 0], out[i, 1], out[i, 2] = 1.0, u, u * u
+        out[i, 3], out[i, 4], out[i, 5] = psi, v, v * v
+        uu = u * u
+        for k in range(centres.shape[0]):
+            dk = (s - centres[k] + length / 2) % length - length / 2
+            g = math.exp(-0.5 * (dk / spacing) ** 2)
+            b = 6 + 5 * k
+            out[i, b], out[i, b + 1], out[i, b + 2] = g, g * u, g * uu
+            out[i, b + 3], out[i, b + 4] = g * psi, g * v
 
 
 class LinearZPD(ZPDEstimator):
@@ -169,40 +199,36 @@ class LinearZPD(ZPDEstimator):
         super().__init__()
         self.track_name, self.spacing_m, self.ridge = track, float(spacing_m), float(ridge)
         self.track = _track(track)
-        self._coarse = _Subsampled(
-            self.track.centerline[::COARSE], self.track.normal_left[::COARSE]
-        )
+        tr = self.track
+        self._coarse_cl = np.ascontiguousarray(tr.centerline[::COARSE])
+        self._coarse_nl = np.ascontiguousarray(tr.normal_left[::COARSE])
         self.n_bumps = max(int(round(self.track.length / self.spacing_m)), 1)
         self.centres = np.arange(self.n_bumps) * (self.track.length / self.n_bumps)
         self.v_scale = 1.0
         self.w_sa: np.ndarray | None = None
         self.w_ua: np.ndarray | None = None
 
-    def track_frame(
-        self, states: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(s, u, psi, v) of states (N, 7): arc length, lateral share, relative heading, speed."""
-        st = _as_2d(states)
-        tr = self.track
-        # coarse to fine: the nearest of every COARSE-th centreline sample, then a window search
-        # around it (a beam's states cost a tenth of an exhaustive search)
-        coarse, _ = self._coarse.project(st[:, :2])
-        idx, d = tr.project(st[:, :2], hint=coarse * COARSE, window=COARSE)
-        half = np.where(d >= 0, tr.w_left[idx], tr.w_right[idx])
-        u = d / np.maximum(half, 1e-6)
-        psi = (st[:, 2] - tr.heading[idx] + np.pi) % (2 * np.pi) - np.pi
-        v = np.hypot(st[:, 3], st[:, 4])
-        return tr.progress(idx).astype(float), u, psi, v
-
     def features(self, states: np.ndarray) -> np.ndarray:
-        s, u, psi, v = self.track_frame(states)
-        v = v / self.v_scale
-        length = self.track.length
-        ds = (s[:, None] - self.centres[None, :] + length / 2) % length - length / 2
-        g = np.exp(-0.5 * (ds / self.spacing_m) ** 2)
-        local = np.stack([np.ones_like(u), u, u * u, psi, v], axis=1)  # (N, 5)
-        glob = np.stack([np.ones_like(u), u, u * u, psi, v, v * v], axis=1)
-        return np.hstack([glob, (g[:, :, None] * local[:, None, :]).reshape(len(s), -1)])
+        st = np.ascontiguousarray(_as_2d(states))
+        tr = self.track
+        out = np.empty((len(st), 6 + self.N_LOCAL * self.n_bumps))
+        _feature_rows(
+            st,
+            tr.centerline,
+            tr.normal_left,
+            self._coarse_cl,
+            self._coarse_nl,
+            tr.w_left,
+            tr.w_right,
+            tr.heading,
+            float(tr.ds),
+            self.centres,
+            self.spacing_m,
+            float(tr.length),
+            self.v_scale,
+            out,
+        )
+        return out
 
     def _solve(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         f = self.features(x)

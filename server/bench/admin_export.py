@@ -31,9 +31,9 @@ def _mem_mb(pid: int) -> dict[str, float]:
 
 def main(samples: int = 1_200_000, json_out: bool = False) -> dict:
     from analysis.synth import SynthSpec, samples_per_trial_for, write_study
-    from server.bench.harness import LiveServer
     from server.security import hash_password
     from server.storage import db, repo
+    from server.testing.harness import LiveServer
 
     with tempfile.TemporaryDirectory(prefix="psnlab-bench-export-") as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite"

@@ -1,7 +1,7 @@
 """`psnlab bench cluster`: several app hosts behind nginx with one PostgreSQL, on this machine,
 and one host killed with SIGKILL midway.
 
-A real PostgreSQL (server/storage/tempserver.py), HOSTS app hosts (`psnlab serve`, each on its
+A real PostgreSQL (server/testing/tempserver.py), HOSTS app hosts (`psnlab serve`, each on its
 own loopback port with its own PSNLAB_HOST_NAME, leases of LEASE_S), Debian's nginx with the
 shipped configuration (deploy/nginx/, server/bench/nginx.py) in front, and PARTICIPANTS bot
 participants (server/learners/bot.py, the page's HTTP and WebSocket path) driving through the
@@ -36,8 +36,8 @@ import httpx
 import sqlalchemy as sa
 
 from server.bench import nginx
-from server.bench.harness import LiveServer, bot_study
 from server.bench.report import emit
+from server.testing.harness import LiveServer, bot_study
 
 HOSTS = 3
 PARTICIPANTS = 6
@@ -157,7 +157,7 @@ async def _bots(base: str, codes: list[str]) -> list[Any]:
 def main(
     json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICIPANTS
 ) -> dict[str, Any]:
-    from server.storage.tempserver import TempPostgres
+    from server.testing.tempserver import TempPostgres
 
     if hosts < 2:
         raise ValueError("a cluster needs at least 2 hosts (one is killed)")

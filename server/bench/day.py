@@ -33,8 +33,8 @@ from typing import Any
 import sqlalchemy as sa
 
 from server.bench import procs
-from server.bench.harness import LiveServer, bot_study
 from server.bench.report import emit
+from server.testing.harness import LiveServer, bot_study
 
 PARTICIPANTS = 24
 AT_ONCE = 4
@@ -128,7 +128,7 @@ async def _bots(base: str, codes: list[str]) -> list[Any]:
 
 
 def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, Any]:
-    from server.storage.tempserver import TempPostgres
+    from server.testing.tempserver import TempPostgres
 
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp, TempPostgres() as pg:

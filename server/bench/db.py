@@ -13,7 +13,7 @@ from server.bench.report import emit
 from server.storage import db
 from server.storage.models import Participant, Sample, Study, Trial
 from server.storage.samples import SampleWriter, write_rows
-from server.storage.tempserver import TempPostgres
+from server.testing.tempserver import TempPostgres
 
 N_FAST = 200_000  # rows per fast-path measurement
 N_NAIVE = 10_000  # rows for the naive ORM path (it is slow)

@@ -23,8 +23,8 @@ import sqlalchemy as sa
 import websockets
 
 from server.bench import procs
-from server.bench.harness import LiveServer
 from server.bench.report import emit
+from server.testing.harness import LiveServer
 
 PROTOCOL = """name: load benchmark
 task: racing

@@ -14,7 +14,7 @@ from string import Template
 
 import httpx
 
-from server.storage.tempserver import free_port
+from server.testing.tempserver import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TEMPLATE = ROOT / "deploy" / "nginx" / "psnlab.conf.template"

@@ -20,8 +20,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from server.bench.harness import LiveServer
 from server.config import ROOT, get_settings
+from server.testing.harness import LiveServer
 
 DEFAULT_TIME_SCALE = 4.0
 

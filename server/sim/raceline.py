@@ -12,14 +12,26 @@ Velocity profile on a line with curvature kappa_i and spacing ds_i, grip a_max =
 with a_acc(v) = (min(F_trac, P / v) - drag(v)) / m and a_brk = brake_share min(F_brake / m,
 a_max) (a margin: braking loads the front and lightens the rear axle): the
 friction circle shared between cornering and accelerating or braking. The loop is closed by
-running the passes over the lap twice."""
+running the passes over the lap twice.
+
+`expert_lines(task)`: the five lines the shipped racing experts follow (server/sim/data/, made
+by scripts/gen_racing_experts.py)."""
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from server.sim.track import Track
 from server.sim.vehicle import G, VehicleParams
+
+if TYPE_CHECKING:
+    from server.sim.racing import RacingTask
+
+LINE_MARGIN = 1.6  # racing lines keep this far inside the track edges [m]
+SHIFT_SAMPLES = 8  # 16 m at the 2 m centreline spacing
+EXPERT_NAMES = ("min_curvature", "centre_line", "late_apex", "early_apex", "mid_line")
 
 
 def min_curvature_offsets(track: Track, margin: float) -> np.ndarray:
@@ -108,3 +120,17 @@ def lap_time(xy: np.ndarray, v: np.ndarray) -> float:
     """Time [s] to drive the closed line at speeds v (trapezoidal in 1/v)."""
     _, ds = line_curvature(xy)
     return float(np.sum(ds * 0.5 * (1.0 / v + 1.0 / np.roll(v, -1))))
+
+
+def expert_lines(task: RacingTask) -> list[tuple[str, np.ndarray, float]]:
+    """(name, lateral offsets (N,), grip share) of the five expert lines."""
+    tr = task.track
+    mc = min_curvature_offsets(tr, LINE_MARGIN)
+    lo, hi = -tr.w_right + LINE_MARGIN, tr.w_left - LINE_MARGIN
+    return [
+        ("min_curvature", mc, 0.9),
+        ("centre_line", np.zeros(tr.n), 0.9),
+        ("late_apex", np.clip(np.roll(mc, SHIFT_SAMPLES), lo, hi), 0.88),
+        ("early_apex", np.clip(np.roll(mc, -SHIFT_SAMPLES), lo, hi), 0.88),
+        ("mid_line", 0.5 * mc, 0.9),
+    ]

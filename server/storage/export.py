@@ -28,14 +28,14 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Connection, Engine, text
 
-from server.storage.models import SAMPLE_COLUMNS
-from server.study.client_conditions import (
+from server.storage.client_columns import (
     CLIENT_CODEBOOK,
     CLIENT_TYPES,
     SYSTEM_CHECK_TYPES,
     client_columns,
     system_check_columns,
 )
+from server.storage.models import SAMPLE_COLUMNS
 
 TABLES = (
     "participants",

@@ -11,19 +11,36 @@ The token -> port lookup is the caller's (the trial runner registry): `port_of(t
 the port of that participant's viser server, or None for an unknown or finished view. It is
 asked again on every connection, so a view reconnecting after its runner restarted reaches
 the new server.
+
+Server-path timing (for `psnlab bench e2e`; off unless `PSNLAB_SERVER_PATH_TIMING=1` when the
+router is made): the control WebSocket (server/api/participant.py) stamps each control as it
+arrives (`SERVER_PATH.control`), and the bridge, after writing a frame to the participant's
+socket, looks in it for the pose tag (`/psn_tag`: seq, tick, t) and stamps every waiting control
+of that seq or lower as reflected by it. The samples (seq, received, written, monotonic ns) are
+read at `GET {prefix}/{token}/-/server-path`, a route that exists only while timing is on. One
+process holds both ends (`psnlab serve` runs one app process), so an in-process ring is all it
+takes; while no control waits, a frame costs one dict lookup, and a tick frame is decoded
+(~6 us: zstd and msgpack of ~200 bytes) only while one does.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gzip
 import inspect
+import os
+import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import Any
 
 import httpx
+import msgspec
 import websockets
+import zstandard
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import PlainTextResponse, RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
@@ -48,6 +65,92 @@ _DROP_REQUEST_HEADERS = {
     "content-length",
 }
 _MAX_WS_MESSAGE = 50 * 1024 * 1024  # viser's own limit
+
+SERVER_PATH_ENV = "PSNLAB_SERVER_PATH_TIMING"
+TAG_NODE = "/psn_tag"  # = server/stream/scene.py TAG_NODE (that module brings viser and numpy)
+_TAG_BYTES = TAG_NODE.encode()
+_MAX_TICK_FRAME = 16 * 1024  # a tick's batch is ~200 bytes; larger frames carry the scene
+
+
+def frame_messages(data: bytes) -> list[dict[str, Any]]:
+    """The messages of one frame that viser 1.1.1's server sends: [8 bytes: msgpack size]
+    [8 bytes: compressed size][zstd-compressed msgpack {messages, timestampSec,
+    binaryBufferLengths}][binary buffers]. Arrays left in the binary part stay placeholders
+    ({"__binary_index": i, ...}): nothing here needs them."""
+    size = int.from_bytes(data[:8], "little")
+    compressed = int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + compressed], size)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def pose_tag(data: bytes) -> tuple[float, float, float] | None:
+    """The newest pose tag (seq, tick, t) in a tick's frame, or None (no tag, or not a tick's
+    frame: a scene's replay or a frame with binary buffers, which ticks never send)."""
+    if len(data) > _MAX_TICK_FRAME or len(data) < 16:
+        return None
+    compressed = int.from_bytes(data[8:16], "little")
+    if 16 + compressed != len(data):
+        return None
+    inner = zstandard.ZstdDecompressor().decompress(data[16:], int.from_bytes(data[:8], "little"))
+    if _TAG_BYTES not in inner:
+        return None
+    tag = None
+    for m in msgspec.msgpack.decode(inner)["messages"]:
+        if m.get("name") == TAG_NODE and m.get("type") == "SetPositionMessage":
+            tag = m["position"]
+    return None if tag is None else (float(tag[0]), float(tag[1]), float(tag[2]))
+
+
+class ServerPath:
+    """Control received by the app -> the first pose frame that reflects it (its tag's seq is
+    that control's or later) written to the participant's view socket, per view token. Every
+    call comes from the app's event loop: no lock. Off (`enabled` False) by default."""
+
+    PENDING = 600  # controls waiting for a pose, per view (10 s at 60 Hz)
+    SAMPLES = 20_000  # per view
+
+    def __init__(self) -> None:
+        self.enabled = False
+        self._pending: dict[str, deque[tuple[int, int]]] = {}
+        self._samples: dict[str, deque[tuple[int, int, int]]] = {}
+
+    def control(self, token: str, seq: int, received: float) -> None:
+        """A control of `seq` arrived at `received` (time.monotonic())."""
+        if not self.enabled:
+            return
+        q = self._pending.get(token)
+        if q is None:
+            q = self._pending[token] = deque(maxlen=self.PENDING)
+        elif q and seq <= q[-1][0]:
+            q.clear()  # a new page (its seq starts again at 0)
+        q.append((seq, int(received * 1e9)))
+
+    def frame(self, token: str, data: bytes) -> None:
+        """A frame was written to the socket of `token`'s view just now."""
+        written = time.monotonic_ns()
+        q = self._pending.get(token)
+        if not q:
+            return
+        try:
+            tag = pose_tag(data)
+        except Exception:  # a frame we cannot read: never let timing break the stream
+            return
+        if tag is None:
+            return
+        seq = tag[0]
+        out = self._samples.get(token)
+        if out is None:
+            out = self._samples[token] = deque(maxlen=self.SAMPLES)
+        while q and q[0][0] <= seq:
+            s, received = q.popleft()
+            out.append((s, received, written))
+
+    def samples(self, token: str) -> list[tuple[int, int, int]]:
+        """(seq, received, written) in monotonic ns, oldest first."""
+        return list(self._samples.get(token, ()))
+
+
+SERVER_PATH = ServerPath()
 
 
 def inject(index_html: str) -> str:
@@ -85,6 +188,8 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
     `{prefix}/{token}` to the viser server on 127.0.0.1:`port_of(token)`."""
     router = APIRouter()
     cache = _PageCache()
+    if os.environ.get(SERVER_PATH_ENV, "").lower() in ("1", "true", "yes"):
+        SERVER_PATH.enabled = True
 
     async def lookup(token: str) -> int | None:
         port = port_of(token)
@@ -94,6 +199,12 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
 
     def not_found() -> PlainTextResponse:
         return PlainTextResponse("No such view.", status_code=404)
+
+    if SERVER_PATH.enabled:  # before the page's routes, which would take this path
+
+        @router.get(prefix + "/{token}/-/server-path", include_in_schema=False)
+        async def server_path(token: str) -> dict[str, Any]:
+            return {"samples": SERVER_PATH.samples(token)}
 
     @router.get(prefix + "/{token}", include_in_schema=False)
     async def view_root(token: str, request: Request) -> Response:
@@ -153,7 +264,8 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
             await websocket.close(code=1011)
             return
         await websocket.accept(subprotocol=upstream.subprotocol)
-        await _bridge(websocket, upstream)
+        on_frame = functools.partial(SERVER_PATH.frame, token) if SERVER_PATH.enabled else None
+        await _bridge(websocket, upstream, on_frame)
 
     router.add_api_websocket_route(prefix + "/{token}", view_ws)
     router.add_api_websocket_route(prefix + "/{token}/", view_ws)
@@ -161,9 +273,12 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
 
 
 async def _bridge(
-    downstream: WebSocket, upstream: websockets.asyncio.client.ClientConnection
+    downstream: WebSocket,
+    upstream: websockets.asyncio.client.ClientConnection,
+    on_frame: Callable[[bytes], None] | None = None,
 ) -> None:
-    """Copy messages both ways until either side closes; then close the other with its code."""
+    """Copy messages both ways until either side closes; then close the other with its code.
+    `on_frame(data)` is called after each binary frame is written downstream."""
     close_code, close_reason = 1000, ""
 
     async def to_upstream() -> None:
@@ -180,6 +295,8 @@ async def _bridge(
             async for data in upstream:
                 if isinstance(data, bytes):
                     await downstream.send_bytes(data)
+                    if on_frame is not None:
+                        on_frame(data)
                 else:
                     await downstream.send_text(data)
         except websockets.exceptions.ConnectionClosed:

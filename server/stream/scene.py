@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import viser
+from viser import _messages as viser_messages
 
 from server.sim.geometry import WorldGeometry
 from server.sim.vehicle import STEER, YAW, X, Y
@@ -113,8 +115,8 @@ def fog_far(geometry: WorldGeometry) -> float:
     return max(600.0, 1.2 * _span(geometry))
 
 
-def _yaw_wxyz(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
+def _yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    return (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
 
 
 def _sky_image(height: int = 128) -> np.ndarray:
@@ -128,6 +130,29 @@ def _closed(points: np.ndarray, closed: bool) -> np.ndarray:
     """A polyline with its first point repeated at the end when it is a loop."""
     p = np.asarray(points, dtype=np.float64)[:, :2]
     return np.vstack((p, p[:1])) if closed and not meshes.is_closed(p) else p
+
+
+def assign_pose(node: Any, attr: str, value: Sequence[float] | np.ndarray) -> None:
+    """`node.position = value` (attr "position") or `node.wxyz = value` (attr "wxyz") as viser
+    1.1.1's setter does it: the node's stored vector updated and the same message queued through
+    the scene's owner-stamping path, nothing sent when the value is unchanged within
+    `np.allclose`'s tolerances. Without the setter's per-assignment casts, array building and
+    `np.allclose`, which were a fifth of a PSN racing tick's CPU at seven assignments a tick
+    (docs/performance.md). Relies on viser's internals (`_impl`), which the exact pin of viser
+    makes stable; tests/unit/test_scene_pose.py checks it against the public setter."""
+    impl = node._impl
+    current = getattr(impl, attr)
+    vals = tuple(map(float, value))
+    if len(vals) != len(current):
+        raise ValueError(f"{attr} takes {len(current)} values, got {len(vals)}")
+    if all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(vals, current.tolist(), strict=True)):
+        return
+    current[:] = vals
+    if attr == "position":
+        message: Any = viser_messages.SetPositionMessage(impl.name, vals)  # type: ignore[arg-type]
+    else:
+        message = viser_messages.SetOrientationMessage(impl.name, vals)  # type: ignore[arg-type]
+    impl.api._queue_scene_message(message)
 
 
 class ParticipantScene:
@@ -416,21 +441,18 @@ class ParticipantScene:
         world_position, world_wxyz = ChaseCamera.world_transform(x, y, cam_yaw)
         t = time.time()  # wall clock: the browser's receipt time is on the same (epoch) clock
         with self.server.atomic():
-            self.world.position = world_position
-            self.world.wxyz = world_wxyz
-            self.car.wxyz = _yaw_wxyz(wrap(yaw - cam_yaw))
+            assign_pose(self.world, "position", world_position)
+            assign_pose(self.world, "wxyz", world_wxyz)
+            assign_pose(self.car, "wxyz", _yaw_wxyz(wrap(yaw - cam_yaw)))
             if abs(steer - self._last_steer) > 0.01:
                 self._last_steer = steer
                 wxyz = _yaw_wxyz(steer)
                 for wheel in self.front_wheels:
-                    wheel.wxyz = wxyz
+                    assign_pose(wheel, "wxyz", wxyz)
             self._update_goal(goal)
-            self.pose_tag.position = (x, y, yaw)
-            self.tag.position = (
-                float(-1 if seq is None else seq),
-                float(-1 if tick is None else tick),
-                t,
-            )
+            assign_pose(self.pose_tag, "position", (x, y, yaw))
+            tag = (float(-1 if seq is None else seq), float(-1 if tick is None else tick), t)
+            assign_pose(self.tag, "position", tag)
 
     def _update_goal(self, goal: tuple[float, float] | np.ndarray | None) -> None:
         if goal is None or not self.show_goal:

@@ -178,6 +178,49 @@ def lock_memory() -> bool:
     return _memory_locked
 
 
+# SCHED_FIFO priority of the tick thread: above every normal (CFS) thread, below the kernel's
+# own real-time threads (priority 50, e.g. interrupt threads) so that they still run first.
+TICK_RT_PRIORITY = 10
+
+
+def realtime_tick_thread() -> bool:
+    """Run the calling thread (the tick's) under SCHED_FIFO, where the OS lets it.
+
+    A tick sleeps until its slot; on a busy machine the normal scheduler then leaves the woken
+    thread waiting for a CPU behind other processes' time slices: on `psnlab bench assist`
+    at load ~7 on 2 cores, 97 ticks of 2,400 were late that way (runnable 20-170 ms before the
+    tick ran; tick work under 1 ms) and their backlog made 365 more late
+    (server/study/tick_causes.py tells which). A real-time thread runs as soon as it wakes.
+    It cannot starve the machine: a tick works a few ms in 16.7, the kernel caps real-time
+    threads at 95 % of each second, and SCHED_RESET_ON_FORK keeps it from any child process
+    (the NMPC solver stays a normal process at nice 5). Needs root or RLIMIT_RTPRIO;
+    PSNLAB_TICK_REALTIME=0 turns it off. False (said once) where it is not possible."""
+    global _rt_refused
+    if os.environ.get("PSNLAB_TICK_REALTIME", "1") == "0" or not hasattr(os, "SCHED_FIFO"):
+        return False
+    try:
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(0, policy, os.sched_param(TICK_RT_PRIORITY))
+        return True
+    except OSError as exc:
+        if not _rt_refused:
+            _rt_refused = True
+            log.info("tick thread not real-time (%s): ticks may wait for a CPU", exc)
+        return False
+
+
+def normal_thread() -> None:
+    """Back to the normal scheduler (the calling thread), after `realtime_tick_thread`."""
+    if hasattr(os, "SCHED_OTHER"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
+_rt_refused = False
+
+
 def warm_up(sim: Any, policy: Any, seed: int | None, options: dict[str, Any] | None) -> Any:
     """Reset the trial after one untimed, unrecorded tick, and return the reset's StepInfo.
 
@@ -296,6 +339,7 @@ class TrialRunner:
         dt = 1.0 / cfg.tick_hz
         info = self._info
         end_reason, status = "error", "interrupted"
+        realtime_tick_thread()  # this thread only; see there
         try:
             self._hold_and_count_down(info, period)
             next_t = time.monotonic()
@@ -349,6 +393,7 @@ class TrialRunner:
         except Exception:
             log.exception("trial %s failed", cfg.trial_id)
         finally:
+            normal_thread()  # the end of the trial (metrics, the callback) is not a tick
             gc.unfreeze()  # see warm_up: the trial's objects may be collected again
             close = getattr(self.policy, "close", None)
             if close:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, sync_playwright
 
-from server.bench.harness import CHROMIUM_ARGS, LiveServer, launch_chromium
+from server.testing.harness import CHROMIUM_ARGS, LiveServer, launch_chromium
 
 __all__ = ["CHROMIUM_ARGS"]
 

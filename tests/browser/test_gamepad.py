@@ -16,9 +16,9 @@ import pandas as pd
 import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, expect
 
-from server.bench.harness import LiveServer
 from server.security import hash_password
 from server.storage import db, repo
+from server.testing.harness import LiveServer
 from tests.browser.support import wait_until
 
 PROTOCOL = "tests/data/gamepad_racing.yaml"

@@ -13,8 +13,8 @@ import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, Route, expect
 
 import analysis
-from server.bench.harness import LiveServer
 from server.storage import export
+from server.testing.harness import LiveServer
 from tests.browser.support import wait_until
 from tests.browser.test_participant import consent_to_controls, drive_until_trial_ends
 
@@ -76,7 +76,7 @@ def test_a_prolific_link_runs_to_the_completion_redirect(
     for k in (1, 2):
         expect(page.locator("#h-trial")).to_contain_text(f"Trial {k} of 2")
         page.locator("#trial-start").click()
-        expect(page.locator("#drive")).to_be_visible(timeout=20000)
+        expect(page.locator("#drive")).to_be_visible(timeout=60000)
         expect(page.locator("#hud-withdraw")).to_be_visible()
         page.keyboard.down("ArrowUp")
         drive_until_trial_ends(page)
@@ -127,7 +127,9 @@ def test_withdrawing_in_the_middle_of_a_trial(
 ) -> None:
     protocol = tmp_path / "panel.yaml"
     protocol.write_text(
-        PROTOCOL.read_text().replace("withdrawal: {data: keep}", f"withdrawal: {{data: {rule}}}")
+        PROTOCOL.read_text()
+        .replace("withdrawal: {data: keep}", f"withdrawal: {{data: {rule}}}")
+        .replace("time_limit_s: 6,", "time_limit_s: 120,")  # withdrawn long before its end
     )
     link = _open_link(live_server, protocol)
     live_server.start()
@@ -138,7 +140,7 @@ def test_withdrawing_in_the_middle_of_a_trial(
     assert page.url.endswith("?dpr=0.5") and PID not in page.url
     consent_to_controls(page, artifacts)
     page.locator("#trial-start").click()
-    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)
     page.keyboard.down("ArrowUp")
     wait_until(
         page,

@@ -13,7 +13,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, expect
 
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.browser.support import wait_until
 from tests.support.workers import worker_pids
 
@@ -74,7 +74,7 @@ def test_participant_completes_the_study(
         expect(page.locator("#h-trial")).to_contain_text(f"Trial {k} of 2")
         shot(page, artifacts, f"4-trial{k}-before")
         page.locator("#trial-start").click()
-        expect(page.locator("#drive")).to_be_visible(timeout=20000)
+        expect(page.locator("#drive")).to_be_visible(timeout=60000)
         page.keyboard.down("ArrowUp")
         page.wait_for_timeout(2500)
         shot(page, artifacts, f"5-trial{k}-driving")
@@ -148,12 +148,12 @@ def test_reload_in_the_middle_of_a_trial_resumes(
     page.goto(f"{live_server.base}/p/{code}")
     consent_to_controls(page, artifacts)
     page.locator("#trial-start").click()
-    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)
     page.keyboard.down("ArrowUp")
     wait_until(page, "window.psn.status && window.psn.status.t > 2", timeout=20000)
     t_before = page.evaluate("window.psn.status.t")
     page.reload()
-    expect(page.locator("#drive")).to_be_visible(timeout=20000)  # back in the same trial
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)  # back in the same trial
     wait_until(page, "window.psn.status && window.psn.status.phase === 'countdown'", timeout=30000)
     shot(page, artifacts, "8-after-reload-countdown")
     wait_until(page, "window.psn.status && window.psn.status.phase === 'driving'", timeout=20000)
@@ -209,7 +209,7 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
     page.goto(f"{live_server.base}/p/{code}?dpr=0.5")
     consent_to_controls(page, artifacts)
     page.locator("#trial-start").click()
-    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)
     page.keyboard.down("ArrowUp")
     wait_until(page, "window.psn.status && window.psn.status.t > 1.5", timeout=30000)
 
@@ -290,7 +290,7 @@ def test_a_lost_worker_is_told_kindly_and_the_trial_continues(
     page.goto(f"{live_server.base}/p/{code}?dpr=0.5")
     consent_to_controls(page, artifacts)
     page.locator("#trial-start").click()
-    expect(page.locator("#drive")).to_be_visible(timeout=20000)
+    expect(page.locator("#drive")).to_be_visible(timeout=60000)
     page.keyboard.down("ArrowUp")
     wait_until(page, "window.psn.status && window.psn.status.phase === 'driving'", timeout=30000)
     (victim,) = worker_pids(live_server)

@@ -20,11 +20,11 @@ from playwright.sync_api import Browser, BrowserContext, Page
 
 from server.control.pure_pursuit import pure_pursuit_steer
 from server.sim import Simulation, make_task
-from server.stream.probe import LiveApp
 from server.stream.proxy import INJECT_JS, make_view_router
 from server.stream.replay import Replay
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
+from server.testing.probe import LiveApp
 
 pytestmark = pytest.mark.browser
 

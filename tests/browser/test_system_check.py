@@ -11,7 +11,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from playwright.sync_api import Browser, Page, expect
 
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.browser.support import wait_until
 
 HOSTILE = """name: Hostile texts

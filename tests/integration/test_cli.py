@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -71,17 +72,22 @@ def test_unreachable_database_is_one_line() -> None:
 
 
 def test_a_benchmark_without_its_test_only_package_says_what_to_install() -> None:
-    # as after `make run` alone: Playwright is a test extra
+    # as after `make run` alone: Playwright is a test extra. The non-rendering client still
+    # measures; the browser's part is skipped with one line saying what to install.
     code = (
         "import sys; sys.modules['playwright'] = None; from server.cli import app; "
-        "app(['bench', 'e2e'])"
+        "app(['bench', 'e2e', '--headless-presses', '5', '--json'])"
     )
     res = subprocess.run(
-        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
     )
-    assert res.returncode == 2
-    assert res.stderr.strip().count("\n") == 0 and "make venv-test" in res.stderr
+    assert res.returncode == 0, res.stderr[-2000:]
+    hint = [line for line in (res.stdout + res.stderr).splitlines() if "make venv-test" in line]
+    assert len(hint) == 1
     assert "Traceback" not in res.stderr
+    figures = json.loads(res.stdout.strip().splitlines()[-1])
+    assert figures["headless_client_ms_p50"] > 0 and figures["server_path_n"] >= 1
+    assert figures["input_to_pose_ms_p50"] is None  # no browser ran
 
 
 def test_admin_create_and_duplicate(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.support.scripted import Scripted
 
 PROTOCOL = "tests/data/short_racing.yaml"

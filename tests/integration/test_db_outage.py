@@ -19,8 +19,8 @@ from typing import Any
 import httpx
 import sqlalchemy as sa
 
-from server.bench.harness import LiveServer
-from server.storage.tempserver import TempPostgres
+from server.testing.harness import LiveServer
+from server.testing.tempserver import TempPostgres
 from tests.support.scripted import Scripted
 
 

@@ -24,11 +24,11 @@ from server.config import Settings, get_settings
 from server.storage import db, repo
 from server.storage.models import Event, Participant, PsnDecision, Sample, Trial
 from server.storage.outbox import Outbox
-from server.storage.tempserver import TempPostgres
 from server.study import engine
 from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import load_protocol
+from server.testing.tempserver import TempPostgres
 
 PROTOCOL = "tests/data/outage_racing.yaml"
 

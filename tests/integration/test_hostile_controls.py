@@ -13,7 +13,7 @@ import sqlalchemy as sa
 import websockets
 
 from server.api.participant import MAX_RATE, parse_control
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.support.scripted import Scripted
 
 BAD = [

@@ -11,7 +11,7 @@ from pathlib import Path
 import sqlalchemy as sa
 import websockets
 
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.support.scripted import Scripted
 
 PROTOCOL = "tests/data/short_grace.yaml"  # 6 s trials, reconnect grace 4 s

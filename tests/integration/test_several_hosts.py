@@ -16,7 +16,6 @@ import pytest
 import sqlalchemy as sa
 import websockets
 
-from server.bench.harness import LiveServer
 from server.bench.nginx import Nginx
 from server.security import hash_password
 from server.storage import db, repo
@@ -24,6 +23,7 @@ from server.storage.models import AppHost, Participant, Study, Trial, utcnow
 from server.study import engine, hosts
 from server.study.hosts import route_key
 from server.study.protocol import load_protocol
+from server.testing.harness import LiveServer
 from tests.support.scripted import Scripted
 from tests.support.waiting import wait_until
 

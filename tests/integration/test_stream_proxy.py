@@ -16,10 +16,10 @@ from fastapi import FastAPI
 from websockets.asyncio.client import connect as ws_connect
 
 from server.sim import make_task
-from server.stream.probe import LiveApp, ProbeClient
 from server.stream.proxy import make_view_router
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
+from server.testing.probe import LiveApp, ProbeClient
 
 
 @pytest.fixture

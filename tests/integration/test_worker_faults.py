@@ -22,9 +22,9 @@ from typing import Any
 import httpx
 import sqlalchemy as sa
 
-from server.bench.harness import LiveServer
 from server.security import hash_password
 from server.storage import db, repo
+from server.testing.harness import LiveServer
 from tests.support.page_client import PageClient
 from tests.support.scripted import Scripted
 from tests.support.waiting import wait_until

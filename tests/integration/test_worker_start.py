@@ -12,7 +12,7 @@ from pathlib import Path
 import sqlalchemy as sa
 
 from server.bench import procs
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 from tests.support.scripted import Scripted
 from tests.support.waiting import wait_until
 from tests.support.workers import worker_pids

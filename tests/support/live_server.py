@@ -1,5 +1,5 @@
-"""Kept for imports: the server harness lives in server/bench/harness.py."""
+"""Kept for imports: the server harness lives in server/testing/harness.py."""
 
-from server.bench.harness import LiveServer, psnlab
+from server.testing.harness import LiveServer, psnlab
 
 __all__ = ["LiveServer", "psnlab"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from server.bench import procs
-from server.bench.harness import LiveServer
+from server.testing.harness import LiveServer
 
 
 def worker_pids(server: LiveServer) -> list[int]:

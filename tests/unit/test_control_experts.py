@@ -49,7 +49,7 @@ def test_racing_expert_laps_without_collisions(line: int) -> None:
     assert info.outcome["lap_time"] < 1.2 * recorded
 
 
-# one start of each kind here; `python -m server.control.evaluate parking` runs all 16
+# one start of each kind here; `python scripts/evaluate_experts.py parking` runs all 16
 @pytest.mark.parametrize("kind,k", [("in_distribution", 3), ("out_of_distribution", 5)])
 def test_parking_expert_parks_without_collision(kind: str, k: int) -> None:
     task = ParkingTask()

@@ -1,6 +1,6 @@
 // Client conditions of each trial, measured in the participant's page and sent at the trial's
 // end (server: POST /api/p/{code}/trials/{id}/client, schema ClientReport in
-// server/study/client_conditions.py; meanings in its CLIENT_CODEBOOK).
+// server/study/client_conditions.py; meanings in server/storage/client_columns.py CLIENT_CODEBOOK).
 //
 //   PsnConditions.begin(trialId, frameWindow)  // a trial is shown (again, after a reload)
 //   .sent(seq, t, c) .pose(seq, receivedAt, source) .phase(phase) .dropped(n) .unsent(n)

@@ -1,7 +1,7 @@
 """`psnlab bench stream`: what one tick of the 3D view costs on the tick thread.
 
 Builds the racing world in a real viser server, connects 0, 1 and 4 headless viser clients
-(server/stream/probe.py; each has reported a camera, so every tick also drives its chase
+(server/testing/probe.py; each has reported a camera, so every tick also drives its chase
 camera), and times `ParticipantScene.update` over 600 ticks of a car lapping the centreline.
 """
 
@@ -13,9 +13,9 @@ import numpy as np
 
 from server.bench.report import emit
 from server.sim import make_task
-from server.stream.probe import ProbeClient
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
+from server.testing.probe import ProbeClient
 
 TICKS = 600
 

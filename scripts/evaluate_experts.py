@@ -1,4 +1,4 @@
-"""Evaluate the experts alone (`python -m server.control.evaluate racing|parking`):
+"""Evaluate the experts alone (`python scripts/evaluate_experts.py racing|parking`):
 racing — one lap per expert trajectory: lap time, the recorded lap and the velocity profile's
 ideal, collisions; parking — every in- and out-of-distribution start (8 each): success,
 parking time, collisions (NMPC solved inline, so the run is deterministic)."""
@@ -15,8 +15,7 @@ from server.assist.params import AssistParams
 
 def racing() -> list[dict[str, Any]]:
     from server.control.racing_expert import RacingExpert
-    from server.sim.experts_gen import expert_lines
-    from server.sim.raceline import lap_time, speed_profile
+    from server.sim.raceline import expert_lines, lap_time, speed_profile
     from server.sim.racing import RacingTask
     from server.sim.simulation import Simulation
 
@@ -77,7 +76,7 @@ if __name__ == "__main__":
 
     which = sys.argv[1] if len(sys.argv) > 1 else ""
     if which not in ("racing", "parking"):
-        raise SystemExit("usage: python -m server.control.evaluate racing|parking")
+        raise SystemExit("usage: python scripts/evaluate_experts.py racing|parking")
     result = racing() if which == "racing" else parking()
     print(table(result))
     if which == "parking":

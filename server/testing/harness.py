@@ -13,7 +13,7 @@ from pathlib import Path
 
 import httpx
 
-from server.storage.tempserver import free_port
+from server.testing.tempserver import free_port
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: protocols, migrations
 
@@ -80,17 +80,18 @@ class LiveServer:
             stdout=open(self.log_path, "ab"),
             stderr=subprocess.STDOUT,
         )
-        deadline = time.monotonic() + 60
+        # generous: on a loaded 2-core machine the app's imports alone have taken over a minute
+        deadline = time.monotonic() + 180
         while time.monotonic() < deadline:
             try:
-                if httpx.get(self.base + "/health", timeout=1).status_code == 200:
+                if httpx.get(self.base + "/health", timeout=5).status_code == 200:
                     return self
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None:
                 raise RuntimeError("server exited: " + self.log_path.read_text()[-3000:])
             time.sleep(0.2)
-        raise RuntimeError("server did not become healthy")
+        raise RuntimeError("server did not become healthy: " + self.log_path.read_text()[-3000:])
 
     def kill(self) -> None:
         """kill -9: no shutdown handlers run."""
