@@ -51,11 +51,8 @@ format: venv-test  ## ruff format (line length 100; the excluded files are in py
 	$(BIN)/ruff format .
 
 # mypy with the pydantic plugin on pyproject's [tool.mypy] files: server/sim, control, stream,
-# assist, learners, testing, api, analysis, and the clean modules of server/, server/storage
-# and server/bench. Not yet
-# covered (errors with mypy 2.4.1 on 2026-12-14): server/study 38,
-# server/commands.py 19, server/bench 18, server/storage/repo.py and samples.py 12; add each
-# to that list once it is clean.
+# assist, learners, testing, api, bench, storage, study, analysis, server/commands.py, and the
+# clean modules of server/.
 typecheck: venv-test
 	$(BIN)/mypy
 

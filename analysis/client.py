@@ -86,17 +86,6 @@ def unflag(trials: pd.DataFrame) -> pd.DataFrame:
     return trials
 
 
-def with_criteria(data: Any, source: ExcludeTrialsIf | dict[str, Any] | None) -> Any:
-    """`data` (a StudyData) with these criteria in place of the protocol's."""
-    import dataclasses
-
-    from analysis.dataset import included_mask
-
-    trials = flag(unflag(data.trials), criteria(source))
-    trials["included"] = included_mask(trials)
-    return dataclasses.replace(data, trials=trials)
-
-
 def parse_option(text: str) -> dict[str, float]:
     """`psnlab report --exclude-trials-if "fps_p5_below=20,latency_ms_above=200"`."""
     out: dict[str, float] = {}

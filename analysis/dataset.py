@@ -46,6 +46,7 @@ samples       lazy: `data.samples` reads every sample (all columns, float64: ~20
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -226,6 +227,16 @@ def included_mask(trials: pd.DataFrame) -> pd.Series:
         & ~trials["participant_excluded"]
         & (trials["attempt"] == last).fillna(False)
     ).astype(bool)
+
+
+def with_criteria(
+    data: StudyData, source: client.ExcludeTrialsIf | dict[str, Any] | None
+) -> StudyData:
+    """`data` with these exclusion criteria on the client conditions (analysis/client.py) in
+    place of the protocol's."""
+    trials = client.flag(client.unflag(data.trials), client.criteria(source))
+    trials["included"] = included_mask(trials)
+    return dataclasses.replace(data, trials=trials)
 
 
 def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:

@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from analysis import client, plots, psn
-from analysis.dataset import StudyData, load
+from analysis import plots, psn
+from analysis.dataset import StudyData, load, with_criteria
 from analysis.gains import (
     EVALUATION_LABEL,
     EVALUATIONS,
@@ -459,7 +459,7 @@ def build_report(
     `exclude_trials_if`: criteria on the trials' client conditions (analysis/client.py) in
     place of the protocol's `exclude_trials_if`."""
     if exclude_trials_if is not None:
-        data = client.with_criteria(data, exclude_trials_if)
+        data = with_criteria(data, exclude_trials_if)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TypedDict
 
 import typer
 from sqlalchemy import select
@@ -15,9 +16,19 @@ from server.storage.models import Experimenter, Participant, Study
 from server.study.protocol import ProtocolError, load_protocol
 
 DEMO_PROTOCOL = ROOT / "study_protocols" / "demo.yaml"
+
+
+class UvicornOptions(TypedDict):
+    """Keyword arguments of uvicorn.run / uvicorn.Config that `psnlab serve` sets."""
+
+    log_level: str
+    ws_max_size: int
+    proxy_headers: bool
+
+
 # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback peer
 # (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
-UVICORN_OPTIONS: dict[str, object] = {
+UVICORN_OPTIONS: UvicornOptions = {
     "log_level": "warning",
     "ws_max_size": 1 << 16,
     "proxy_headers": False,

@@ -66,6 +66,11 @@ def _render(
     )
 
 
+def _not_found(request: Request, staff: Staff | None, what: str) -> HTMLResponse:
+    """The dashboard's 404 page for a row that does not exist ("study 7")."""
+    return _render(request, "error.html", staff, status=404, message=f"There is no {what}.")
+
+
 def page(fn):
     import functools
     import inspect
@@ -150,9 +155,7 @@ def study_page(study_id: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
     st = s.get(Study, study_id)
     if st is None:
-        return _render(
-            request, "error.html", staff, status=404, message=f"There is no study {study_id}."
-        )
+        return _not_found(request, staff, f"study {study_id}")
     study = {
         **api.study_summary(s, st),
         "protocol_yaml": st.protocol_yaml,
@@ -171,9 +174,7 @@ def participant_page(pid: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
     p = s.get(Participant, pid)
     if p is None:
-        return _render(
-            request, "error.html", staff, status=404, message=f"There is no participant {pid}."
-        )
+        return _not_found(request, staff, f"participant {pid}")
     st = s.get_one(Study, p.study_id)
     info = {
         "id": p.id,
@@ -193,9 +194,7 @@ def replay_page(trial_id: RowId, request: Request, s: SessionDep) -> Response:
     staff = _staff(request)
     t = s.get(Trial, trial_id)
     if t is None:
-        return _render(
-            request, "error.html", staff, status=404, message=f"There is no trial {trial_id}."
-        )
+        return _not_found(request, staff, f"trial {trial_id}")
     p = s.get_one(Participant, t.participant_id)
     info = {
         "id": t.id,

@@ -14,6 +14,7 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -55,8 +56,9 @@ def main(samples: int = 1_200_000, json_out: bool = False) -> dict:
         t_gen = time.perf_counter() - t0
 
         server = LiveServer(url, Path(tmp) / "server.log").start()
-        rows = []
+        rows: list[dict[str, Any]] = []
         try:
+            assert server.proc is not None  # start() returned: it runs
             pid = server.proc.pid
             with httpx.Client(base_url=server.base, timeout=600) as c:
                 c.post(

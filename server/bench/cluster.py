@@ -29,6 +29,7 @@ import json
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,7 @@ class Chaos:
         self.resumed_s: float | None = None  # from the kill to its trials interrupted
         self.log: list[str] = []
 
-    def _rows(self) -> list[sa.Row]:
+    def _rows(self) -> Sequence[sa.Row]:
         with self.eng.connect() as c:
             return c.execute(
                 sa.text(

@@ -163,7 +163,9 @@ def main(json_out: bool = False, participants: int = PARTICIPANTS) -> dict[str, 
                         "from trials t join participants p on p.id = t.participant_id"
                     )
                 ).all()
-                ids = dict(c.execute(sa.text("select code, id from participants")).all())
+                ids: dict[str, int] = dict(
+                    c.execute(sa.text("select code, id from participants")).all()
+                )
             day.eng.dispose()
             log_tail = (Path(tmp) / "server.log").read_text()[-2000:]
             server.stop()

@@ -11,7 +11,7 @@ import numpy as np
 
 from server.bench.report import emit
 from server.storage import db
-from server.storage.models import Participant, Sample, Study, Trial
+from server.storage.models import Participant, Sample, SampleRow, Study, Trial
 from server.storage.samples import SampleWriter, write_rows
 from server.testing.tempserver import TempPostgres
 
@@ -97,7 +97,7 @@ def tick_jitter_ms(url: str, seconds: float = 3.0) -> dict[str, float]:
             time.sleep(next_t - now)
         late.append((time.monotonic() - next_t) * 1000)
         for t in trials:
-            writer.add((t, tick, *row[2:]))
+            writer.add(SampleRow(t, tick, *row[2:]))
         tick += 1
         next_t += period
     writer.close()
@@ -110,7 +110,8 @@ def tick_jitter_ms(url: str, seconds: float = 3.0) -> dict[str, float]:
 
 
 def main(json_out: bool = False) -> dict:
-    rows, summary = [], {}
+    rows: list[dict[str, object]] = []
+    summary: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp, TempPostgres() as pg:
         sqlite_url = f"sqlite:///{Path(tmp) / 'bench.sqlite'}"
         pg_url = pg.create_database("bench")

@@ -33,36 +33,19 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
-import msgspec
 import viser
-from viser import _messages
 from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
 from websockets.typing import Subprotocol
 
 from server.stream.proxy import frame_messages
+from server.testing.probe import camera_message
 
 HZ = 60
 STEER_RATE = 2.5  # keyboard: full lock in 0.4 s (web/static/js/control-worker.js)
 CENTER_RATE = 4.0  # keyboard: back to centre in 0.25 s
 POSE_NODE, TAG_NODE = "/psn_pose", "/psn_tag"  # server/stream/scene.py
 KEYS = ("left", "right", "up", "down")
-
-
-def camera_message() -> bytes:
-    """What viser's browser client sends once its camera is mounted (and when it moves)."""
-    msg = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0),
-        position=(0.0, 0.0, 10.0),
-        fov=1.0,
-        near=0.01,
-        far=1000.0,
-        image_height=400,
-        image_width=640,
-        look_at=(0.0, 0.0, 0.0),
-        up_direction=(0.0, 0.0, 1.0),
-    )
-    return msgspec.msgpack.encode(msg.as_serializable_dict())
 
 
 @dataclass
@@ -190,7 +173,7 @@ class HeadlessClient:
             ws_connect(f"{ws_base}/ws/p/{self.code}?view=1", close_timeout=0.5) as control,
         ):
             self._control_ws = control
-            await view.send(camera_message())
+            await view.send(camera_message(640, 400))
             tasks = [
                 asyncio.create_task(self._read_view(view)),
                 asyncio.create_task(self._read_control(control)),

@@ -21,6 +21,7 @@ from pathlib import Path
 import httpx
 import sqlalchemy as sa
 import websockets
+from websockets.typing import Subprotocol
 
 from server.bench import procs
 from server.bench.report import emit
@@ -43,7 +44,9 @@ async def _participant(base: str, code: str, seconds: float) -> None:
     async with websockets.connect(f"{ws_url}/ws/p/{code}") as ws:
         state = (await http.post(f"/api/p/{code}/trial", json={})).json()
         view = await websockets.connect(
-            f"{ws_url}{state['view_url'].rstrip('/')}", subprotocols=["viser-v1.1.1"], max_size=None
+            f"{ws_url}{state['view_url'].rstrip('/')}",
+            subprotocols=[Subprotocol("viser-v1.1.1")],
+            max_size=None,
         )
 
         async def drain(sock) -> None:  # a websockets connection

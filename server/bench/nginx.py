@@ -93,6 +93,7 @@ class Nginx:
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
+                assert self.proc.stderr is not None  # stderr=PIPE
                 raise RuntimeError("nginx exited: " + (self.proc.stderr.read() or b"").decode())
             try:
                 httpx.get(self.base + "/", timeout=1)  # any answer: it listens

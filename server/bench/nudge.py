@@ -274,7 +274,9 @@ def parking() -> dict[str, Any]:
         pol.phi_zpd = default
         sim.reset(seed=seed)
         pol.reset(sim)
-        records.append(pol.act(sim, np.zeros(3)).beam)
+        beam = pol.act(sim, np.zeros(3)).beam
+        assert beam is not None  # PSN reports the beam it drew at reset on the first tick
+        records.append(beam)
         pol.close()
         sim.close()
     return {

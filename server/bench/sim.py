@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +111,7 @@ def main(json_out: bool = False) -> dict:
     bodies = len(sim.world.obstacles)
     sim.close()
 
-    rows = [
+    rows: list[dict[str, Any]] = [
         {
             "metric": "ticks_per_s",
             "value": ticks_per_s,

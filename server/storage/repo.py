@@ -7,10 +7,21 @@ from __future__ import annotations
 import datetime as dt
 import secrets
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import Any, cast
 
 import pandas as pd
-from sqlalchemy import and_, delete, exists, func, insert, select, update
+from sqlalchemy import (
+    CursorResult,
+    Delete,
+    Update,
+    and_,
+    delete,
+    exists,
+    func,
+    insert,
+    select,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -60,6 +71,12 @@ def log_event(
     return ev
 
 
+def rows_matched(session: Session, stmt: Update | Delete) -> int:
+    """Execute an UPDATE or DELETE; how many rows it matched. (Session.execute is typed as
+    returning a Result; for these statements it is a CursorResult, which has the rowcount.)"""
+    return cast("CursorResult[Any]", session.execute(stmt)).rowcount
+
+
 def create_study(
     session: Session,
     protocol: Protocol,
@@ -106,14 +123,13 @@ def create_participants(
     them first (the unique assignment_index), they are taken again after its."""
     protocol = study_protocol(study)
     for attempt in range(ASSIGN_TRIES):
-        start = (
-            session.scalar(
-                select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
-                    Participant.study_id == study.id
-                )
+        last = session.scalar(
+            select(func.coalesce(func.max(Participant.assignment_index), -1)).where(
+                Participant.study_id == study.id
             )
-            + 1
         )
+        assert last is not None  # an aggregate has one row; coalesce makes it non-null
+        start = last + 1
         out = []
         try:
             with session.begin_nested():
@@ -403,22 +419,24 @@ def trial_status(session: Session, trial_id: int) -> str | None:
 
 def exclude_participant(session: Session, participant_id: int, reason: str) -> bool:
     """Mark them excluded; False when they were already."""
-    res = session.execute(
+    matched = rows_matched(
+        session,
         update(Participant)
         .where(Participant.id == participant_id, Participant.excluded.is_(False))
-        .values(excluded=True, exclusion_reason=reason, status="excluded")
+        .values(excluded=True, exclusion_reason=reason, status="excluded"),
     )
-    return res.rowcount == 1
+    return matched == 1
 
 
 def exclude_trial(session: Session, trial_id: int, reason: str) -> bool:
     """Mark the trial excluded; False when it was already."""
-    res = session.execute(
+    matched = rows_matched(
+        session,
         update(Trial)
         .where(Trial.id == trial_id, Trial.excluded.is_(False))
-        .values(excluded=True, exclusion_reason=reason)
+        .values(excluded=True, exclusion_reason=reason),
     )
-    return res.rowcount == 1
+    return matched == 1
 
 
 def started_practice(session: Session, participant_id: int) -> bool:
@@ -436,7 +454,8 @@ def started_practice(session: Session, participant_id: int) -> bool:
 def set_condition_before_practice(session: Session, participant_id: int, condition: str) -> bool:
     """Change the condition unless practice has started; one statement, so that a practice
     trial starting at the same moment makes it refuse (False)."""
-    res = session.execute(
+    matched = rows_matched(
+        session,
         update(Participant)
         .where(
             Participant.id == participant_id,
@@ -444,9 +463,9 @@ def set_condition_before_practice(session: Session, participant_id: int, conditi
                 and_(Trial.participant_id == participant_id, Trial.phase != "baseline")
             ),
         )
-        .values(condition=condition)
+        .values(condition=condition),
     )
-    return res.rowcount == 1
+    return matched == 1
 
 
 def delete_participant(session: Session, participant_id: int) -> dict[str, int]:

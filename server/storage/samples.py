@@ -47,6 +47,7 @@ def write_rows(engine: Engine, rows: Sequence[Row]) -> int:
     raw = engine.raw_connection()
     try:
         conn = raw.driver_connection
+        assert conn is not None  # None only once the connection is invalidated or closed
         if engine.dialect.name == "postgresql":
             try:
                 with conn.cursor() as cur:

@@ -5,10 +5,12 @@ what the study records."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 
-def permuted_blocks(conditions: list[str], n: int, seed: int, blocks_of: int = 2) -> list[str]:
+def permuted_blocks(conditions: Sequence[str], n: int, seed: int, blocks_of: int = 2) -> list[str]:
     """The first n assignments of the study's sequence."""
     if not conditions:
         raise ValueError("no conditions to assign")
@@ -20,6 +22,6 @@ def permuted_blocks(conditions: list[str], n: int, seed: int, blocks_of: int = 2
     return out[:n]
 
 
-def condition_for(conditions: list[str], index: int, seed: int, blocks_of: int = 2) -> str:
+def condition_for(conditions: Sequence[str], index: int, seed: int, blocks_of: int = 2) -> str:
     """The condition of the index-th participant of a study (0-based)."""
     return permuted_blocks(conditions, index + 1, seed, blocks_of)[index]

@@ -56,7 +56,7 @@ class Context:
 
 
 def context(session: Session, participant: Participant) -> Context:
-    study = session.get(Study, participant.study_id)
+    study = session.get_one(Study, participant.study_id)
     return Context(participant, study, repo.study_protocol(study))
 
 
@@ -282,16 +282,17 @@ def finish_trial(
     there first, so a repeated write is harmless. `ended_at`: when it ended, if it is
     recorded later (a held write)."""
     ended_at = ended_at or utcnow()
-    res = session.execute(
+    matched = repo.rows_matched(
+        session,
         update(Trial)
         .where(Trial.id == trial_id, Trial.status == "running")
-        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=ended_at)
+        .values(status=status, end_reason=end_reason, metrics=metrics, ended_at=ended_at),
     )
-    if res.rowcount != 1:
+    if matched != 1:
         return False
-    trial = session.get(Trial, trial_id)
+    trial = session.get_one(Trial, trial_id)
     session.refresh(trial)
-    p = session.get(Participant, trial.participant_id)
+    p = session.get_one(Participant, trial.participant_id)
     ctx = context(session, p)
     if status == "completed" and ctx.step == f"trial:{trial.seq}":
         p.current_step += 1

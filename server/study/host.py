@@ -352,8 +352,14 @@ def _child_main(
     except Exception as exc:
         send(Failed(f"{exc.__class__.__name__}: {exc}"))
         return
-    host.on_end = lambda summary: send(Ended(summary))
-    host.on_event = lambda event: send(TrialEvent(event))
+
+    def on_end(summary: EndSummary) -> None:
+        send(Ended(summary))
+
+    def on_event(event: RunnerEvent) -> None:
+        send(TrialEvent(event))
+
+    host.on_end, host.on_event = on_end, on_event
     send(Ready(host.port))
 
     def status_loop() -> None:  # the app's sockets and dashboards read this at 20 Hz

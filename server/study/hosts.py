@@ -19,7 +19,7 @@ from sqlalchemy import delete, or_, select, update
 from sqlalchemy.orm import Session
 
 from server import __version__
-from server.storage import db
+from server.storage import db, repo
 from server.storage.models import AppHost, Trial, utcnow
 from server.study import engine
 
@@ -96,6 +96,7 @@ def claim(session: Session, participant_id: int, name: str, lease_s: float) -> N
     )
     now = utcnow()
     for trial in session.scalars(stmt).all():
+        assert trial.host is not None  # the query's is_not(None)
         row = session.get(AppHost, trial.host)
         if row is not None and _aware(row.lease_until) >= now:
             left = (_aware(row.lease_until) - now).total_seconds()
@@ -144,12 +145,13 @@ class HostLease:
     def renew(self) -> None:
         with db.session_scope(self.url) as session:
             now = utcnow()
-            res = session.execute(
+            matched = repo.rows_matched(
+                session,
                 update(AppHost)
                 .where(AppHost.name == self.name)
-                .values(heartbeat_at=now, lease_until=self._until(now))
+                .values(heartbeat_at=now, lease_until=self._until(now)),
             )
-            if res.rowcount == 0:  # our lease expired (an outage) and another host removed it
+            if matched == 0:  # our lease expired (an outage) and another host removed it
                 log.warning(
                     "host lease lost and taken again", extra={"fields": {"host": self.name}}
                 )

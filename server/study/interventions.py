@@ -164,7 +164,7 @@ def _abort_locked(live: Live, pid: int, actor: str, reason: str, url: str | None
     with db.session_scope(url) as s:
         if not stopped:  # no live runner (e.g. a stale row): end the row here, once
             engine.finish_trial(s, tid, "interrupted", "aborted", {}, actor_name=actor)
-        t = s.get(Trial, tid)
+        t = s.get_one(Trial, tid)
         s.refresh(t)
         won = t.status == "interrupted" and t.end_reason == "aborted"
         outcome = "aborted" if won else f"the trial had already ended ({t.status}, {t.end_reason})"
@@ -229,7 +229,7 @@ def change_condition(
     """Change the condition; refused once a practice (non-baseline) trial has started."""
     with db.session_scope(url) as s:
         p = _participant(s, participant_id)
-        conditions = repo.study_protocol(s.get(Study, p.study_id)).conditions
+        conditions = repo.study_protocol(s.get_one(Study, p.study_id)).conditions
         if condition not in conditions:
             raise Invalid(f"condition must be one of {', '.join(conditions)}")
         before = p.condition

@@ -16,6 +16,7 @@ its view shows poses; no heartbeat for `heartbeat_timeout_s` holds the trial too
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import logging
 import queue
 import secrets
@@ -197,9 +198,9 @@ class Live:
                     s.reserved = False
                 host.close()
                 raise RuntimeError("the server is shutting down")
-            host.on_end = lambda summary, s=s: self._on_end(s, summary)
-            host.on_event = lambda event, s=s: self._queue_event(s, event)
-            host.on_exit = lambda s=s, host=host: self._on_exit(s, host)
+            host.on_end = functools.partial(self._on_end, s)
+            host.on_event = functools.partial(self._queue_event, s)
+            host.on_exit = functools.partial(self._on_exit, s, host)
             s.host, s.idle_since = host, time.monotonic()
             log.info(
                 "worker started",
@@ -408,8 +409,9 @@ class Live:
                 s.starting = False
 
     def _start_trial(self, s: LiveSession, participant_id: int) -> int:
-        if s.trial_host is not None:
-            return s.trial_id  # already running (double click, second tab)
+        if s.trial_host is not None:  # already running (double click, second tab)
+            assert s.trial_id is not None  # set when that trial started (under start_lock)
+            return s.trial_id
         code = self._codes.get(participant_id)
         if s.ending or (code is not None and self.outbox.held(code)):
             # Its running row would be superseded: the page asks again once it is written.
@@ -423,7 +425,7 @@ class Live:
             log.exception("the host of participant %s could not start", participant_id)
             raise TrialStartError(f"the simulation could not start ({exc})") from exc
         with db.session_scope(self.url) as session:
-            ctx = engine.context(session, session.get(Participant, participant_id))
+            ctx = engine.context(session, session.get_one(Participant, participant_id))
             spec, proto = ctx.trial_spec(), ctx.protocol
             self._codes[participant_id] = ctx.participant.code
         if spec is None:
@@ -432,7 +434,7 @@ class Live:
         # The row is committed before the runner starts: its samples always have their trial,
         # and an outage here starts nothing (the request answers 503 and is repeated).
         with db.session_scope(self.url) as session:
-            ctx = engine.context(session, session.get(Participant, participant_id))
+            ctx = engine.context(session, session.get_one(Participant, participant_id))
             hosts.claim(session, participant_id, self.host_name, self.settings.host_lease_s)
             trial_id = engine.start_trial(session, ctx, self.host_name).id
         options = plan.reset_options(spec)
@@ -449,7 +451,10 @@ class Live:
             holds=tuple(sorted(s.holds - {"experimenter"})),
         )
         try:
-            s.host.start_trial(
+            host = s.host
+            if host is None:  # its worker exited since ensure_view (_on_exit)
+                raise RuntimeError("the participant's process has stopped")
+            host.start_trial(
                 cfg, spec.assistance, params.model_dump() if params is not None else None
             )
         except Exception as exc:
@@ -462,6 +467,7 @@ class Live:
                         "trial_id": trial_id,
                         "status": "interrupted",
                         "end_reason": "error",
+                        "ticks": 0,
                         "metrics": {},
                     },
                     [],

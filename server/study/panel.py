@@ -95,14 +95,14 @@ def open_link(token: str, query: Sequence[tuple[str, str]]) -> tuple[str | None,
         study_id = st.id
         found = _clash(session, study_id, pid)
         if found is not None:
-            return session.get(Participant, found).code, "found"
+            return session.get_one(Participant, found).code, "found"
         if st.status != "open":
             return None, "closed"
     try:
         with _create_lock, db.session_scope() as session:
             if (found := _clash(session, study_id, pid)) is not None:  # came in meanwhile
-                return session.get(Participant, found).code, "found"
-            st = session.get(Study, study_id)
+                return session.get_one(Participant, found).code, "found"
+            st = session.get_one(Study, study_id)
             p = repo.create_participants(session, st, 1, actor=f"open_link:{rec.panel}")[0]
             _keep(session, p, rec, ids, pid, "open_link")
             session.flush()  # the unique (study_id, panel_pid) speaks here, not at commit
@@ -112,4 +112,4 @@ def open_link(token: str, query: Sequence[tuple[str, str]]) -> tuple[str | None,
             found = _clash(session, study_id, pid)
             if found is None:
                 raise
-            return session.get(Participant, found).code, "found"
+            return session.get_one(Participant, found).code, "found"

@@ -33,7 +33,7 @@ def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialS
     rng = np.random.default_rng(seed)
     for phase in protocol.phases:
         if phase.mix:
-            modes = [m for m, k in phase.mix.items() for _ in range(k)]
+            modes: list[str] = [m for m, k in phase.mix.items() for _ in range(k)]
             modes = [modes[i] for i in rng.permutation(len(modes))]
         else:
             mode = condition if phase.assistance == "condition" else phase.assistance

@@ -404,7 +404,7 @@ class TrialRunner:
     def _hold_and_count_down(self, info: Any, period: float) -> None:
         """Wait while any hold is set, then count down with the car frozen; a hold during the
         countdown waits again. No tick runs here. Returns at once when the trial is stopped."""
-        paused_at, reasons = time.monotonic(), set()
+        paused_at, reasons = time.monotonic(), set[str]()
         shown = 0.0
         while not self._stop_reason:
             if holds := self.holds:
@@ -541,8 +541,8 @@ class TrialRunner:
             y=float(s[Y]),
             yaw=float(s[YAW]),
             collisions=int(info.collisions),
-            raw=(float(raw[0]), float(raw[1]), float(raw[2])),
-            applied=tuple(float(v) for v in d.applied) if d else (0.0, 0.0, 0.0),
+            raw=_triple(raw),
+            applied=_triple(d.applied) if d else (0.0, 0.0, 0.0),
             alpha=float(d.alpha) if d else 0.0,
             phi_zpd=None if d is None or d.phi_zpd is None else float(d.phi_zpd),
             goal=None if d is None or d.goal is None else (float(d.goal[0]), float(d.goal[1])),
@@ -588,6 +588,11 @@ class TrialRunner:
             self.max_lateness * 1000.0,
             list(self._decisions),
         )
+
+
+def _triple(v: np.ndarray) -> tuple[float, float, float]:
+    """A (3,) array (steer, throttle, brake) as the status's plain floats."""
+    return float(v[0]), float(v[1]), float(v[2])
 
 
 def _json_safe(v: Any) -> Any:

@@ -130,9 +130,10 @@ def _delete_data(pid: int) -> dict[str, int]:
             )
             session.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
             session.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
-        counts["answers"] = session.execute(
-            delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid)
-        ).rowcount
+        counts["answers"] = repo.rows_matched(
+            session,
+            delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid),
+        )
         for ev in session.scalars(
             select(Event).where(Event.participant_id == pid, Event.trial_id.is_not(None))
         ):
@@ -140,7 +141,7 @@ def _delete_data(pid: int) -> dict[str, int]:
                 ev.payload = {k: v for k, v in ev.payload.items() if k != "metrics"}
         session.execute(update(Event).where(Event.participant_id == pid).values(trial_id=None))
         session.execute(delete(Trial).where(Trial.participant_id == pid))
-        p = session.get(Participant, pid)
+        p = session.get_one(Participant, pid)
         repo.log_event(
             session,
             engine.actor(p),

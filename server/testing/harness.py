@@ -31,15 +31,23 @@ def bot_study(url: str, protocol: Path, n: int, name: str) -> list[str]:
         return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
 
 
-def psnlab(*args: str, env: dict[str, str]) -> str:
-    res = subprocess.run(
+def run_psnlab(
+    *args: str, env: dict[str, str], timeout: float = 120
+) -> subprocess.CompletedProcess[str]:
+    """`psnlab ARGS` in a child process from the checkout, its output captured."""
+    return subprocess.run(
         [sys.executable, "-m", "server.cli", *args],
         cwd=ROOT,
         env=env,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout,
     )
+
+
+def psnlab(*args: str, env: dict[str, str]) -> str:
+    """`psnlab ARGS`'s standard output; its standard error raised if it fails."""
+    res = run_psnlab(*args, env=env)
     if res.returncode != 0:
         raise RuntimeError(res.stderr)
     return res.stdout

@@ -17,17 +17,17 @@ from websockets.asyncio.client import connect as ws_connect
 from websockets.typing import Subprotocol
 
 
-def camera_message() -> bytes:
-    """The message a browser sends when its camera moves (viser needs one before it lets the
-    server set that client's camera)."""
+def camera_message(width: int = 960, height: int = 540) -> bytes:
+    """The message a browser sends when its camera is mounted or moves (viser needs one before
+    it lets the server set that client's camera), for a canvas of width x height pixels."""
     msg = _messages.ViewerCameraMessage(
         wxyz=(1.0, 0.0, 0.0, 0.0),
         position=(0.0, 0.0, 10.0),
         fov=1.0,
         near=0.01,
         far=1000.0,
-        image_height=540,
-        image_width=960,
+        image_height=height,
+        image_width=width,
         look_at=(0.0, 0.0, 0.0),
         up_direction=(0.0, 0.0, 1.0),
     )

@@ -137,12 +137,16 @@ def test_unknown_link_gets_a_plain_404(
 
 
 def test_reload_in_the_middle_of_a_trial_resumes(
-    browser: Browser, live_server: LiveServer, artifacts: Path
+    browser: Browser, live_server: LiveServer, artifacts: Path, tmp_path: Path
 ) -> None:
     """A reload pauses the trial while nobody drives; the page comes back to the same trial,
     which resumes where it was, once the view shows it again and after a countdown with the car
     frozen: nothing completed is lost or repeated."""
-    code = live_server.create_study(PROTOCOL, 1)[0]
+    # 12 s trials: however long the reload takes on a loaded machine before the server sees
+    # the page go (the trial runs on meanwhile), seconds of driving are left after the resume
+    protocol = tmp_path / "reload.yaml"
+    protocol.write_text(Path(PROTOCOL).read_text().replace("time_limit_s: 6,", "time_limit_s: 12,"))
+    code = live_server.create_study(str(protocol), 1)[0]
     live_server.start()
     page = browser.new_page(viewport={"width": 960, "height": 600})
     page.goto(f"{live_server.base}/p/{code}")
@@ -184,7 +188,7 @@ def test_reload_in_the_middle_of_a_trial_resumes(
             .scalars()
             .all()
         )
-        assert ticks == list(range(1, 361))  # every tick once, none lost, none twice
+        assert ticks == list(range(1, 721))  # every tick once, none lost, none twice
         actions = c.execute(sa.text("select action from events order by id")).scalars().all()
         assert actions.count("trial.started") == 1 and "trial.completed" in actions
         assert actions.count("trial.countdown") == actions.count("trial.resumed") >= 2

@@ -10,19 +10,13 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
+from server.testing.harness import run_psnlab
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def psnlab(*args: str, db_url: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "DATABASE_URL": db_url}
-    return subprocess.run(
-        [sys.executable, "-m", "server.cli", *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    return run_psnlab(*args, env={**os.environ, "DATABASE_URL": db_url})
 
 
 def test_help_lists_every_command(tmp_path: Path) -> None:

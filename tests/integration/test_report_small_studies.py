@@ -17,6 +17,7 @@ import analysis
 from analysis.report import NOT_COMPUTED, build_report
 from analysis.synth import SynthSpec, make_database
 from server.config import ROOT
+from server.testing.harness import run_psnlab
 
 DEMO = ROOT / "study_protocols" / "demo.yaml"  # the study `make run` creates: one condition
 
@@ -43,15 +44,7 @@ def report(url: str, sid: int, out: Path) -> tuple[str, list[str]]:
 
 
 def psnlab(*args: str, db_url: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "DATABASE_URL": db_url}
-    return subprocess.run(
-        [sys.executable, "-m", "server.cli", *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_psnlab(*args, env={**os.environ, "DATABASE_URL": db_url}, timeout=300)
 
 
 ONE_CONDITION = (

@@ -130,6 +130,16 @@ def test_no_import_circle_in_server() -> None:
     assert _circles(_graph()) == []
 
 
+def test_no_import_circle_in_analysis() -> None:
+    root = SERVER.parent / "analysis"
+    mods = {
+        ".".join(p.relative_to(SERVER.parent).with_suffix("").parts).removesuffix(".__init__"): p
+        for p in root.rglob("*.py")
+    }
+    graph = {m: {i for i in _imports(p, mods) if i in mods and i != m} for m, p in mods.items()}
+    assert len(graph) > 5 and _circles(graph) == []
+
+
 def test_lower_packages_reach_neither_the_web_nor_the_database() -> None:
     bad = []
     for m, p in _modules().items():
