@@ -50,9 +50,7 @@ format-check: venv-test
 format: venv-test  ## ruff format (line length 100; the excluded files are in pyproject.toml)
 	$(BIN)/ruff format .
 
-# mypy with the pydantic plugin on pyproject's [tool.mypy] files: server/sim, control, stream,
-# assist, learners, testing, api, bench, storage, study, analysis, server/commands.py, and the
-# clean modules of server/.
+# mypy with the pydantic plugin on all of server/ and analysis/ (pyproject's [tool.mypy]).
 typecheck: venv-test
 	$(BIN)/mypy
 
