@@ -2,7 +2,8 @@
 on this machine, each with its control WebSocket at 60 Hz and a live viser client, under PSN
 (the costliest condition). For each N: the achieved tick rate, the share of late ticks (a tick
 starting more than 5 ms behind schedule), server CPU per participant (the server's process
-tree, over the window in which all N workers are alive and driving: start-up excluded), the
+tree, over the window from the moment every participant's status says its trial has driven
+for a second to the first trial's end: the workers' start-up, warm-up and end excluded), the
 app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
 view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
 `worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
@@ -36,7 +37,14 @@ trial: {{time_limit_s: {limit}, countdown_s: 1}}
 """
 
 
-async def _participant(base: str, code: str, seconds: float) -> None:
+DRIVEN_TICKS = 60  # a trial counts as driving (its warm-up over) from its status's tick 60
+
+
+async def _participant(
+    base: str, code: str, seconds: float, driving: list[float], ends: list[float]
+) -> None:
+    """One participant's bot; appends the moment its trial was seen driving to `driving`
+    and the moment it ended to `ends` (monotonic clock)."""
     http = httpx.AsyncClient(base_url=base, timeout=60)
     for step, payload in (("consent", {"agree": True}), ("instructions", {}), ("controls", {})):
         await http.post(f"/api/p/{code}/steps/{step}", json={"payload": payload})
@@ -59,12 +67,25 @@ async def _participant(base: str, code: str, seconds: float) -> None:
         ended = asyncio.Event()
 
         async def watch() -> None:  # our socket: wait for the trial's end
+            seen = False
             try:
                 async for raw in ws:
-                    if json.loads(raw).get("type") == "trial_end":
-                        ended.set()
+                    msg = json.loads(raw)
+                    kind = msg.get("type")
+                    if kind == "trial_end":
+                        break
+                    if (
+                        not seen
+                        and kind == "status"
+                        and msg.get("phase") == "driving"
+                        and msg.get("tick", 0) >= DRIVEN_TICKS
+                    ):
+                        seen = True
+                        driving.append(time.monotonic())
             except websockets.ConnectionClosed:
-                ended.set()
+                pass
+            ends.append(time.monotonic())
+            ended.set()
 
         readers = [asyncio.create_task(drain(view)), asyncio.create_task(watch())]
         loop = asyncio.get_running_loop()
@@ -101,10 +122,12 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     try:
         assert server.proc is not None
         root = server.proc.pid
-        # Sampled every 0.5 s while all n workers are alive (they drive): CPU over that window
-        # (a worker's time is lost from /proc once it exits, and start-up is not the steady
-        # cost), and the workers' memory.
+        # Sampled every 0.5 s while all n workers are alive: CPU (a worker's time is lost from
+        # /proc once it exits) and the workers' memory. The CPU figure is taken between the
+        # samples inside the steady window (every trial driving, none ended yet).
         steady: list[tuple[float, float, float]] = []  # (wall, CPU of the tree, of the app)
+        driving: list[float] = []
+        ends: list[float] = []
         mem: list[dict[str, float]] = []
         done = threading.Event()
 
@@ -125,15 +148,22 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
         sampler.start()
 
         async def everyone() -> None:
-            await asyncio.gather(*(_participant(server.base, c, seconds) for c in codes))
+            await asyncio.gather(
+                *(_participant(server.base, c, seconds, driving, ends) for c in codes)
+            )
 
         asyncio.run(everyone())
         done.set()
         sampler.join(5)
+        if len(driving) == n and ends:
+            lo, hi = max(driving), min(ends)
+            steady = [s for s in steady if lo <= s[0] <= hi]
+        else:  # some trial never drove: no steady window
+            steady = []
         if len(steady) >= 2:
             (w0, c0, a0), (w1, c1, a1) = steady[0], steady[-1]
             cpu, app_cpu, wall = c1 - c0, a1 - a0, w1 - w0
-        else:  # never all alive at once: no steady figure
+        else:  # never all driving at once: no steady figure
             cpu = app_cpu = float("nan")
             wall = 1.0
         time.sleep(1.0)
@@ -153,6 +183,7 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
         "late_tick_share": round(late / max(ticks, 1), 4),
         "cpu_per_participant": round(cpu / wall / n, 3),
         "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
+        "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
         "worker_rss_mb": round(max((m["rss"] for m in mem), default=0.0), 1),
         "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
         "worker_uss_mb": round(max((m["uss"] for m in mem), default=0.0), 1),

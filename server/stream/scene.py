@@ -453,6 +453,10 @@ class ParticipantScene:
             assign_pose(self.pose_tag, "position", (x, y, yaw))
             tag = (float(-1 if seq is None else seq), float(-1 if tick is None else tick), t)
             assign_pose(self.tag, "position", tag)
+        # Send the batch now. viser otherwise waits out a window of 1/60 s after each batch it
+        # sends before it looks again; at our 60 Hz that delayed a pose by 0-16.7 ms, set by
+        # the phase between the tick and viser's loop (docs/performance.md, "server path").
+        self.server.flush()
 
     def _update_goal(self, goal: tuple[float, float] | np.ndarray | None) -> None:
         if goal is None or not self.show_goal:
