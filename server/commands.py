@@ -23,14 +23,19 @@ class UvicornOptions(TypedDict):
 
     log_level: str
     ws_max_size: int
+    ws_per_message_deflate: bool
     proxy_headers: bool
 
 
 # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback peer
 # (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
+# ws_per_message_deflate=False: the view's frames are zstd-compressed by viser already and the
+# controls are a hundred bytes; deflating each again was a quarter of the app's CPU with 8
+# participants (docs/performance.md, "The app's CPU").
 UVICORN_OPTIONS: UvicornOptions = {
     "log_level": "warning",
     "ws_max_size": 1 << 16,
+    "ws_per_message_deflate": False,
     "proxy_headers": False,
 }
 

@@ -9,9 +9,46 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
-from scipy.interpolate import CubicSpline
 
 DS = 2.0  # centreline sample spacing [m]
+
+
+class PeriodicCubicSpline:
+    """The C2 periodic cubic spline through (x[i], y[i]) with y[-1] == y[0]: the interpolant
+    scipy's `CubicSpline(x, y, bc_type="periodic")` gives, in numpy alone, so that a
+    participant's worker does not load scipy (~50 MB resident) for one spline.
+
+    Second derivatives M_i solve, cyclically over i = 0..n-1 (h_i = x[i+1] - x[i]):
+    h_{i-1} M_{i-1} + 2 (h_{i-1} + h_i) M_i + h_i M_{i+1}
+        = 6 ((y_{i+1} - y_i) / h_i - (y_i - y_{i-1}) / h_{i-1})."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray) -> None:
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if y.ndim == 1:
+            y = y[:, None]
+        h = np.diff(x)
+        if len(x) < 3 or np.any(h <= 0):
+            raise ValueError("a periodic spline needs >= 3 strictly increasing knots")
+        n = len(h)
+        slope = np.diff(y, axis=0) / h[:, None]
+        prev = np.roll(np.arange(n), 1)  # i - 1, cyclically
+        a = np.zeros((n, n))
+        a[np.arange(n), np.arange(n)] = 2.0 * (h[prev] + h)
+        a[np.arange(n), prev] += h[prev]
+        a[np.arange(n), (np.arange(n) + 1) % n] += h
+        m = np.linalg.solve(a, 6.0 * (slope - slope[prev]))
+        self.x, self.y, self.h = x, y, h
+        self.m = np.vstack((m, m[:1]))  # M_n = M_0
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, float)
+        i = np.clip(np.searchsorted(self.x, u, side="right") - 1, 0, len(self.h) - 1)
+        t = (u - self.x[i])[:, None]
+        h = self.h[i][:, None]
+        m0, m1 = self.m[i], self.m[i + 1]
+        y0, y1 = self.y[i], self.y[i + 1]
+        b = (y1 - y0) / h - h * (2.0 * m0 + m1) / 6.0
+        return y0 + t * (b + t * (m0 / 2.0 + t * (m1 - m0) / (6.0 * h)))
 
 
 @njit(cache=True)
@@ -151,7 +188,7 @@ class Track:
         closed = np.vstack((pts, pts[:1]))
         chord = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
         data = np.column_stack((closed, np.r_[wr, wr[:1]], np.r_[wl, wl[:1]]))
-        spl = CubicSpline(chord, data, bc_type="periodic")
+        spl = PeriodicCubicSpline(chord, data)
         # re-parameterise by true arc length
         fine = np.linspace(0.0, chord[-1], 20 * len(pts) + 2000)
         fxy = spl(fine)[:, :2]

@@ -139,3 +139,27 @@ def test_scripted_driver_completes_a_lap_without_collisions(task: RacingTask) ->
     assert info.collisions == 0
     assert info.outcome["lap_time"] < TIME_LIMIT
     assert 70 < info.outcome["lap_time"] < 110
+
+
+def test_periodic_spline_is_scipys_periodic_cubic_spline() -> None:
+    """The track's spline (numpy alone, so that workers do not load scipy) is the interpolant
+    of scipy's CubicSpline(bc_type="periodic"), also between and at the knots, and closes C2."""
+    from scipy.interpolate import CubicSpline
+
+    from server.sim.track import PeriodicCubicSpline
+
+    rng = np.random.default_rng(3)
+    for n in (3, 7, 120):
+        x = np.r_[0.0, np.cumsum(rng.uniform(0.2, 4.0, n))]
+        y = rng.normal(size=(n + 1, 4))
+        y[-1] = y[0]
+        u = np.r_[np.linspace(0.0, x[-1], 3001), x]
+        ours, theirs = PeriodicCubicSpline(x, y), CubicSpline(x, y, bc_type="periodic")
+        assert np.abs(ours(u) - theirs(u)).max() < 1e-9
+        assert np.allclose(ours(x), y)
+        eps = 1e-6  # first and second derivatives match across the seam
+        d_end = (ours(np.array([x[-1]])) - ours(np.array([x[-1] - eps]))) / eps
+        d_start = (ours(np.array([eps])) - ours(np.array([0.0]))) / eps
+        assert np.allclose(d_end, d_start, atol=1e-4)
+    with pytest.raises(ValueError):
+        PeriodicCubicSpline(np.array([0.0, 1.0, 1.0]), np.zeros(3))
