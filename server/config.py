@@ -47,15 +47,15 @@ class Settings(BaseSettings):
         "process of its own (False: threads of the app's process).",
     )
     worker_start: Literal["forkserver", "spawn"] = Field(
-        default="spawn",
-        description="How participants' workers start: each a fresh interpreter, or forked "
-        "from a server that has loaded their libraries once (about half the memory per "
-        "worker, more late ticks in the runs so far: docs/performance.md, 'Worker memory').",
+        default="forkserver",
+        description="How participants' workers start: forked from a server that has loaded "
+        "their libraries once (their pages shared: about half the memory per worker), or "
+        "each a fresh interpreter (docs/performance.md, 'Worker memory').",
     )
     max_workers: int = Field(
         default=8,
         ge=0,
-        description="Participants' workers (about 370 MB each) alive at "
+        description="Participants' workers (about 110 MB each, 200 MB resident) alive at "
         "once; at the bound a start answers 503 with Retry-After (0: no bound).",
     )
     worker_idle_s: float = Field(

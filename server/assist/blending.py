@@ -10,7 +10,8 @@ def blend_continuous(user: np.ndarray, expert: np.ndarray, alpha: float | np.nda
     """Eq. 1 for continuous controls: the convex combination of the two controls.
 
     `alpha` may be a scalar or broadcast over a batch (shape (B, 1) for controls (B, 3))."""
-    a = np.clip(alpha, 0.0, 1.0)
+    # a Python float is clipped in Python: np.clip of a scalar costs ~8 us, every tick
+    a = min(max(alpha, 0.0), 1.0) if isinstance(alpha, float | int) else np.clip(alpha, 0.0, 1.0)
     return a * np.asarray(expert, dtype=float) + (1.0 - a) * np.asarray(user, dtype=float)
 
 

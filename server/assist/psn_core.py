@@ -65,6 +65,8 @@ class BeamRecord:
 
 def adaptive_alpha(alpha: float, phi_zpd_s: float | np.ndarray) -> float | np.ndarray:
     """Algorithm 1, line 13: alpha' = alpha * (1 - phi_zpd(s)); less help where s is learnable."""
+    if isinstance(phi_zpd_s, float | int):  # once a tick: no numpy call for one number
+        return alpha * (1.0 - min(max(phi_zpd_s, 0.0), 1.0))
     phi = np.clip(phi_zpd_s, 0.0, 1.0)
     return alpha * (1.0 - phi)
 

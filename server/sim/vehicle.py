@@ -126,6 +126,10 @@ def clamp_control(u: np.ndarray) -> np.ndarray:
     u = np.asarray(u, dtype=np.float64)
     if u.shape[-1:] != (3,):
         raise ValueError(f"control must have shape (..., 3): steer, throttle, brake; got {u.shape}")
+    if u.ndim == 1:  # one control, twice a tick: the same kernel without the reshaping
+        out1 = np.empty((1, 3))
+        _clamp_rows(u[None, :], out1)
+        return out1[0]
     flat = np.ascontiguousarray(u).reshape(-1, 3)
     out = np.empty_like(flat)
     _clamp_rows(flat, out)

@@ -15,6 +15,7 @@ import logging
 import multiprocessing as mp
 import multiprocessing.connection as mpc
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ from typing import Any, NotRequired, Protocol, TypedDict
 
 import numpy as np
 
+from server.study.control_channel import ControlReceiver, control_pair
 from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent, TrialResult, TrialRunner
 
 log = logging.getLogger(__name__)
@@ -88,14 +90,6 @@ class StartTrial:
 
 
 @dataclass(frozen=True)
-class SetControl:
-    seq: int
-    steer: float
-    throttle: float
-    brake: float
-
-
-@dataclass(frozen=True)
 class Hold:
     reason: str
     on: bool
@@ -153,7 +147,10 @@ class ParticipantHost:
         with_view: bool,
         writer: Any,
         label: str = "psnlab",
+        controls: ControlReceiver | None = None,
     ) -> None:
+        """`controls`: in a worker, the channel its controls arrive on (read by the trial's
+        thread); without one, `set_control` is called directly (threads of the app)."""
         from server.sim import Simulation, make_task
 
         self.sim = Simulation(make_task(task, **task_kwargs))
@@ -172,6 +169,7 @@ class ParticipantHost:
             self.scene.place(self.sim.state)
             self.port = self.view.port
         self.runner: TrialRunner | None = None
+        self._controls = controls
         self._running = False
         self._closed = False
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
@@ -199,6 +197,7 @@ class ParticipantHost:
             self._ended,
             self.scene,
             lambda event: self.on_event(event),
+            self.pull_controls if self._controls is not None else None,
         )
         self.runner, self._running = runner, True
         try:
@@ -242,6 +241,11 @@ class ParticipantHost:
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
         if self.runner is not None:
             self.runner.set_control(seq, steer, throttle, brake)
+
+    def pull_controls(self) -> None:
+        """The newest control waiting in the channel, to the runner (none running: dropped)."""
+        if self._controls is not None and (control := self._controls.drain()) is not None:
+            self.set_control(*control)
 
     def hold(self, reason: str, on: bool) -> None:
         if self.runner is not None:
@@ -306,10 +310,10 @@ _contexts: dict[str, Any] = {}
 
 
 def worker_context(start: str) -> Any:
-    """The multiprocessing context workers start in (`Settings.worker_start`). `spawn` (the
-    default): each worker a fresh interpreter loading everything itself; `forkserver`: a
-    server process loads `server.study.preload` once and forks each worker from it, so the
-    libraries, numba's machine code and the tasks' data are shared pages (docs/performance.md,
+    """The multiprocessing context workers start in (`Settings.worker_start`). `forkserver`
+    (the default): a server process loads `server.study.preload` once and forks each worker
+    from it, so the libraries, numba's machine code and the tasks' data are shared pages;
+    `spawn`: each worker a fresh interpreter loading everything itself (docs/performance.md,
     "Worker memory")."""
     if start not in _contexts:
         ctx = mp.get_context(start)
@@ -321,6 +325,7 @@ def worker_context(start: str) -> Any:
 
 def _child_main(
     conn: Any,
+    control_sock: socket.socket,
     task: str,
     task_kwargs: dict[str, Any],
     with_view: bool,
@@ -348,7 +353,9 @@ def _child_main(
             return False
 
     try:
-        host = ParticipantHost(task, task_kwargs, with_view, writer, label)
+        host = ParticipantHost(
+            task, task_kwargs, with_view, writer, label, ControlReceiver(control_sock)
+        )
     except Exception as exc:
         send(Failed(f"{exc.__class__.__name__}: {exc}"))
         return
@@ -365,16 +372,16 @@ def _child_main(
     def status_loop() -> None:  # the app's sockets and dashboards read this at 20 Hz
         while True:
             time.sleep(0.05)
-            if host.alive and not send(Status(host.trial_id, host.status)):
+            if not host.alive:
+                host.pull_controls()  # no trial reads them: drop what waits
+            elif not send(Status(host.trial_id, host.status)):
                 return
 
     threading.Thread(target=status_loop, daemon=True, name="status").start()
     try:
         while True:
             msg = conn.recv()
-            if isinstance(msg, SetControl):
-                host.set_control(msg.seq, msg.steer, msg.throttle, msg.brake)
-            elif isinstance(msg, Hold):
+            if isinstance(msg, Hold):
                 host.hold(msg.reason, msg.on)
             elif isinstance(msg, StartTrial):
                 try:
@@ -410,19 +417,21 @@ class RemoteHost:
         max_held: int,
         label: str = "psnlab",
         start_timeout: float = 60.0,
-        start: str = "spawn",
+        start: str = "forkserver",
         log_json: bool = True,
     ) -> None:
         # Never a fork of the app's process (its threads and sockets): a fork server's child
         # or a fresh interpreter (`worker_context`).
         ctx = worker_context(start)
         self._conn, child = ctx.Pipe()
+        self._controls, child_controls = control_pair()
         self.proc = ctx.Process(
             target=_child_main,
             name=label,
             daemon=True,
             args=(
                 child,
+                child_controls,
                 task,
                 task_kwargs,
                 with_view,
@@ -435,6 +444,7 @@ class RemoteHost:
         )
         self.proc.start()
         child.close()
+        child_controls.close()
         self._send_lock = threading.Lock()
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
         self.on_event: Callable[[RunnerEvent], None] = lambda event: None
@@ -543,7 +553,7 @@ class RemoteHost:
             raise RuntimeError(self._start_error or "the participant's process did not answer")
 
     def set_control(self, seq: int, steer: float, throttle: float, brake: float) -> None:
-        self._send(SetControl(seq, steer, throttle, brake))
+        self._controls.send(seq, steer, throttle, brake)  # never blocks (control_channel.py)
 
     def hold(self, reason: str, on: bool) -> None:
         self._send(Hold(reason, on))
@@ -587,3 +597,4 @@ class RemoteHost:
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join(5.0)
+        self._controls.close()

@@ -256,8 +256,12 @@ class TrialRunner:
         on_end: Callable[[TrialResult], None],
         scene: Scene | None = None,
         on_event: Callable[[RunnerEvent], None] | None = None,
+        pull_controls: Callable[[], None] | None = None,
     ) -> None:
         self.sim, self.policy, self.cfg, self.sink, self.scene = sim, policy, cfg, sink, scene
+        # Called on the trial's thread before each tick and while it waits: it hands the
+        # newest control waiting in a worker's channel to `set_control` (control_channel.py).
+        self._pull_controls = pull_controls or (lambda: None)
         self.on_end = on_end
         self.on_event = on_event or (lambda event: None)
         self.control = Control(received=time.monotonic())
@@ -363,6 +367,7 @@ class TrialRunner:
                     next_t = now
                 next_t += period
 
+                self._pull_controls()
                 raw, tripped = self._raw_control(now, float(info.state[VX]))
                 self.watchdog_trips += tripped
                 seq = self.control.seq
@@ -415,6 +420,7 @@ class TrialRunner:
                 if now - shown > 0.2:  # the view keeps receiving the (held) pose: it is live
                     shown = now
                     self._show(info, "paused", 0.0, holds)
+                self._pull_controls()
                 time.sleep(0.02)
                 continue
             if reasons:
@@ -436,6 +442,7 @@ class TrialRunner:
             if self._stop_reason or self.holds:
                 return False
             self._show(info, "countdown", left * self.cfg.time_scale, ())
+            self._pull_controls()
             time.sleep(min(period * 4, left))
         return True
 

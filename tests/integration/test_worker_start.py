@@ -1,5 +1,5 @@
-"""Participants' workers started both ways (`PSNLAB_WORKER_START`): fresh interpreters
-(spawn, the default) and forks of a server that has loaded their libraries once. Both run a
+"""Participants' workers started both ways (`PSNLAB_WORKER_START`): forks of a server that
+has loaded their libraries once (forkserver, the default) and fresh interpreters. Both run a
 trial to its end and are found by name; a forked worker's own memory is well below a spawned
 one's, because the libraries it runs are pages it shares."""
 
