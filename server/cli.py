@@ -211,8 +211,8 @@ def bench_e2e(
 
 @bench_app.command("load")
 def bench_load(
-    participants: Annotated[str, typer.Option(help="Comma-separated N values.")] = "1,2,4,8",
-    seconds: Annotated[float, typer.Option(help="Driving time per N.")] = 20.0,
+    participants: Annotated[str, typer.Option(help="Comma-separated N values.")] = "1,2,4,8,12",
+    seconds: Annotated[float, typer.Option(help="Driving time per N.")] = 30.0,
     json_out: JsonOpt = False,
 ) -> None:
     """N bot participants at once under PSN: tick rate, late ticks, CPU per participant."""

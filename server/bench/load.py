@@ -1,4 +1,4 @@
-"""`psnlab bench load --participants 1,2,4,8`: N participants drive at once against one server
+"""`psnlab bench load --participants 1,2,4,8,12`: N participants drive at once against one server
 on this machine, each with its control WebSocket at 60 Hz and a live viser client, under PSN
 (the costliest condition). For each N: the achieved tick rate, the share of late ticks (a tick
 starting more than 5 ms behind schedule), server CPU per participant (the server's process
@@ -116,7 +116,8 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     proto = tmp / f"load{n}.yaml"
     proto.write_text(PROTOCOL.format(limit=seconds))
     url = f"sqlite:///{tmp / f'load{n}.sqlite'}"
-    server = LiveServer(url, tmp / f"server{n}.log")
+    # the host's bound on live workers (Settings.max_workers, 8 by default) raised to n
+    server = LiveServer(url, tmp / f"server{n}.log", {"PSNLAB_MAX_WORKERS": str(max(n, 8))})
     codes = server.create_study(str(proto), n)
     server.start()
     try:
@@ -191,7 +192,7 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     }
 
 
-def main(participants: str = "1,2,4,8", seconds: float = 20.0, json_out: bool = False) -> dict:
+def main(participants: str = "1,2,4,8,12", seconds: float = 30.0, json_out: bool = False) -> dict:
     ns = [int(x) for x in participants.split(",") if x.strip()]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
