@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from server.bench.report import emit, table
+from server.study.tick_causes import ProcFile, schedstat_seconds
 
 
 def _racing_decisions(sim_seconds: float = 40.0) -> tuple[list[float], list[float]]:
@@ -49,26 +50,16 @@ def _racing_decisions(sim_seconds: float = 40.0) -> tuple[list[float], list[floa
     return pol.decision_ms, tick_ms  # type: ignore[attr-defined]  # (RacingPSN)
 
 
-class _SolverCPU:
-    """The NMPC process's CPU time so far, in seconds (its /proc/PID/schedstat, in ns, read
-    with one pread of an open descriptor: a few microseconds); 0 without /proc."""
+class _SolverCPU(ProcFile):
+    """The NMPC process's CPU time so far, in seconds (its /proc/PID/schedstat); 0 without
+    /proc."""
 
     def __init__(self, pid: int) -> None:
-        try:
-            self._fd: int | None = os.open(f"/proc/{pid}/schedstat", os.O_RDONLY)
-        except OSError:
-            self._fd = None
+        super().__init__(f"/proc/{pid}/schedstat")
 
     def __call__(self) -> float:
-        try:
-            return int(os.pread(self._fd, 128, 0).split()[0]) * 1e-9 if self._fd else 0.0
-        except (OSError, ValueError, IndexError):
-            return 0.0
-
-    def close(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+        t = schedstat_seconds(self)
+        return t[0] if t else 0.0
 
 
 def _parking_realtime(seconds: float) -> dict[str, Any]:

@@ -47,24 +47,25 @@ MAX_KEPT = 2000  # late-tick records kept (counts go on beyond this)
 _RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
 
 
-class _SchedStat:
-    """The calling thread's (time on a CPU, time runnable waiting for one) in seconds, from
-    /proc/thread-self/schedstat (one pread of a descriptor opened in that thread)."""
+class ProcFile:
+    """One /proc file read again and again: a descriptor opened once, each read a single pread
+    (a few microseconds, no allocation of a file object); without /proc or the file, every
+    read is None."""
 
-    def __init__(self) -> None:
+    def __init__(self, path: str) -> None:
         try:
-            self.fd: int | None = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self.fd: int | None = os.open(path, os.O_RDONLY)
         except OSError:
             self.fd = None
 
-    def __call__(self) -> tuple[float, float] | None:
+    def fields(self, size: int = 256) -> list[bytes] | None:
+        """The file's whitespace-separated fields now (its first `size` bytes)."""
         if self.fd is None:
             return None
         try:
-            run, wait = os.pread(self.fd, 128, 0).split()[:2]
-        except (OSError, ValueError):
+            return os.pread(self.fd, size, 0).split()
+        except OSError:
             return None
-        return int(run) * 1e-9, int(wait) * 1e-9
 
     def close(self) -> None:
         if self.fd is not None:
@@ -72,29 +73,40 @@ class _SchedStat:
             self.fd = None
 
 
-class _Steal:
+def schedstat_seconds(f: ProcFile) -> tuple[float, float] | None:
+    """(time on a CPU, time runnable waiting for one) in seconds from a schedstat file (ns)."""
+    fields = f.fields(128)
+    try:
+        return (int(fields[0]) * 1e-9, int(fields[1]) * 1e-9) if fields else None
+    except (ValueError, IndexError):
+        return None
+
+
+class _SchedStat(ProcFile):
+    """The calling thread's (time on a CPU, time runnable waiting for one) in seconds, from
+    /proc/thread-self/schedstat (opened in that thread)."""
+
+    def __init__(self) -> None:
+        super().__init__("/proc/thread-self/schedstat")
+
+    def __call__(self) -> tuple[float, float] | None:
+        return schedstat_seconds(self)
+
+
+class _Steal(ProcFile):
     """The machine's steal time so far (the hypervisor running something else on our virtual
     CPUs), in seconds: /proc/stat's first line, all CPUs summed, in 10 ms units (USER_HZ)."""
 
     def __init__(self) -> None:
         self.hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-        try:
-            self.fd: int | None = os.open("/proc/stat", os.O_RDONLY)
-        except OSError:
-            self.fd = None
+        super().__init__("/proc/stat")
 
     def __call__(self) -> float:
-        if self.fd is None:
-            return 0.0
+        fields = self.fields(256)
         try:
-            return int(os.pread(self.fd, 256, 0).split()[8]) / self.hz
-        except (OSError, ValueError, IndexError):
+            return int(fields[8]) / self.hz if fields else 0.0
+        except (ValueError, IndexError):
             return 0.0
-
-    def close(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
 
 
 class TickProbe:

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from server.study.tick_causes import TickProbe
+from server.study.tick_causes import ProcFile, TickProbe, schedstat_seconds
 
 CPU_COMPONENTS = ("backlog", "wakeup", "policy", "sim", "solver")
 OFF_CPU = ("preempted", "steal", "blocked", "page_fault")
@@ -221,3 +221,14 @@ def test_a_backlog_counts_under_the_cause_that_started_it() -> None:
         {"tick": 21, "cause": "backlog", "after": 20},
     ]
     assert _root_causes(late) == {"wakeup": 3, "gc": 2}
+
+
+def test_a_proc_file_is_read_again_and_again_and_a_missing_one_reads_none() -> None:
+    f = ProcFile("/proc/thread-self/schedstat")
+    first = schedstat_seconds(f)
+    sum(i * i for i in range(200_000))  # some CPU time on this thread
+    second = schedstat_seconds(f)
+    f.close()
+    assert first is not None and second is not None and second[0] > first[0] > 0
+    missing = ProcFile("/proc/no-such-file")
+    assert missing.fields() is None and schedstat_seconds(missing) is None
