@@ -224,9 +224,16 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
     shot(page, artifacts, "9-hidden-paused")
     paused = page.evaluate("window.psn.status")
     assert "hidden" in paused["holds"] and paused["t"] >= hidden_t  # held, not rewound
+    seen = page.evaluate("window.psn.phases.length")
     page.evaluate(VISIBILITY, "visible")
-    wait_until(page, "window.psn.status.phase === 'countdown'", timeout=10000)
-    counting = page.evaluate("window.psn.status")
+    # the page's record of each phase change, not a snapshot: a 1 s countdown can pass between
+    # two polls of a page whose thread software WebGL keeps busy
+    countdown = f"window.psn.phases.slice({seen}).find((p) => p.phase === 'countdown')"
+    try:
+        wait_until(page, f"!!({countdown})", timeout=30000)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; phases: {page.evaluate('window.psn.phases')}") from exc
+    counting = page.evaluate(countdown)
     assert counting["tick"] == paused["tick"]  # frozen: the clock did not move
     wait_until(page, "window.psn.status.phase === 'driving'", timeout=10000)
 
