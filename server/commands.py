@@ -30,8 +30,8 @@ class UvicornOptions(TypedDict):
 # proxy_headers=False: uvicorn would otherwise believe X-Forwarded-For from any loopback peer
 # (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
 # ws_per_message_deflate=False: the view's frames are zstd-compressed by viser already and the
-# controls are a hundred bytes; deflating each again was a quarter of the app's CPU with 8
-# participants (docs/performance.md, "The app's CPU").
+# controls are a hundred bytes, so deflating them again gains nothing (its measured share of
+# the app's CPU was within the noise: docs/performance.md, "Sixth session").
 UVICORN_OPTIONS: UvicornOptions = {
     "log_level": "warning",
     "ws_max_size": 1 << 16,
