@@ -129,7 +129,9 @@ def create_app(with_view: bool | None = None) -> FastAPI:
 
     from server.stream.proxy import make_view_router
 
-    app.include_router(make_view_router(lambda token: app.state.live.port_of(token)))
+    app.include_router(
+        make_view_router(lambda token: app.state.live.port_of(token), direct=settings.view_direct)
+    )
 
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> FileResponse:

@@ -213,13 +213,21 @@ def bench_e2e(
 def bench_load(
     participants: Annotated[str, typer.Option(help="Comma-separated N values.")] = "1,2,4,8,12",
     seconds: Annotated[float, typer.Option(help="Driving time per N.")] = 30.0,
+    front: Annotated[
+        str,
+        typer.Option(
+            help="nginx: through nginx, each view straight to its worker (a deployment); "
+            "nginx-relay: through nginx, the app relaying each view (compose); "
+            "app: straight to the app, which relays every view."
+        ),
+    ] = "nginx",
     json_out: JsonOpt = False,
 ) -> None:
     """N bot participants at once under PSN: tick rate, late ticks, CPU per participant."""
     with _needs_packages():
         from server.bench.load import main
 
-        main(participants=participants, seconds=seconds, json_out=json_out)
+        main(participants=participants, seconds=seconds, json_out=json_out, front=front)
 
 
 @bench_app.command("analysis")

@@ -41,6 +41,12 @@ class Settings(BaseSettings):
         default=True,
         description="Serve each participant's 3D view (viser); off for headless bot studies.",
     )
+    view_direct: bool = Field(
+        default=False,
+        description="Tell nginx on this machine (deploy/nginx) where each participant's view "
+        "server listens, so that the view's WebSocket goes straight to the worker, off the "
+        "app's event loop; off: the app relays it (nginx elsewhere, or no nginx).",
+    )
     process_per_participant: bool = Field(
         default=True,
         description="Run each participant's simulation, view and trial in a "

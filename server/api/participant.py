@@ -13,6 +13,7 @@ from collections.abc import Callable, Coroutine
 from contextlib import AsyncExitStack
 from typing import Any
 
+import msgspec
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.routing import APIRoute
@@ -123,6 +124,14 @@ CLOSED = _plain_page(
 MAX_MESSAGE = 1024  # bytes of one control message
 MAX_RATE = 240  # control messages per second per connection; the rest are dropped
 STATUS_HZ = 20
+_JSON = msgspec.json.Encoder()
+
+
+def encode_json(message: dict[str, Any]) -> str:
+    """A socket message as JSON text: msgspec's encoder (a tenth of json.dumps' time on a status,
+    which the app sends 20 times a second per participant) writes a NaN or an infinity as null,
+    where json.dumps would write `NaN`, which the page's JSON.parse rejects."""
+    return _JSON.encode(message).decode()
 
 
 def _live(request: Request | WebSocket) -> Live:
@@ -460,7 +469,7 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             period = 1.0 / (STATUS_HZ * s.time_scale)  # 20 Hz of simulated time (bots: faster)
             try:
                 msg = await asyncio.wait_for(outbox.get(), timeout=period)
-                await ws.send_json(msg)
+                await ws.send_text(encode_json(msg))
                 if msg["type"] == "taken_over":
                     await ws.close(code=4409, reason="taken over by another tab")
                     return
@@ -470,29 +479,31 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
             r = s.trial_host
             if r is not None:
                 st = r.status
-                await ws.send_json(
-                    {
-                        "type": "status",
-                        "trial_id": r.trial_id,
-                        "phase": st.phase,
-                        "holds": list(st.holds),
-                        "countdown": round(st.countdown, 2),
-                        "t": round(st.t, 3),
-                        "speed": round(st.speed, 2),
-                        "collisions": st.collisions,
-                        "x": round(st.x, 3),
-                        "y": round(st.y, 3),
-                        "yaw": round(st.yaw, 4),
-                        "seq": st.seq,
-                        "tick": st.tick,
-                        "watchdog": st.watchdog,
-                        "alpha": round(st.alpha, 3),
-                        "outcome": {
-                            k: v
-                            for k, v in st.outcome.items()
-                            if isinstance(v, int | float | bool | str | None)
-                        },
-                    }
+                await ws.send_text(
+                    encode_json(
+                        {
+                            "type": "status",
+                            "trial_id": r.trial_id,
+                            "phase": st.phase,
+                            "holds": list(st.holds),
+                            "countdown": round(st.countdown, 2),
+                            "t": round(st.t, 3),
+                            "speed": round(st.speed, 2),
+                            "collisions": st.collisions,
+                            "x": round(st.x, 3),
+                            "y": round(st.y, 3),
+                            "yaw": round(st.yaw, 4),
+                            "seq": st.seq,
+                            "tick": st.tick,
+                            "watchdog": st.watchdog,
+                            "alpha": round(st.alpha, 3),
+                            "outcome": {
+                                k: v
+                                for k, v in st.outcome.items()
+                                if isinstance(v, int | float | bool | str | None)
+                            },
+                        }
+                    )
                 )
     except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
         return

@@ -7,7 +7,14 @@ for a second to the first trial's end: the workers' start-up, warm-up and end ex
 app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
 view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
 `worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
-`max_participants_60hz`, the largest N with under 1 % late ticks."""
+`max_participants_60hz`, the largest N with under 1 % late ticks.
+
+`--front nginx` (the default where nginx is installed): the participants reach the server as
+in a deployment, through nginx with the shipped configuration on this machine and
+PSNLAB_VIEW_DIRECT=1, so that each view's socket goes from nginx to the worker's view server;
+nginx's CPU is counted in the server's (`nginx_cpu`). `--front nginx-relay`: through nginx
+with the setting off, as compose runs (the app relays each view). `--front app`: straight to
+the app, which relays every view."""
 
 from __future__ import annotations
 
@@ -25,6 +32,7 @@ import websockets
 from websockets.typing import Subprotocol
 
 from server.bench import procs
+from server.bench.nginx import Nginx, nginx_binary
 from server.bench.report import emit
 from server.testing.harness import LiveServer
 
@@ -37,6 +45,7 @@ trial: {{time_limit_s: {limit}, countdown_s: 1}}
 """
 
 
+FRONTS = ("nginx", "nginx-relay", "app")
 DRIVEN_TICKS = 60  # a trial counts as driving (its warm-up over) from its status's tick 60
 
 
@@ -112,21 +121,30 @@ async def _participant(
     await http.aclose()
 
 
-def _run_n(n: int, seconds: float, tmp: Path) -> dict:
+def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
     proto = tmp / f"load{n}.yaml"
     proto.write_text(PROTOCOL.format(limit=seconds))
     url = f"sqlite:///{tmp / f'load{n}.sqlite'}"
-    # the host's bound on live workers (Settings.max_workers, 8 by default) raised to n
-    server = LiveServer(url, tmp / f"server{n}.log", {"PSNLAB_MAX_WORKERS": str(max(n, 8))})
+    env = {
+        "PSNLAB_MAX_WORKERS": str(max(n, 8)),  # the host's bound on live workers (8) raised to n
+        "PSNLAB_VIEW_DIRECT": "1" if front == "nginx" else "0",
+    }
+    server = LiveServer(url, tmp / f"server{n}.log", env)
     codes = server.create_study(str(proto), n)
     server.start()
+    proxy = Nginx([f"127.0.0.1:{server.port}"]).start() if front != "app" else None
     try:
         assert server.proc is not None
         root = server.proc.pid
+        base = proxy.base if proxy is not None else server.base
+
+        def front_cpu() -> float:  # nginx's master and worker, when it is the front
+            return procs.cpu_seconds(proxy.proc.pid) if proxy and proxy.proc else 0.0
+
         # Sampled every 0.5 s while all n workers are alive: CPU (a worker's time is lost from
         # /proc once it exits) and the workers' memory. The CPU figure is taken between the
         # samples inside the steady window (every trial driving, none ended yet).
-        steady: list[tuple[float, float, float]] = []  # (wall, CPU of the tree, of the app)
+        steady: list[tuple[float, float, float, float]] = []  # (wall, CPU: tree, app, nginx)
         driving: list[float] = []
         ends: list[float] = []
         mem: list[dict[str, float]] = []
@@ -141,6 +159,7 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
                             time.monotonic(),
                             procs.cpu_seconds(root),
                             procs.cpu_seconds(root, tree=False),
+                            front_cpu(),
                         )
                     )
                     mem.extend(procs.memory_mb(p) for p in ws)
@@ -149,9 +168,7 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
         sampler.start()
 
         async def everyone() -> None:
-            await asyncio.gather(
-                *(_participant(server.base, c, seconds, driving, ends) for c in codes)
-            )
+            await asyncio.gather(*(_participant(base, c, seconds, driving, ends) for c in codes))
 
         asyncio.run(everyone())
         done.set()
@@ -162,10 +179,10 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
         else:  # some trial never drove: no steady window
             steady = []
         if len(steady) >= 2:
-            (w0, c0, a0), (w1, c1, a1) = steady[0], steady[-1]
-            cpu, app_cpu, wall = c1 - c0, a1 - a0, w1 - w0
+            (w0, c0, a0, f0), (w1, c1, a1, f1) = steady[0], steady[-1]
+            cpu, app_cpu, nginx_cpu, wall = c1 - c0 + f1 - f0, a1 - a0, f1 - f0, w1 - w0
         else:  # never all driving at once: no steady figure
-            cpu = app_cpu = float("nan")
+            cpu = app_cpu = nginx_cpu = float("nan")
             wall = 1.0
         time.sleep(1.0)
         eng = sa.create_engine(url)
@@ -173,6 +190,8 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
             rows = c.execute(sa.text("select metrics from trials")).scalars().all()
         eng.dispose()
     finally:
+        if proxy is not None:
+            proxy.stop()
         server.stop()
     ms = [json.loads(r) if isinstance(r, str) else r for r in rows if r]
     ticks = sum(m.get("ticks", 0) for m in ms)
@@ -184,6 +203,7 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
         "late_tick_share": round(late / max(ticks, 1), 4),
         "cpu_per_participant": round(cpu / wall / n, 3),
         "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
+        "nginx_cpu": round(nginx_cpu / wall, 3),  # counted in cpu_per_participant
         "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
         "worker_rss_mb": round(max((m["rss"] for m in mem), default=0.0), 1),
         "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
@@ -192,12 +212,25 @@ def _run_n(n: int, seconds: float, tmp: Path) -> dict:
     }
 
 
-def main(participants: str = "1,2,4,8,12", seconds: float = 30.0, json_out: bool = False) -> dict:
+def main(
+    participants: str = "1,2,4,8,12",
+    seconds: float = 30.0,
+    json_out: bool = False,
+    front: str = "nginx",
+) -> dict:
+    if front not in FRONTS:
+        raise ValueError(f"front must be one of {', '.join(FRONTS)}, not {front!r}")
+    if front != "app":
+        try:
+            nginx_binary()
+        except RuntimeError as exc:
+            print(f"{exc}; measuring with --front app instead")
+            front = "app"
     ns = [int(x) for x in participants.split(",") if x.strip()]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in ns:
-            rows.append(_run_n(n, seconds, Path(tmp)))
+            rows.append(_run_n(n, seconds, Path(tmp), front))
     ok = [
         r["participants"]
         for r in rows
@@ -208,6 +241,7 @@ def main(participants: str = "1,2,4,8,12", seconds: float = 30.0, json_out: bool
     summary = {
         "max_participants_60hz": max(ok, default=0),
         "seconds_per_run": seconds,
+        "front": front,
         "cpu_per_participant_at_8": at8["cpu_per_participant"] if at8 else None,
         "app_cpu_at_8": at8["app_cpu"] if at8 else None,
         # at the largest N: resident (shared libraries counted in every worker),

@@ -21,6 +21,14 @@ read at `GET {prefix}/{token}/-/server-path`, a route that exists only while tim
 process holds both ends (`psnlab serve` runs one app process), so an in-process ring is all it
 takes; while no control waits, a frame costs one dict lookup, and a tick frame is decoded
 (~6 us: zstd and msgpack of ~200 bytes) only while one does.
+
+The view straight from nginx (`Settings.view_direct`, `PSNLAB_VIEW_DIRECT=1`, for nginx on the
+app's machine): relaying every participant's 60 frames a second was most of the app's event
+loop (docs/performance.md). nginx asks `GET {prefix}/{token}/-/upstream` before it upgrades the
+view's socket (auth_request); the answer, 204 with `X-PSN-View-Upstream: 127.0.0.1:<port>`,
+sends the socket to the view server itself, in nginx's C. Any other answer (the setting off, an
+unknown or finished view) sends it to the app as before, which relays or refuses it. The page
+and its assets always come from the app. Server-path timing needs the relay.
 """
 
 from __future__ import annotations
@@ -67,6 +75,7 @@ _DROP_REQUEST_HEADERS = {
 _MAX_WS_MESSAGE = 50 * 1024 * 1024  # viser's own limit
 
 SERVER_PATH_ENV = "PSNLAB_SERVER_PATH_TIMING"
+UPSTREAM_HEADER = "X-PSN-View-Upstream"
 TAG_NODE = "/psn_tag"  # = server/stream/scene.py TAG_NODE (that module brings viser and numpy)
 _TAG_BYTES = TAG_NODE.encode()
 _MAX_TICK_FRAME = 16 * 1024  # a tick's batch is ~200 bytes; larger frames carry the scene
@@ -183,9 +192,13 @@ class _PageCache:
             return self.plain, self.gzipped
 
 
-def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
+def make_view_router(
+    port_of: PortLookup, prefix: str = "/view", *, direct: bool = False
+) -> APIRouter:
     """An APIRouter serving viser's page at `{prefix}/{token}/` and bridging its WebSocket at
-    `{prefix}/{token}` to the viser server on 127.0.0.1:`port_of(token)`."""
+    `{prefix}/{token}` to the viser server on 127.0.0.1:`port_of(token)`. With `direct`,
+    `{prefix}/{token}/-/upstream` tells nginx on this machine that address instead, so that
+    nginx connects the WebSocket to the view server itself (see the module docstring)."""
     router = APIRouter()
     cache = _PageCache()
     if os.environ.get(SERVER_PATH_ENV, "").lower() in ("1", "true", "yes"):
@@ -205,6 +218,16 @@ def make_view_router(port_of: PortLookup, prefix: str = "/view") -> APIRouter:
         @router.get(prefix + "/{token}/-/server-path", include_in_schema=False)
         async def server_path(token: str) -> dict[str, Any]:
             return {"samples": SERVER_PATH.samples(token)}
+
+    @router.get(prefix + "/{token}/-/upstream", include_in_schema=False)
+    async def view_upstream(token: str) -> Response:
+        # nginx's auth_request before the view's WebSocket (deploy/nginx/psnlab.conf.template):
+        # 204 and where the view server listens; 404 (not direct, unknown or finished view):
+        # nginx hands the socket to the app, which relays it or refuses it as before.
+        port = await lookup(token) if direct else None
+        if port is None:
+            return not_found()
+        return Response(status_code=204, headers={UPSTREAM_HEADER: f"{LOOPBACK}:{port}"})
 
     @router.get(prefix + "/{token}", include_in_schema=False)
     async def view_root(token: str, request: Request) -> Response:
