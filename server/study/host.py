@@ -26,6 +26,7 @@ import numpy as np
 
 from server.study.control_channel import ControlReceiver, control_pair
 from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent, TrialResult, TrialRunner
+from server.study.status_board import StatusBoard
 
 log = logging.getLogger(__name__)
 
@@ -124,12 +125,6 @@ class Started:
 
 
 @dataclass(frozen=True)
-class Status:
-    trial_id: int | None
-    status: LiveStatus
-
-
-@dataclass(frozen=True)
 class Ended:
     summary: EndSummary
 
@@ -148,9 +143,11 @@ class ParticipantHost:
         writer: Any,
         label: str = "psnlab",
         controls: ControlReceiver | None = None,
+        on_status: Callable[[LiveStatus], None] | None = None,
     ) -> None:
         """`controls`: in a worker, the channel its controls arrive on (read by the trial's
-        thread); without one, `set_control` is called directly (threads of the app)."""
+        thread); without one, `set_control` is called directly (threads of the app).
+        `on_status`: in a worker, given each new status on the trial's thread."""
         from server.sim import Simulation, make_task
 
         self.sim = Simulation(make_task(task, **task_kwargs))
@@ -170,6 +167,7 @@ class ParticipantHost:
             self.port = self.view.port
         self.runner: TrialRunner | None = None
         self._controls = controls
+        self._on_status = on_status
         self._running = False
         self._closed = False
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
@@ -189,6 +187,8 @@ class ParticipantHost:
             # simulated clock then waits for the plan.
             params = {**(params or {}), "nmpc_sync": True}
         policy = make_policy(mode, self.sim.task, params)
+        if self._controls is not None:
+            self._controls.drain()  # what waited since the last trial (newer ones follow)
         runner = TrialRunner(
             self.sim,
             policy,
@@ -198,6 +198,7 @@ class ParticipantHost:
             self.scene,
             lambda event: self.on_event(event),
             self.pull_controls if self._controls is not None else None,
+            self._on_status,
         )
         self.runner, self._running = runner, True
         try:
@@ -333,6 +334,7 @@ def _child_main(
     flush_interval: float,
     max_held: int,
     label: str,
+    status_path: str,
     log_json: bool = True,
 ) -> None:
     from server.logs import setup_logging
@@ -352,9 +354,14 @@ def _child_main(
         except (OSError, ValueError):  # the app is gone: the main loop sees it too
             return False
 
+    board = StatusBoard(status_path)
+
+    def on_status(status: LiveStatus) -> None:  # the trial's thread, each new status
+        board.write((host.trial_id, status))
+
     try:
         host = ParticipantHost(
-            task, task_kwargs, with_view, writer, label, ControlReceiver(control_sock)
+            task, task_kwargs, with_view, writer, label, ControlReceiver(control_sock), on_status
         )
     except Exception as exc:
         send(Failed(f"{exc.__class__.__name__}: {exc}"))
@@ -368,16 +375,6 @@ def _child_main(
 
     host.on_end, host.on_event = on_end, on_event
     send(Ready(host.port))
-
-    def status_loop() -> None:  # the app's sockets and dashboards read this at 20 Hz
-        while True:
-            time.sleep(0.05)
-            if not host.alive:
-                host.pull_controls()  # no trial reads them: drop what waits
-            elif not send(Status(host.trial_id, host.status)):
-                return
-
-    threading.Thread(target=status_loop, daemon=True, name="status").start()
     try:
         while True:
             msg = conn.recv()
@@ -425,6 +422,7 @@ class RemoteHost:
         ctx = worker_context(start)
         self._conn, child = ctx.Pipe()
         self._controls, child_controls = control_pair()
+        self._board = StatusBoard.create()  # its file goes once the worker has it open
         self.proc = ctx.Process(
             target=_child_main,
             name=label,
@@ -439,6 +437,7 @@ class RemoteHost:
                 flush_interval,
                 max_held,
                 label,
+                self._board.path,
                 log_json,
             ),
         )
@@ -485,12 +484,9 @@ class RemoteHost:
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 break
-            if isinstance(msg, Status):
-                if msg.trial_id == self._trial_id and self._alive:
-                    self._status = msg.status
-            elif isinstance(msg, Ended):
+            if isinstance(msg, Ended):
+                self._status = replace(self.status, phase="ended")  # its last, ended
                 self._alive = False
-                self._status = replace(self._status, phase="ended")
                 self.on_end(msg.summary)
             elif isinstance(msg, TrialEvent):
                 self.on_event(msg.event)
@@ -499,6 +495,7 @@ class RemoteHost:
                 self._started.set()
             elif isinstance(msg, Ready):
                 self.port = msg.port
+                self._board.unlink()  # both ends have it mapped
                 self._ready.set()
             elif isinstance(msg, Failed):
                 self._fail = msg.error
@@ -522,8 +519,8 @@ class RemoteHost:
         )
         if self._alive and self._trial_id is not None and not starting:
             # Its samples are in the database up to its last flush; the rest died with it.
+            self._status = replace(self.status, phase="ended")
             self._alive = False
-            self._status = replace(self._status, phase="ended")
             self.on_end(
                 {
                     "trial_id": self._trial_id,
@@ -567,10 +564,16 @@ class RemoteHost:
 
     @property
     def paused(self) -> bool:
-        return self._status.phase == "paused"
+        return self.status.phase == "paused"
 
     @property
     def status(self) -> LiveStatus:
+        """The trial's newest status from the worker's board while it runs; else the host's
+        own (idle, starting, ended)."""
+        if self._alive:
+            got = self._board.read()
+            if got is not None and got[0] == self._trial_id and self._alive:
+                return got[1]
         return self._status
 
     @property
@@ -598,3 +601,4 @@ class RemoteHost:
             self.proc.kill()
             self.proc.join(5.0)
         self._controls.close()
+        self._board.close()

@@ -257,8 +257,11 @@ class TrialRunner:
         scene: Scene | None = None,
         on_event: Callable[[RunnerEvent], None] | None = None,
         pull_controls: Callable[[], None] | None = None,
+        on_status: Callable[[LiveStatus], None] | None = None,
     ) -> None:
         self.sim, self.policy, self.cfg, self.sink, self.scene = sim, policy, cfg, sink, scene
+        # Called on the trial's thread with each new status (a worker's status board).
+        self._on_status = on_status or (lambda status: None)
         # Called on the trial's thread before each tick and while it waits: it hands the
         # newest control waiting in a worker's channel to `set_control` (control_channel.py).
         self._pull_controls = pull_controls or (lambda: None)
@@ -405,6 +408,15 @@ class TrialRunner:
                 close()
         self.status = LiveStatus(**{**self.status.__dict__, "phase": "ended"})
         self.on_end(self._result(info, status, end_reason))
+
+    @property
+    def status(self) -> LiveStatus:
+        return self._status
+
+    @status.setter
+    def status(self, value: LiveStatus) -> None:
+        self._status = value
+        self._on_status(value)
 
     def _hold_and_count_down(self, info: Any, period: float) -> None:
         """Wait while any hold is set, then count down with the car frozen; a hold during the
