@@ -143,11 +143,11 @@ class ParticipantHost:
         writer: Any,
         label: str = "psnlab",
         controls: ControlReceiver | None = None,
-        on_status: Callable[[LiveStatus], None] | None = None,
+        on_status: Callable[[int, LiveStatus], None] | None = None,
     ) -> None:
         """`controls`: in a worker, the channel its controls arrive on (read by the trial's
         thread); without one, `set_control` is called directly (threads of the app).
-        `on_status`: in a worker, given each new status on the trial's thread."""
+        `on_status(trial_id, status)`: in a worker, each new status, on the trial's thread."""
         from server.sim import Simulation, make_task
 
         self.sim = Simulation(make_task(task, **task_kwargs))
@@ -189,6 +189,13 @@ class ParticipantHost:
         policy = make_policy(mode, self.sim.task, params)
         if self._controls is not None:
             self._controls.drain()  # what waited since the last trial (newer ones follow)
+        on_status = None
+        if (publish := self._on_status) is not None:
+            trial_id = cfg.trial_id
+
+            def on_status(status: LiveStatus) -> None:
+                publish(trial_id, status)
+
         runner = TrialRunner(
             self.sim,
             policy,
@@ -198,7 +205,7 @@ class ParticipantHost:
             self.scene,
             lambda event: self.on_event(event),
             self.pull_controls if self._controls is not None else None,
-            self._on_status,
+            on_status,
         )
         self.runner, self._running = runner, True
         try:
@@ -295,7 +302,10 @@ class ParticipantHost:
 # -- a ParticipantHost in a worker process ----------------------------------------------------
 
 
-WORKER_NAME = b"psnlab-worker"  # the workers' process name (/proc/PID/comm), for tools
+WORKER_NAME = b"psnlab-worker"
+# A driving trial's status goes on the board every third tick: 20 Hz of simulated time at 60
+# Hz ticks, the rate the app's sockets send it on (server/api/participant.py: STATUS_HZ).
+STATUS_EVERY_TICKS = 3  # the workers' process name (/proc/PID/comm), for tools
 
 
 def _name_process(name: bytes) -> None:
@@ -355,9 +365,19 @@ def _child_main(
             return False
 
     board = StatusBoard(status_path)
+    written = ("", 0)  # phase and tick of the last status on the board
 
-    def on_status(status: LiveStatus) -> None:  # the trial's thread, each new status
-        board.write((host.trial_id, status))
+    def on_status(trial_id: int, status: LiveStatus) -> None:  # the trial's thread
+        # While driving, every STATUS_EVERY_TICKS-th tick (what the app sends on); the rest at
+        # once: a new phase, the countdown and pause (a few a second), the end.
+        nonlocal written
+        if (
+            status.phase == written[0] == "driving"
+            and status.tick - written[1] < STATUS_EVERY_TICKS
+        ):
+            return
+        written = (status.phase, status.tick)
+        board.write((trial_id, status))
 
     try:
         host = ParticipantHost(
@@ -570,10 +590,8 @@ class RemoteHost:
     def status(self) -> LiveStatus:
         """The trial's newest status from the worker's board while it runs; else the host's
         own (idle, starting, ended)."""
-        if self._alive:
-            got = self._board.read()
-            if got is not None and got[0] == self._trial_id and self._alive:
-                return got[1]
+        if self._alive and (got := self._board.read()) is not None and got[0] == self._trial_id:
+            return got[1]
         return self._status
 
     @property

@@ -40,7 +40,8 @@ class StatusBoard:
             self._map = mmap.mmap(fd, SIZE)
         finally:
             os.close(fd)
-        self._version = HEADER.unpack_from(self._map, 0)[0]
+        self._written = HEADER.unpack_from(self._map, 0)[0]  # the writer's version
+        self._seen: tuple[int, Any] = (0, None)  # the reader's last (version, value)
 
     @classmethod
     def create(cls) -> StatusBoard:
@@ -56,26 +57,30 @@ class StatusBoard:
         data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
         if len(data) > SIZE - HEADER.size:
             return False
-        m, v = self._map, self._version
+        m, v = self._map, self._written
         struct.pack_into("<Q", m, 0, v + 1)  # odd: a write is under way
         m[HEADER.size : HEADER.size + len(data)] = data
         struct.pack_into("<II", m, 8, len(data), zlib.crc32(data))
-        self._version = v + 2
+        self._written = v + 2
         struct.pack_into("<Q", m, 0, v + 2)
         return True
 
     def read(self) -> Any | None:
-        """The newest value written, or None (none yet, or no whole one after RETRIES tries)."""
+        """The newest value written, or None (none yet, or no whole one after RETRIES tries).
+        Unpickled once per write: the app reads a status several times (socket, dashboards)."""
         m = self._map
         for _ in range(RETRIES):
             version, length, crc = HEADER.unpack_from(m, 0)
             if version == 0:
                 return None
+            if version == self._seen[0]:
+                return self._seen[1]
             if version % 2 or length > SIZE - HEADER.size:
                 continue  # a write is under way
             data = m[HEADER.size : HEADER.size + length]
             if HEADER.unpack_from(m, 0)[0] == version and zlib.crc32(data) == crc:
-                return pickle.loads(data)
+                self._seen = (version, pickle.loads(data))
+                return self._seen[1]
         return None
 
     def unlink(self) -> None:

@@ -96,11 +96,11 @@ def test_the_view_socket_through_nginx(direct: bool, tmp_path: Path) -> None:
                     ) as view:
                         frame = await asyncio.wait_for(view.recv(), 30)  # the scene's replay
                         assert isinstance(frame, bytes) and frame_messages(frame)
-                        app_to_view = lambda: [  # noqa: E731
-                            c
-                            for c in _tcp(server.proc.pid)
-                            if c[1] == port and c[2] == "01"  # ESTABLISHED
-                        ]
+                        app = server.proc.pid
+
+                        def app_to_view() -> list[tuple[int, int, str]]:  # ESTABLISHED
+                            return [c for c in _tcp(app) if c[1] == port and c[2] == "01"]
+
                         if direct:  # nginx holds the view server's only client connection
                             assert app_to_view() == []
                             worker = procs.workers(server.proc.pid)[0]

@@ -22,6 +22,9 @@ def test_the_reader_sees_nothing_then_the_newest_status() -> None:
             assert worker.write((7, LiveStatus(tick=tick, phase="driving", x=tick * 1.5)))
         trial_id, status = app.read()
         assert trial_id == 7 and status.tick == 4 and status.x == 6.0
+        assert app.read()[1] is status  # unpickled once per write
+        worker.write((7, LiveStatus(tick=5)))
+        assert app.read()[1].tick == 5
     finally:
         app.close()
 
@@ -37,7 +40,7 @@ def test_a_write_under_way_or_a_torn_one_is_never_returned() -> None:
         assert app.read() is None
         struct.pack_into("<Q", app._map, 0, version)
         app._map[HEADER.size] ^= 0xFF  # a byte the checksum does not match
-        assert app.read() is None
+        assert StatusBoard(app.path).read() is None  # a reader that has not seen it whole
     finally:
         app.close()
 
