@@ -21,7 +21,7 @@ from numba import njit
 from server.sim import vehicle
 from server.sim.geometry import WorldGeometry
 from server.sim.vehicle import VX, VY, YAW, YAW_RATE, VehicleParams, X, Y
-from server.sim.world import World
+from server.sim.world import open_world
 
 RESTITUTION = 0.2  # share of the normal speed returned by a barrier
 WALL_FRICTION = 0.5  # Coulomb coefficient scrubbing tangential speed per unit normal impulse
@@ -105,7 +105,7 @@ class Simulation:
         self.task = task
         self.dt = float(dt)
         self.params = task.params
-        self.world = World(task.geometry())
+        self.world = open_world(task.geometry())
         self._pv = vehicle._param_cache(self.params)
         self._u = np.zeros((1, 3))
         self._s = np.zeros((1, 7))

@@ -7,10 +7,17 @@ silently keeps only 16 children). Contacts come from `getClosestPoints` between 
 the few obstacle bodies whose bounding box is near the car: `performCollisionDetection` visits
 every body, and on a long walled circuit that alone would cap the tick rate (figures:
 docs/performance.md). The ego body has mass > 0 (two static bodies produce no contact points) and
-`deterministicOverlappingPairs=1` makes contact order reproducible."""
+`deterministicOverlappingPairs=1` makes contact order reproducible.
+
+A world can be built ahead and kept (`keep`, in the participant workers' fork server): each forked
+worker then takes it (`open_world`) from pages it shares with the fork server and every other
+worker instead of building its own copy, about 50 MB for the racing circuit (a DIRECT client's
+buffers and 3,200 barrier boxes). The static bodies are only read afterwards, so their pages stay
+shared; figures: docs/performance.md ("Worker memory")."""
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -24,6 +31,7 @@ EGO_LIFT = 0.05  # the ego body floats this far above the ground [m]
 MAX_CHILDREN = 16  # createCollisionShapeArray keeps no more
 CONTACT_SLOP = 0.3  # a contact lasts until the car is this far clear (no bounce flicker) [m]
 GRID_CELL = 10.0  # broad-phase cell size [m]
+PARKED = (0.0, 0.0, 50.0)  # the ego body's place before the first query: clear of every ray
 COLLISION_HEIGHT = 4.0  # every obstacle collides as this tall: the world is planar, and a low
 # curb must push the car sideways, never report a (shallower) vertical penetration
 
@@ -77,7 +85,7 @@ class World:
         half = [geometry.car_length / 2, geometry.car_width / 2, COLLISION_HEIGHT / 2]
         ego_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         self.ego_half_height = half[2]
-        self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=[0, 0, 50], physicsClientId=c)
+        self.ego = p.createMultiBody(1500.0, ego_shape, basePosition=PARKED, physicsClientId=c)
         p.setCollisionFilterPair(self.ego, self.ground, -1, -1, 0, physicsClientId=c)
 
     # -- construction -------------------------------------------------------------------------
@@ -136,6 +144,12 @@ class World:
         self._add_boxes(boxes)
 
     # -- queries ------------------------------------------------------------------------------
+
+    def park_ego(self) -> None:
+        """The ego body where a new world has it: high above the ground, clear of every ray."""
+        p.resetBasePositionAndOrientation(
+            self.ego, PARKED, (0.0, 0.0, 0.0, 1.0), physicsClientId=self.cid
+        )
 
     def place_ego(self, x: float, y: float, yaw: float) -> None:
         p.resetBasePositionAndOrientation(
@@ -202,3 +216,49 @@ class World:
                 p.disconnect(physicsClientId=self.cid)
         except Exception:  # interpreter shutdown
             pass
+
+
+# -- worlds kept for later -------------------------------------------------------------------------
+
+_kept: dict[str, World] = {}  # physics key -> a world no one in this process has taken
+
+
+def physics_key(geometry: WorldGeometry) -> str:
+    """What the pybullet world is built from (barriers, boxes, the car's size); markings and the
+    road are only drawn, so two geometries that differ there share a world."""
+    h = hashlib.sha256()
+    for b in geometry.barriers:
+        h.update(np.ascontiguousarray(b.points, dtype=np.float64).tobytes())
+        h.update(repr((b.closed, b.outward, b.thickness, b.height)).encode())
+    for box in geometry.boxes:
+        h.update(repr((box.x, box.y, box.yaw, box.length, box.width, box.height)).encode())
+    h.update(repr((geometry.car_length, geometry.car_width)).encode())
+    return h.hexdigest()
+
+
+def keep(world: World) -> None:
+    """Hold `world` for a later `open_world` of its geometry, in this process or in a child
+    forked from it, instead of closing it (its static bodies never move: it is as new once its
+    ego body is parked)."""
+    key = physics_key(world.geometry)
+    if key in _kept:
+        world.close()
+    else:
+        _kept[key] = world
+
+
+def open_world(geometry: WorldGeometry) -> World:
+    """The kept world of this geometry if this process holds one not yet taken (taken once: a
+    second simulation of it builds its own), else a new one."""
+    world = _kept.pop(physics_key(geometry), None)
+    if world is None:
+        return World(geometry)
+    world.geometry = geometry
+    world.park_ego()
+    return world
+
+
+def release_kept() -> None:
+    """Close every world this process holds and has not taken (a worker, once it has its own)."""
+    while _kept:
+        _kept.popitem()[1].close()

@@ -24,6 +24,7 @@ from typing import Any, NotRequired, Protocol, TypedDict
 
 import numpy as np
 
+from server.study import heap
 from server.study.control_channel import ControlReceiver, control_pair
 from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent, TrialResult, TrialRunner
 from server.study.status_board import StatusBoard
@@ -386,6 +387,10 @@ def _child_main(
     except Exception as exc:
         send(Failed(f"{exc.__class__.__name__}: {exc}"))
         return
+    from server.sim.world import release_kept
+
+    release_kept()  # the fork server's other worlds: this worker's resident memory counts them
+    heap.trim()
 
     def on_end(summary: EndSummary) -> None:
         send(Ended(summary))

@@ -1,9 +1,12 @@
 """Loaded once by the participant workers' fork server (`server.study.host`), before it forks
 any worker: the modules a worker runs and the machine code numba loads on a kernel's first call
-(a simulation of each task is built, stepped and rolled out once, then closed). A forked worker
-starts with all of it in pages it shares with the fork server and every other worker, instead
-of loading its own copy; `gc.freeze()` keeps the collector from writing into those pages (which
-would copy them into each worker). Figures: docs/performance.md ("Worker memory")."""
+(a simulation of each task is built, stepped and rolled out once) and each task's pybullet
+world, kept (`server.sim.world.keep`) for a worker whose task has that world to take instead of
+building its own. A forked worker starts with all of it in pages it shares with the fork server
+and every other worker, instead of loading its own copy; `gc.freeze()` keeps the collector from
+writing into those pages (which would copy them into each worker), and `malloc_trim` hands back
+what the warm-up freed (every worker would count it in its resident memory). Figures:
+docs/performance.md ("Worker memory")."""
 
 from __future__ import annotations
 
@@ -18,6 +21,8 @@ import server.stream.viser_host
 import server.study.host
 from server.sim import make_task
 from server.sim.simulation import Simulation
+from server.sim.world import keep
+from server.study import heap
 
 # the worker's own module and what it imports, its view and its policies
 LOADED = (
@@ -40,9 +45,10 @@ def _warm() -> None:
             policy.reset(sim)
             for _ in range(3):
                 sim.step(policy.act(sim, np.array([0.0, 1.0, 0.0])).applied)
-        sim.close()
+        keep(sim.world)
 
 
 _warm()
 gc.collect()
+heap.trim()
 gc.freeze()

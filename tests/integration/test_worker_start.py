@@ -1,7 +1,7 @@
 """Participants' workers started both ways (`PSNLAB_WORKER_START`): forks of a server that
 has loaded their libraries once (forkserver, the default) and fresh interpreters. Both run a
 trial to its end and are found by name; a forked worker's own memory is well below a spawned
-one's, because the libraries it runs are pages it shares."""
+one's, because the libraries it runs and its task's pybullet world are pages it shares."""
 
 from __future__ import annotations
 
@@ -49,4 +49,5 @@ def test_spawned_and_forked_workers_run_trials_and_forks_share_their_libraries(
     spawned_uss, spawned = _drive_one_trial(tmp_path, "spawn")
     forked_uss, forked = _drive_one_trial(tmp_path, "forkserver")
     assert spawned == forked == "completed"
-    assert forked_uss < 0.75 * spawned_uss, (forked_uss, spawned_uss)
+    # without the fork server's world a fork's own memory was 0.4 of a spawned one's
+    assert forked_uss < 0.3 * spawned_uss, (forked_uss, spawned_uss)
