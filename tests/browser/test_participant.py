@@ -18,6 +18,7 @@ from tests.browser.support import wait_until
 from tests.support.workers import worker_pids
 
 PROTOCOL = "tests/data/short_racing.yaml"
+HOLDS_PROTOCOL = "tests/data/holds_racing.yaml"  # its trials are 10 s
 
 
 def shot(page: Page, artifacts: Path, name: str) -> None:
@@ -37,7 +38,9 @@ def drive_until_trial_ends(page: Page, seconds: float = 40) -> None:
 
 
 def consent_to_controls(page: Page, artifacts: Path) -> None:
-    expect(page.locator("#h-consent")).to_be_visible()
+    # the page asks the server where the participant stands; on a loaded machine that can
+    # take longer than Playwright's default 5 s
+    expect(page.locator("#h-consent")).to_be_visible(timeout=20_000)
     # the system check has run (default thresholds: a software renderer is only flagged)
     expect(page.locator("#check-status")).to_have_text(
         re.compile("ready|recommends"), timeout=60_000
@@ -206,7 +209,7 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
     """The tab is hidden (the page says so at once), then its thread hangs for 3 s (a frozen
     tab: its keys may be stuck, the control worker still sends them): both hold the trial,
     and each resume counts down with the car frozen."""
-    code = live_server.create_study(PROTOCOL, 1)[0]
+    code = live_server.create_study(HOLDS_PROTOCOL, 1)[0]
     live_server.start()
     page = browser.new_page(viewport={"width": 960, "height": 600})
     # a quarter of the pixels: software WebGL must not stall the page's thread for long here
@@ -237,18 +240,22 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
     assert counting["tick"] == paused["tick"]  # frozen: the clock did not move
     wait_until(page, "window.psn.status.phase === 'driving'", timeout=10000)
 
-    t_freeze = page.evaluate("window.psn.status.t")  # at once: 2 s of hang must fit in 6 s
+    t_freeze = page.evaluate("window.psn.status.t")  # at once: 2 s of hang must fit in 10 s
     # (CDP's Page.setWebLifecycleState freezes nothing in headless chromium: timers go on)
     page.evaluate(
         "setTimeout(() => { window.hungAt = Date.now(); const end = Date.now() + 3000;"
         " while (Date.now() < end); })"
     )
-    wait_until(
-        page,
-        "window.psn.status.phase === 'driving' && "
-        "window.psn.phases.some((p) => p.holds.includes('unresponsive'))",
-        timeout=20000,
-    )
+    try:
+        wait_until(
+            page,
+            "window.psn.status.phase === 'driving' && "
+            "window.psn.phases.some((p) => p.holds.includes('unresponsive'))",
+            timeout=20000,
+        )
+    except AssertionError as exc:
+        state = page.evaluate("[window.hungAt, window.psn.status, window.psn.phases]")
+        raise AssertionError(f"{exc}; t_freeze {t_freeze}; hungAt, status, phases {state}") from exc
     hung_at = page.evaluate("window.hungAt") / 1000
     drive_until_trial_ends(page)
     expect(page.locator("#h-trial")).to_contain_text("Trial 2 of 2", timeout=15000)
@@ -270,7 +277,7 @@ def test_hidden_or_frozen_tab_pauses_and_resumes_with_a_countdown(
             ),
             {"i": tid},
         ).all()
-    assert ticks == list(range(1, 361))
+    assert ticks == list(range(1, 601))
     paused = [
         (
             (dt.datetime.fromisoformat(at) if isinstance(at, str) else at)
