@@ -1,8 +1,8 @@
 """Loaded once by the participant workers' fork server (`server.study.host`), before it forks
 any worker: the modules a worker runs and the machine code numba loads on a kernel's first call
-(a simulation of each task is built, stepped and rolled out once) and each task's pybullet
-world, kept (`server.sim.world.keep`) for a worker whose task has that world to take instead of
-building its own. A forked worker starts with all of it in pages it shares with the fork server
+(a simulation of each task is built, stepped and rolled out once) and the racing circuit's
+pybullet world, kept (`server.sim.world.keep`) for a racing worker to take instead of building
+its own. A forked worker starts with all of it in pages it shares with the fork server
 and every other worker, instead of loading its own copy; `gc.freeze()` keeps the collector from
 writing into those pages (which would copy them into each worker), and `malloc_trim` hands back
 what the warm-up freed (every worker would count it in its resident memory). Figures:
@@ -45,7 +45,10 @@ def _warm() -> None:
             policy.reset(sim)
             for _ in range(3):
                 sim.step(policy.act(sim, np.array([0.0, 1.0, 0.0])).applied)
-        keep(sim.world)
+        if task == "racing":
+            keep(sim.world)  # racing's world is the large one (3,200 barrier boxes)
+        else:  # kept too, parking's DIRECT client (~28 MB) would sit in every racing worker's
+            sim.close()  # resident pages, and closing it there hands only part of it back
 
 
 _warm()
