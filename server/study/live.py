@@ -326,8 +326,6 @@ class Live:
         s = self.sessions.get(pid) if isinstance(pid, int) else None
         if s is None or message.get("type") not in ("trial_end", "participant", "deleted"):
             return
-        if message["type"] == "trial_end":
-            s.idle_since = time.monotonic()
         if s.host is not None or message["type"] == "deleted":
             threading.Thread(
                 target=self._review, args=(s,), daemon=True, name=f"review-{pid}"
@@ -503,6 +501,9 @@ class Live:
             )
             written = held.wait(END_WAIT_S)
         finally:
+            # idle from now, set before `ending` clears: the idle check must never see the
+            # trial's whole length as idleness (it released the worker between two trials)
+            s.idle_since = time.monotonic()
             s.ending = False
         log.info(
             "trial ended",

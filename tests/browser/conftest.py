@@ -25,12 +25,24 @@ def browser() -> Iterator[Browser]:
 
 @pytest.fixture(autouse=True)
 def _close_pages(request: pytest.FixtureRequest) -> Iterator[None]:
-    """A test's pages close when it ends, passed or failed: a page left open (rendering in
-    software WebGL, polling a stopped server) would load the machine for the tests after it."""
+    """The pages a test opened close when it ends, passed or failed: a page left open
+    (rendering in software WebGL, polling a stopped server) would load the machine for the
+    tests after it. Pages of contexts that outlive the test (module fixtures) are closed; the
+    contexts themselves stay."""
+    if "browser" not in request.fixturenames:
+        yield
+        return
+    browser = request.getfixturevalue("browser")
+    before = {id(p) for c in browser.contexts for p in c.pages}
+    contexts_before = {id(c) for c in browser.contexts}
     yield
-    if "browser" in request.fixturenames:
-        for context in list(request.getfixturevalue("browser").contexts):
+    for context in list(browser.contexts):
+        if id(context) not in contexts_before:
             context.close()
+            continue
+        for page in list(context.pages):
+            if id(page) not in before:
+                page.close()
 
 
 @pytest.fixture
