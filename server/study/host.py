@@ -303,10 +303,10 @@ class ParticipantHost:
 # -- a ParticipantHost in a worker process ----------------------------------------------------
 
 
-WORKER_NAME = b"psnlab-worker"
+WORKER_NAME = b"psnlab-worker"  # the workers' process name (/proc/PID/comm), for tools
 # A driving trial's status goes on the board every third tick: 20 Hz of simulated time at 60
 # Hz ticks, the rate the app's sockets send it on (server/api/participant.py: STATUS_HZ).
-STATUS_EVERY_TICKS = 3  # the workers' process name (/proc/PID/comm), for tools
+STATUS_EVERY_TICKS = 3
 
 
 def _name_process(name: bytes) -> None:
@@ -389,7 +389,7 @@ def _child_main(
         return
     from server.sim.world import release_kept
 
-    release_kept()  # the fork server's other worlds: this worker's resident memory counts them
+    release_kept()  # a kept world this worker's task did not take (its resident memory counts it)
     heap.trim()
 
     def on_end(summary: EndSummary) -> None:
