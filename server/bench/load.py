@@ -7,7 +7,9 @@ for a second to the first trial's end: the workers' start-up, warm-up and end ex
 app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
 view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
 `worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
-`max_participants_60hz`, the largest N with under 1 % late ticks.
+`max_participants_60hz`, the largest N with under 1 % late ticks. `steal_s` is the CPU time
+the machine lost to its hypervisor in that window (all CPUs): a run with seconds of it did not
+run on an idle machine.
 
 `--front nginx` (the default where nginx is installed): the participants reach the server as
 in a deployment, through nginx with the shipped configuration on this machine and
@@ -34,6 +36,7 @@ from websockets.typing import Subprotocol
 from server.bench import procs
 from server.bench.nginx import Nginx, nginx_binary
 from server.bench.report import emit
+from server.study.tick_causes import Steal
 from server.testing.harness import LiveServer
 
 PROTOCOL = """name: load benchmark
@@ -144,7 +147,9 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         # Sampled every 0.5 s while all n workers are alive: CPU (a worker's time is lost from
         # /proc once it exits) and the workers' memory. The CPU figure is taken between the
         # samples inside the steady window (every trial driving, none ended yet).
-        steady: list[tuple[float, float, float, float]] = []  # (wall, CPU: tree, app, nginx)
+        # (wall, CPU: tree, app, nginx; the machine's steal: CPU the hypervisor gave elsewhere)
+        steady: list[tuple[float, float, float, float, float]] = []
+        steal = Steal()
         driving: list[float] = []
         ends: list[float] = []
         mem: list[dict[str, float]] = []
@@ -160,6 +165,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
                             procs.cpu_seconds(root),
                             procs.cpu_seconds(root, tree=False),
                             front_cpu(),
+                            steal(),
                         )
                     )
                     mem.extend(procs.memory_mb(p) for p in ws)
@@ -179,10 +185,11 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         else:  # some trial never drove: no steady window
             steady = []
         if len(steady) >= 2:
-            (w0, c0, a0, f0), (w1, c1, a1, f1) = steady[0], steady[-1]
+            (w0, c0, a0, f0, s0), (w1, c1, a1, f1, s1) = steady[0], steady[-1]
             cpu, app_cpu, nginx_cpu, wall = c1 - c0 + f1 - f0, a1 - a0, f1 - f0, w1 - w0
+            stolen = s1 - s0
         else:  # never all driving at once: no steady figure
-            cpu = app_cpu = nginx_cpu = float("nan")
+            cpu = app_cpu = nginx_cpu = stolen = float("nan")
             wall = 1.0
         time.sleep(1.0)
         eng = sa.create_engine(url)
@@ -205,6 +212,9 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
         "nginx_cpu": round(nginx_cpu / wall, 3),  # counted in cpu_per_participant
         "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
+        # CPU time the machine lost to the hypervisor in that window (a run that is not on
+        # an idle machine says so): seconds, all CPUs
+        "steal_s": round(stolen, 2) if not math.isnan(stolen) else None,
         "worker_rss_mb": round(max((m["rss"] for m in mem), default=0.0), 1),
         "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
         "worker_uss_mb": round(max((m["uss"] for m in mem), default=0.0), 1),

@@ -11,6 +11,7 @@ docs/performance.md ("Worker memory")."""
 from __future__ import annotations
 
 import gc
+import sys
 
 import numpy as np
 
@@ -32,6 +33,14 @@ LOADED = (
     server.assist.policy,
     server.storage.samples,
 )
+
+
+# numba checks for a BLAS on its first kernel by importing scipy.linalg: ~15 MB of resident
+# memory in the fork server, and so in every worker's. No kernel of ours calls BLAS (np.dot, @,
+# np.linalg inside @njit), so the fork server tells numba there is none: a module set to None
+# in sys.modules cannot be imported (numba then leaves out its BLAS functions; a kernel that
+# used one would fail to compile, with numba's "scipy 0.16+ is required" error).
+sys.modules.setdefault("scipy.linalg.cython_blas", None)  # type: ignore[arg-type]
 
 
 def _warm() -> None:

@@ -93,7 +93,7 @@ class _SchedStat(ProcFile):
         return schedstat_seconds(self)
 
 
-class _Steal(ProcFile):
+class Steal(ProcFile):
     """The machine's steal time so far (the hypervisor running something else on our virtual
     CPUs), in seconds: /proc/stat's first line, all CPUs summed, in 10 ms units (USER_HZ)."""
 
@@ -135,7 +135,7 @@ class TickProbe:
         self._slot = 0.0
         self._ru0: Any = None
         self._ss0: tuple[float, float] | None = None  # schedstat at the tick's start
-        self._steal = _Steal()
+        self._steal = Steal()
         self._steal0 = 0.0
         self._prev_end: float | None = None  # the previous tick's end
         self._prev_ss: tuple[float, float] | None = None  # schedstat at the previous tick's end

@@ -1,0 +1,35 @@
+"""What the participant workers' fork server loads (`server.study.preload`): its warm-up (a
+racing and a parking simulation built and stepped, PSN's policy acting) runs without scipy's
+linear algebra, which numba would otherwise load for every worker."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from server.config import ROOT
+
+PROBE = """
+import json, sys
+import server.study.preload
+from numba.np import arraymath
+from server.sim.world import _kept
+print(json.dumps({
+    "scipy_linalg": sorted(m for m in sys.modules if m.startswith("scipy.linalg.")
+                           and sys.modules[m] is not None),
+    "numba_blas": arraymath._HAVE_BLAS,
+    "kept": len(_kept),
+}))
+"""
+
+
+def test_the_fork_server_warms_up_without_scipys_linear_algebra() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    probe = json.loads(out.stdout.strip().splitlines()[-1])
+    assert probe["scipy_linalg"] == []  # before this, scipy.linalg's 40-odd modules
+    assert probe["numba_blas"] is False
+    assert probe["kept"] == 1  # the warm-up reached its end: racing's world kept
