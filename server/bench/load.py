@@ -7,9 +7,12 @@ for a second to the first trial's end: the workers' start-up, warm-up and end ex
 app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
 view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
 `worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
-`max_participants_60hz`, the largest N with under 1 % late ticks. `steal_s` is the CPU time
-the machine lost to its hypervisor in that window (all CPUs): a run with seconds of it did not
-run on an idle machine.
+`max_participants_60hz`, the largest N with under 1 % late ticks.
+
+Not counted in the server's CPU, and reported beside it: `bots_cpu`, this process's own (the N
+bots' sockets and the sampler), on the same cores where a study's participants are on their
+own machines; `steal_s`, the CPU time the machine lost to its hypervisor in the window (all
+CPUs): a run with seconds of it did not run on an idle machine.
 
 `--front nginx` (the default where nginx is installed): the participants reach the server as
 in a deployment, through nginx with the shipped configuration on this machine and
@@ -23,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import tempfile
 import threading
 import time
@@ -147,8 +151,9 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         # Sampled every 0.5 s while all n workers are alive: CPU (a worker's time is lost from
         # /proc once it exits) and the workers' memory. The CPU figure is taken between the
         # samples inside the steady window (every trial driving, none ended yet).
-        # (wall, CPU: tree, app, nginx; the machine's steal: CPU the hypervisor gave elsewhere)
-        steady: list[tuple[float, float, float, float, float]] = []
+        # (wall, CPU: tree, app, nginx, this process (the bots and this sampler); the machine's
+        # steal: CPU the hypervisor gave elsewhere)
+        steady: list[tuple[float, float, float, float, float, float]] = []
         steal = Steal()
         driving: list[float] = []
         ends: list[float] = []
@@ -165,6 +170,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
                             procs.cpu_seconds(root),
                             procs.cpu_seconds(root, tree=False),
                             front_cpu(),
+                            procs.cpu_seconds(os.getpid(), tree=False),
                             steal(),
                         )
                     )
@@ -185,11 +191,11 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         else:  # some trial never drove: no steady window
             steady = []
         if len(steady) >= 2:
-            (w0, c0, a0, f0, s0), (w1, c1, a1, f1, s1) = steady[0], steady[-1]
+            (w0, c0, a0, f0, b0, s0), (w1, c1, a1, f1, b1, s1) = steady[0], steady[-1]
             cpu, app_cpu, nginx_cpu, wall = c1 - c0 + f1 - f0, a1 - a0, f1 - f0, w1 - w0
-            stolen = s1 - s0
+            bots_cpu, stolen = b1 - b0, s1 - s0
         else:  # never all driving at once: no steady figure
-            cpu = app_cpu = nginx_cpu = stolen = float("nan")
+            cpu = app_cpu = nginx_cpu = bots_cpu = stolen = float("nan")
             wall = 1.0
         time.sleep(1.0)
         eng = sa.create_engine(url)
@@ -211,6 +217,9 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         "cpu_per_participant": round(cpu / wall / n, 3),
         "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
         "nginx_cpu": round(nginx_cpu / wall, 3),  # counted in cpu_per_participant
+        # the bots' own process (not counted): on the same 2 cores, beside the server, where a
+        # study's participants are on their own machines
+        "bots_cpu": round(bots_cpu / wall, 3),
         "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
         # CPU time the machine lost to the hypervisor in that window (a run that is not on
         # an idle machine says so): seconds, all CPUs
