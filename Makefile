@@ -13,6 +13,10 @@ $(VENV)/.installed: pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e .
+	@# numba compiles the workers' kernels into its on-disk cache here, once, and not in the first
+	@# server's fork server, whose every worker would then carry the compiler's leftovers (resident
+	@# 216 MB a worker against 181: docs/performance.md, "Ninth session")
+	$(BIN)/python -c "import server.study.preload"
 	@touch $@
 
 venv-test: $(VENV)/.installed-test  ## .venv plus the test dependencies

@@ -7,7 +7,9 @@ for a second to the first trial's end: the workers' start-up, warm-up and end ex
 app process's own CPU (`app_cpu`, cores: it relays every participant's controls, status and
 view), the workers' memory (largest of each while all N drive: `worker_rss_mb` resident,
 `worker_pss_mb` with shared pages divided among their sharers, `worker_uss_mb` its own), and
-`max_participants_60hz`, the largest N with under 1 % late ticks.
+`max_participants_60hz`, the largest N with under 1 % late ticks. `view_hz_min` is the
+slowest view's frames a second in that window: each bot's view client must be receiving its
+scene for the CPU to include it.
 
 Not counted in the server's CPU, and reported beside it: `bots_cpu`, this process's own (the N
 bots' sockets and the sampler), on the same cores where a study's participants are on their
@@ -57,10 +59,16 @@ DRIVEN_TICKS = 60  # a trial counts as driving (its warm-up over) from its statu
 
 
 async def _participant(
-    base: str, code: str, seconds: float, driving: list[float], ends: list[float]
+    base: str,
+    code: str,
+    seconds: float,
+    driving: list[float],
+    ends: list[float],
+    frames: list[float],
 ) -> None:
-    """One participant's bot; appends the moment its trial was seen driving to `driving`
-    and the moment it ended to `ends` (monotonic clock)."""
+    """One participant's bot; appends the moment its trial was seen driving to `driving`,
+    the moment it ended to `ends` and the moment of each view frame it received to `frames`
+    (monotonic clock)."""
     http = httpx.AsyncClient(base_url=base, timeout=60)
     for step, payload in (("consent", {"agree": True}), ("instructions", {}), ("controls", {})):
         await http.post(f"/api/p/{code}/steps/{step}", json={"payload": payload})
@@ -76,7 +84,7 @@ async def _participant(
         async def drain(sock) -> None:  # a websockets connection
             try:
                 async for _ in sock:
-                    pass
+                    frames.append(time.monotonic())
             except websockets.ConnectionClosed:
                 pass
 
@@ -157,6 +165,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         steal = Steal()
         driving: list[float] = []
         ends: list[float] = []
+        frames: list[list[float]] = [[] for _ in codes]  # each view's frames, as received
         mem: list[dict[str, float]] = []
         done = threading.Event()
 
@@ -180,7 +189,10 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         sampler.start()
 
         async def everyone() -> None:
-            await asyncio.gather(*(_participant(base, c, seconds, driving, ends) for c in codes))
+            bots = zip(codes, frames, strict=True)
+            await asyncio.gather(
+                *(_participant(base, c, seconds, driving, ends, f) for c, f in bots)
+            )
 
         asyncio.run(everyone())
         done.set()
@@ -194,8 +206,10 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
             (w0, c0, a0, f0, b0, s0), (w1, c1, a1, f1, b1, s1) = steady[0], steady[-1]
             cpu, app_cpu, nginx_cpu, wall = c1 - c0 + f1 - f0, a1 - a0, f1 - f0, w1 - w0
             bots_cpu, stolen = b1 - b0, s1 - s0
+            # the slowest view's frame rate in the window: every view streamed (~60 a second)
+            view_hz = min(sum(w0 <= t <= w1 for t in f) for f in frames) / wall
         else:  # never all driving at once: no steady figure
-            cpu = app_cpu = nginx_cpu = bots_cpu = stolen = float("nan")
+            cpu = app_cpu = nginx_cpu = bots_cpu = stolen = view_hz = float("nan")
             wall = 1.0
         time.sleep(1.0)
         eng = sa.create_engine(url)
@@ -221,6 +235,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         # study's participants are on their own machines
         "bots_cpu": round(bots_cpu / wall, 3),
         "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
+        "view_hz_min": round(view_hz, 1) if not math.isnan(view_hz) else 0.0,
         # CPU time the machine lost to the hypervisor in that window (a run that is not on
         # an idle machine says so): seconds, all CPUs
         "steal_s": round(stolen, 2) if not math.isnan(stolen) else None,
