@@ -11,7 +11,8 @@ import numpy as np
 
 from server.bench.report import emit
 from server.storage import db
-from server.storage.models import Participant, Sample, SampleRow, Study, Trial
+from server.storage.models import Participant, Sample, Study, Trial
+from server.storage.sample_row import SampleRow
 from server.storage.samples import SampleWriter, write_rows
 from server.testing.tempserver import TempPostgres
 
@@ -83,7 +84,7 @@ def naive_rows_per_s(url: str, n: int = N_NAIVE) -> float:
 def tick_jitter_ms(url: str, seconds: float = 3.0) -> dict[str, float]:
     """A 60 Hz loop adds one row per tick of 8 participants while the writer flushes; how late
     do the ticks start?"""
-    writer = SampleWriter(db.engine_for(url), flush_interval=0.5)
+    writer = SampleWriter(url, flush_interval=0.5)
     trials = [_trial(url) for _ in range(8)]
     row = _rows(0, 1)[0]
     period = 1 / 60

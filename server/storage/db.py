@@ -13,6 +13,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.config import ROOT, get_settings
+from server.storage import dbapi
 
 MIGRATIONS = ROOT / "migrations"
 
@@ -60,23 +61,16 @@ def reason(exc: BaseException) -> str:
     return (lines[0] if lines else type(exc).__name__)[:300]
 
 
-def _sqlite_pragmas(dbapi_conn, _record) -> None:  # DB-API connection
-    cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")  # readers never block the sample writer
-    cur.execute("PRAGMA synchronous=NORMAL")  # durable at each checkpoint; WAL keeps it safe
-    cur.execute("PRAGMA foreign_keys=ON")
-    cur.execute("PRAGMA busy_timeout=30000")  # many worker processes write; wait, never fail
-    cur.close()
-
-
 def make_engine(url: str | None = None) -> Engine:
     url = url or get_settings().database_url
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
-        event.listen(engine, "connect", _sqlite_pragmas)
+        engine = create_engine(
+            url, connect_args={"check_same_thread": False, "timeout": dbapi.SQLITE_TIMEOUT_S}
+        )
+        event.listen(engine, "connect", lambda conn, _record: dbapi.sqlite_pragmas(conn))
         return engine
     if u.drivername == "postgresql":  # the psycopg 3 driver, also for COPY
         url = u.set(drivername="postgresql+psycopg").render_as_string(hide_password=False)

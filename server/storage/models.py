@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 from sqlalchemy import (
     JSON,
@@ -24,6 +24,8 @@ from sqlalchemy import (
     UniqueConstraint,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from server.storage.sample_row import PG_COPY_TYPES, SAMPLE_COLUMNS
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -195,41 +197,12 @@ class Sample(Base):
     goal_y: Mapped[float | None] = mapped_column(Float)
 
 
-class SampleRow(NamedTuple):
-    """One `samples` row as the runner makes it (server/study/runner.py) and the SampleWriter
-    writes it (server/storage/samples.py): its fields are the table's columns, in order. A
-    NamedTuple is a tuple (built as cheaply, written by executemany and COPY as it is) whose
-    positions have names, so the runner names each value."""
-
-    trial_id: int
-    tick: int
-    t: float
-    x: float
-    y: float
-    z: float
-    yaw: float
-    pitch: float
-    roll: float
-    vx: float
-    vy: float
-    vz: float
-    yaw_rate: float
-    steer_raw: float
-    throttle_raw: float
-    brake_raw: float
-    steer: float
-    throttle: float
-    brake: float
-    alpha: float
-    phi_zpd: float | None
-    collision: bool
-    candidate: int | None
-    goal_x: float | None
-    goal_y: float | None
-
-
-SAMPLE_COLUMNS: tuple[str, ...] = SampleRow._fields
-if SAMPLE_COLUMNS != tuple(c.name for c in Sample.__table__.columns):  # fail at import
+# The table and the row the writer writes (sample_row.py, which imports no database library)
+# must agree: the same columns in the same order, and the binary COPY's types from the table's.
+_COPY_TYPE = {Integer: "integer", SmallInteger: "int2", Float: "float8", Boolean: "bool"}
+if SAMPLE_COLUMNS != tuple(c.name for c in Sample.__table__.columns) or PG_COPY_TYPES != tuple(
+    _COPY_TYPE[type(c.type)] for c in Sample.__table__.columns
+):  # fail at import
     raise RuntimeError("SampleRow's fields must be the samples table's columns, in order")
 
 

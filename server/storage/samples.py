@@ -1,8 +1,9 @@
 """The batched sample writer: one row per simulation tick, written off the tick thread.
 
-The tick thread only appends a row (`models.SampleRow`, a NamedTuple) to a list (no I/O, no
+The tick thread only appends a row (`sample_row.SampleRow`, a NamedTuple) to a list (no I/O, no
 logging). A writer thread swaps the list out every `flush_interval` seconds and writes it in one
-transaction: SQLite `executemany` in WAL mode, PostgreSQL binary COPY. Rows that cannot be
+transaction, on a DB-API connection of its own (`dbapi.connect`: a participant's worker never
+imports SQLAlchemy): SQLite `executemany` in WAL mode, PostgreSQL binary COPY. Rows that cannot be
 written (the database is away) are held and retried; `overflowed` tells the trial runner when
 more are held than the bound allows, so it can interrupt the trial cleanly instead of losing data
 silently. The primary key (trial_id, tick) makes a retried batch harmless: duplicates are
@@ -15,21 +16,20 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Boolean, Engine, Float, Integer, SmallInteger
-from sqlalchemy.exc import IntegrityError
+from server.storage import dbapi
+from server.storage.sample_row import PG_COPY_TYPES, SAMPLE_COLUMNS, SampleRow
 
-from server.storage.models import SAMPLE_COLUMNS, Sample, SampleRow
+if TYPE_CHECKING:
+    from sqlalchemy import Engine
 
 log = logging.getLogger(__name__)
 
-# What write_rows takes: SampleRows, or plain tuples in SAMPLE_COLUMNS order (bulk writers
+# What the writers take: SampleRows, or plain tuples in SAMPLE_COLUMNS order (bulk writers
 # such as analysis/synth.py build those from column arrays).
 Row = SampleRow | tuple
 
-# The binary COPY's types, from the table's own column types (in SAMPLE_COLUMNS order).
-_PG_TYPE = {Integer: "integer", SmallInteger: "int2", Float: "float8", Boolean: "bool"}
-_PG_TYPES = [_PG_TYPE[type(c.type)] for c in Sample.__table__.columns]
 _COLS = ", ".join(SAMPLE_COLUMNS)
 _SQLITE_INSERT = (
     f"INSERT OR IGNORE INTO samples ({_COLS}) VALUES ({', '.join('?' * len(SAMPLE_COLUMNS))})"
@@ -38,36 +38,51 @@ _PG_INSERT = (
     f"INSERT INTO samples ({_COLS}) VALUES ({', '.join(['%s'] * len(SAMPLE_COLUMNS))}) "
     "ON CONFLICT DO NOTHING"
 )
+_UNIQUE_VIOLATION = "23505"  # PostgreSQL's SQLSTATE of a duplicate key
+
+
+def write_batch(conn: Any, backend: str, rows: Sequence[Row]) -> int:
+    """Write rows in one transaction on a DB-API connection (sqlite3 or psycopg) by the fastest
+    path of its backend: SQLite executemany, PostgreSQL binary COPY."""
+    if not rows:
+        return 0
+    if backend == "postgresql":
+        try:
+            with conn.cursor() as cur:
+                with cur.copy(f"COPY samples ({_COLS}) FROM STDIN (FORMAT BINARY)") as copy:
+                    copy.set_types(PG_COPY_TYPES)
+                    for row in rows:
+                        copy.write_row(row)
+            conn.commit()
+        except Exception as exc:  # a retried batch already (partly) written
+            conn.rollback()
+            if getattr(exc, "sqlstate", None) != _UNIQUE_VIOLATION:
+                raise
+            with conn.cursor() as cur:
+                cur.executemany(_PG_INSERT, rows)
+            conn.commit()
+    else:
+        cur = conn.cursor()
+        try:
+            cur.executemany(_SQLITE_INSERT, rows)
+            conn.commit()
+        except BaseException:
+            conn.rollback()
+            raise
+        finally:
+            cur.close()
+    return len(rows)
 
 
 def write_rows(engine: Engine, rows: Sequence[Row]) -> int:
-    """Write rows in one transaction by the fastest path of the engine's backend."""
+    """`write_batch` on a connection of a SQLAlchemy engine's pool (bulk writers, tools)."""
     if not rows:
         return 0
     raw = engine.raw_connection()
     try:
         conn = raw.driver_connection
         assert conn is not None  # None only once the connection is invalidated or closed
-        if engine.dialect.name == "postgresql":
-            try:
-                with conn.cursor() as cur:
-                    with cur.copy(f"COPY samples ({_COLS}) FROM STDIN (FORMAT BINARY)") as copy:
-                        copy.set_types(_PG_TYPES)
-                        for row in rows:
-                            copy.write_row(row)
-                conn.commit()
-            except Exception as exc:  # a retried batch already (partly) written
-                conn.rollback()
-                if "duplicate key" not in str(exc) and not isinstance(exc, IntegrityError):
-                    raise
-                with conn.cursor() as cur:
-                    cur.executemany(_PG_INSERT, rows)
-                conn.commit()
-        else:
-            cur = conn.cursor()
-            cur.executemany(_SQLITE_INSERT, rows)
-            conn.commit()
-            cur.close()
+        n = write_batch(conn, engine.dialect.name, rows)
     except BaseException:
         try:
             raw.invalidate()
@@ -75,7 +90,7 @@ def write_rows(engine: Engine, rows: Sequence[Row]) -> int:
             raise
     else:
         raw.close()
-    return len(rows)
+    return n
 
 
 @dataclass
@@ -91,8 +106,10 @@ class WriterStats:
 class SampleWriter:
     """Buffers rows from the tick thread and writes them in batches from its own thread."""
 
-    def __init__(self, engine: Engine, flush_interval: float = 0.5, max_held: int = 18_000):
-        self.engine = engine
+    def __init__(self, url: str, flush_interval: float = 0.5, max_held: int = 18_000):
+        self.url = url
+        self._backend = dbapi.backend(url)
+        self._conn: Any = None  # opened on the first write, reopened after a failed one
         self.flush_interval = flush_interval
         self.max_held = max_held
         self._pending: list[SampleRow] = []
@@ -131,8 +148,11 @@ class SampleWriter:
             if not self._held:
                 return True
             try:
-                n = write_rows(self.engine, self._held)
+                if self._conn is None:
+                    self._conn = dbapi.connect(self.url)
+                n = write_batch(self._conn, self._backend, self._held)
             except Exception as exc:  # the database is away: hold and retry
+                self._drop_connection()
                 self.stats.failures += 1
                 self.stats.last_error = str(exc).strip().splitlines()[0][:300]
                 self.stats.held = len(self._held)
@@ -151,6 +171,14 @@ class SampleWriter:
             self.stats.overflowed = False
             return True
 
+    def _drop_connection(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:  # already broken: nothing to hand back
+                pass
+
     def flush(self, timeout: float = 10.0) -> bool:
         """Write everything added so far; True when nothing is left held."""
         deadline = time.monotonic() + timeout
@@ -166,4 +194,6 @@ class SampleWriter:
         self._stop = True
         self._wake.set()
         self._thread.join(timeout=2.0)
+        with self._io_lock:
+            self._drop_connection()
         return ok

@@ -349,12 +349,11 @@ def _child_main(
     log_json: bool = True,
 ) -> None:
     from server.logs import setup_logging
-    from server.storage import db
     from server.storage.samples import SampleWriter
 
     _name_process(WORKER_NAME)
     setup_logging(log_json)  # the app's setting (a fork server's environment may be older)
-    writer = SampleWriter(db.make_engine(db_url), flush_interval, max_held)
+    writer = SampleWriter(db_url, flush_interval, max_held)
     send_lock = threading.Lock()
 
     def send(msg: Any) -> bool:

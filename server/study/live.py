@@ -119,9 +119,7 @@ class Live:
         self.writer = (
             None
             if self.processes
-            else SampleWriter(
-                db.engine_for(self.url), settings.flush_interval_s, settings.sample_buffer_max
-            )
+            else SampleWriter(self.url, settings.flush_interval_s, settings.sample_buffer_max)
         )
         self.sessions: dict[int, LiveSession] = {}
         self._by_token: dict[str, LiveSession] = {}

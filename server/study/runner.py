@@ -25,7 +25,7 @@ import numpy as np
 
 from server.sim import vehicle
 from server.sim.vehicle import STEER, VX, VY, YAW, YAW_RATE, X, Y
-from server.storage.models import SampleRow
+from server.storage.sample_row import SampleRow
 
 log = logging.getLogger(__name__)
 

@@ -96,7 +96,7 @@ def _rows(trial_id: int, start: int, n: int) -> list[tuple]:
 def test_sample_writer_batches_and_never_duplicates(db_url: str) -> None:
     trial_id = _study_with_trial(db_url)
     eng = _engine(db_url)
-    writer = SampleWriter(eng, flush_interval=0.05)
+    writer = SampleWriter(db_url, flush_interval=0.05)
     for row in _rows(trial_id, 0, 3000):
         writer.add(row)
     assert writer.flush()
@@ -198,7 +198,7 @@ def test_sample_writer_holds_rows_while_database_is_away(tmp_path) -> None:
     eng = _engine(url)
     with eng.begin() as conn:
         conn.execute(text("ALTER TABLE samples RENAME TO samples_away"))
-    writer = SampleWriter(eng, flush_interval=0.02, max_held=100)
+    writer = SampleWriter(url, flush_interval=0.02, max_held=100)
     for row in _rows(trial_id, 0, 150):
         writer.add(row)
     assert not writer.flush(timeout=0.2)

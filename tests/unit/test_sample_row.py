@@ -1,4 +1,4 @@
-"""The sample row is named once (`models.SampleRow`): the runner fills each column by name, and
+"""The sample row is named once (`sample_row.SampleRow`): the runner fills each column by name, and
 what lands in a column is what the runner measured (checked against its own metric arrays and
 the control it was sent)."""
 
@@ -11,7 +11,8 @@ import pytest
 
 from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
-from server.storage.models import SAMPLE_COLUMNS, Sample, SampleRow
+from server.storage.models import Sample
+from server.storage.sample_row import SAMPLE_COLUMNS, SampleRow
 from server.study import runner
 from server.study.runner import RunnerConfig, TrialResult, TrialRunner
 
