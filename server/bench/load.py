@@ -136,6 +136,13 @@ async def _participant(
     await http.aclose()
 
 
+def _per(value: float | None, per: float | None, digits: int) -> float | None:
+    """`value / per`, rounded; None when the run measured neither."""
+    if value is None or per is None:
+        return None
+    return round(value / per, digits)
+
+
 def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
     proto = tmp / f"load{n}.yaml"
     proto.write_text(PROTOCOL.format(limit=seconds))
@@ -202,6 +209,13 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
             steady = [s for s in steady if lo <= s[0] <= hi]
         else:  # some trial never drove: no steady window
             steady = []
+        cpu: float | None
+        app_cpu: float | None
+        nginx_cpu: float | None
+        bots_cpu: float | None
+        stolen: float | None
+        view_hz: float | None
+        wall: float | None
         if len(steady) >= 2:
             (w0, c0, a0, f0, b0, s0), (w1, c1, a1, f1, b1, s1) = steady[0], steady[-1]
             cpu, app_cpu, nginx_cpu, wall = c1 - c0 + f1 - f0, a1 - a0, f1 - f0, w1 - w0
@@ -209,8 +223,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
             # the slowest view's frame rate in the window: every view streamed (~60 a second)
             view_hz = min(sum(w0 <= t <= w1 for t in f) for f in frames) / wall
         else:  # never all driving at once: no steady figure
-            cpu = app_cpu = nginx_cpu = bots_cpu = stolen = view_hz = float("nan")
-            wall = 1.0
+            cpu = app_cpu = nginx_cpu = bots_cpu = stolen = view_hz = wall = None
         time.sleep(1.0)
         eng = sa.create_engine(url)
         with eng.connect() as c:
@@ -228,17 +241,19 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         "trials_recorded": len(ms),
         "tick_rate_hz": round(ticks / max(len(ms), 1) / seconds, 1),
         "late_tick_share": round(late / max(ticks, 1), 4),
-        "cpu_per_participant": round(cpu / wall / n, 3),
-        "app_cpu": round(app_cpu / wall, 3),  # the app's own process, in cores
-        "nginx_cpu": round(nginx_cpu / wall, 3),  # counted in cpu_per_participant
+        # The figures of the steady window (every trial driving); None, each of them, in a run
+        # that had none (a trial never drove).
+        "cpu_per_participant": _per(cpu, None if wall is None else wall * n, 3),
+        "app_cpu": _per(app_cpu, wall, 3),  # the app's own process, in cores
+        "nginx_cpu": _per(nginx_cpu, wall, 3),  # counted in cpu_per_participant
         # the bots' own process (not counted): on the same 2 cores, beside the server, where a
         # study's participants are on their own machines
-        "bots_cpu": round(bots_cpu / wall, 3),
-        "cpu_window_s": round(wall, 1) if not math.isnan(cpu) else 0.0,
-        "view_hz_min": round(view_hz, 1) if not math.isnan(view_hz) else 0.0,
+        "bots_cpu": _per(bots_cpu, wall, 3),
+        "cpu_window_s": _per(wall, 1.0, 1),
+        "view_hz_min": _per(view_hz, 1.0, 1),
         # CPU time the machine lost to the hypervisor in that window (a run that is not on
         # an idle machine says so): seconds, all CPUs
-        "steal_s": round(stolen, 2) if not math.isnan(stolen) else None,
+        "steal_s": _per(stolen, 1.0, 2),
         "worker_rss_mb": round(max((m["rss"] for m in mem), default=0.0), 1),
         "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
         "worker_uss_mb": round(max((m["uss"] for m in mem), default=0.0), 1),

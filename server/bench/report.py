@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import math
 import platform
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 
 def _fmt(value: Any) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"  # not measured in this run (the JSON line says null)
     if isinstance(value, float):
         return f"{value:.4g}" if abs(value) < 1e5 else f"{value:,.0f}"
     return str(value)
@@ -27,6 +30,18 @@ def table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def _strict(value: Any) -> Any:
+    """`value` with every non-finite float as None: JSON has no NaN or Infinity, and a figure
+    a run could not measure reads null, never a number."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(v) for v in value]
+    return value
+
+
 def emit(
     name: str,
     rows: Sequence[Mapping[str, Any]],
@@ -40,7 +55,7 @@ def emit(
     machine = f"{platform.machine()} {platform.python_version()}"
     result = {"bench": name, **summary, "machine": machine}
     if json_out:
-        print(json.dumps(result, default=float))
+        print(json.dumps(_strict(result), default=float, allow_nan=False))
     else:
         print()
         for k, v in summary.items():
