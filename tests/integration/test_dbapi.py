@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import func, make_url, select
 
-from server.storage import db, dbapi, repo
-from server.storage.models import Sample, Trial
+from server.storage import db, dbapi
+from server.storage.models import Sample
 from server.storage.sample_row import SAMPLE_COLUMNS
 from server.storage.samples import write_batch
-from server.study.protocol import load_protocol
+from tests.support.trials import study_with_trial
 
 
 @pytest.mark.parametrize(
@@ -35,28 +35,8 @@ def test_backends_and_a_bad_scheme() -> None:
         dbapi.backend("mysql://u@h/db")
 
 
-def _trial(url: str) -> int:
-    model, text = load_protocol("study_protocols/racing.yaml")
-    with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text, seed=1)
-        (p,) = repo.create_participants(s, study, 1)
-        trial = Trial(
-            participant_id=p.id,
-            study_id=study.id,
-            task="racing",
-            phase="baseline",
-            phase_index=0,
-            seq=0,
-            assistance="none",
-            status="running",
-        )
-        s.add(trial)
-        s.flush()
-        return trial.id
-
-
 def test_rows_written_on_the_writers_connection_are_what_the_engine_reads(db_url: str) -> None:
-    trial_id = _trial(db_url)
+    trial_id = study_with_trial(db_url)
     rows = [
         (trial_id, k, k / 60, *[float(k)] * 17, None, k % 7 == 0, None, None, None)
         for k in range(50)

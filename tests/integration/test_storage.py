@@ -14,11 +14,11 @@ from server.storage.models import (
     Event,
     Participant,
     Sample,
-    Trial,
     schema_comparison_filter,
 )
 from server.storage.samples import SampleWriter, write_rows
 from server.study.protocol import load_protocol
+from tests.support.trials import study_with_trial
 
 
 def _engine(url: str):
@@ -64,26 +64,6 @@ def test_drift_is_detected(db_url: str) -> None:
     assert any(d[0] == "add_column" and d[3].name == "extra" for d in diff)
 
 
-def _study_with_trial(url: str) -> int:
-    model, text_ = load_protocol("study_protocols/racing.yaml")
-    with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text_, seed=7)
-        p = repo.create_participants(s, study, 1)[0]
-        t = Trial(
-            participant_id=p.id,
-            study_id=study.id,
-            task="racing",
-            phase="baseline",
-            phase_index=0,
-            seq=0,
-            assistance="none",
-            status="running",
-        )
-        s.add(t)
-        s.flush()
-        return t.id
-
-
 def _rows(trial_id: int, start: int, n: int) -> list[tuple]:
     out = []
     for k in range(start, start + n):
@@ -94,7 +74,7 @@ def _rows(trial_id: int, start: int, n: int) -> list[tuple]:
 
 
 def test_sample_writer_batches_and_never_duplicates(db_url: str) -> None:
-    trial_id = _study_with_trial(db_url)
+    trial_id = study_with_trial(db_url)
     eng = _engine(db_url)
     writer = SampleWriter(db_url, flush_interval=0.05)
     for row in _rows(trial_id, 0, 3000):
@@ -117,7 +97,7 @@ def test_sample_writer_batches_and_never_duplicates(db_url: str) -> None:
 def test_written_samples_read_back_exactly_with_nulls_and_nan(db_url: str) -> None:
     """Every value survives the fast path (PostgreSQL: a binary COPY stream built with numpy):
     NULL in each nullable column in every combination, NaN, negative and extreme floats."""
-    trial_id = _study_with_trial(db_url)
+    trial_id = study_with_trial(db_url)
     rows = []
     for k in range(64):
         phi = None if k & 1 else (float("nan") if k % 7 == 0 else k / 64)
@@ -159,7 +139,7 @@ def test_samples_belong_to_a_trial_and_go_with_it(db_url: str) -> None:
     """The samples -> trials rule on both engines (PostgreSQL: checked per statement by
     migration 0002's triggers; SQLite: its foreign key): a batch for a trial that does not
     exist is refused whole, and deleting a trial deletes its samples."""
-    keep, gone = _study_with_trial(db_url), _study_with_trial(db_url)
+    keep, gone = study_with_trial(db_url), study_with_trial(db_url)
     eng = _engine(db_url)
     write_rows(eng, _rows(keep, 0, 50))
     write_rows(eng, _rows(gone, 0, 50))
@@ -194,7 +174,7 @@ def test_sample_writer_holds_rows_while_database_is_away(tmp_path) -> None:
     """With the table unavailable the rows are held (never dropped) and written on recovery."""
     url = f"sqlite:///{tmp_path / 'away.sqlite'}"
     db.upgrade(url)
-    trial_id = _study_with_trial(url)
+    trial_id = study_with_trial(url)
     eng = _engine(url)
     with eng.begin() as conn:
         conn.execute(text("ALTER TABLE samples RENAME TO samples_away"))
