@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import platform
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 
 def _fmt(value: Any) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+    if value is None or (isinstance(value, numbers.Real) and not math.isfinite(value)):
         return "n/a"  # not measured in this run (the JSON line says null)
     if isinstance(value, float):
         return f"{value:.4g}" if abs(value) < 1e5 else f"{value:,.0f}"
@@ -33,8 +34,8 @@ def table(rows: Sequence[Mapping[str, Any]]) -> str:
 def _strict(value: Any) -> Any:
     """`value` with every non-finite float as None: JSON has no NaN or Infinity, and a figure
     a run could not measure reads null, never a number."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
+    if isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral):
+        return float(value) if math.isfinite(value) else None  # numpy's float32 included
     if isinstance(value, Mapping):
         return {k: _strict(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

@@ -3,7 +3,7 @@ participant's worker writes its samples through (server/storage/samples.py), so 
 worker, and the fork server every worker starts from, never import SQLAlchemy (~19 MB of every
 worker's resident memory; docs/performance.md, "Tenth session"). Everything else in the
 platform reaches the database through `db.py`'s engines; both read the same URL the same way
-(tests/unit/test_dbapi.py checks this against SQLAlchemy's own parsing)."""
+(tests/integration/test_dbapi.py checks this against SQLAlchemy's own parsing)."""
 
 from __future__ import annotations
 
@@ -49,5 +49,5 @@ def connect(url: str) -> Any:
         return conn
     import psycopg  # only a PostgreSQL worker pays for the driver
 
-    scheme, sep, rest = url.partition("://")
-    return psycopg.connect("postgresql" + sep + rest)  # libpq reads the URL (user, host, query)
+    # libpq reads the URL itself (user, password, host, port, query) once the driver is gone
+    return psycopg.connect("postgresql://" + url.partition("://")[2])

@@ -203,7 +203,10 @@ _COPY_TYPE = {Integer: "integer", SmallInteger: "int2", Float: "float8", Boolean
 if SAMPLE_COLUMNS != tuple(c.name for c in Sample.__table__.columns) or PG_COPY_TYPES != tuple(
     _COPY_TYPE[type(c.type)] for c in Sample.__table__.columns
 ):  # fail at import
-    raise RuntimeError("SampleRow's fields must be the samples table's columns, in order")
+    raise RuntimeError(
+        "SampleRow's fields and PG_COPY_TYPES must be the samples table's columns and their "
+        "types, in order (server/storage/sample_row.py)"
+    )
 
 
 class PsnDecision(Base):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from server.bench.load import _per
@@ -19,11 +20,16 @@ def test_unmeasured_figures_are_null_in_the_json_line_and_n_a_in_the_table(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     rows = [{"participants": 8, "cpu": float("nan"), "hz": None, "late": 0.5}]
-    summary = {"at_8": float("nan"), "inf": float("inf"), "runs": {"8": {"x": [1.0, float("nan")]}}}
+    summary = {
+        "at_8": float("nan"),
+        "inf": float("inf"),
+        "f32": np.float32("nan"),  # not a Python float: json's default=float would pass it on
+        "runs": {"8": {"x": [1.0, float("nan")]}},
+    }
     emit("probe", rows, summary, json_out=True)
     out = capsys.readouterr().out.strip().splitlines()
     line = json.loads(out[-1], parse_constant=_reject)  # NaN or Infinity would raise here
-    assert line["at_8"] is None and line["inf"] is None
+    assert line["at_8"] is None and line["inf"] is None and line["f32"] is None
     assert line["runs"] == {"8": {"x": [1.0, None]}}
     assert out[3].split() == ["8", "n/a", "n/a", "0.5"]  # under the title, header, rule
 

@@ -15,6 +15,7 @@ from server.config import ROOT
 PROBE = """
 import json, sys
 import server.study.preload
+import server.logs, server.storage.samples  # what a worker imports once forked (host._child_main)
 from numba.np import arraymath
 from server.sim.world import _kept
 print(json.dumps({
