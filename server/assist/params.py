@@ -1,55 +1,104 @@
-"""Assistance parameters: every value comes from the study protocol; defaults are the paper's."""
+"""Assistance parameters: every value comes from the study protocol; defaults are the paper's.
+
+A frozen stdlib dataclass that checks itself, not a pydantic model: the participant's worker
+builds one per trial and so never imports pydantic (~8 MB of every worker's resident memory,
+figures: docs/performance.md). The protocol (`server.study.protocol`) validates it as a field
+all the same: pydantic checks a dataclass's field types, honours `__pydantic_config__` (unknown
+keys are an error, so a typo in a protocol is caught) and runs `__post_init__`, whose
+ValueError it reports with the field's path."""
 
 from __future__ import annotations
 
-from typing import Any, Literal
-
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar, Literal
 
 Mode = Literal["none", "blended", "psn"]
 TaskName = Literal["racing", "parking"]
+UserModel = Literal["hold", "zero"]
+
+# field -> (lowest, highest, lowest allowed itself); None: unbounded on that side
+_BOUNDS: dict[str, tuple[float | None, float | None, bool]] = {
+    "alpha": (0.0, 1.0, True),
+    "w1": (0.0, 1.0, True),
+    "w2": (0.0, 1.0, True),
+    "beam": (1, None, True),
+    "interval_m": (0.0, None, False),
+    "horizon_s": (0.0, 10.0, False),
+    "replan_s": (0.0, 10.0, False),
+    "lookahead_m": (0.0, None, False),
+    "lookahead_s": (0.0, None, True),
+    "speed_scale": (0.0, 1.5, False),
+    "corridor_m": (0.0, None, True),
+    "nmpc_every": (1, None, True),
+    "nmpc_horizon": (5, None, True),
+    "nmpc_dt": (0.0, None, False),
+}
+_INTEGERS = {"beam", "nmpc_every", "nmpc_horizon"}
 
 
-class AssistParams(BaseModel):
-    """Parameters of `make_policy`. Unknown keys are an error, so a typo in a protocol is caught.
+@dataclass(frozen=True)
+class AssistParams:
+    """Parameters of `make_policy`.
 
     Racing (Section 5.1): B = 5 expert trajectories, R = inverse trajectory length.
     Parking (Section 5.2): B = 8 start-of-parking candidates, R constant, NMPC every 8 frames."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    __pydantic_config__: ClassVar[dict[str, Any]] = {"extra": "forbid"}
 
-    alpha: float = Field(0.8, ge=0.0, le=1.0, description="assistance level of Eq. 1")
-    w1: float = Field(0.5, ge=0.0, le=1.0, description="weight of mean phi_zpd in Eq. 2")
-    w2: float = Field(0.5, ge=0.0, le=1.0, description="weight of R(tau) in Eq. 2")
-    beam: int | None = Field(None, ge=1, description="B; default 5 (racing) or 8 (parking)")
-    adaptive_alpha: bool = Field(True, description="alpha' = alpha (1 - phi) in psn (Alg. 1)")
+    alpha: float = 0.8  # assistance level of Eq. 1
+    w1: float = 0.5  # weight of mean phi_zpd in Eq. 2
+    w2: float = 0.5  # weight of R(tau) in Eq. 2
+    beam: int | None = None  # B; default 5 (racing) or 8 (parking)
+    adaptive_alpha: bool = True  # alpha' = alpha (1 - phi) in psn (Alg. 1)
     # racing
-    interval_m: float = Field(60.0, gt=0, description="spacing of the PSN decision intervals")
-    horizon_s: float = Field(1.0, gt=0, le=10, description="T of a beam rollout, in seconds")
-    replan_s: float = Field(0.5, gt=0, le=10, description="time between beam searches")
-    user_model: Literal["hold", "zero"] = Field(
-        "hold", description="user's control over the horizon: hold the last input, or none"
-    )
-    lookahead_m: float = Field(7.0, gt=0, description="pure-pursuit shortest look-ahead")
-    lookahead_s: float = Field(0.45, ge=0, description="look-ahead time (x speed)")
-    speed_scale: float = Field(0.95, gt=0, le=1.5, description="share of the expert laps' speed")
-    corridor_m: float = Field(1.5, ge=0, description="waypoints kept this far inside the edges")
+    interval_m: float = 60.0  # spacing of the PSN decision intervals
+    horizon_s: float = 1.0  # T of a beam rollout, in seconds
+    replan_s: float = 0.5  # time between beam searches
+    user_model: UserModel = "hold"  # user's control over the horizon: hold the last, or none
+    lookahead_m: float = 7.0  # pure-pursuit shortest look-ahead
+    lookahead_s: float = 0.45  # look-ahead time (x speed)
+    speed_scale: float = 0.95  # share of the expert laps' speed
+    corridor_m: float = 1.5  # waypoints kept this far inside the edges
     # parking
-    nmpc_every: int = Field(8, ge=1, description="frames between NMPC queries")
-    nmpc_horizon: int = Field(40, ge=5, description="NMPC steps N")
-    nmpc_dt: float = Field(0.25, gt=0, description="NMPC step length, s")
-    nmpc_sync: bool = Field(False, description="solve inline (deterministic offline runs)")
+    nmpc_every: int = 8  # frames between NMPC queries
+    nmpc_horizon: int = 40  # NMPC steps N
+    nmpc_dt: float = 0.25  # NMPC step length, s
+    nmpc_sync: bool = False  # solve inline (deterministic offline runs)
     # estimator: "default" (shipped in server/assist/data) or a stored artifact version; the
     # study layer resolves a version and passes the artifact's `to_dict()` as `zpd`.
     estimator: str = "default"
     zpd: dict[str, Any] | None = None
     seed: int = 0
 
-    @model_validator(mode="after")
-    def _weights(self) -> AssistParams:
+    def __post_init__(self) -> None:
+        for name, (lo, hi, lo_closed) in _BOUNDS.items():
+            v = getattr(self, name)
+            if v is None and name == "beam":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, not {v!r}")
+            if name in _INTEGERS and not isinstance(v, int):
+                raise ValueError(f"{name} must be a whole number, not {v!r}")
+            if lo is not None and (v < lo or (v == lo and not lo_closed)):
+                raise ValueError(f"{name} must be {'>=' if lo_closed else '>'} {lo}, not {v}")
+            if hi is not None and v > hi:
+                raise ValueError(f"{name} must be <= {hi}, not {v}")
+        if self.user_model not in ("hold", "zero"):
+            raise ValueError(f"user_model must be 'hold' or 'zero', not {self.user_model!r}")
         if self.w1 + self.w2 <= 0:
             raise ValueError("w1 + w2 must be positive")
-        return self
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> AssistParams:
+        """From a protocol's (or a worker's) mapping; an unknown key is a ValueError."""
+        unknown = set(values) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown assistance parameter(s): {', '.join(sorted(unknown))}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
     def beam_for(self, task: str) -> int:
         if self.beam is not None:

@@ -58,7 +58,7 @@ def make_policy(
 ) -> AssistancePolicy:
     """Build the policy for `mode` (none | blended | psn) on `task` ("racing" | "parking", or a
     task object) with the protocol's parameters (paper defaults for anything not given)."""
-    p = params if isinstance(params, AssistParams) else AssistParams(**(params or {}))
+    p = params if isinstance(params, AssistParams) else AssistParams.from_dict(params or {})
     name = task_name(task)
     if mode == "none":
         return NonePolicy(name, p)

@@ -7,7 +7,9 @@ silently keeps only 16 children). Contacts come from `getClosestPoints` between 
 the few obstacle bodies whose bounding box is near the car: `performCollisionDetection` visits
 every body, and on a long walled circuit that alone would cap the tick rate (figures:
 docs/performance.md). The ego body has mass > 0 (two static bodies produce no contact points) and
-`deterministicOverlappingPairs=1` makes contact order reproducible.
+`deterministicOverlappingPairs=1` makes contact order reproducible. The world is never rendered
+(viser draws the scene from the geometry in the browser), so its client unloads pybullet's
+TinyRenderer, which would otherwise build a mesh of every collision box: 12 MB for the circuit.
 
 A world can be built ahead and kept (`keep`, in the participant workers' fork server): each forked
 worker then takes it (`open_world`) from pages it shares with the fork server and every other
@@ -46,6 +48,13 @@ class Contact:
     body: int
 
 
+def _unload_renderer(cid: int) -> None:
+    """Unload the client's TinyRenderer plugin (loadPlugin of a loaded name returns its id)."""
+    plugin = p.loadPlugin("tinyRendererPlugin", physicsClientId=cid)
+    if plugin >= 0:
+        p.unloadPlugin(plugin, physicsClientId=cid)
+
+
 class World:
     """A pybullet DIRECT client holding one task's static world and the ego body."""
 
@@ -53,6 +62,7 @@ class World:
         self.geometry = geometry
         self.cid = p.connect(p.DIRECT)
         c = self.cid
+        _unload_renderer(c)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)

@@ -30,7 +30,7 @@ from viser import _messages as viser_messages
 
 from server.sim.geometry import WorldGeometry
 from server.sim.vehicle import STEER, YAW, X, Y
-from server.stream import meshes
+from server.stream import meshes, png
 from server.stream.camera import ChaseCamera, ChaseParams, wrap
 
 # Node names the browser-side hooks look for (web/static/js/view.js and the injected script).
@@ -200,7 +200,13 @@ class ParticipantScene:
     def _build_world(self) -> None:
         scene, g = self.server.scene, self.geometry
         scene.set_up_direction("+z")
-        scene.set_background_image(_sky_image(), format="png")
+        # what set_background_image(_sky_image(), format="png") queues, encoded by our PNG
+        # encoder: viser's would import imageio and Pillow in every worker
+        scene._websock_interface.queue_message(
+            viser_messages.BackgroundImageMessage(
+                format="png", rgb_data=png.encode_rgb(_sky_image()), depth_data=None
+            )
+        )
         # No environment map: image-based lighting per pixel about doubles the frame time of a
         # software-rendered view (figures: docs/performance.md), and a frame that takes long
         # delays every pose the view receives. A hemisphere light gives the fill.

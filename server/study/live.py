@@ -450,9 +450,7 @@ class Live:
             host = s.host
             if host is None:  # its worker exited since ensure_view (_on_exit)
                 raise RuntimeError("the participant's process has stopped")
-            host.start_trial(
-                cfg, spec.assistance, params.model_dump() if params is not None else None
-            )
+            host.start_trial(cfg, spec.assistance, params.to_dict() if params is not None else None)
         except Exception as exc:
             log.exception("assistance %s could not start", spec.assistance)
             # the attempt is recorded as interrupted (error); the next one starts afresh

@@ -161,10 +161,28 @@ def test_params_defaults_are_the_papers_and_typos_are_errors() -> None:
     assert (p.alpha, p.w1, p.w2) == (0.8, 0.5, 0.5)
     assert p.beam_for("racing") == 5 and p.beam_for("parking") == 8
     assert p.nmpc_every == 8
-    with pytest.raises(ValueError):
-        AssistParams(alpah=0.5)
-    with pytest.raises(ValueError):
-        AssistParams(alpha=1.5)
+    with pytest.raises(ValueError, match="alpah"):
+        AssistParams.from_dict({"alpah": 0.5})
+    for bad in ({"alpha": 1.5}, {"alpha": float("nan")}, {"beam": 0}, {"nmpc_every": 2.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            AssistParams.from_dict(bad)
+    assert AssistParams.from_dict({"alpha": 0.3}).to_dict()["alpha"] == 0.3
+
+
+def test_a_protocol_validates_assist_params_with_the_fields_path() -> None:
+    """pydantic checks the dataclass inside a protocol: types first, then its own bounds."""
+    from pydantic import ValidationError
+
+    from server.study.protocol import AssistSettings
+
+    assert AssistSettings.model_validate({"psn": {"beam": "3"}}).psn.beam == 3
+    for bad, where in (
+        ({"psn": {"alpah": 0.5}}, "psn.alpah"),
+        ({"psn": {"beam": 2.5}}, "psn.beam"),
+        ({"blended": {"alpha": 1.5}}, "alpha must be <= 1.0"),
+    ):
+        with pytest.raises(ValidationError, match=where):
+            AssistSettings.model_validate(bad)
 
 
 # -- discrete PSN --------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """What the participant workers' fork server loads (`server.study.preload`): its warm-up (a
 racing and a parking simulation built and stepped, PSN's policy acting) runs without scipy's
-linear algebra, which numba would otherwise load for every worker, and without SQLAlchemy."""
+linear algebra, which numba would otherwise load for every worker, and a worker's scene and
+parameters are built without SQLAlchemy, pydantic or Pillow."""
 
 from __future__ import annotations
 
@@ -17,13 +18,23 @@ import json, sys
 import server.study.preload
 import server.logs, server.storage.samples  # what a worker imports once forked (host._child_main)
 from numba.np import arraymath
+from server.sim import make_task
 from server.sim.world import _kept
+from server.stream.scene import ParticipantScene
+from server.stream.viser_host import ViserHost
+from server.assist.params import AssistParams
+
+view = ViserHost()  # what a racing worker builds for its trial (host.py)
+ParticipantScene(view.server, make_task("racing").geometry())
+AssistParams.from_dict({"alpha": 0.5})
+view.stop()
+TOP = {"sqlalchemy", "pydantic", "PIL", "imageio"}
 print(json.dumps({
     "scipy_linalg": sorted(m for m in sys.modules if m.startswith("scipy.linalg.")
                            and sys.modules[m] is not None),
     "numba_blas": arraymath._HAVE_BLAS,
     "kept": len(_kept),
-    "sqlalchemy": sorted(m for m in sys.modules if m.split(".")[0] == "sqlalchemy"),
+    "heavy": sorted(m for m in sys.modules if m.split(".")[0] in TOP),
 }))
 """
 
@@ -43,8 +54,12 @@ def test_the_fork_server_warms_up_without_scipys_linear_algebra(probe: dict) -> 
     assert probe["kept"] == 1  # the warm-up reached its end: racing's world kept
 
 
-def test_the_fork_server_and_its_workers_never_import_sqlalchemy(probe: dict) -> None:
-    """A worker writes its samples on a DB-API connection of its own (`storage.dbapi`):
-    SQLAlchemy (~19 MB) would otherwise sit in the fork server's pages and so in every
-    worker's resident memory."""
-    assert probe["sqlalchemy"] == []  # before this, its 120-odd modules
+def test_the_fork_server_and_its_workers_never_import_sqlalchemy_pydantic_or_pillow(
+    probe: dict,
+) -> None:
+    """Each would sit in the fork server's pages, or a worker's own, and so in every worker's
+    resident memory: a worker writes its samples on a DB-API connection of its own
+    (`storage.dbapi`, not SQLAlchemy's ~19 MB), its assistance parameters are a dataclass
+    (`assist.params`, not a pydantic model, ~8 MB) and its sky is encoded by `stream.png` (not
+    viser's imageio and Pillow, ~5 MB)."""
+    assert probe["heavy"] == []  # before this, 120-odd SQLAlchemy modules, pydantic's, PIL's
