@@ -14,7 +14,10 @@ scene for the CPU to include it.
 Not counted in the server's CPU, and reported beside it: `bots_cpu`, this process's own (the N
 bots' sockets and the sampler), on the same cores where a study's participants are on their
 own machines; `steal_s`, the CPU time the machine lost to its hypervisor in the window (all
-CPUs): a run with seconds of it did not run on an idle machine.
+CPUs): a run with seconds of it did not run on an idle machine; `racecar_ticks_per_s`, the
+machine's speed right before the run (pybullet's bundled racecar stepped on one core, as `bench
+sim` measures it: code none of ours touches): CPU figures of two runs compare only at a like
+speed, and the same code's CPU per participant moves with it.
 
 `--front nginx` (the default where nginx is installed): the participants reach the server as
 in a deployment, through nginx with the shipped configuration on this machine and
@@ -42,6 +45,7 @@ from websockets.typing import Subprotocol
 from server.bench import procs
 from server.bench.nginx import Nginx, nginx_binary
 from server.bench.report import emit
+from server.bench.sim import racecar_ticks_per_s
 from server.study.tick_causes import Steal
 from server.testing.harness import LiveServer
 
@@ -151,6 +155,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         "PSNLAB_MAX_WORKERS": str(max(n, 8)),  # the host's bound on live workers (8) raised to n
         "PSNLAB_VIEW_DIRECT": "1" if front == "nginx" else "0",
     }
+    speed = racecar_ticks_per_s(1.0 / 60.0, 3000)
     server = LiveServer(url, tmp / f"server{n}.log", env)
     codes = server.create_study(str(proto), n)
     server.start()
@@ -258,6 +263,7 @@ def _run_n(n: int, seconds: float, tmp: Path, front: str) -> dict:
         "worker_pss_mb": round(max((m["pss"] for m in mem), default=0.0), 1),
         "worker_uss_mb": round(max((m["uss"] for m in mem), default=0.0), 1),
         "max_late_ms": round(max((m.get("max_lateness_ms", 0) for m in ms), default=0), 1),
+        "racecar_ticks_per_s": round(speed),
     }
 
 
@@ -293,6 +299,7 @@ def main(
         "front": front,
         "cpu_per_participant_at_8": at8["cpu_per_participant"] if at8 else None,
         "app_cpu_at_8": at8["app_cpu"] if at8 else None,
+        "racecar_ticks_per_s_at_8": at8["racecar_ticks_per_s"] if at8 else None,
         # at the largest N: resident (shared libraries counted in every worker),
         # proportional (shared pages divided among their sharers) and unique memory
         "worker_rss_mb": top["worker_rss_mb"],

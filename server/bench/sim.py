@@ -41,7 +41,9 @@ def _sim_ticks_per_s(sim, controls: np.ndarray, clock=CLOCK) -> float:
     return best
 
 
-def _racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:
+def racecar_ticks_per_s(dt: float, ticks: int, clock=CLOCK) -> float:
+    """pybullet's bundled racecar stepped on one core, best of 3: code none of ours touches, so
+    also a reference of the machine's speed (`bench load` reports it beside its CPU figures)."""
     import pybullet as p
     import pybullet_data
 
@@ -106,8 +108,8 @@ def main(json_out: bool = False) -> dict:
         [1, 1, 1],
     )
     rollout_ms = _best_of(lambda: sim.rollout_open_loop(cand), 200) * 1e3
-    racecar = _racecar_ticks_per_s(sim.dt, 3000)
-    racecar_wall = _racecar_ticks_per_s(sim.dt, 3000, time.perf_counter)
+    racecar = racecar_ticks_per_s(sim.dt, 3000)
+    racecar_wall = racecar_ticks_per_s(sim.dt, 3000, time.perf_counter)
     bodies = len(sim.world.obstacles)
     sim.close()
 
