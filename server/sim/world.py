@@ -13,7 +13,7 @@ TinyRenderer, which would otherwise build a mesh of every collision box: 12 MB f
 
 A world can be built ahead and kept (`keep`, in the participant workers' fork server): each forked
 worker then takes it (`open_world`) from pages it shares with the fork server and every other
-worker instead of building its own copy, about 50 MB for the racing circuit (a DIRECT client's
+worker instead of building its own copy, about 33 MB for the racing circuit (a DIRECT client's
 buffers and 3,200 barrier boxes). The static bodies are only read afterwards, so their pages stay
 shared; figures: docs/performance.md ("Worker memory")."""
 
