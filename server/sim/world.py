@@ -9,7 +9,8 @@ every body, and on a long walled circuit that alone would cap the tick rate (fig
 docs/performance.md). The ego body has mass > 0 (two static bodies produce no contact points) and
 `deterministicOverlappingPairs=1` makes contact order reproducible. The world is never rendered
 (viser draws the scene from the geometry in the browser), so its client unloads pybullet's
-TinyRenderer, which would otherwise build a mesh of every collision box: 12 MB for the circuit.
+TinyRenderer, which would otherwise build a mesh of every collision box (~12 MB for the circuit's
+barriers).
 
 A world can be built ahead and kept (`keep`, in the participant workers' fork server): each forked
 worker then takes it (`open_world`) from pages it shares with the fork server and every other
