@@ -2,13 +2,13 @@
 update of the car, the nudge target and the chase camera.
 
 The chase camera moves the world rather than each client's camera (see `camera.py`): every
-tick sends, inside one short `atomic()` block and so in one message batch, the world node's
-transform, the car's heading relative to the camera, the front wheels' steer angle (only when it
-changed visibly), the nudge target (only when it moved) and two hidden nodes: `/psn_pose`
-(x, y, yaw of the car in world coordinates) and `/psn_tag` (seq, tick, t: the control message
-that produced this pose, the tick, and the server's wall-clock time of publication in epoch
-seconds). The browser reads both from the same batch as the pose it draws, so
-`web/static/js/view.js` can time input-to-pose latency without a second channel.
+tick sends one frame (`pose_frames.PoseFrames`, straight to each viewer's socket) with the world
+node's transform, the car's heading relative to the camera, the front wheels' steer angle and
+two hidden nodes: `/psn_pose` (x, y, yaw of the car in world coordinates) and `/psn_tag` (seq,
+tick, t: the control message that produced this pose, the tick, and the server's wall-clock time
+of publication in epoch seconds). The browser reads both from the same frame as the pose it
+draws, so `web/static/js/view.js` can time input-to-pose latency without a second channel. The
+nudge target, which moves a few times a second, goes through viser's own message buffer.
 
 Flat layers (ground, road, markings, kerbs, start line) are stacked at heights that a depth
 buffer tells apart wherever the view shows them (`depth_gap`), and no flat triangle is large:
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -32,6 +31,7 @@ from server.sim.geometry import WorldGeometry
 from server.sim.vehicle import STEER, YAW, X, Y
 from server.stream import meshes, png
 from server.stream.camera import ChaseCamera, ChaseParams, wrap
+from server.stream.pose_frames import PoseFrames
 
 # Node names the browser-side hooks look for (web/static/js/view.js and the injected script).
 CAR_NODE = "/car"
@@ -132,29 +132,6 @@ def _closed(points: np.ndarray, closed: bool) -> np.ndarray:
     return np.vstack((p, p[:1])) if closed and not meshes.is_closed(p) else p
 
 
-def assign_pose(node: Any, attr: str, value: Sequence[float] | np.ndarray) -> None:
-    """`node.position = value` (attr "position") or `node.wxyz = value` (attr "wxyz") as viser
-    1.1.1's setter does it: the node's stored vector updated and the same message queued through
-    the scene's owner-stamping path, nothing sent when the value is unchanged within
-    `np.allclose`'s tolerances. Without the setter's per-assignment casts, array building and
-    `np.allclose`, which were a fifth of a PSN racing tick's CPU at seven assignments a tick
-    (docs/performance.md). Relies on viser's internals (`_impl`), which the exact pin of viser
-    makes stable; tests/unit/test_scene_pose.py checks it against the public setter."""
-    impl = node._impl
-    current = getattr(impl, attr)
-    vals = tuple(map(float, value))
-    if len(vals) != len(current):
-        raise ValueError(f"{attr} takes {len(current)} values, got {len(vals)}")
-    if all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(vals, current.tolist(), strict=True)):
-        return
-    current[:] = vals
-    if attr == "position":
-        message: Any = viser_messages.SetPositionMessage(impl.name, vals)  # type: ignore[arg-type]
-    else:
-        message = viser_messages.SetOrientationMessage(impl.name, vals)  # type: ignore[arg-type]
-    impl.api._queue_scene_message(message)
-
-
 class ParticipantScene:
     """A viser scene for one participant: `ParticipantScene(server, task.geometry())`, then
     `update(state, goal)` every tick."""
@@ -175,6 +152,8 @@ class ParticipantScene:
         self.car_size = (length, width)
         self._last_goal: tuple[float, float] | None = None
         self._last_steer = 0.0
+        self._steer_wxyz = _yaw_wxyz(0.0)
+        self.frames = PoseFrames(server)
         p = self.camera.params
         # Every client's camera stays put in the chase frame; set before any client connects.
         server.initial_camera.position = p.camera_position()
@@ -446,23 +425,21 @@ class ParticipantScene:
         cam_yaw = self.camera.update(yaw, dt)
         world_position, world_wxyz = ChaseCamera.world_transform(x, y, cam_yaw)
         t = time.time()  # wall clock: the browser's receipt time is on the same (epoch) clock
-        with self.server.atomic():
-            assign_pose(self.world, "position", world_position)
-            assign_pose(self.world, "wxyz", world_wxyz)
-            assign_pose(self.car, "wxyz", _yaw_wxyz(wrap(yaw - cam_yaw)))
-            if abs(steer - self._last_steer) > 0.01:
-                self._last_steer = steer
-                wxyz = _yaw_wxyz(steer)
-                for wheel in self.front_wheels:
-                    assign_pose(wheel, "wxyz", wxyz)
-            self._update_goal(goal)
-            assign_pose(self.pose_tag, "position", (x, y, yaw))
-            tag = (float(-1 if seq is None else seq), float(-1 if tick is None else tick), t)
-            assign_pose(self.tag, "position", tag)
-        # Send the batch now. viser otherwise waits out a window of 1/60 s after each batch it
-        # sends before it looks again; at our 60 Hz that delayed a pose by 0-16.7 ms, set by
-        # the phase between the tick and viser's loop (docs/performance.md, "server path").
-        self.server.flush()
+        if abs(steer - self._last_steer) > 0.01:  # the wheels' frames turn only visibly
+            self._steer_wxyz = _yaw_wxyz(steer)
+            self._last_steer = steer
+        tag = (float(-1 if seq is None else seq), float(-1 if tick is None else tick), t)
+        self.frames.publish(
+            (
+                (self.world, "position", world_position),
+                (self.world, "wxyz", world_wxyz),
+                (self.car, "wxyz", _yaw_wxyz(wrap(yaw - cam_yaw))),
+                *((wheel, "wxyz", self._steer_wxyz) for wheel in self.front_wheels),
+                (self.pose_tag, "position", (x, y, yaw)),
+                (self.tag, "position", tag),
+            )
+        )
+        self._update_goal(goal)
 
     def _update_goal(self, goal: tuple[float, float] | np.ndarray | None) -> None:
         if goal is None or not self.show_goal:
