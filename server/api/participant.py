@@ -464,48 +464,57 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
 
 
 async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]]) -> None:
+    """Events from `outbox` the moment they arrive, and the trial's status on its own beat
+    (`_status_beat`). Two plain loops: one loop waiting on `wait_for(outbox.get(), period)`
+    made and cancelled a task at every beat, 20 times a second per participant."""
+    beat = asyncio.create_task(_status_beat(ws, s))
     try:
         while True:
-            period = 1.0 / (STATUS_HZ * s.time_scale)  # 20 Hz of simulated time (bots: faster)
-            try:
-                msg = await asyncio.wait_for(outbox.get(), timeout=period)
-                await ws.send_text(encode_json(msg))
-                if msg["type"] == "taken_over":
-                    await ws.close(code=4409, reason="taken over by another tab")
-                    return
-                continue
-            except TimeoutError:
-                pass
+            msg = await outbox.get()
+            await ws.send_text(encode_json(msg))
+            if msg["type"] == "taken_over":
+                await ws.close(code=4409, reason="taken over by another tab")
+                return
+    except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
+        return
+    except Exception:
+        log.exception("event sender failed")
+    finally:
+        beat.cancel()
+
+
+async def _status_beat(ws: WebSocket, s: Any) -> None:
+    try:
+        while True:
+            await asyncio.sleep(1.0 / (STATUS_HZ * s.time_scale))  # 20 Hz of simulated time
             r = s.trial_host
             if r is not None:
-                st = r.status
-                await ws.send_text(
-                    encode_json(
-                        {
-                            "type": "status",
-                            "trial_id": r.trial_id,
-                            "phase": st.phase,
-                            "holds": list(st.holds),
-                            "countdown": round(st.countdown, 2),
-                            "t": round(st.t, 3),
-                            "speed": round(st.speed, 2),
-                            "collisions": st.collisions,
-                            "x": round(st.x, 3),
-                            "y": round(st.y, 3),
-                            "yaw": round(st.yaw, 4),
-                            "seq": st.seq,
-                            "tick": st.tick,
-                            "watchdog": st.watchdog,
-                            "alpha": round(st.alpha, 3),
-                            "outcome": {
-                                k: v
-                                for k, v in st.outcome.items()
-                                if isinstance(v, int | float | bool | str | None)
-                            },
-                        }
-                    )
-                )
+                await ws.send_text(encode_json(_status_message(r)))
     except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
         return
     except Exception:
         log.exception("status sender failed")
+
+
+def _status_message(r: Any) -> dict[str, Any]:
+    st = r.status
+    return {
+        "type": "status",
+        "trial_id": r.trial_id,
+        "phase": st.phase,
+        "holds": list(st.holds),
+        "countdown": round(st.countdown, 2),
+        "t": round(st.t, 3),
+        "speed": round(st.speed, 2),
+        "collisions": st.collisions,
+        "x": round(st.x, 3),
+        "y": round(st.y, 3),
+        "yaw": round(st.yaw, 4),
+        "seq": st.seq,
+        "tick": st.tick,
+        "watchdog": st.watchdog,
+        "alpha": round(st.alpha, 3),
+        "outcome": {
+            k: v for k, v in st.outcome.items() if isinstance(v, int | float | bool | str | None)
+        },
+    }

@@ -77,6 +77,9 @@ class AssistancePolicy(ABC):
     def phi_of(self, state: np.ndarray) -> float:
         if self.phi_zpd is None:
             return float("nan")
+        phi_one = getattr(self.phi_zpd, "phi_one", None)  # an estimator's path for one state
+        if phi_one is not None:
+            return float(phi_one(state))
         return float(self.phi_zpd(np.asarray(state, float)[None, :])[0])
 
     def reset(self, sim: Any) -> None:  # noqa: B027 - optional hook

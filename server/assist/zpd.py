@@ -207,11 +207,16 @@ class LinearZPD(ZPDEstimator):
         self.v_scale = 1.0
         self.w_sa: np.ndarray | None = None
         self.w_ua: np.ndarray | None = None
+        self._one: tuple[np.ndarray, np.ndarray] | None = None  # phi_one's row and weight gap
 
     def features(self, states: np.ndarray) -> np.ndarray:
         st = np.ascontiguousarray(_as_2d(states))
-        tr = self.track
         out = np.empty((len(st), 6 + self.N_LOCAL * self.n_bumps))
+        self._fill(st, out)
+        return out
+
+    def _fill(self, st: np.ndarray, out: np.ndarray) -> None:
+        tr = self.track
         _feature_rows(
             st,
             tr.centerline,
@@ -228,7 +233,19 @@ class LinearZPD(ZPDEstimator):
             self.v_scale,
             out,
         )
-        return out
+
+    def phi_one(self, state: np.ndarray) -> float:
+        """phi_zpd of one state (d,) as a float, what PSN asks once a tick for alpha'
+        (Algorithm 1, line 13; `AssistancePolicy.phi_of`): the batch's arithmetic on one state,
+        in a feature row and a weight gap kept between calls. No arrays are made: ~60 us less
+        on a 60 Hz tick, whose caches are cold (docs/performance.md)."""
+        if self.scale is None or self.w_sa is None or self.w_ua is None:
+            raise RuntimeError("LinearZPD is not fitted")
+        if self._one is None:
+            self._one = (np.empty((1, 6 + self.N_LOCAL * self.n_bumps)), self.w_sa - self.w_ua)
+        row, w_gap = self._one
+        self._fill(np.ascontiguousarray(state, dtype=np.float64).reshape(1, -1), row)
+        return min(max(float(row[0] @ w_gap) / self.scale, 0.0), 1.0)
 
     def _solve(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         f = self.features(x)
@@ -241,6 +258,7 @@ class LinearZPD(ZPDEstimator):
         self.v_scale = max(float(np.hypot(allx[:, 3], allx[:, 4]).max()), 1e-6)
         self.w_sa = self._solve(xs, rs)
         self.w_ua = self._solve(xu, ru)
+        self._one = None  # phi_one's weight gap is the old one's
 
     def gap(self, states: np.ndarray) -> np.ndarray:
         if self.w_sa is None or self.w_ua is None:

@@ -304,9 +304,6 @@ class ParticipantHost:
 
 
 WORKER_NAME = b"psnlab-worker"  # the workers' process name (/proc/PID/comm), for tools
-# A driving trial's status goes on the board every third tick: 20 Hz of simulated time at 60
-# Hz ticks, the rate the app's sockets send it on (server/api/participant.py: STATUS_HZ).
-STATUS_EVERY_TICKS = 3
 
 
 def _name_process(name: bytes) -> None:
@@ -365,18 +362,10 @@ def _child_main(
             return False
 
     board = StatusBoard(status_path)
-    written = ("", 0)  # phase and tick of the last status on the board
 
     def on_status(trial_id: int, status: LiveStatus) -> None:  # the trial's thread
-        # While driving, every STATUS_EVERY_TICKS-th tick (what the app sends on); the rest at
-        # once: a new phase, the countdown and pause (a few a second), the end.
-        nonlocal written
-        if (
-            status.phase == written[0] == "driving"
-            and status.tick - written[1] < STATUS_EVERY_TICKS
-        ):
-            return
-        written = (status.phase, status.tick)
+        # each status the runner makes: a driving trial's every third tick (runner.py:
+        # STATUS_EVERY_TICKS), the countdown and pause (a few a second), the end
         board.write((trial_id, status))
 
     try:

@@ -138,6 +138,31 @@ def test_racing_phi_tells_lines_and_headings_apart_at_the_same_place() -> None:
         )
 
 
+def test_racing_phi_of_one_state_is_the_batch_s_value_and_follows_a_refit() -> None:
+    """`LinearZPD.phi_one` (once a tick, for alpha') keeps buffers between calls: it must give
+    what the batch gives for every state, clipped ones included, and use the newest weights."""
+    from server.sim.track import psn_park
+
+    tr = psn_park()
+    rng = np.random.default_rng(2)
+    n = 400
+    i = rng.integers(0, tr.n, n)
+    s = np.zeros((n, 7))
+    s[:, :2] = tr.centerline[i] + tr.normal_left[i] * rng.uniform(-8, 8, n)[:, None]
+    s[:, 2] = tr.heading[i] + rng.normal(0, 0.3, n)
+    s[:, 3] = rng.uniform(0, 45, n)
+    r = rng.normal(0, 1.0, n) + 3.0 * (s[:, 3] > 25)
+    est = LinearZPD().fit(s[:200], r[:200], s[200:], r[200:] * 0.2)
+    batch = est(s)
+    assert (batch == 0.0).any() and (batch == 1.0).any()  # states clipped at both ends
+    for _ in range(2):
+        batch = est(s)
+        assert ((batch > 0.0) & (batch < 1.0)).any()
+        one = np.array([est.phi_one(row) for row in s])
+        np.testing.assert_allclose(one, batch, rtol=0, atol=1e-12)
+        est.fit(s[:200], -r[:200], s[200:], r[200:])  # other weights: phi_one must follow
+
+
 def test_equal_returns_give_exactly_zero_in_the_table() -> None:
     est = TableZPD([np.array([0.0, 1.0, 2.0])], (0,))
     s = np.array([[0.5], [1.5]])
