@@ -5,6 +5,7 @@ later, and neither piles up frames for a viewer that stops reading nor leaves it
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Any
 
@@ -44,6 +45,17 @@ def _next_frame_with(ws: ClientConnection, name: str) -> list[dict[str, Any]]:
         messages = frame_messages(ws.recv(timeout=10))  # type: ignore[arg-type]
         if any(m.get("name") == name for m in messages):
             return messages
+
+
+def _writes_pending(host: ViserHost, frames: PoseFrames) -> int:
+    """Frame writes not yet done, counted on viser's loop (which owns the set of them)."""
+
+    async def count() -> int:
+        return sum(not task.done() for task in frames._tasks)
+
+    loop = host.server._websock_server._background_event_loop
+    assert loop is not None
+    return asyncio.run_coroutine_threadsafe(count(), loop).result(timeout=10)
 
 
 def test_a_frame_holds_the_messages_viser_would_send_in_order() -> None:
@@ -102,7 +114,7 @@ def test_a_viewer_that_stops_reading_skips_frames_then_gets_the_newest() -> None
                 assert time.monotonic() < deadline, "the stalled viewer's writes never backed up"
                 frames.publish([(car, "position", (float(k), 0.0, 0.0))])
                 k += 1
-            assert len(frames._tasks) <= 1  # one write in flight for the one viewer, no pile
+            assert _writes_pending(host, frames) <= 1  # one write for the one viewer, no pile
             newest: list[Any] = []
             deadline = time.monotonic() + 60
             while newest != [-1.0, 0.0, 0.0]:  # read on; the next frame after the backlog is sent
