@@ -237,8 +237,8 @@ class LinearZPD(ZPDEstimator):
     def phi_one(self, state: np.ndarray) -> float:
         """phi_zpd of one state (d,) as a float, what PSN asks once a tick for alpha'
         (Algorithm 1, line 13; `AssistancePolicy.phi_of`): the batch's arithmetic on one state,
-        in a feature row and a weight gap kept between calls. No arrays are made: ~60 us less
-        on a 60 Hz tick, whose caches are cold (docs/performance.md)."""
+        in a feature row and a weight gap kept between calls. No arrays are made: 137 against
+        206 us on a tick paced at 60 Hz, whose caches are cold (docs/performance.md)."""
         if self.scale is None or self.w_sa is None or self.w_ua is None:
             raise RuntimeError("LinearZPD is not fitted")
         if self._one is None:
