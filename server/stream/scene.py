@@ -151,8 +151,6 @@ class ParticipantScene:
         length, width = float(geometry.car_length), float(geometry.car_width)
         self.car_size = (length, width)
         self._last_goal: tuple[float, float] | None = None
-        self._last_steer = 0.0
-        self._steer_wxyz = _yaw_wxyz(0.0)
         self.frames = PoseFrames(server)
         p = self.camera.params
         # Every client's camera stays put in the chase frame; set before any client connects.
@@ -425,16 +423,14 @@ class ParticipantScene:
         cam_yaw = self.camera.update(yaw, dt)
         world_position, world_wxyz = ChaseCamera.world_transform(x, y, cam_yaw)
         t = time.time()  # wall clock: the browser's receipt time is on the same (epoch) clock
-        if abs(steer - self._last_steer) > 0.01:  # the wheels' frames turn only visibly
-            self._steer_wxyz = _yaw_wxyz(steer)
-            self._last_steer = steer
+        wheels = _yaw_wxyz(steer)  # every frame carries the whole pose, the wheels' too
         tag = (float(-1 if seq is None else seq), float(-1 if tick is None else tick), t)
         self.frames.publish(
             (
                 (self.world, "position", world_position),
                 (self.world, "wxyz", world_wxyz),
                 (self.car, "wxyz", _yaw_wxyz(wrap(yaw - cam_yaw))),
-                *((wheel, "wxyz", self._steer_wxyz) for wheel in self.front_wheels),
+                *((wheel, "wxyz", wheels) for wheel in self.front_wheels),
                 (self.pose_tag, "position", (x, y, yaw)),
                 (self.tag, "position", tag),
             )

@@ -114,7 +114,19 @@ def test_a_viewer_that_stops_reading_skips_frames_then_gets_the_newest() -> None
                 assert time.monotonic() < deadline, "the stalled viewer's writes never backed up"
                 frames.publish([(car, "position", (float(k), 0.0, 0.0))])
                 k += 1
-            assert _writes_pending(host, frames) <= 1  # one write for the one viewer, no pile
+            # the viewer's write is stuck (not just the loop lagging the publisher): then a
+            # thousand more frames are all skipped, none queued behind it
+            while _writes_pending(host, frames) != 1:
+                assert time.monotonic() < deadline, "the stalled viewer's write never stuck"
+                for _ in range(200):
+                    frames.publish([(car, "position", (float(k), 0.0, 0.0))])
+                    k += 1
+            skipped = frames.frames_skipped
+            for _ in range(1000):
+                frames.publish([(car, "position", (float(k), 0.0, 0.0))])
+                k += 1
+            assert _writes_pending(host, frames) == 1  # one write for the one viewer, no pile
+            assert frames.frames_skipped - skipped == 1000
             newest: list[Any] = []
             deadline = time.monotonic() + 60
             while newest != [-1.0, 0.0, 0.0]:  # read on; the next frame after the backlog is sent
