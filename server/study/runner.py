@@ -35,8 +35,8 @@ LATE_S = 0.005  # a tick that starts more than 5 ms behind schedule is late
 MAX_DECISIONS = 4000
 SWITCH_INTERVAL_S = 0.0005  # the interpreter's thread switch interval while trials run
 # A driving trial's status is made every third tick: 20 Hz of simulated time at 60 Hz ticks,
-# the rate the app's sockets send it on (server/api/participant.py: STATUS_HZ); at once when
-# the watchdog trips or clears, and on the trial's last tick.
+# the rate the app's sockets send it on (server/api/participant.py: STATUS_HZ); at once on the
+# first driving tick, when the watchdog trips or clears, and on the trial's last tick.
 STATUS_EVERY_TICKS = 3
 
 
@@ -291,7 +291,6 @@ class TrialRunner:
         self._decisions: list[dict[str, Any]] = []
         self._beam: dict[str, Any] | None = None
         self.decisions_dropped = 0
-        self._status_tick = -STATUS_EVERY_TICKS  # the tick of the last driving status made
 
     # -- commands from other threads -------------------------------------------------------
     def start(self) -> None:
@@ -394,13 +393,14 @@ class TrialRunner:
                     )
                 # The task's own clock or the runner's, whichever ends first, is a time limit.
                 timed_out = bool(info.outcome.get("timed_out")) or info.t >= cfg.time_limit_s
+                last = self._status
                 if (
-                    info.tick - self._status_tick >= STATUS_EVERY_TICKS
-                    or tripped != self._status.watchdog
+                    last.phase != "driving"
+                    or info.tick - last.tick >= STATUS_EVERY_TICKS
+                    or tripped != last.watchdog
                     or timed_out
                     or info.done
                 ):
-                    self._status_tick = info.tick
                     self._publish_status(info, decision, raw, "driving", tripped, seq)
                 if timed_out:
                     end_reason, status = "time_limit", "completed"
