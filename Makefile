@@ -1,5 +1,6 @@
-# PSN Lab: `make run` installs and starts the platform; `make test` installs and runs every test;
-# `make check` is the quick check before a commit (lint, format, types, fast tests).
+# PSN Lab: `make run` installs and starts the platform; `make test` installs and runs every check
+# (lint, format, types) and then every test (CI: .ci/run); `make check` is the quick check before
+# a commit (lint, format, types, fast tests), and .pre-commit-config.yaml runs its quickest part.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -15,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q -e .
 	@# numba compiles the workers' kernels into its on-disk cache here, once, and not in the first
 	@# server's fork server, whose every worker would then carry the compiler's leftovers (resident
-	@# 216 MB a worker against 181: docs/performance.md, "Ninth session")
+	@# 216 MB a worker against 181: docs/performance.md, "Worker memory")
 	$(BIN)/python -c "import server.study.preload"
 	@touch $@
 
@@ -31,8 +32,8 @@ run: venv  ## migrate data/psnlab.sqlite, create the demo study, serve on 127.0.
 system-deps:  ## Debian chromium and postgresql for the browser and storage tests
 	@bash scripts/system-deps.sh
 
-test: venv-test system-deps  ## the whole suite
-	$(BIN)/ruff check .
+# Every check first (its prerequisites: ruff, ruff format --check, mypy), then the whole suite.
+test: venv-test system-deps lint format-check typecheck  ## every check, then every test
 	$(BIN)/pytest
 
 # Unit tests and the quick integration tests: no browser, no PostgreSQL server, nothing marked

@@ -66,7 +66,7 @@ Motor noise and steering calibration follow the power law of practice in own-con
 
 Parking driver (approach pose, then a reverse-in manoeuvre)
 -----------------------------------------------------------
-Chosen simpler than the racing driver, as the issue allows. Approach: pure pursuit along the
+Deliberately simpler than the racing driver. Approach: pure pursuit along the
 right lane (y = 4.15 m, lookahead 8 m, heading-correction gain k_h multiplies the steering) at
 v_a, then a proportional stop at x_stop = x_ideal + b_x beside the gap. Reverse-in: the classic
 two-arc manoeuvre of `server/sim/parking_script.py` re-derived on the perceived pose, with skill

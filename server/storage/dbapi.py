@@ -1,7 +1,7 @@
 """A DB-API connection to the configured database, opened without SQLAlchemy: what a
 participant's worker writes its samples through (server/storage/samples.py), so that the
 worker, and the fork server every worker starts from, never import SQLAlchemy (~19 MB of every
-worker's resident memory; docs/performance.md, "Tenth session"). Everything else in the
+worker's resident memory; docs/performance.md, "Worker memory"). Everything else in the
 platform reaches the database through `db.py`'s engines; both read the same URL the same way
 (tests/integration/test_dbapi.py checks this against SQLAlchemy's own parsing)."""
 

@@ -1,7 +1,7 @@
 """One `samples` row as the runner makes it (server/study/runner.py) and the sample writer
 writes it (server/storage/samples.py), with no database library imported: a participant's worker
 writes its samples without SQLAlchemy, which would otherwise sit in every worker's resident
-memory (docs/performance.md, "Tenth session"). The table itself is `models.Sample`; models.py
+memory (docs/performance.md, "Worker memory"). The table itself is `models.Sample`; models.py
 checks at import that the two agree (the same columns, in order, and the same COPY types)."""
 
 from __future__ import annotations

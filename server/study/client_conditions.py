@@ -33,7 +33,7 @@ Pixels = Annotated[int, Field(ge=0, le=100_000)]
 
 
 class SystemCheckSettings(_Strict):
-    """Protocol section `system_check:`. The defaults follow the issue's thresholds; `below`
+    """Protocol section `system_check:`. The defaults are the platform's thresholds; `below`
     defaults to `allow` so that a study (and the demo) runs on any machine unless its protocol
     asks for screening: a below-threshold machine is then only flagged."""
 

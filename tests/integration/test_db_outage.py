@@ -12,9 +12,7 @@ import asyncio
 import json
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import httpx
 import sqlalchemy as sa
@@ -22,15 +20,7 @@ import sqlalchemy as sa
 from server.testing.harness import LiveServer
 from server.testing.tempserver import TempPostgres
 from tests.support.scripted import Scripted
-
-
-def _wait(check: Callable[[], Any], timeout: float = 120.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if v := check():
-            return v
-        time.sleep(0.05)
-    raise AssertionError("timed out")
+from tests.support.waiting import wait_until
 
 
 def _driving_and_stored(p: Scripted, url: str, tick: int) -> None:
@@ -47,12 +37,13 @@ def _driving_and_stored(p: Scripted, url: str, tick: int) -> None:
             ).scalar()
 
     try:
-        _wait(
+        wait_until(
             lambda: (
                 p.last_status.get("phase") == "driving"
                 and p.last_status.get("tick", 0) >= tick
                 and stored() >= tick
-            )
+            ),
+            120,
         )
     finally:
         eng.dispose()
@@ -143,7 +134,9 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
             assert h.json()["store"].startswith("cannot write: ")
             assert h.json()["held_writes"] == 1
             pg.start_again()
-            state = _wait(lambda: (r := httpx.get(api, timeout=30)).status_code == 200 and r.json())
+            state = wait_until(
+                lambda: (r := httpx.get(api, timeout=30)).status_code == 200 and r.json(), 120
+            )
             recovered_s = time.monotonic() - outage_s
             eng = sa.create_engine(url)
             with eng.connect() as c:
@@ -156,11 +149,12 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
                 ).scalar()
             assert tid == end["trial_id"] and (status, reason) == (end["status"], end["end_reason"])
             assert metrics == json.loads(json.dumps(end["metrics"])) and n_ends == 1
-            h = _wait(
+            h = wait_until(
                 lambda: (
                     (r := httpx.get(f"{server.base}/health", timeout=30)).status_code == 200
                     and r.json()
-                )
+                ),
+                120,
             )
             assert h["held_writes"] == 0
             # the next start supersedes nothing: it follows the written end
@@ -180,7 +174,7 @@ def test_trial_end_during_postgres_outage_is_written_after_recovery(
                     )
                 return ticks if len(ticks) >= 240 else None
 
-            ticks = _wait(samples, 30)
+            ticks = wait_until(samples, 30)
             with eng.connect() as c:
                 again = c.execute(
                     sa.text("select status, end_reason from trials where id = :t"), {"t": tid}

@@ -9,8 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import subprocess
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,17 +28,9 @@ from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import load_protocol
 from server.testing.tempserver import TempPostgres
+from tests.support.waiting import wait_until
 
 PROTOCOL = "tests/data/outage_racing.yaml"
-
-
-def _wait(check: Callable[[], Any], timeout: float = 60.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if v := check():
-            return v
-        time.sleep(0.05)
-    raise AssertionError("timed out")
 
 
 def _away() -> OperationalError:
@@ -201,11 +192,12 @@ def test_trial_end_while_sqlite_cannot_write(sqlite_file: tuple[str, Path]) -> N
             with db.session_scope(url) as s:
                 return s.scalar(select(func.max(Sample.tick)).where(Sample.trial_id == tid)) or 0
 
-        _wait(lambda: stored_tick() >= 30)  # the fault begins from an observed state
+        wait_until(lambda: stored_tick() >= 30, 60)  # the fault begins from an observed state
         files = (path, Path(f"{path}-wal"))
         assert _chattr("+i", *files)
         try:
-            end = _wait(lambda: ends and ends[0])  # the trial ends (4 s) while nothing is written
+            # the trial ends (4 s) while nothing is written
+            end = wait_until(lambda: ends and ends[0], 60)
             assert [h.key for h in live.outbox.held(code)] == [f"trial:{tid}:end"]
             for r in (
                 c.get(api),
@@ -220,7 +212,7 @@ def test_trial_end_while_sqlite_cannot_write(sqlite_file: tuple[str, Path]) -> N
         finally:
             assert _chattr("-i", *files)
         restored = dt.datetime.now(dt.UTC)
-        state = _wait(lambda: (r := c.get(api)).status_code == 200 and r.json())
+        state = wait_until(lambda: (r := c.get(api)).status_code == 200 and r.json(), 60)
         with db.session_scope(url) as s:
             t = s.get(Trial, tid)
             assert (t.status, t.end_reason) == (end["status"], end["end_reason"])

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import pickle
-import time
 from dataclasses import asdict
 from pathlib import Path
 from types import SimpleNamespace
@@ -31,6 +30,7 @@ from server.study.live import Live
 from server.study.plan import steps
 from server.study.protocol import parse_protocol
 from server.study.runner import LiveStatus
+from tests.support.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -106,15 +106,6 @@ def live_trial(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Any:
     get_settings.cache_clear()
 
 
-def _wait(check: Any, timeout: float = 60.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if (v := check()) is not None:
-            return v
-        time.sleep(0.05)
-    raise AssertionError("timed out")
-
-
 def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
     from server.api.admin import live_status
     from server.api.admin_live import Replays, _state
@@ -129,7 +120,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
         st = live_status(pid, request, None)
         return st if st.get("beam") else None
 
-    seen = _wait(monitor)
+    seen = wait_until(monitor, 60)
     assert seen["running"] and seen["beam"]["chosen"] == 1
     assert seen["beam"]["phi_mean"] == pytest.approx([0.3, 0.9, 0.5])
     assert seen["beam"]["j"][2] is None  # NaN becomes null: PostgreSQL's JSON has no NaN
@@ -139,7 +130,7 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
             status = s.get(Trial, tid).status
         return None if status == "running" else status
 
-    assert _wait(ended) == "completed"
+    assert wait_until(ended, 60) == "completed"
 
     with db.session_scope(url) as s:
         rows = repo.psn_decisions(s, tid)

@@ -20,6 +20,7 @@ from server.stream.proxy import make_view_router
 from server.stream.scene import ParticipantScene
 from server.stream.viser_host import ViserHost
 from server.testing.probe import LiveApp, ProbeClient
+from tests.support.waiting import wait_until
 
 
 @pytest.fixture
@@ -32,15 +33,6 @@ def view() -> Iterator[dict]:
     with LiveApp(app) as live:
         yield {"host": host, "scene": scene, "ports": ports, "live": live}
     host.stop()
-
-
-def _wait(cond, timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_page_is_served_with_our_script(view: dict) -> None:
@@ -68,21 +60,21 @@ def test_websocket_through_the_proxy_drives_a_client(view: dict) -> None:
     probe = ProbeClient(f"ws://127.0.0.1:{view['live'].port}/view/tok")
     try:
         assert probe.subprotocol == f"viser-v{viser.__version__}"
-        assert _wait(lambda: len(host.server.get_clients()) == 1)
+        wait_until(lambda: len(host.server.get_clients()) == 1, 5, interval=0.02)
         (client,) = host.server.get_clients().values()
         # The camera report the probe sent travelled upstream through the proxy.
-        assert _wait(lambda: client.camera.update_timestamp > 0.0)
+        wait_until(lambda: client.camera.update_timestamp > 0.0, 5, interval=0.02)
         assert np.allclose(client.camera.position, (0.0, 0.0, 10.0))
         # ...and the scene (its full replay, then every tick) comes back down.
-        assert _wait(lambda: probe.frames > 0)
+        wait_until(lambda: probe.frames > 0, 5, interval=0.02)
         before = probe.frames
         for k in range(30):
             view["scene"].update(np.array([10.0 + k, 0.0, 0.0, 20.0, 0.0, 0.0, 0.0]), seq=k)
             time.sleep(1 / 60)
-        assert _wait(lambda: probe.frames >= before + 20)
+        wait_until(lambda: probe.frames >= before + 20, 5, interval=0.02)
     finally:
         probe.close()
-    assert _wait(lambda: len(host.server.get_clients()) == 0)
+    wait_until(lambda: len(host.server.get_clients()) == 0, 5, interval=0.02)
 
 
 def test_unknown_view_and_wrong_version_are_refused(view: dict) -> None:
@@ -114,7 +106,7 @@ def test_lookup_is_asked_again_on_each_connection(view: dict) -> None:
         view["ports"]["tok"] = new.port
         probe = ProbeClient(f"ws://127.0.0.1:{view['live'].port}/view/tok")
         try:
-            assert _wait(lambda: len(new.server.get_clients()) == 1)
+            wait_until(lambda: len(new.server.get_clients()) == 1, 5, interval=0.02)
             assert len(old.server.get_clients()) == 0
         finally:
             probe.close()
@@ -125,8 +117,8 @@ def test_lookup_is_asked_again_on_each_connection(view: dict) -> None:
 def test_upstream_gone_closes_the_browser_side(view: dict) -> None:
     probe = ProbeClient(f"ws://127.0.0.1:{view['live'].port}/view/tok")
     try:
-        assert _wait(lambda: probe.frames > 0)
+        wait_until(lambda: probe.frames > 0, 5, interval=0.02)
         view["host"].stop()
-        assert _wait(lambda: probe.closed, timeout=8.0)
+        wait_until(lambda: probe.closed, 8, interval=0.02)
     finally:
         probe.close()

@@ -4,9 +4,7 @@ is excluded or deleted loses their worker."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
-from typing import Any
 
 import pytest
 
@@ -16,6 +14,7 @@ from server.storage.models import Participant
 from server.study.live import Live, WorkersBusy
 from server.study.plan import steps
 from server.study.protocol import parse_protocol
+from tests.support.waiting import wait_until
 
 PROTOCOL = """
 name: Worker pool test
@@ -50,20 +49,13 @@ def pool(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[Liv
     get_settings.cache_clear()
 
 
-def _wait(check: Any, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not check():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.05)
-
-
 def test_at_the_bound_an_idle_worker_makes_room_and_a_running_one_does_not(pool) -> None:
     live, (a, b, c) = pool
     sa, sb, sc = (live.sessions[p] for p in (a, b, c))
     live.ensure_view(sa)  # A is warmed and idle
     assert live.worker_counts() == {"workers": 1, "max_workers": 1}
     live.warm(sb)  # a guess never takes another's worker
-    _wait(lambda: not sb.warming)
+    wait_until(lambda: not sb.warming, 30)
     assert sb.host is None and sa.host is not None
     live.start_trial(b)  # a start does: A's idle worker ends
     assert sa.host is None and sb.trial_host is not None
@@ -83,7 +75,7 @@ def test_an_excluded_or_deleted_participant_loses_the_worker(pool, sqlite_url: s
         p = s.get(Participant, a)
         p.excluded, p.status = True, "excluded"
     live.broadcast({"type": "participant", "participant_id": a})  # as the admin API does
-    _wait(lambda: sa.host is None)
+    wait_until(lambda: sa.host is None, 30)
     assert live.worker_counts()["workers"] == 0
 
     sb = live.sessions[b]
@@ -91,5 +83,5 @@ def test_an_excluded_or_deleted_participant_loses_the_worker(pool, sqlite_url: s
     with db.session_scope(sqlite_url) as s:
         s.delete(s.get(Participant, b))
     live.broadcast({"type": "deleted", "participant_id": b, "study_id": 1})
-    _wait(lambda: b not in live.sessions)
+    wait_until(lambda: b not in live.sessions, 30)
     assert sb.host is None and live.worker_counts()["workers"] == 0

@@ -282,7 +282,7 @@ def test_system_check_and_trial_exclusions_are_protocol_fields() -> None:
         "phases: [{name: baseline}]\n"
     )
     p = parse_protocol(base)
-    # defaults: the thresholds, and only a flag below them (the demo runs anywhere)
+    # defaults: the screening thresholds, and only a flag below them (the demo runs anywhere)
     assert (p.system_check.min_fps, p.system_check.max_rtt_ms) == (30.0, 150.0)
     assert p.system_check.below == "allow" and p.exclude_trials_if is None
     p = parse_protocol(

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
 from server.study import runner
 from server.study.runner import RunnerConfig, RunnerEvent, TrialResult, TrialRunner, stop_control
+from tests.support.waiting import wait_until
 
 
 class Sink:
@@ -31,15 +30,6 @@ class Sink:
 @pytest.fixture(autouse=True)
 def _no_mlockall(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
-
-
-def _wait(check: Callable[[], Any], timeout: float = 30.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if v := check():
-            return v
-        time.sleep(0.005)
-    raise AssertionError("timed out")
 
 
 class Trial:
@@ -100,7 +90,8 @@ def test_a_silent_client_is_stopped_and_held_never_reversed() -> None:
     trial = Trial(cfg)
     trial.control = (0.05, 1.0, 0.0)
     trial.start()
-    _wait(lambda: trial.r.status.tick >= 120)  # 2 s of simulated time at full throttle
+    # 2 s of simulated time at full throttle
+    wait_until(lambda: trial.r.status.tick >= 120, 30, interval=0.005)
     trial.sending = False  # the fault starts from the observed state
     silent_from = trial.r.status.tick
     res = trial.finish()
@@ -119,16 +110,20 @@ def test_a_hold_freezes_the_clock_then_counts_down_from_the_same_state() -> None
     assert trial.r.status.phase == "paused" and trial.r.status.tick == 0
     assert trial.r.status.holds == ("view",)
     trial.r.hold("view", False)
-    _wait(lambda: trial.r.status.tick >= 60)
+    wait_until(lambda: trial.r.status.tick >= 60, 30, interval=0.005)
     trial.r.hold("hidden")  # from an observed state: tick 60 or later stored
-    frozen = _wait(lambda: trial.r.status if trial.r.status.phase == "paused" else None)
+    frozen = wait_until(
+        lambda: trial.r.status if trial.r.status.phase == "paused" else None, 30, interval=0.005
+    )
     time.sleep(0.4)
     assert trial.r.status.tick == frozen.tick and len(trial.sink.rows) == frozen.tick
     trial.r.hold("hidden", False)
-    counting = _wait(lambda: trial.r.status if trial.r.status.phase == "countdown" else None)
+    counting = wait_until(
+        lambda: trial.r.status if trial.r.status.phase == "countdown" else None, 30, interval=0.005
+    )
     assert counting.tick == frozen.tick and (counting.x, counting.y) == (frozen.x, frozen.y)
     assert counting.speed == pytest.approx(frozen.speed)  # frozen, not stopped or reset
-    _wait(lambda: trial.r.status.phase == "driving")
+    wait_until(lambda: trial.r.status.phase == "driving", 30, interval=0.005)
     res = trial.finish()
     assert res.end_reason == "time_limit"
     ticks = [row[1] for row in trial.sink.rows]
@@ -151,9 +146,9 @@ def test_a_hold_freezes_the_clock_then_counts_down_from_the_same_state() -> None
 def test_a_hold_during_the_countdown_waits_again() -> None:
     cfg = RunnerConfig(trial_id=3, time_limit_s=1.0, countdown_s=0.6)
     trial = Trial(cfg).start()
-    _wait(lambda: trial.r.status.phase == "countdown")
+    wait_until(lambda: trial.r.status.phase == "countdown", 30, interval=0.005)
     trial.r.hold("experimenter")
-    _wait(lambda: trial.r.status.phase == "paused")
+    wait_until(lambda: trial.r.status.phase == "paused", 30, interval=0.005)
     trial.r.hold("experimenter", False)
     res = trial.finish()
     assert res.ticks == 60 and [e.kind for e in trial.events] == ["paused", "countdown", "resumed"]
