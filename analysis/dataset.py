@@ -13,7 +13,10 @@ trials        one row per trial (attempts included), the stored metrics expanded
     practice, evaluation, evaluation_ood, calibration); phase_index Int64 (k within the phase,
     from 0); seq Int64 (position in the protocol); attempt Int64; assistance category (none,
     blended, psn); start_variant, status, end_reason, exclusion_reason string; started_at,
-    ended_at datetime64[UTC]; excluded boolean. Metrics (server/sim/metrics.py, computed at
+    ended_at datetime64[UTC]; excluded boolean; estimator_sha256 string and estimator_version
+    Int64: the phi_zpd estimator the trial ran with (`data.study["estimator_artifacts"]` lists
+    each with its provenance and quality report; `data.study["estimators"]` the study's frozen
+    ones). Metrics (server/sim/metrics.py, computed at
     trial end): lap_time_s [s], dtw [m], jerk (mean |d^2u/dt^2| of the controls [1/s^2]),
     parking_time_s [s] float64; collisions Int64; success,
     task_completed boolean. status `completed` = the trial ran to its natural end (data

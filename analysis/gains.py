@@ -36,7 +36,7 @@ import pandas as pd
 
 from analysis.dataset import StudyData
 from analysis.stats import pairwise_welch
-from server.study.protocol import TrialSettings
+from server.study.protocol import Protocol, TrialSettings
 
 
 @dataclass(frozen=True)
@@ -84,11 +84,13 @@ def metrics_for(task: str) -> tuple[str, ...]:
 
 
 def time_limit_s(data: StudyData) -> float:
-    """The trials' time limit [s]: the study protocol's `trial.time_limit_s`, else the
-    protocol default (180 s)."""
-    trial = (data.study.get("protocol") or {}).get("trial") or {}
-    limit = trial.get("time_limit_s")
-    return float(limit) if limit is not None else float(TrialSettings().time_limit_s)
+    """The trials' time limit [s], what an unfinished trial counts as: the study protocol's
+    `failure_penalty_s()` (its `trial.time_limit_s`), the penalty phi_zpd's training uses too;
+    the protocol default (180 s) without a stored protocol."""
+    stored = data.study.get("protocol")
+    if not stored:
+        return float(TrialSettings().time_limit_s)
+    return Protocol.model_validate(stored).failure_penalty_s()
 
 
 def penalised_values(

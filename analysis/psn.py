@@ -79,3 +79,50 @@ def summary_html(data: StudyData, decisions: pd.DataFrame, counts: pd.DataFrame)
         f"{searches['alpha'].mean():.2f}. Candidates are named by their id where the "
         f"policy gives one (racing: the expert lap; parking: the approach cell).</p>"
     )
+
+
+ESTIMATOR_COLUMNS = ["condition", "phase", "estimator_version", "estimator", "source", "trials"]
+
+
+def estimators_used(data: StudyData) -> tuple[pd.DataFrame, list[str]]:
+    """Which phi_zpd estimator each condition's trials ran with (one row per condition, phase
+    and estimator: version, hash prefix, source, trials), and a warning per PSN arm whose
+    practice trials ran with more than one (refits during the study, or a mix to explain)."""
+    t = data.trials[~data.trials["excluded"] & ~data.trials["participant_excluded"]]
+    if "estimator_sha256" not in t or t["estimator_sha256"].isna().all():
+        return pd.DataFrame(columns=ESTIMATOR_COLUMNS), []
+    arts = {a["sha256"]: a for a in data.study.get("estimator_artifacts") or []}
+
+    def source(sha: object) -> str:
+        a = arts.get(str(sha), {})
+        src = (a.get("provenance") or {}).get("source", "unknown")
+        return f"refit for participant {a.get('participant_id')}" if src == "refit" else src
+
+    rows = (
+        t.dropna(subset=["estimator_sha256"])
+        .groupby(["condition", "phase", "estimator_version", "estimator_sha256"], observed=True)
+        .size()
+        .reset_index(name="trials")
+    )
+    rows["estimator"] = rows["estimator_sha256"].str[:12]
+    rows["source"] = rows["estimator_sha256"].map(source)
+    warnings = []
+    psn_practice = t[(t["assistance"] == "psn") & (t["phase"] == "practice")]
+    for cond, g in psn_practice.groupby("condition", observed=True):
+        used = g["estimator_sha256"].dropna().unique()
+        if len(used) > 1:
+            refits = sum(
+                1
+                for s in used
+                if (arts.get(s, {}).get("provenance") or {}).get("source") == "refit"
+            )
+            warnings.append(
+                f"The {cond} arm's PSN practice trials ran with {len(used)} phi_zpd estimators"
+                + (
+                    f" ({refits} of them refitted per participant during the study)"
+                    if refits
+                    else ": they are not one estimator's trials"
+                )
+                + "."
+            )
+    return rows[ESTIMATOR_COLUMNS], warnings

@@ -435,6 +435,7 @@ border:1px solid #eee}figcaption{font-size:13px;color:#333}
 table{border-collapse:collapse;font-size:12px;font-family:Helvetica,Arial,sans-serif;
 margin:8px 0}th,td{border:1px solid #ddd;padding:3px 6px;text-align:right}
 th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
+.warn{color:#8a4b00;background:#fff6e5;padding:4px 8px;border-left:3px solid #e0a030}
 """
 
 
@@ -445,6 +446,7 @@ class ReportOutput:
     figures: list[Path] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     not_computed: list[str] = field(default_factory=list)  # not_computed(): the report's gaps
+    warnings: list[str] = field(default_factory=list)  # what a reader must know, e.g. mixed phi
 
 
 def build_report(
@@ -473,7 +475,9 @@ def build_report(
             decisions, chosen, psn.psn_samples(data), outline(data.task)
         )
     t2 = time.perf_counter()
+    est_rows, est_warnings = psn.estimators_used(data)
     report = ReportOutput(out / "report.html", not_computed=not_computed(data, results))
+    report.warnings += est_warnings
     tables = {
         "gains": results.gains,
         "safety": results.safety,
@@ -483,6 +487,7 @@ def build_report(
         "exclusions": _exclusions(data),
         "questionnaire": _questionnaire(data),
         "psn_chosen": chosen,
+        "estimators": est_rows,
     }
     for name, df in tables.items():
         path = out / f"{name}.csv"
@@ -581,6 +586,11 @@ def build_report(
     if len(tables["questionnaire"]):
         parts += ["<h3>Questionnaire (numeric items)</h3>", _table(tables["questionnaire"])]
     parts += ["<h2>What PSN did (practice trials)</h2>", psn.summary_html(data, decisions, chosen)]
+    parts += [
+        "<h3>The \u03c6<sub>zpd</sub> estimators the trials ran with</h3>",
+        _table(est_rows) if len(est_rows) else "<p>No trial recorded its estimator.</p>",
+        *(f"<p class='warn'>{html.escape(w)}</p>" for w in est_warnings),
+    ]
     if "psn" in imgs:
         parts.append(
             figure(
@@ -621,6 +631,6 @@ def main(
         data, out or Path("reports") / f"study_{study_id}", exclude_trials_if=exclude_trials_if
     )
     print(f"wrote {report.html} and {len(report.csv)} CSV tables")
-    for note in report.not_computed:
+    for note in report.not_computed + report.warnings:
         print(note)
     return report.html

@@ -119,10 +119,11 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(participant.router)
     app.include_router(recruitment.router)  # /s/{token} open links, withdrawal
-    from server.api import admin, admin_live, admin_pages, auth
+    from server.api import admin, admin_estimators, admin_live, admin_pages, auth
 
     app.include_router(auth.router)
     app.include_router(admin.router)
+    app.include_router(admin_estimators.router)
     app.include_router(admin_live.router)
     app.include_router(admin_pages.router)
     app.include_router(admin_live.make_replay_view_router(app))

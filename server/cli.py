@@ -252,6 +252,16 @@ def bench_nudge(json_out: JsonOpt = False) -> None:
         main(json_out=json_out)
 
 
+@bench_app.command("refit")
+def bench_refit(json_out: JsonOpt = False) -> None:
+    """phi_zpd refitted during a study: does it follow a learner whose learnable region moves,
+    where the frozen estimator does not? (a synthetic learner with a known truth)"""
+    with _needs_packages():
+        from server.bench.refit import main
+
+        main(json_out=json_out)
+
+
 @bench_app.command("day")
 def bench_day(
     json_out: JsonOpt = False,
@@ -324,15 +334,57 @@ def plot_zpd(
 def zpd_train(
     study: Annotated[int, typer.Option(help="Study id with calibration trials.")],
     task: Annotated[str, typer.Option(help="racing | parking")],
-    export_default: Annotated[
-        bool, typer.Option(help="Also write it as the default shipped in server/assist/data/.")
+    include_psn: Annotated[
+        bool, typer.Option(help="Let PSN's trials feed rho_sa too (default: fixed-alpha only).")
     ] = False,
+    out: Annotated[Path, typer.Option(help="Folder of the phi_zpd heatmap PNG.")] = Path(
+        "results/zpd"
+    ),
 ) -> None:
-    """Train a phi_zpd estimator from recorded trials and store it, versioned, in the database."""
+    """Train phi_zpd from a study's completed trials; store it as the task's next version with
+    its quality report (held-out error by participant) and draw its heatmap."""
     with _needs_packages():
-        from server.assist.train import train_from_study
+        from server import commands
 
-        train_from_study(study_id=study, task=task, export_default=export_default)
+        commands.zpd_train(study_id=study, task=task, include_psn=include_psn, out=out)
+
+
+@zpd_app.command("list")
+def zpd_list(task: Annotated[str | None, typer.Option(help="racing | parking")] = None) -> None:
+    """The stored estimators: version, hash, feature set, source, held-out R^2."""
+    with _needs_packages():
+        from server import commands
+
+        commands.zpd_list(task=task)
+
+
+@zpd_app.command("show")
+def zpd_show(
+    task: Annotated[str, typer.Option(help="racing | parking")],
+    version: Annotated[str, typer.Option(help="Version, hash prefix or 'default'.")] = "default",
+    out: Annotated[Path, typer.Option(help="Folder of the phi_zpd heatmap PNG.")] = Path(
+        "results/zpd"
+    ),
+) -> None:
+    """One stored estimator: its provenance and quality report, and its heatmap."""
+    with _needs_packages():
+        from server import commands
+
+        commands.zpd_show(task=task, ref=version, out=out)
+
+
+@zpd_app.command("export-default")
+def zpd_export_default(
+    task: Annotated[str, typer.Option(help="racing | parking")],
+    version: Annotated[str, typer.Option(help="Version or hash prefix of a stored estimator.")],
+) -> None:
+    """Maintainers: write a stored estimator as the file shipped with the code
+    (server/assist/data/zpd_TASK.json). A database imports that file once, as version 0, when
+    it has none; no existing study or database changes."""
+    with _needs_packages():
+        from server import commands
+
+        commands.zpd_export_default(task=task, ref=version)
 
 
 @app.command()

@@ -3,6 +3,7 @@ printed as one line on stderr with exit status 2; nothing is written when input 
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import TypedDict
@@ -12,7 +13,7 @@ from sqlalchemy import select
 
 from server.config import ROOT, get_settings
 from server.storage import db, repo
-from server.storage.models import Experimenter, Participant, Study
+from server.storage.models import Experimenter, Participant, Study, ZpdArtifact
 from server.study.protocol import ProtocolError, load_protocol
 
 DEMO_PROTOCOL = ROOT / "study_protocols" / "demo.yaml"
@@ -31,7 +32,7 @@ class UvicornOptions(TypedDict):
 # (its default); the app decides whom to believe (server/security.py: PSNLAB_TRUSTED_PROXIES).
 # ws_per_message_deflate=False: the view's frames are zstd-compressed by viser already and the
 # controls are a hundred bytes, so deflating them again gains nothing (its measured share of
-# the app's CPU was within the noise: docs/performance.md, "Sixth session").
+# the app's CPU was within the noise: docs/performance.md, "The app's CPU").
 UVICORN_OPTIONS: UvicornOptions = {
     "log_level": "warning",
     "ws_max_size": 1 << 16,
@@ -83,15 +84,26 @@ def study_create(protocol: Path, name: str | None = None, links: int = 0) -> Non
     except ProtocolError as exc:
         fail(f"invalid protocol\n{exc}")
     _database_ready()
-    with db.session_scope() as s:
-        study = repo.create_study(s, model, text, name=name, actor="cli")
-        parts = repo.create_participants(s, study, links, actor="cli") if links else []
-        typer.echo(
-            f"study {study.id}: {study.name} ({study.task}, "
-            f"conditions {', '.join(model.conditions)})"
-        )
-        for p in parts:
-            typer.echo(f"  {p.condition:8s} {participant_link(p.code)}")
+    from server.study import estimators
+
+    try:
+        with db.session_scope() as s:
+            study = estimators.create_study(s, model, text, name=name, actor="cli")
+            parts = repo.create_participants(s, study, links, actor="cli") if links else []
+            lines = [
+                f"study {study.id}: {study.name} ({study.task}, conditions "
+                f"{', '.join(model.conditions)}; phi_zpd {_frozen(study.estimators)})",
+                *(f"  {p.condition:8s} {participant_link(p.code)}" for p in parts),
+            ]
+    except estimators.EstimatorError as exc:  # rolled back: nothing is written
+        fail(f"invalid protocol\n{protocol}: {exc}")
+    for line in lines:
+        typer.echo(line)
+
+
+def _frozen(frozen: dict[str, dict[str, object]] | None) -> str:
+    items = (frozen or {}).items()
+    return ", ".join(f"{m} v{ref['version']} {str(ref['sha256'])[:12]}" for m, ref in items)
 
 
 def study_list() -> None:
@@ -134,7 +146,9 @@ def ensure_demo() -> list[str]:
         study = s.scalar(select(Study).where(Study.name == "Demo (racing)"))
         if study is None:
             model, text = load_protocol(DEMO_PROTOCOL)
-            study = repo.create_study(s, model, text, actor="demo")
+            from server.study import estimators
+
+            study = estimators.create_study(s, model, text, actor="demo")
         fresh = s.scalar(
             select(Participant)
             .where(Participant.study_id == study.id, Participant.status == "invited")
@@ -167,3 +181,122 @@ def serve(host: str = "127.0.0.1", port: int = 8000, demo: bool = False) -> None
     )
     sys.stdout.flush()
     uvicorn.run(create_app(), host=host, port=port, **UVICORN_OPTIONS)
+
+
+# -- phi_zpd estimators (server/study/estimators.py) ------------------------------------------
+
+
+def _report_lines(art: ZpdArtifact) -> list[str]:
+    from server.study import estimators
+
+    d = estimators.describe(art)
+    prov, rep = d["provenance"] or {}, d["report"] or {}
+    lines = [
+        f"{d['task']} version {d['version']}  sha256 {d['sha256']}",
+        f"  {d['kind']} on {d['features']}; source {d['source']}"
+        + (f", study {d['study_id']}" if d["study_id"] else "")
+        + (f", participant {d['participant_id']}" if d["participant_id"] else "")
+        + f"; code {prov.get('code_version', '?')}",
+    ]
+    for name in ("rho_sa", "rho_ua"):
+        m = rep.get(name)
+        if m:
+            r2 = "n/a" if m.get("r2") is None else f"{m['r2']:.3f}"
+            rmse = "n/a" if m.get("rmse") is None else f"{m['rmse']:.3g}"
+            lines.append(
+                f"  {name}: {m['states']} states from {m['participants']} participants; "
+                f"held-out RMSE {rmse}, R^2 {r2} ({rep.get('folds')} folds by participant)"
+            )
+    if "phi_positive_share" in rep:
+        q = rep.get("phi_quantiles", {})
+        lines.append(
+            f"  phi > 0 on {100 * rep['phi_positive_share']:.1f} % of the training states; "
+            f"median {q.get('50', math.nan):.3f}, 95th percentile {q.get('95', math.nan):.3f}"
+        )
+    if not rep:
+        lines.append("  no quality report (" + str(d["source"]) + ")")
+    return lines
+
+
+def _heatmap(art: ZpdArtifact, out: Path) -> Path:
+    from server.assist import zpd
+    from server.assist.plot import plot_zpd
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"zpd_{art.task}_v{art.version}.png"
+    return plot_zpd(art.task, path, zpd.from_dict(art.params))
+
+
+def zpd_train(study_id: int, task: str, include_psn: bool, out: Path) -> None:
+    from server.assist.train import TooLittleData
+    from server.study import estimators
+
+    _database_ready()
+    try:
+        with db.session_scope() as s:
+            art = estimators.train_from_study(s, study_id, task, include_psn=include_psn)
+            lines = _report_lines(art)
+            png = _heatmap(art, out)
+    except TooLittleData as exc:
+        fail(f"not trained, nothing stored: {exc}")
+    except ValueError as exc:
+        fail(str(exc))
+    typer.echo("stored phi_zpd estimator " + lines[0])
+    for line in lines[1:]:
+        typer.echo(line)
+    typer.echo(f"  heatmap: {png}")
+
+
+def zpd_list(task: str | None) -> None:
+    from server.study import estimators
+
+    _database_ready()
+    with db.session_scope() as s:
+        estimators.ensure_shipped(s)
+        for art in repo.zpd_artifacts(s, task):
+            r2 = ((art.report or {}).get("rho_sa") or {}).get("r2")
+            src = (art.provenance or {}).get("source", "trained")
+            typer.echo(
+                f"{art.task:8s} v{art.version:<4d} {art.sha256[:12]}  {art.features:18s} "
+                f"{src:8s} rho_sa R^2 {'n/a' if r2 is None else f'{r2:.2f}'}"
+            )
+
+
+def zpd_show(task: str, ref: str, out: Path) -> None:
+    from server.study import estimators
+
+    _database_ready()
+    try:
+        with db.session_scope() as s:
+            art = estimators.resolve(s, task, ref, None)
+            lines = _report_lines(art)
+            png = _heatmap(art, out)
+    except estimators.EstimatorError as exc:
+        fail(str(exc))
+    for line in lines:
+        typer.echo(line)
+    typer.echo(f"  heatmap: {png}")
+
+
+def zpd_export_default(task: str, ref: str) -> None:
+    import json
+
+    from server.assist import zpd
+    from server.study import estimators
+
+    _database_ready()
+    try:
+        with db.session_scope() as s:
+            art = estimators.resolve(s, task, ref, None)
+            payload = {
+                "estimator": art.params,
+                "provenance": {**art.provenance, "version": art.version, "sha256": art.sha256},
+            }
+    except estimators.EstimatorError as exc:
+        fail(str(exc))
+    path = zpd.default_path(task)
+    path.write_text(json.dumps(payload, default=str))
+    typer.echo(
+        f"wrote {path} from {task} version {art.version} ({art.sha256[:12]}); databases that "
+        "already hold a version 0 keep theirs"
+    )

@@ -1,7 +1,9 @@
 # Calibration data for the phi_zpd estimators (paper, Sections 5.1, 5.2): novices drive assisted
 # (alpha = 0.8) and unassisted trials in random order. The paper used 50 racing demonstrations,
 # and 17 drivers x 4 trials x 8 spots for parking (zpd_calibration_parking.yaml).
-# Then: psnlab zpd train --study ID --task racing [--export-default]
+# Then: psnlab zpd train --study ID --task racing (stores the next version, with its quality
+# report), and name that version in the PSN study's protocol: assist: {psn: {estimator: "N"}}
+# (docs/psn.md, "From calibration to a PSN study").
 name: Learnability calibration (racing)
 version: 1
 task: racing

@@ -2,7 +2,9 @@
 # attempts, each from its own cell of the discretised approach region (start: candidates; 18
 # cells of 1.5 m x 0.4 m beside the front parked car, drawn per driver), half of them assisted
 # (alpha = 0.8) and half alone, in random order. The paper had 17 drivers x 4 trials x 8 spots.
-# Then: psnlab zpd train --study ID --task parking [--export-default]
+# Then: psnlab zpd train --study ID --task parking (stores the next version, with its quality
+# report), and name that version in the PSN study's protocol: assist: {psn: {estimator: "N"}}
+# (docs/psn.md, "From calibration to a PSN study").
 name: Learnability calibration (parking)
 version: 1
 task: parking

@@ -35,7 +35,7 @@ from server.config import get_settings
 from server.security import hash_password, new_password
 from server.storage import db, repo
 from server.storage.models import ROLES, Experimenter, Participant, Study, Trial
-from server.study import interventions
+from server.study import estimators, interventions
 from server.study.hosts import route_key
 from server.study.live import Live
 from server.study.plan import steps
@@ -173,8 +173,12 @@ def list_studies(staff: Reader, s: SessionDep) -> list[dict[str, Any]]:
     return [study_summary(s, st) for st in repo.studies(s)]
 
 
-def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str | None) -> int:
-    """Validate and store an uploaded protocol; ProtocolError names field and problem."""
+def create_study_from_upload(
+    staff: Staff, filename: str, data: bytes, name: str | None, estimator: str | None = None
+) -> int:
+    """Validate and store an uploaded protocol; ProtocolError names field and problem.
+    `estimator` (the dashboard's choice: a version, a hash prefix or `default`; empty = the
+    protocol's) replaces the protocol's estimator of each assisted mode."""
     if len(data) > MAX_PROTOCOL_BYTES:
         raise ProtocolError(f"{filename}: the file is over {MAX_PROTOCOL_BYTES // 1024} KB")
     try:
@@ -183,16 +187,26 @@ def create_study_from_upload(staff: Staff, filename: str, data: bytes, name: str
         raise ProtocolError(f"{filename}: not a UTF-8 text file") from None
     model = parse_protocol(text, filename or "<upload>")
     # its own session: the idempotency layer remembers the id only once it is committed
-    with db.session_scope() as s:
-        st = repo.create_study(
-            s, model, text, name=clean_text(name or "")[:200] or None, actor=staff.actor
-        )
-        return st.id
+    try:
+        with db.session_scope() as s:
+            st = estimators.create_study(
+                s,
+                model,
+                text,
+                name=clean_text(name or "")[:200] or None,
+                actor=staff.actor,
+                estimator=clean_text(estimator or "") or None,
+            )
+            return st.id
+    except estimators.EstimatorError as exc:  # nothing was written
+        raise ProtocolError(f"{filename or '<upload>'}: {exc}") from None
 
 
-def upload_fingerprint(filename: str, data: bytes, name: str | None) -> str:
+def upload_fingerprint(
+    filename: str, data: bytes, name: str | None, estimator: str | None = None
+) -> str:
     """What makes two study uploads the same request (server/api/idempotency.py)."""
-    return f"study:{hashlib.sha256(data).hexdigest()}:{filename}:{name or ''}"
+    return f"study:{hashlib.sha256(data).hexdigest()}:{filename}:{name or ''}:{estimator or ''}"
 
 
 def _replayed(response: Response, replayed: bool) -> None:
@@ -210,10 +224,19 @@ async def create_study(
     request: Request,
     protocol: Annotated[UploadFile, File(description="protocol YAML")],
     name: Annotated[str | None, Form(max_length=200)] = None,
+    estimator: Annotated[
+        str | None,
+        Form(
+            max_length=80,
+            description="the phi_zpd estimator of its assisted modes instead of the "
+            "protocol's: a version, a hash prefix or `default` (empty: the protocol's)",
+        ),
+    ] = None,
     key: IdempotencyKey = None,
 ) -> JSONResponse:
-    """Create a study from a protocol file; 422 with the validation errors if it is invalid.
-    With an `Idempotency-Key`, a repeat creates nothing and answers the first study's id."""
+    """Create a study from a protocol file; 422 with the validation errors if it is invalid
+    (an unknown estimator, or one of another task or feature set, among them). With an
+    `Idempotency-Key`, a repeat creates nothing and answers the first study's id."""
     data = await protocol.read(MAX_PROTOCOL_BYTES + 1)
     filename = protocol.filename or "protocol.yaml"
     try:
@@ -221,8 +244,8 @@ async def create_study(
             idempotency.store(request).run,
             staff.id,
             key,
-            upload_fingerprint(filename, data, name),
-            lambda: create_study_from_upload(staff, filename, data, name),
+            upload_fingerprint(filename, data, name, estimator),
+            lambda: create_study_from_upload(staff, filename, data, name, estimator),
         )
     except ProtocolError as exc:
         return JSONResponse(

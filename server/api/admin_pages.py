@@ -15,7 +15,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from server.api import admin as api
-from server.api import idempotency
+from server.api import admin_estimators, idempotency
 from server.api.admin import RowId
 from server.api.auth import ADMIN_ROLES, READ_ROLES, RUN_ROLES, Staff, _check_csrf, optional_staff
 from server.api.deps import SessionDep
@@ -108,6 +108,7 @@ def studies_page(request: Request, s: SessionDep) -> Response:
         studies=studies,
         errors=None,
         idempotency_key=idempotency.new_key(),
+        estimator_options=admin_estimators.options(s),
     )
 
 
@@ -117,6 +118,7 @@ async def create_study_form(
     request: Request,
     protocol: Annotated[UploadFile, File()],
     name: Annotated[str, Form(max_length=200)] = "",
+    estimator: Annotated[str, Form(max_length=80)] = "",
     idempotency_key: Annotated[str | None, Form(pattern=idempotency.KEY_PATTERN)] = None,
 ) -> Response:
     """The form's key (one per rendering of the page) makes a double submit one study."""
@@ -129,12 +131,13 @@ async def create_study_form(
             idempotency.store(request).run,
             staff.id,
             idempotency_key,
-            api.upload_fingerprint(filename, data, name),
-            lambda: api.create_study_from_upload(staff, filename, data, name),
+            api.upload_fingerprint(filename, data, name, estimator),
+            lambda: api.create_study_from_upload(staff, filename, data, name, estimator),
         )
     except ProtocolError as exc:
         with db.session_scope() as s:  # only on this path: the upload itself has its own
             studies = [api.study_summary(s, st) for st in repo.studies(s)]
+            options = admin_estimators.options(s)
         return _render(
             request,
             "studies.html",
@@ -145,6 +148,8 @@ async def create_study_form(
             filename=protocol.filename,
             name=name,
             idempotency_key=idempotency.new_key(),
+            estimator_options=options,
+            estimator=estimator,
         )
     return RedirectResponse(f"/admin/studies/{sid}", status_code=303)
 
@@ -162,6 +167,7 @@ def study_page(study_id: RowId, request: Request, s: SessionDep) -> Response:
         "seed": st.seed,
         "steps": steps(repo.study_protocol(st)),
         "open_link": api.open_link(st),
+        "zpd": admin_estimators.study_view(st),
     }
     from server.storage.export import TABLES
 
@@ -207,8 +213,19 @@ def replay_page(trial_id: RowId, request: Request, s: SessionDep) -> Response:
         "code": p.code,
         "study_id": t.study_id,
         "route": route_key(p.code),
+        "estimator": admin_estimators.trial_estimator(s, t),
     }
     return _render(request, "replay.html", staff, trial=info)
+
+
+@router.get("/admin/estimators", response_class=HTMLResponse)
+@page
+def estimators_page(request: Request, s: SessionDep, task: str = "") -> Response:
+    """Every stored phi_zpd estimator with its quality report and heatmap."""
+    staff = _staff(request)
+    task = task if task in admin_estimators.TASKS else ""
+    arts = admin_estimators.listing(s, task or None)
+    return _render(request, "estimators.html", staff, estimators=arts, task=task)
 
 
 @router.get("/admin/audit", response_class=HTMLResponse)

@@ -1,8 +1,8 @@
 """Training phi_zpd from recorded trials (Algorithm 1's UpdateZPD, offline as in Section 5).
 
-The core is pure (DataFrames in, an estimator out) so that the default estimators, the tests and
-the `psnlab zpd train` command share it; `train_from_study` is the thin database wrapper, which
-reads trials only through the storage layer's public functions.
+The core is pure (DataFrames in, an estimator and its quality report out) so that the
+`psnlab zpd train` command, the dashboard, the refits during a study and the tests share it;
+the database is reached by the study layer (server/study/estimators.py).
 
 Labels ("the return that followed each state"):
 - racing: the distance driven in the next `WINDOW_S` seconds minus `COLLISION_PENALTY_M` per
@@ -10,27 +10,65 @@ Labels ("the return that followed each state"):
   swamped by how much of the lap remains;
 - parking: one state per trial, where its approach ended (the trial's first sample: calibration
   trials start from the start-of-parking candidates), labelled minus the parking time; a failed
-  trial counts as `FAILED_PARKING_S`.
-Trials under `none` give rho_ua; under `blended` or `psn`, rho_sa."""
+  trial counts as the protocol's time limit, the one failure penalty the analysis uses too
+  (`Protocol.failure_penalty_s`).
+
+The training set follows the paper: rho_ua from unassisted trials (`none`), rho_sa from
+trials at a fixed assistance level (`blended`); PSN's trials run at a varying alpha' and feed
+rho_sa only when asked for (`include_psn`).
+
+Quality (`quality_report`): the held-out error of rho_sa and rho_ua by cross-validation with
+folds of whole participants (a participant's states are correlated: folds by sample would
+report a participant's own noise as generalisation), R^2, the states and participants behind
+each model and the share of states with phi > 0. Training refuses (`TooLittleData`) when a
+model has fewer than two participants, or fewer states than it has parameters (racing)."""
 
 from __future__ import annotations
 
 import datetime as dt
-import json
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from server.assist.zpd import LinearZPD, TableZPD, ZPDEstimator, default_path
+from server.assist.zpd import LinearZPD, TableZPD, ZPDEstimator
 
 WINDOW_S = 5.0
 COLLISION_PENALTY_M = 100.0
 SUBSAMPLE = 6  # keep every 6th tick (10 Hz) of racing trials: neighbours are near copies
-FAILED_PARKING_S = 120.0
-ASSISTED = ("blended", "psn")
+MIN_PARTICIPANTS = 2  # per model: cross-validation by participant needs two
+MIN_PARKING_ATTEMPTS = 4  # per model
+CV_FOLDS = 5
+
+
+class TooLittleData(ValueError):
+    """The trials cannot fit a model: the message says which and why; nothing is stored."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One condition's training data: states (N, 7), the return after each, and the
+    participant each state came from."""
+
+    states: np.ndarray
+    returns: np.ndarray
+    groups: np.ndarray
+
+    @staticmethod
+    def empty() -> Dataset:
+        return Dataset(np.zeros((0, 7)), np.zeros(0), np.zeros(0, int))
+
+    def __len__(self) -> int:
+        return len(self.returns)
+
+    def participants(self) -> int:
+        return len(set(self.groups.tolist()))
+
+    def where(self, keep: np.ndarray) -> Dataset:
+        return Dataset(self.states[keep], self.returns[keep], self.groups[keep])
 
 
 def states_from_samples(samples: pd.DataFrame) -> np.ndarray:
@@ -42,21 +80,22 @@ def states_from_samples(samples: pd.DataFrame) -> np.ndarray:
     return s
 
 
-def _split(trials: pd.DataFrame) -> tuple[set[int], set[int]]:
-    if trials.empty:
-        raise ValueError("no recorded trials to train from")
+def assisted_modes(include_psn: bool = False) -> tuple[str, ...]:
+    """The modes whose trials feed rho_sa: fixed-alpha blended, and PSN's only when asked."""
+    return ("blended", "psn") if include_psn else ("blended",)
+
+
+def _split(trials: pd.DataFrame, include_psn: bool) -> tuple[set[int], set[int]]:
     mode = trials.set_index("trial_id")["assistance"]
-    unknown = set(mode) - {"none", *ASSISTED}
+    unknown = set(mode) - {"none", "blended", "psn"}
     if unknown:
         raise ValueError(f"trials with unknown assistance modes: {sorted(unknown)}")
-    sa = set(mode.index[mode.isin(ASSISTED)])
+    sa = set(mode.index[mode.isin(assisted_modes(include_psn))])
     ua = set(mode.index[mode == "none"])
-    if not sa or not ua:
-        raise ValueError(f"need assisted and unassisted trials, got {len(sa)} and {len(ua)}")
     return sa, ua
 
 
-def racing_returns(trial: pd.DataFrame, dt_s: float | None = None) -> np.ndarray:
+def racing_returns(trial: pd.DataFrame) -> np.ndarray:
     """Local return after each sample of one trial (ordered by tick)."""
     t = trial["t"].to_numpy(float)
     step = np.diff(t, prepend=t[0])
@@ -70,55 +109,77 @@ def racing_returns(trial: pd.DataFrame, dt_s: float | None = None) -> np.ndarray
     return (dist[j] - dist) * scale - COLLISION_PENALTY_M * (coll[j] - coll)
 
 
-def racing_dataset(
-    trials: pd.DataFrame, samples: pd.DataFrame
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    sa_ids, ua_ids = _split(trials)
-    out: dict[bool, tuple[list[np.ndarray], list[np.ndarray]]] = {True: ([], []), False: ([], [])}
+def _participant_of(trials: pd.DataFrame) -> dict[int, int]:
+    if "participant_id" in trials:
+        return {int(a): int(b) for a, b in zip(trials.trial_id, trials.participant_id, strict=True)}
+    return {int(t): int(t) for t in trials.trial_id}  # no participants given: one per trial
+
+
+def racing_datasets(
+    trials: pd.DataFrame, samples: pd.DataFrame, include_psn: bool = False
+) -> tuple[Dataset, Dataset]:
+    """(assisted, unassisted) states every `SUBSAMPLE` ticks with their local returns."""
+    sa_ids, ua_ids = _split(trials, include_psn)
+    who = _participant_of(trials)
+    out: dict[bool, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {True: [], False: []}
     for tid, tr in samples.sort_values(["trial_id", "tick"]).groupby("trial_id", sort=False):
+        tid = int(tid)
         if tid not in sa_ids and tid not in ua_ids or len(tr) < 2:
             continue
-        r = racing_returns(tr)
-        x = states_from_samples(tr)
-        out[tid in sa_ids][0].append(x[::SUBSAMPLE])
-        out[tid in sa_ids][1].append(r[::SUBSAMPLE])
-    if not out[True][0] or not out[False][0]:
-        raise ValueError("the trials have no samples in one of the two conditions")
-    return (
-        np.concatenate(out[True][0]),
-        np.concatenate(out[True][1]),
-        np.concatenate(out[False][0]),
-        np.concatenate(out[False][1]),
-    )
+        x = states_from_samples(tr)[::SUBSAMPLE]
+        r = racing_returns(tr)[::SUBSAMPLE]
+        out[tid in sa_ids].append((x, r, np.full(len(r), who[tid])))
+    return _joined(out[True]), _joined(out[False])
 
 
-def parking_time(metrics: dict[str, Any] | None) -> float:
+def _joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> Dataset:
+    if not parts:
+        return Dataset.empty()
+    return Dataset(*(np.concatenate([p[i] for p in parts]) for i in range(3)))
+
+
+def parking_time(metrics: dict[str, Any] | None, failure_penalty_s: float) -> float:
+    """A parking attempt's time; a failed one counts as `failure_penalty_s`."""
     m = metrics or {}
     t = m.get("parking_time_s")
     if not m.get("success", t is not None) or t is None or not np.isfinite(t):
-        return FAILED_PARKING_S
+        return float(failure_penalty_s)
     return float(t)
 
 
-def parking_dataset(
-    trials: pd.DataFrame, samples: pd.DataFrame
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    sa_ids, ua_ids = _split(trials)
+def parking_datasets(
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    failure_penalty_s: float,
+    include_psn: bool = False,
+) -> tuple[Dataset, Dataset]:
+    """(assisted, unassisted): one state per attempt, where its approach ended."""
+    sa_ids, ua_ids = _split(trials, include_psn)
+    who = _participant_of(trials)
     first = samples.sort_values(["trial_id", "tick"]).groupby("trial_id", sort=False).head(1)
-    first = first.set_index("trial_id")
-    ret = {int(r.trial_id): -parking_time(r.metrics) for r in trials.itertuples()}
-    xs, rs, xu, ru = [], [], [], []
-    for tid, row in first.iterrows():
-        st = states_from_samples(row.to_frame().T)[0]
-        if tid in sa_ids:
-            xs.append(st)
-            rs.append(ret[tid])
-        elif tid in ua_ids:
-            xu.append(st)
-            ru.append(ret[tid])
-    if not xs or not xu:
-        raise ValueError("the trials have no samples in one of the two conditions")
-    return np.array(xs), np.array(rs), np.array(xu), np.array(ru)
+    ret = {
+        int(r.trial_id): -parking_time(r.metrics, failure_penalty_s) for r in trials.itertuples()
+    }
+    out: dict[bool, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {True: [], False: []}
+    for tid, st in zip(first["trial_id"], states_from_samples(first), strict=True):
+        tid = int(tid)
+        if tid in sa_ids or tid in ua_ids:
+            out[tid in sa_ids].append((st[None, :], np.array([ret[tid]]), np.array([who[tid]])))
+    return _joined(out[True]), _joined(out[False])
+
+
+def datasets(
+    task: str,
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    failure_penalty_s: float,
+    include_psn: bool = False,
+) -> tuple[Dataset, Dataset]:
+    if task == "racing":
+        return racing_datasets(trials, samples, include_psn)
+    if task == "parking":
+        return parking_datasets(trials, samples, failure_penalty_s, include_psn)
+    raise ValueError(f"unknown task {task!r}: use racing or parking")
 
 
 def parking_grid() -> TableZPD:
@@ -167,75 +228,140 @@ def code_version() -> str:
         return "unknown"
 
 
+def check_enough(task: str, sa: Dataset, ua: Dataset) -> None:
+    """Refuse data that cannot fit both models (TooLittleData names the model and the need)."""
+    need = 6 + LinearZPD.N_LOCAL * LinearZPD().n_bumps if task == "racing" else MIN_PARKING_ATTEMPTS
+    unit = "states" if task == "racing" else "attempts"
+    for name, d, modes in (("rho_sa", sa, "assisted (blended)"), ("rho_ua", ua, "unassisted")):
+        if d.participants() < MIN_PARTICIPANTS or len(d) < need:
+            raise TooLittleData(
+                f"{name} has {len(d)} {unit} from {d.participants()} participant(s) of "
+                f"{modes} trials; it needs at least {need} {unit} from "
+                f"{MIN_PARTICIPANTS} participants"
+            )
+
+
+def _fold_of(groups: np.ndarray, folds: int, seed: int = 0) -> dict[int, int]:
+    people = sorted(set(groups.tolist()))
+    order = np.random.default_rng(seed).permutation(len(people))
+    return {people[j]: i % folds for i, j in enumerate(order)}
+
+
+def _errors(y: np.ndarray, pred: np.ndarray) -> dict[str, float | None]:
+    if len(y) == 0:
+        return {"rmse": None, "r2": None, "n": 0}
+    sse = float(((y - pred) ** 2).sum())
+    sst = float(((y - y.mean()) ** 2).sum())
+    return {
+        "rmse": float(np.sqrt(sse / len(y))),
+        "r2": 1.0 - sse / sst if sst > 0 else None,
+        "n": len(y),
+    }
+
+
+def cross_validate(task: str, sa: Dataset, ua: Dataset, folds: int = CV_FOLDS) -> dict[str, Any]:
+    """Held-out error of rho_sa and rho_ua, folds of whole participants: each fold's
+    participants are predicted by the models fitted on everyone else."""
+    people = np.concatenate([sa.groups, ua.groups])
+    k = min(folds, len(set(people.tolist())))
+    fold = _fold_of(people, k)
+    pred = {True: np.full(len(sa), np.nan), False: np.full(len(ua), np.nan)}
+    for f in range(k):
+        in_sa = np.array([fold[g] == f for g in sa.groups.tolist()], bool)
+        in_ua = np.array([fold[g] == f for g in ua.groups.tolist()], bool)
+        train_sa, train_ua = sa.where(~in_sa), ua.where(~in_ua)
+        if len(train_sa) == 0 or len(train_ua) == 0:
+            continue  # this fold held out every participant of one condition
+        try:
+            est = fit_estimator(task, *_arrays(train_sa, train_ua))
+        except ValueError:
+            continue
+        if in_sa.any():
+            pred[True][in_sa] = est.rho(sa.states[in_sa], True)
+        if in_ua.any():
+            pred[False][in_ua] = est.rho(ua.states[in_ua], False)
+    out: dict[str, Any] = {"folds": k, "grouped_by": "participant"}
+    for name, d, assisted in (("rho_sa", sa, True), ("rho_ua", ua, False)):
+        ok = np.isfinite(pred[assisted])
+        out[name] = {
+            **_errors(d.returns[ok], pred[assisted][ok]),
+            "states": len(d),
+            "participants": d.participants(),
+        }
+    return out
+
+
+def _arrays(sa: Dataset, ua: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return sa.states, sa.returns, ua.states, ua.returns
+
+
+def quality_report(task: str, est: ZPDEstimator, sa: Dataset, ua: Dataset) -> dict[str, Any]:
+    """What a lab checks before it trusts an estimator (module docstring)."""
+    phi = est(np.concatenate([sa.states, ua.states]))
+    return {
+        **cross_validate(task, sa, ua),
+        "phi_positive_share": float((phi > 0).mean()),
+        "phi_quantiles": {str(q): float(np.quantile(phi, q / 100)) for q in (5, 25, 50, 75, 95)},
+        "scale": est.scale,
+    }
+
+
 def train_from_frames(
-    task: str, trials: pd.DataFrame, samples: pd.DataFrame
-) -> tuple[ZPDEstimator, dict[str, Any]]:
-    """trials: columns trial_id, assistance, metrics (dict); samples: the storage columns."""
-    data = (racing_dataset if task == "racing" else parking_dataset)(trials, samples)
-    est = fit_estimator(task, *data)
+    task: str,
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    failure_penalty_s: float,
+    include_psn: bool = False,
+) -> tuple[ZPDEstimator, dict[str, Any], dict[str, Any]]:
+    """trials: columns trial_id, participant_id, assistance, metrics (dict); samples: the
+    storage columns. Returns (estimator, provenance, quality report); TooLittleData when the
+    trials cannot fit both models."""
+    if trials.empty:
+        raise TooLittleData("no completed trials to train from")
+    sa, ua = datasets(task, trials, samples, failure_penalty_s, include_psn)
+    check_enough(task, sa, ua)
+    est = fit_estimator(task, *_arrays(sa, ua))
+    report = quality_report(task, est, sa, ua)
     provenance = {
+        "source": "trained",
         "trials": sorted(int(t) for t in trials["trial_id"]),
-        "n_assisted_states": len(data[0]),
-        "n_unassisted_states": len(data[2]),
+        "n_assisted_states": len(sa),
+        "n_unassisted_states": len(ua),
+        "n_assisted_participants": sa.participants(),
+        "n_unassisted_participants": ua.participants(),
         "trained_at": dt.datetime.now(dt.UTC).isoformat(),
         "code_version": code_version(),
-        "labels": "racing: 5 s distance - 100 m/collision"
+        "options": {"include_psn": include_psn, "failure_penalty_s": failure_penalty_s},
+        "labels": f"racing: {WINDOW_S:g} s distance - {COLLISION_PENALTY_M:g} m/collision"
         if task == "racing"
-        else "parking: -parking time (fail = 120 s)",
+        else f"parking: -parking time (failure = {failure_penalty_s:g} s)",
     }
-    return est, provenance
+    return est, provenance, report
+
+
+def refit_from_frames(
+    prior: ZPDEstimator,
+    task: str,
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    failure_penalty_s: float,
+    prior_weight: float,
+) -> tuple[ZPDEstimator, dict[str, Any]]:
+    """One learner's refit on top of the population estimator (Algorithm 1's UpdateZPD): all
+    of their assisted trials (PSN's included: in a PSN arm they are the assisted ones) and
+    unassisted ones. Returns the estimator and the counts it rests on."""
+    sa, ua = datasets(task, trials, samples, failure_penalty_s, include_psn=True)
+    est = prior.posterior(*_arrays(sa, ua), prior_weight=prior_weight)
+    counts = {"n_assisted_states": len(sa), "n_unassisted_states": len(ua)}
+    return est, counts
 
 
 def trials_frame(trials: list[Any]) -> pd.DataFrame:
     return pd.DataFrame(
         {
             "trial_id": [t.id for t in trials],
+            "participant_id": [t.participant_id for t in trials],
             "assistance": [t.assistance for t in trials],
             "metrics": [t.metrics for t in trials],
         }
     )
-
-
-def write_default(task: str, est: ZPDEstimator, provenance: dict[str, Any]) -> Path:
-    """Write `est` as the estimator shipped in the repository for `task` (zpd.default_path)."""
-    path = default_path(task)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(
-        json.dumps(
-            {"estimator": est.to_dict(), "provenance": provenance},
-            default=lambda o: float(o) if isinstance(o, np.floating) else str(o),
-        )
-    )
-    return path
-
-
-def train_from_study(study_id: int, task: str, export_default: bool = False) -> int:
-    """`psnlab zpd train`: fit on a study's calibration trials, store the next version (and,
-    with `export_default`, ship it as the repository's default for the task)."""
-    from server.storage import db, repo
-    from server.storage.models import Study
-
-    if task not in ("racing", "parking"):
-        raise ValueError(f"unknown task {task!r}: use racing or parking")
-    with db.session_scope() as session:
-        trials = repo.calibration_trials(session, study_id, task)
-        tf = trials_frame(trials)
-        samples = repo.samples_frame(session, [int(t) for t in tf["trial_id"]])
-        est, prov = train_from_frames(task, tf, samples)
-        prov = {**prov, "study_id": study_id}
-        version = repo.save_zpd_artifact(
-            session, task, est.kind, est.to_dict(), prov, study_id=study_id
-        )
-        # trials were found, so the study exists
-        study = session.get(Study, study_id)
-        assert study is not None
-        source = f"study {study_id} ({study.name}), `psnlab zpd train`"
-    print(
-        f"stored phi_zpd estimator for {task}: version {version} ({est.kind}, "
-        f"{prov['n_assisted_states']} assisted / {prov['n_unassisted_states']} unassisted "
-        f"states from {len(prov['trials'])} trials)"
-    )
-    if export_default:
-        path = write_default(task, est, {**prov, "source": source, "version": version})
-        print(f"wrote the shipped default {path}")
-    return version

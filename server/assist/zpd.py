@@ -15,10 +15,11 @@ Three implementations behind one interface: LinearZPD (racing), TableZPD (parkin
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numba import njit
@@ -72,6 +73,24 @@ class ZPDEstimator:
         """rho_sa(s) - rho_ua(s): predicted return gained by assistance."""
         raise NotImplementedError
 
+    def rho(self, states: np.ndarray, assisted: bool) -> np.ndarray:
+        """rho_sa(s) (assisted) or rho_ua(s): the predicted return after each state."""
+        raise NotImplementedError
+
+    def posterior(
+        self,
+        states_sa: np.ndarray,
+        returns_sa: np.ndarray,
+        states_ua: np.ndarray,
+        returns_ua: np.ndarray,
+        prior_weight: float,
+    ) -> ZPDEstimator:
+        """A new estimator refitted on one learner's data on top of this one as the prior
+        (Algorithm 1's UpdateZPD during a study): the prior counts as `prior_weight` of the
+        learner's own data points, so a learner with little data stays near it. The
+        normalisation's scale is the prior's, so that phi keeps the population's units."""
+        raise NotImplementedError(f"a {self.kind} phi_zpd cannot be refitted on a prior")
+
     def _params(self) -> dict[str, Any]:
         raise NotImplementedError
 
@@ -86,7 +105,7 @@ class ZPDEstimator:
         returns_sa: np.ndarray,
         states_ua: np.ndarray,
         returns_ua: np.ndarray,
-    ) -> ZPDEstimator:
+    ) -> Self:
         xs, rs, xu, ru = _check_fit_inputs(states_sa, returns_sa, states_ua, returns_ua)
         self._fit_models(xs, rs, xu, ru)
         g = self.gap(np.concatenate([xs, xu]))
@@ -265,6 +284,44 @@ class LinearZPD(ZPDEstimator):
             raise RuntimeError("LinearZPD is not fitted")
         return self.features(states) @ (self.w_sa - self.w_ua)
 
+    def rho(self, states: np.ndarray, assisted: bool) -> np.ndarray:
+        w = self.w_sa if assisted else self.w_ua
+        if w is None:
+            raise RuntimeError("LinearZPD is not fitted")
+        return self.features(states) @ w
+
+    def _solve_towards(self, x: np.ndarray, r: np.ndarray, w0: np.ndarray, k: float) -> np.ndarray:
+        """argmin |F w - r|^2 + sum_j lam_j (w_j - w0_j)^2 with lam_j = k times the learner's
+        mean squared feature j: on every feature the prior weighs as k of the learner's states
+        (their share of it is n / (n + k)). A feature the learner never visited (a bump of the
+        track they have not driven) keeps the prior's weight."""
+        if len(x) == 0:
+            return w0.copy()
+        f = self.features(x)
+        lam = k * np.maximum((f * f).mean(axis=0), 1e-9)
+        a = f.T @ f + np.diag(lam)
+        return np.linalg.solve(a, f.T @ r + lam * w0)
+
+    def posterior(
+        self,
+        states_sa: np.ndarray,
+        returns_sa: np.ndarray,
+        states_ua: np.ndarray,
+        returns_ua: np.ndarray,
+        prior_weight: float,
+    ) -> LinearZPD:
+        if self.w_sa is None or self.w_ua is None or self.scale is None:
+            raise RuntimeError("the prior LinearZPD is not fitted")
+        xs, rs = _as_2d(states_sa).reshape(-1, 7), np.asarray(returns_sa, float).ravel()
+        xu, ru = _as_2d(states_ua).reshape(-1, 7), np.asarray(returns_ua, float).ravel()
+        if len(xs) + len(xu) == 0:
+            raise ValueError("no states of the learner to refit on")
+        est = LinearZPD(self.track_name, self.spacing_m, self.ridge)
+        est.v_scale, est.scale = self.v_scale, self.scale  # the prior's units
+        est.w_sa = self._solve_towards(xs, rs, self.w_sa, prior_weight)
+        est.w_ua = self._solve_towards(xu, ru, self.w_ua, prior_weight)
+        return est
+
     def _params(self) -> dict[str, Any]:
         return {
             "track": self.track_name,
@@ -313,6 +370,8 @@ class TableZPD(ZPDEstimator):
             raise ValueError("edges must be increasing with at least two values")
         self.shape = tuple(len(e) - 1 for e in self.edges)
         self.table_gap: np.ndarray | None = None
+        self.mean_sa: np.ndarray | None = None  # rho_sa, rho_ua per cell (NaN: no data)
+        self.mean_ua: np.ndarray | None = None
         self.count_sa = np.zeros(self.shape, int)
         self.count_ua = np.zeros(self.shape, int)
 
@@ -332,28 +391,57 @@ class TableZPD(ZPDEstimator):
         return mean.reshape(self.shape), n.reshape(self.shape)
 
     def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
-        m_sa, self.count_sa = self._mean_table(xs, rs)
-        m_ua, self.count_ua = self._mean_table(xu, ru)
-        g = m_sa - m_ua
-        known = np.argwhere(np.isfinite(g))
-        if len(known) == 0:
+        self.mean_sa, self.count_sa = self._mean_table(xs, rs)
+        self.mean_ua, self.count_ua = self._mean_table(xu, ru)
+        if not np.isfinite(self.mean_sa - self.mean_ua).any():
             raise ValueError("no cell has both assisted and unassisted trials")
-        filled = g.copy()
-        for cell in np.argwhere(~np.isfinite(g)):
-            k = known[np.argmin(((known - cell) ** 2).sum(1))]
-            filled[tuple(cell)] = g[tuple(k)]
-        self.table_gap = filled
+        self.table_gap = _nearest_filled(self.mean_sa - self.mean_ua)
 
     def gap(self, states: np.ndarray) -> np.ndarray:
         if self.table_gap is None:
             raise RuntimeError("TableZPD is not fitted")
         return self.table_gap[self.cells(states)]
 
+    def rho(self, states: np.ndarray, assisted: bool) -> np.ndarray:
+        m = self.mean_sa if assisted else self.mean_ua
+        if m is None:
+            raise RuntimeError("this TableZPD keeps no per-cell returns (retrain it)")
+        return _nearest_filled(m)[self.cells(states)]
+
+    def posterior(
+        self,
+        states_sa: np.ndarray,
+        returns_sa: np.ndarray,
+        states_ua: np.ndarray,
+        returns_ua: np.ndarray,
+        prior_weight: float,
+    ) -> TableZPD:
+        """Per cell: where the learner has attempts in both conditions, the gap is the
+        weighted mean of theirs (weight: the fewer of their two counts) and the prior's
+        (weight `prior_weight`); elsewhere the prior's."""
+        if self.table_gap is None or self.scale is None:
+            raise RuntimeError("the prior TableZPD is not fitted")
+        m_sa, n_sa = self._mean_table(_as_2d(states_sa), np.asarray(returns_sa, float).ravel())
+        m_ua, n_ua = self._mean_table(_as_2d(states_ua), np.asarray(returns_ua, float).ravel())
+        if n_sa.sum() + n_ua.sum() == 0:
+            raise ValueError("no states of the learner to refit on")
+        n = np.minimum(n_sa, n_ua).astype(float)
+        own = np.where(n > 0, m_sa - m_ua, 0.0)
+        est = TableZPD(self.edges, self.columns)
+        est.table_gap = (n * own + prior_weight * self.table_gap) / (n + prior_weight)
+        est.scale, est.count_sa, est.count_ua = self.scale, n_sa, n_ua
+        return est
+
     def _params(self) -> dict[str, Any]:
         return {
             "edges": [e.tolist() for e in self.edges],
             "columns": list(self.columns),
             "table_gap": None if self.table_gap is None else self.table_gap.tolist(),
+            **{  # NaN (no data) as null; absent on older tables, whose content is unchanged
+                name: _nullable(m)
+                for name, m in (("mean_sa", self.mean_sa), ("mean_ua", self.mean_ua))
+                if m is not None
+            },
             "count_sa": self.count_sa.tolist(),
             "count_ua": self.count_ua.tolist(),
         }
@@ -362,9 +450,32 @@ class TableZPD(ZPDEstimator):
     def _from_params(cls, p: dict[str, Any]) -> TableZPD:
         est = cls(p["edges"], tuple(p["columns"]))
         est.table_gap = None if p["table_gap"] is None else np.asarray(p["table_gap"], float)
+        for name in ("mean_sa", "mean_ua"):
+            if p.get(name) is not None:
+                setattr(est, name, np.array(p[name], dtype=float))  # None -> NaN: no data
         est.count_sa = np.asarray(p["count_sa"], int)
         est.count_ua = np.asarray(p["count_ua"], int)
         return est
+
+
+def _nullable(m: np.ndarray) -> list[Any]:
+    """An array as nested lists with NaN as None (JSON's null)."""
+    o = m.astype(object)
+    o[~np.isfinite(m)] = None
+    out: list[Any] = o.tolist()
+    return out
+
+
+def _nearest_filled(g: np.ndarray) -> np.ndarray:
+    """A table whose NaN cells take the value of the nearest finite cell (grid distance)."""
+    known = np.argwhere(np.isfinite(g))
+    if len(known) == 0:
+        raise ValueError("the table has no cell with data")
+    filled = g.copy()
+    for cell in np.argwhere(~np.isfinite(g)):
+        k = known[np.argmin(((known - cell) ** 2).sum(1))]
+        filled[tuple(cell)] = g[tuple(k)]
+    return filled
 
 
 # -- generic: two small MLPs (Section 4: 3 layers, hidden 16) ----------------------------------
@@ -483,13 +594,43 @@ def from_dict(d: dict[str, Any]) -> ZPDEstimator:
     return KINDS[kind].from_dict(d)
 
 
+def content_sha256(d: dict[str, Any]) -> str:
+    """The identity of an estimator: SHA-256 of its `to_dict()` as sorted, compact JSON. A
+    stored estimator read back (SQLite or PostgreSQL JSON) hashes to the same value."""
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False, default=float)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def feature_set(d: dict[str, Any]) -> str:
+    """What an estimator's inputs mean, so that it is only used where they mean the same:
+    `linear:<track>` (racing's track-frame features of one circuit), `table:<columns>` (a grid
+    over state columns, parking's x, y) or `mlp:<dimension>`."""
+    kind = d.get("kind")
+    if kind == "linear":
+        return f"linear:{d.get('track')}"
+    if kind == "table":
+        return "table:" + ",".join("x y yaw vx vy yaw_rate steer".split()[c] for c in d["columns"])
+    if kind == "mlp":
+        return f"mlp:{len(d.get('x_mean') or [])}"
+    raise ValueError(f"unknown phi_zpd estimator kind {kind!r}; known: {sorted(KINDS)}")
+
+
 def default_path(task: str) -> Path:
     return DATA_DIR / f"zpd_{task}.json"
 
 
-def load_default(task: str) -> ZPDEstimator:
-    """The estimator shipped in the repository for `task` (`psnlab zpd train --export-default`)."""
+def shipped(task: str) -> dict[str, Any]:
+    """The file shipped with the code for `task`: {"estimator": to_dict(), "provenance": ...}.
+    A database imports it once as the task's version 0 (server/study/estimators.py); studies
+    then run on the stored copy, so a new shipped file changes no existing study."""
     p = default_path(task)
     if not p.exists():
         raise FileNotFoundError(f"no default phi_zpd estimator for task {task!r} at {p}")
-    return from_dict(json.loads(p.read_text())["estimator"])
+    data: dict[str, Any] = json.loads(p.read_text())
+    return data
+
+
+def load_default(task: str) -> ZPDEstimator:
+    """The estimator shipped for `task`, for offline use (benchmarks, plots, notebooks); the
+    platform's trials load theirs from the database."""
+    return from_dict(shipped(task)["estimator"])

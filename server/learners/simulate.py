@@ -51,6 +51,7 @@ def create(
 ) -> tuple[int, str, list[tuple[str, str]], int]:
     """The study and its bot participants: (study id, task, [(code, condition)], trials each)."""
     from server.storage import db, repo
+    from server.study import estimators
     from server.study.protocol import load_protocol
 
     model, text = load_protocol(protocol)
@@ -58,7 +59,7 @@ def create(
         raise SystemExit(f"psnlab simulate: no synthetic driver for task {model.task!r}")
     db.upgrade()
     with db.session_scope() as s:
-        study = repo.create_study(
+        study = estimators.create_study(
             s, model, text, name=f"{model.name} (simulated)", seed=seed, actor="simulate"
         )
         people = repo.create_participants(s, study, participants, is_bot=True, actor="simulate")

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Connection, Engine, text
+from sqlalchemy import Connection, Engine, bindparam, text
 
 from server.storage.client_columns import (
     CLIENT_CODEBOOK,
@@ -77,6 +77,11 @@ TRIAL_CODEBOOK: dict[str, str] = {
     "stopped), host_lost (its app host died: another host interrupted it once "
     "the dead host's lease expired): all of these are status interrupted.",
     "host": "the app host that ran the trial (PSNLAB_HOST_NAME; docs/scaling.md).",
+    "estimator_sha256": "the phi_zpd estimator the trial ran with (PSN's nudges and alpha'; "
+    "the phi_zpd recorded in every mode): zpd_artifacts.sha256, listed with its provenance and "
+    "quality report in manifest.json's study.estimator_artifacts. estimator_version: its "
+    "version for the task (0: the one shipped with the code). Empty for trials recorded "
+    "before estimators were recorded.",
     "task_completed": "the participant did the task: every lap of trial.laps driven (racing), "
     "or the car parked (parking). False for a trial that ran out of time, "
     "even though its status is completed. (Trials recorded before this "
@@ -127,6 +132,8 @@ TRIAL_TYPES: dict[str, str] = {
     "exclusion_reason": "string",
     "end_reason": "string",
     "host": "string",
+    "estimator_sha256": "string",
+    "estimator_version": "Int64",
     **METRIC_TYPES,
     **CLIENT_TYPES,
 }
@@ -204,7 +211,8 @@ FROM participants p WHERE p.study_id = :sid ORDER BY p.id"""
 _SQL_TRIALS = """
 SELECT t.id AS trial_id, t.participant_id, t.study_id, t.task, t.phase, t.phase_index, t.seq,
        t.attempt, t.assistance, t.start_variant, t.status, t.started_at, t.ended_at,
-       t.excluded, t.exclusion_reason, t.end_reason, t.host, t.metrics, t.client
+       t.excluded, t.exclusion_reason, t.end_reason, t.host, t.estimator_sha256,
+       t.estimator_version, t.metrics, t.client
 FROM trials t WHERE t.study_id = :sid ORDER BY t.participant_id, t.seq, t.attempt, t.id"""
 _SQL_ANSWERS = """
 SELECT q.id AS response_id, q.participant_id, q.item_id, q.value_num, q.value_text, q.answered_at
@@ -282,7 +290,7 @@ def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
         conn.execute(
             text(
                 "SELECT id, name, task, protocol, protocol_hash, status, seed, "
-                "created_at FROM studies WHERE id = :sid"
+                "created_at, estimators FROM studies WHERE id = :sid"
             ),
             {"sid": study_id},
         )
@@ -294,7 +302,46 @@ def read_study(conn: Connection, study_id: int) -> dict[str, Any]:
     study = dict(row)
     study["protocol"] = _json(study["protocol"])
     study["created_at"] = str(study["created_at"]) if study["created_at"] is not None else None
+    study["estimators"] = _json(study["estimators"])
+    study["estimator_artifacts"] = estimator_artifacts(conn, study_id)
     return study
+
+
+def estimator_artifacts(conn: Connection, study_id: int) -> list[dict[str, Any]]:
+    """The phi_zpd artifacts the study froze or its trials ran with: identity, provenance and
+    quality report (not their weights)."""
+    rows = conn.execute(
+        text(
+            "SELECT a.task, a.version, a.sha256, a.kind, a.features, a.provenance, a.report, "
+            "a.study_id, a.participant_id, a.created_at FROM zpd_artifacts a WHERE a.sha256 IN "
+            "(SELECT t.estimator_sha256 FROM trials t WHERE t.study_id = :sid) "
+            "OR a.study_id = :sid ORDER BY a.task, a.version"
+        ),
+        {"sid": study_id},
+    ).mappings()
+    frozen = (
+        _json(
+            conn.execute(
+                text("SELECT estimators FROM studies WHERE id = :sid"), {"sid": study_id}
+            ).scalar()
+        )
+        or {}
+    )
+    shas = {ref["sha256"] for ref in frozen.values()}
+    out = [dict(r) for r in rows]
+    if shas - {r["sha256"] for r in out}:
+        more = conn.execute(
+            text(
+                "SELECT task, version, sha256, kind, features, provenance, report, study_id, "
+                "participant_id, created_at FROM zpd_artifacts WHERE sha256 IN :shas"
+            ).bindparams(bindparam("shas", expanding=True)),
+            {"shas": sorted(shas - {r["sha256"] for r in out})},
+        ).mappings()
+        out += [dict(r) for r in more]
+    for r in out:
+        r["provenance"], r["report"] = _json(r["provenance"]), _json(r["report"])
+        r["created_at"] = None if r["created_at"] is None else str(r["created_at"])
+    return sorted(out, key=lambda r: (r["task"], r["version"]))
 
 
 def participants_frame(conn: Connection, study_id: int) -> pd.DataFrame:

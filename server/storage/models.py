@@ -64,6 +64,9 @@ class Study(Base):
     link_token: Mapped[str | None] = mapped_column(
         String(64), unique=True, doc="The open link /s/{token} (a protocol with recruitment)."
     )
+    estimators: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, doc="The phi_zpd artifact of each assisted mode, frozen: {mode: {sha256, version}}."
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     participants: Mapped[list[Participant]] = relationship(back_populates="study")
 
@@ -128,6 +131,9 @@ class Participant(Base):
         JSON, doc="The panel link's kept query parameters, by name."
     )
     withdrawn_at: Mapped[dt.datetime | None] = mapped_column()
+    estimator_sha256: Mapped[str | None] = mapped_column(
+        String(64), doc="Their phi_zpd refitted during the study (NULL: the study's frozen one)."
+    )
     study: Mapped[Study] = relationship(back_populates="participants")
     trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.id")
 
@@ -158,6 +164,10 @@ class Trial(Base):
     client: Mapped[dict[str, Any] | None] = mapped_column(
         JSON, doc="Client conditions the page measured (server/study/client_conditions.py)."
     )
+    estimator_sha256: Mapped[str | None] = mapped_column(
+        String(64), doc="The phi_zpd artifact the trial ran with (zpd_artifacts.sha256)."
+    )
+    estimator_version: Mapped[int | None] = mapped_column(Integer)
     participant: Mapped[Participant] = relationship(back_populates="trials")
 
 
@@ -278,7 +288,8 @@ class QuestionnaireResponse(Base):
 
 
 class ZpdArtifact(Base):
-    """A trained phi_zpd estimator, versioned per task, with its training provenance."""
+    """A phi_zpd estimator: versioned per task (0 = the one shipped with the code), identified
+    by the SHA-256 of its canonical content, with its provenance and quality report."""
 
     __tablename__ = "zpd_artifacts"
     __table_args__ = (UniqueConstraint("task", "version"),)
@@ -286,10 +297,16 @@ class ZpdArtifact(Base):
     task: Mapped[str] = mapped_column(String(32))
     kind: Mapped[str] = mapped_column(String(32))
     version: Mapped[int] = mapped_column(Integer)
+    sha256: Mapped[str] = mapped_column(String(64), unique=True, doc="Of the canonical params.")
+    features: Mapped[str] = mapped_column(String(64), doc="Feature set, e.g. linear:psn_park.")
     params: Mapped[dict[str, Any]] = mapped_column(JSON)
     blob: Mapped[bytes | None] = mapped_column(LargeBinary, doc="Weights, for torch models.")
     provenance: Mapped[dict[str, Any]] = mapped_column(JSON)
+    report: Mapped[dict[str, Any] | None] = mapped_column(JSON, doc="The training's quality.")
     study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id", ondelete="SET NULL"), doc="A refit's participant."
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

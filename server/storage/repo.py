@@ -255,38 +255,67 @@ def save_zpd_artifact(
     kind: str,
     params: dict[str, Any],
     provenance: dict[str, Any],
-    blob: bytes | None = None,
+    *,
+    sha256: str,
+    features: str,
+    report: dict[str, Any] | None = None,
     study_id: int | None = None,
-) -> int:
-    """Store a trained estimator as the next version for its task; returns the version."""
-    version = (
-        session.scalar(select(func.max(ZpdArtifact.version)).where(ZpdArtifact.task == task)) or 0
-    ) + 1
-    session.add(
-        ZpdArtifact(
-            task=task,
-            kind=kind,
-            version=version,
-            params=params,
-            blob=blob,
-            provenance={**provenance, "saved_at": utcnow().isoformat()},
-            study_id=study_id,
+    participant_id: int | None = None,
+    version: int | None = None,
+    actor: str = "system",
+) -> ZpdArtifact:
+    """Store an estimator as the next version for its task (or as `version`: 0 is the
+    shipped one) and return its row. An estimator is its content: one already stored with the
+    same hash is returned as it is."""
+    same = session.scalar(select(ZpdArtifact).where(ZpdArtifact.sha256 == sha256))
+    if same is not None:
+        return same
+    if version is None:
+        newest = session.scalar(
+            select(func.max(ZpdArtifact.version)).where(ZpdArtifact.task == task)
         )
+        version = max(newest or 0, 0) + 1
+    row = ZpdArtifact(
+        task=task,
+        kind=kind,
+        version=version,
+        sha256=sha256,
+        features=features,
+        params=params,
+        provenance={**provenance, "saved_at": utcnow().isoformat()},
+        report=report,
+        study_id=study_id,
+        participant_id=participant_id,
     )
+    session.add(row)
     session.flush()
     log_event(
         session,
-        "system",
+        actor,
         "zpd.saved",
         study_id=study_id,
-        payload={"task": task, "kind": kind, "version": version},
+        participant_id=participant_id,
+        payload={"task": task, "kind": kind, "version": version, "sha256": sha256},
     )
-    return version
+    return row
+
+
+def zpd_artifacts(session: Session, task: str | None = None) -> list[ZpdArtifact]:
+    """Stored estimators, by task and version."""
+    stmt = select(ZpdArtifact).order_by(ZpdArtifact.task, ZpdArtifact.version)
+    if task is not None:
+        stmt = stmt.where(ZpdArtifact.task == task)
+    return list(session.scalars(stmt))
+
+
+def zpd_artifact(session: Session, sha256: str) -> ZpdArtifact | None:
+    return session.scalar(select(ZpdArtifact).where(ZpdArtifact.sha256 == sha256))
 
 
 def load_zpd_artifact(
     session: Session, task: str, version: int | None = None
 ) -> ZpdArtifact | None:
+    """A task's estimator by version (None: the newest)."""
     stmt = select(ZpdArtifact).where(ZpdArtifact.task == task)
     if version is not None:
         stmt = stmt.where(ZpdArtifact.version == version)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import secrets
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -20,6 +20,9 @@ from server.storage.models import Participant, QuestionnaireResponse, Study, Tri
 from server.study import instruments
 from server.study.plan import TrialSpec, steps, trial_plan
 from server.study.protocol import Protocol
+
+if TYPE_CHECKING:
+    from server.study.estimators import TrialEstimator
 
 
 class StepConflict(Exception):
@@ -227,8 +230,14 @@ def _store_answers(session: Session, ctx: Context, answers: dict[str, Any]) -> N
     session.add_all(rows)
 
 
-def start_trial(session: Session, ctx: Context, host: str | None = None) -> Trial:
-    """Create the next attempt of the current trial step, running on app host `host`."""
+def start_trial(
+    session: Session,
+    ctx: Context,
+    host: str | None = None,
+    estimator: TrialEstimator | None = None,
+) -> Trial:
+    """Create the next attempt of the current trial step, running on app host `host` with the
+    phi_zpd `estimator` (server/study/estimators.py: for_trial)."""
     spec = ctx.trial_spec()
     if spec is None:
         raise StepConflict(ctx.step)
@@ -249,6 +258,8 @@ def start_trial(session: Session, ctx: Context, host: str | None = None) -> Tria
         status="running",
         started_at=utcnow(),
         host=host,
+        estimator_sha256=estimator.sha256 if estimator else None,
+        estimator_version=estimator.version if estimator else None,
     )
     session.add(trial)
     session.flush()
@@ -257,7 +268,12 @@ def start_trial(session: Session, ctx: Context, host: str | None = None) -> Tria
         session,
         ctx,
         "trial.started",
-        {"seq": spec.seq, "attempt": attempt, "assistance": spec.assistance},
+        {
+            "seq": spec.seq,
+            "attempt": attempt,
+            "assistance": spec.assistance,
+            "estimator": estimator.sha256[:12] if estimator else None,
+        },
         trial.id,
     )
     return trial

@@ -15,6 +15,7 @@ its view shows poses; no heartbeat for `heartbeat_timeout_s` holds the trial too
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import functools
 import logging
@@ -26,13 +27,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from server.assist.params import AssistParams
 from server.config import Settings
 from server.storage import db, repo
 from server.storage.models import Participant, utcnow
 from server.storage.outbox import Outbox
 from server.storage.samples import SampleWriter
-from server.study import engine, hosts, plan
+from server.study import engine, estimators, hosts, plan
 from server.study.host import EndSummary, Host, ParticipantHost, RemoteHost
+from server.study.refit import Refits
 from server.study.runner import RunnerConfig, RunnerEvent
 
 log = logging.getLogger(__name__)
@@ -124,6 +127,7 @@ class Live:
         self.sessions: dict[int, LiveSession] = {}
         self._by_token: dict[str, LiveSession] = {}
         self.outbox = Outbox()  # trial ends held while the database is away
+        self.refits = Refits(self.url, self.broadcast)  # phi_zpd refits during a study
         self._codes: dict[int, str] = {}  # participant id -> code (the owner of held writes)
         self._lock = threading.Lock()
         self.listeners: list[Notify] = [self._watch]  # dashboards, and the worker reviews
@@ -426,13 +430,23 @@ class Live:
             self._codes[participant_id] = ctx.participant.code
         if spec is None:
             raise engine.StepConflict(ctx.step)
-        params = getattr(proto.assist, spec.assistance, None)
+        params = getattr(proto.assist, spec.assistance, None) or AssistParams()
+        self.refits.wait(participant_id)  # a refit in flight: at most a second
         # The row is committed before the runner starts: its samples always have their trial,
         # and an outage here starts nothing (the request answers 503 and is repeated).
-        with db.session_scope(self.url) as session:
-            ctx = engine.context(session, session.get_one(Participant, participant_id))
-            hosts.claim(session, participant_id, self.host_name, self.settings.host_lease_s)
-            trial_id = engine.start_trial(session, ctx, self.host_name).id
+        try:
+            with db.session_scope(self.url) as session:
+                ctx = engine.context(session, session.get_one(Participant, participant_id))
+                hosts.claim(session, participant_id, self.host_name, self.settings.host_lease_s)
+                est = estimators.for_trial(session, ctx.study, ctx.participant, spec.assistance)
+                trial_id = engine.start_trial(session, ctx, self.host_name, est).id
+        except (estimators.EstimatorUnavailable, estimators.EstimatorError) as exc:
+            self._start_failed(participant_id, str(exc))
+            raise TrialStartError(
+                "its assistance's learnability estimator is unavailable (the researcher's "
+                "dashboard says why)"
+            ) from exc
+        params = dataclasses.replace(params, zpd=est.params)
         options = plan.reset_options(spec)
         cfg = RunnerConfig(
             trial_id=trial_id,
@@ -450,7 +464,7 @@ class Live:
             host = s.host
             if host is None:  # its worker exited since ensure_view (_on_exit)
                 raise RuntimeError("the participant's process has stopped")
-            host.start_trial(cfg, spec.assistance, params.to_dict() if params is not None else None)
+            host.start_trial(cfg, spec.assistance, params.to_dict())
         except Exception as exc:
             log.exception("assistance %s could not start", spec.assistance)
             # the attempt is recorded as interrupted (error); the next one starts afresh
@@ -483,6 +497,27 @@ class Live:
         )
         return trial_id
 
+    def _start_failed(self, participant_id: int, why: str) -> None:
+        """A trial that could not start for a reason the experimenter must fix: the audit
+        log and the dashboards say why (the participant's page says only that it failed)."""
+        log.error("trial start failed", extra={"fields": {"participant": participant_id}})
+        try:
+            with db.session_scope(self.url) as session:
+                p = session.get_one(Participant, participant_id)
+                repo.log_event(
+                    session,
+                    "system",
+                    "trial.start_failed",
+                    study_id=p.study_id,
+                    participant_id=participant_id,
+                    payload={"reason": why},
+                )
+        except Exception:
+            log.exception("the failed start could not be recorded")
+        self.broadcast(
+            {"type": "trial_start_failed", "participant_id": participant_id, "reason": why}
+        )
+
     def _on_end(self, s: LiveSession, summary: EndSummary) -> None:
         """Once per trial, on the host's thread: record the end and tell everyone. The write
         is held and retried while the database is away (`self.outbox`); the participant's
@@ -496,6 +531,8 @@ class Live:
                 owner=self._codes.get(s.participant_id, str(s.participant_id)),
             )
             written = held.wait(END_WAIT_S)
+            if written and not held.dropped and summary["status"] == "completed":
+                self.refits.after_end(s.participant_id)
         finally:
             # idle from now, set before `ending` clears: the idle check must never see the
             # trial's whole length as idleness (it released the worker between two trials)
@@ -716,6 +753,7 @@ class Live:
 
     def shutdown(self) -> None:
         self._stop.set()
+        self.refits.close()
         for s in list(self.sessions.values()):
             if s.host is not None:
                 s.host.close()

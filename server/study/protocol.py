@@ -101,6 +101,27 @@ class AssistSettings(_Strict):
     psn: AssistParams = AssistParams()
 
 
+class ZpdRefit(_Strict):
+    """Refit phi_zpd for each PSN participant during the study (Algorithm 1's UpdateZPD):
+    after every `every_trials` of their completed trials, from their assisted and unassisted
+    trials so far (or the last `window_trials`), on top of the study's frozen estimator as the
+    prior (server/study/refit.py)."""
+
+    every_trials: Annotated[int, Field(ge=1, le=100)]
+    # refit on their last this many completed trials (None: all of them). A learner's
+    # learnable region moves as they learn: old trials describe where it was
+    # (`psnlab bench refit`, docs/psn.md)
+    window_trials: Annotated[int, Field(ge=1, le=1000)] | None = None
+    # how many of the participant's own data points the population estimator counts as:
+    # racing states (10 Hz, so 600 = a minute of driving), parking attempts
+    prior_weight: Annotated[float, Field(gt=0, le=1e6)] | None = None
+
+    def weight_for(self, task: str) -> float:
+        if self.prior_weight is not None:
+            return self.prior_weight
+        return 600.0 if task == "racing" else 2.0
+
+
 class Assignment(_Strict):
     method: Literal["permuted_blocks"] = "permuted_blocks"
     blocks_of: Annotated[int, Field(ge=1, le=10)] = 2  # block size = blocks_of x conditions
@@ -153,6 +174,7 @@ class Protocol(_Strict):
     phases: Annotated[list[Phase], Field(min_length=1)]
     trial: TrialSettings = TrialSettings()
     assist: AssistSettings = AssistSettings()
+    zpd_refit: ZpdRefit | None = None  # None: every trial runs on the study's frozen phi_zpd
     questionnaire: list[Item] = []
     recruitment: Recruitment | None = None  # a panel's link parameters and end URLs
     withdrawal: WithdrawalSettings = WithdrawalSettings()
@@ -203,6 +225,11 @@ class Protocol(_Strict):
 
     def n_trials(self) -> int:
         return sum(p.trials for p in self.phases)
+
+    def failure_penalty_s(self) -> float:
+        """What an unfinished attempt's time counts as: the trial's time limit. The one
+        penalty of the estimator's training labels and of the analysis's gains."""
+        return float(self.trial.time_limit_s)
 
     def task_kwargs(self) -> dict[str, Any]:
         """The arguments of `make_task(self.task, **kwargs)`: the one place a protocol becomes a

@@ -22,12 +22,13 @@ def bot_study(url: str, protocol: Path, n: int, name: str) -> list[str]:
     """Migrate `url`, create a study from `protocol` and `n` participants marked as bots (only
     they may run faster than real time); their link codes."""
     from server.storage import db, repo
+    from server.study import estimators
     from server.study.protocol import load_protocol
 
     model, text = load_protocol(protocol)
     db.upgrade(url)
     with db.session_scope(url) as s:
-        study = repo.create_study(s, model, text, name=name, seed=0, actor="bench")
+        study = estimators.create_study(s, model, text, name=name, seed=0, actor="bench")
         return [p.code for p in repo.create_participants(s, study, n, is_bot=True, actor="bench")]
 
 

@@ -209,14 +209,22 @@ def test_participants_codes_and_events(db_url: str) -> None:
     assert actions.count("participant.created") == 6 and "study.created" in actions
 
 
-def test_zpd_artifacts_are_versioned(db_url: str) -> None:
+def test_zpd_artifacts_are_versioned_and_identified_by_content(db_url: str) -> None:
+    def save(params: dict, **kw: object) -> object:
+        return repo.save_zpd_artifact(
+            s, "racing", "linear", params, {"trials": [1]}, sha256=str(params), features="f", **kw
+        )
+
     with db.session_scope(db_url) as s:
-        v1 = repo.save_zpd_artifact(s, "racing", "linear", {"w": [1, 2]}, {"trials": [1]})
-        v2 = repo.save_zpd_artifact(s, "racing", "linear", {"w": [3]}, {"trials": [2]})
+        v1, v2 = save({"w": [1, 2]}), save({"w": [3]})
+        again = save({"w": [1, 2]})  # the same content: the same artifact, no new version
+        shipped = save({"w": [0]}, version=0)
         latest = repo.load_zpd_artifact(s, "racing")
         first = repo.load_zpd_artifact(s, "racing", 1)
-    assert (v1, v2) == (1, 2)
-    assert latest.params == {"w": [3]} and first.provenance["trials"] == [1]
+        assert (v1.version, v2.version, again.id, shipped.version) == (1, 2, v1.id, 0)
+        assert latest.params == {"w": [3]} and first.provenance["trials"] == [1]
+        assert [a.version for a in repo.zpd_artifacts(s, "racing")] == [0, 1, 2]
+        assert repo.zpd_artifact(s, str({"w": [3]})).version == 2
 
 
 @pytest.mark.parametrize("bad", ["postgresql://u:p@127.0.0.1:1/none", "sqlite:////proc/x/y.db"])

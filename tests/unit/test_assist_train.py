@@ -1,27 +1,30 @@
-"""Training phi_zpd on recorded trials round-trips through a real (SQLite) database, by the
-storage layer's public functions only."""
+"""Training phi_zpd on recorded trials, through a real (SQLite) database: the paper's training
+set (rho_sa from fixed-alpha trials), the quality report by participant, the refusal of too
+little data, the one failure penalty, and the maintainer's export of a shipped default."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from server.assist import train, zpd
 from server.storage import db, repo
-from server.storage.models import SAMPLE_COLUMNS, Trial
+from server.storage.models import SAMPLE_COLUMNS, Trial, ZpdArtifact
 from server.storage.samples import write_rows
-from server.study.protocol import load_protocol
+from server.study import estimators
+from server.study.protocol import load_protocol, parse_protocol
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _sample_rows(trial_id: int, assisted: bool, n: int = 900) -> list[tuple]:
+def _sample_rows(trial_id: int, assisted: bool, n: int = 900, jitter: float = 0.0) -> list[tuple]:
     """A car driving along +x at 20 m/s; without help it crashes for x in [150, 250]."""
     rows = []
     for k in range(n):
-        x = 20.0 * k / 60.0
+        x = 20.0 * k / 60.0 + jitter
         crash = (not assisted) and 150 <= x <= 250 and k % 30 == 0
         vals = dict.fromkeys(SAMPLE_COLUMNS, 0.0)
         vals.update(
@@ -42,83 +45,147 @@ def _sample_rows(trial_id: int, assisted: bool, n: int = 900) -> list[tuple]:
     return rows
 
 
-@pytest.fixture
-def calibration_study(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> int:
-    from server.config import get_settings
-
-    monkeypatch.setenv("DATABASE_URL", sqlite_url)
-    get_settings.cache_clear()
+def make_calibration(url: str, people: int, modes: tuple[str, ...]) -> int:
+    """A calibration study on `url` whose `people` participants each drove `modes`."""
     model, text = load_protocol(ROOT / "study_protocols" / "zpd_calibration.yaml")
-    with db.session_scope(sqlite_url) as s:
-        study = repo.create_study(s, model, text, seed=1)
-        p = repo.create_participants(s, study, 1)[0]
-        ids = []
-        for k, mode in enumerate(["blended", "none", "blended", "none"]):
-            t = Trial(
-                participant_id=p.id,
-                study_id=study.id,
-                task="racing",
-                phase="calibration",
-                phase_index=k,
-                seq=k,
-                assistance=mode,
-                status="completed",
-                metrics={"collisions": 0 if mode == "blended" else 4},
-            )
-            s.add(t)
-            s.flush()
-            ids.append((t.id, mode))
+    ids = []
+    with db.session_scope(url) as s:
+        study = estimators.create_study(s, model, text, seed=1)
+        for i, p in enumerate(repo.create_participants(s, study, people)):
+            for k, mode in enumerate(modes):
+                t = Trial(
+                    participant_id=p.id,
+                    study_id=study.id,
+                    task="racing",
+                    phase="calibration",
+                    phase_index=k,
+                    seq=k,
+                    assistance=mode,
+                    status="completed",
+                    metrics={},
+                )
+                s.add(t)
+                s.flush()
+                ids.append((t.id, mode != "none", 0.5 * i))
         sid = study.id
-    eng = db.engine_for(sqlite_url)
-    for tid, mode in ids:
-        write_rows(eng, _sample_rows(tid, mode == "blended"))
-    yield sid
-    get_settings.cache_clear()
+    eng = db.engine_for(url)
+    for tid, assisted, jitter in ids:
+        write_rows(eng, _sample_rows(tid, assisted, jitter=jitter))
+    return sid
 
 
-def test_training_round_trips_through_the_database(calibration_study: int, sqlite_url: str) -> None:
-    v1 = train.train_from_study(calibration_study, "racing")
-    v2 = train.train_from_study(calibration_study, "racing")
-    assert (v1, v2) == (1, 2)  # versioned per task
-    with db.session_scope(sqlite_url) as s:
-        art = repo.load_zpd_artifact(s, "racing", version=1)
-        assert art is not None and art.kind == "linear"
-        assert len(art.provenance["trials"]) == 4
-        assert art.provenance["study_id"] == calibration_study
-        assert art.provenance["code_version"]
-        est = zpd.from_dict(art.params)
+def _train(url: str, sid: int, **kw: bool) -> ZpdArtifact:
+    with db.session_scope(url) as s:
+        art = estimators.train_from_study(s, sid, "racing", **kw)
+        s.expunge(art)
+        return art
+
+
+def test_training_stores_a_version_with_hash_provenance_and_report(sqlite_url: str) -> None:
+    sid = make_calibration(sqlite_url, 3, ("blended", "none", "blended", "none"))
+    art = _train(sqlite_url, sid)
+    assert art.version == 1 and art.kind == "linear" and art.features == "linear:psn_park"
+    assert art.sha256 == zpd.content_sha256(art.params)
+    prov = art.provenance
+    assert prov["source"] == "trained" and prov["study_id"] == sid and prov["code_version"]
+    assert len(prov["trials"]) == 12 and prov["n_assisted_participants"] == 3
+    rep = art.report
+    assert rep["grouped_by"] == "participant" and rep["folds"] == 3
+    for name in ("rho_sa", "rho_ua"):
+        key = "n_unassisted_states" if name == "rho_ua" else "n_assisted_states"
+        assert rep[name]["participants"] == 3 and rep[name]["states"] == prov[key]
+        assert np.isfinite(rep[name]["rmse"])
+    assert 0 < rep["phi_positive_share"] < 1
+    est = zpd.from_dict(art.params)
     s = np.zeros((3, 7))
     s[:, 0] = [60.0, 140.0, 280.0]  # long before, just before, long after the crash zone
     s[:, 3] = 20.0
     phi = est(s)
-    assert np.all((phi >= 0) & (phi <= 1))
     # assistance pays off just before the crash zone, not where both conditions drive alike
     assert phi[1] > phi[0] + 0.3 and phi[1] > phi[2] + 0.3
+    # the same data train the same content: one artifact, not a second version
+    assert _train(sqlite_url, sid).sha256 == art.sha256
+    with db.session_scope(sqlite_url) as s:
+        assert [a.version for a in repo.zpd_artifacts(s, "racing")] == [0, 1]
 
 
-def test_training_needs_both_conditions(sqlite_url: str) -> None:
-    import pandas as pd
+def test_held_out_error_is_by_participant(sqlite_url: str) -> None:
+    """A participant held out is predicted by the others: their own noise is not learned.
+    Returns made of one participant's private noise give a held-out R^2 near or below 0."""
+    rng = np.random.default_rng(0)
+    sa, ua = train.Dataset.empty(), train.Dataset.empty()
+    parts = []
+    for person in range(4):
+        x = np.zeros((200, 7))
+        x[:, 0], x[:, 3] = np.linspace(0, 600, 200), 20.0
+        parts.append((x, rng.normal(size=200) * 5 + 10 * person, np.full(200, person)))
+    sa = train._joined(parts)
+    ua = train._joined([(x, r - 1, g) for x, r, g in parts])
+    rep = train.cross_validate("racing", sa, ua)
+    # a participant's offset is theirs alone: the others cannot predict it
+    assert rep["rho_sa"]["r2"] < 0.1 and rep["folds"] == 4
 
-    trials = pd.DataFrame({"trial_id": [1], "assistance": ["none"], "metrics": [{}]})
-    with pytest.raises(ValueError, match="assisted and unassisted"):
-        train.train_from_frames("racing", trials, pd.DataFrame())
-    with pytest.raises(ValueError):
-        train.train_from_study(1, "chess")
+
+def test_too_little_data_is_refused_and_nothing_is_stored(sqlite_url: str) -> None:
+    sid = make_calibration(sqlite_url, 1, ("blended", "none"))
+    with pytest.raises(train.TooLittleData, match="rho_sa .* 1 participant"):
+        _train(sqlite_url, sid)
+    with db.session_scope(sqlite_url) as s:
+        assert [a.version for a in repo.zpd_artifacts(s, "racing")] == [0]
 
 
-def test_export_writes_the_shipped_default(
-    calibration_study: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+def test_psn_trials_feed_rho_sa_only_when_asked(sqlite_url: str) -> None:
+    sid = make_calibration(sqlite_url, 3, ("psn", "none", "blended", "none"))
+    plain = _train(sqlite_url, sid)
+    pooled = _train(sqlite_url, sid, include_psn=True)
+    n_blended = plain.provenance["n_assisted_states"]
+    assert pooled.provenance["n_assisted_states"] == 2 * n_blended
+    assert plain.provenance["options"]["include_psn"] is False
+    trials = pd.DataFrame(
+        {"trial_id": [1, 2, 3], "assistance": ["psn", "blended", "none"], "metrics": [{}] * 3}
+    )
+    assert train._split(trials, include_psn=False) == ({2}, {3})
+    assert train._split(trials, include_psn=True) == ({1, 2}, {3})
+
+
+def test_training_and_the_analysis_read_one_failure_penalty() -> None:
+    """A failed parking attempt counts as the protocol's time limit in the estimator's labels
+    and in the learning gains alike."""
+    from types import SimpleNamespace
+
+    from analysis import gains
+
+    text = (ROOT / "study_protocols" / "parking.yaml").read_text()
+    proto = parse_protocol(text.replace("time_limit_s: 180", "time_limit_s: 77"), "p.yaml")
+    assert proto.failure_penalty_s() == 77.0
+    failed = {"parking_time_s": None, "success": False}
+    assert train.parking_time(failed, proto.failure_penalty_s()) == 77.0
+    data = SimpleNamespace(study={"protocol": proto.model_dump(mode="json")})
+    assert gains.time_limit_s(data) == 77.0  # type: ignore[arg-type]
+
+
+def test_exporting_a_default_changes_no_database(
+    sqlite_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """`zpd train --export-default`: the estimator becomes the task's default, read back by
-    `zpd.load_default` with the study named as its source."""
+    """`zpd export-default`: the stored estimator becomes the file shipped with the code; a
+    database that holds a version 0 keeps it (its studies cannot feel the change)."""
+    from server import commands
+    from server.config import get_settings
+
+    sid = make_calibration(sqlite_url, 3, ("blended", "none", "blended", "none"))
+    art = _train(sqlite_url, sid)
+    with db.session_scope(sqlite_url) as s:
+        before = repo.load_zpd_artifact(s, "racing", 0).sha256
+    monkeypatch.setenv("DATABASE_URL", sqlite_url)
+    get_settings.cache_clear()
     monkeypatch.setattr(zpd, "DATA_DIR", tmp_path)
-    version = train.train_from_study(calibration_study, "racing", export_default=True)
-    shipped = zpd.load_default("racing")
-    with db.session_scope() as s:
-        art = repo.load_zpd_artifact(s, "racing", version=version)
-        stored = zpd.from_dict(art.params)
-    states = np.zeros((4, 7))
-    states[:, 0], states[:, 3] = [60.0, 140.0, 200.0, 280.0], 20.0
-    assert np.allclose(shipped(states), stored(states))
-    text = (tmp_path / "zpd_racing.json").read_text()
-    assert f"study {calibration_study}" in text
+    try:
+        commands.zpd_export_default("racing", "1")
+    finally:
+        get_settings.cache_clear()
+    shipped = zpd.shipped("racing")
+    assert zpd.content_sha256(shipped["estimator"]) == art.sha256
+    assert shipped["provenance"]["study_id"] == sid
+    with db.session_scope(sqlite_url) as s:
+        estimators.ensure_shipped(s)
+        assert repo.load_zpd_artifact(s, "racing", 0).sha256 == before

@@ -1,8 +1,9 @@
 """The layering of docs/architecture.md, checked on the code's own imports (read with ast, every
-import statement, also those inside functions): no import circle in server/, every import
-between packages goes down the layer order (or sideways within a level) except the listed
-arrows, and the lower packages (sim, control, assist, learners) never reach the web or the
-database except where the architecture lists the exception."""
+import statement, also those inside functions): no import circle in server/ or in analysis/,
+every import between packages of server/ and analysis/ goes down the layer order (or sideways
+within a level) except the listed arrows, and the lower packages (sim, control, assist,
+learners) never reach the web or the database except where the architecture lists the
+exception."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from collections.abc import Collection
 from pathlib import Path
 
 SERVER = Path(__file__).resolve().parents[2] / "server"
+ANALYSIS = SERVER.parent / "analysis"
 LOWER = ("server.sim", "server.control", "server.assist", "server.learners")
 WEB_OR_DB = (
     "server.api",
@@ -22,21 +24,23 @@ WEB_OR_DB = (
     "uvicorn",
 )
 # docs/architecture.md: the bots are HTTP clients of a running server; a simulated study creates
-# its rows and starts that server; training phi_zpd from a study reads it through the storage
-# layer (`train_from_study`, the thin database wrapper of a pure core).
-WEB_OR_DB_EXCEPTIONS = {"server.learners.bot", "server.learners.simulate", "server.assist.train"}
+# its rows and starts that server.
+WEB_OR_DB_EXCEPTIONS = {"server.learners.bot", "server.learners.simulate"}
 
 DOCS = SERVER.parent / "docs" / "architecture.md"
 # docs/architecture.md, "Layers": lowest first; a package imports from its own level and the
 # levels below. The first level is the foundation (the package's __init__, settings, logging,
-# security helpers); `analysis` lives beside server/ but its place counts for server's imports.
+# security helpers). `analysis` lives beside server/ and sits above the study layer: it reads
+# the studies' protocols and stored data (and the instruments and client conditions that shape
+# them), and the platform below it never needs it.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("server", "server.config", "server.logs", "server.security"),
     ("server.sim",),
     ("server.control", "server.stream", "server.storage"),
     ("server.assist",),
-    ("server.learners", "analysis"),
+    ("server.learners",),
     ("server.study",),
+    ("analysis",),
     ("server.testing",),
     ("server.bench", "server.api"),
     ("server.app", "server.commands"),
@@ -54,14 +58,20 @@ UPWARD_EXCEPTIONS = {
     # study from its protocol and starts a real server process through the test harness (as a
     # subprocess: it imports neither the app nor the harness's callers)
     ("server.learners.simulate", "server.study.protocol"),
+    ("server.learners.simulate", "server.study.estimators"),
     ("server.learners.simulate", "server.testing.harness"),
+    # ... and it writes the simulated study's analysis report when the bots are done
+    ("server.learners.simulate", "analysis.report"),
+    # the LunarLander study's figures annotate the Welch tests of analysis.stats, a pure module
+    # (numpy, scipy, pandas) that imports nothing of server/
+    ("server.learners.lunar.plots", "analysis.stats"),
 }
 
 
-def _modules() -> dict[str, Path]:
+def _modules(root: Path = SERVER) -> dict[str, Path]:
     out = {}
-    for p in SERVER.rglob("*.py"):
-        parts = p.relative_to(SERVER.parent).with_suffix("").parts
+    for p in root.rglob("*.py"):
+        parts = p.relative_to(root.parent).with_suffix("").parts
         name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
         out[name] = p
     return out
@@ -131,11 +141,7 @@ def test_no_import_circle_in_server() -> None:
 
 
 def test_no_import_circle_in_analysis() -> None:
-    root = SERVER.parent / "analysis"
-    mods = {
-        ".".join(p.relative_to(SERVER.parent).with_suffix("").parts).removesuffix(".__init__"): p
-        for p in root.rglob("*.py")
-    }
+    mods = _modules(ANALYSIS)
     graph = {m: {i for i in _imports(p, mods) if i in mods and i != m} for m, p in mods.items()}
     assert len(graph) > 5 and _circles(graph) == []
 
@@ -164,12 +170,9 @@ RANK = {pkg: level for level, pkgs in enumerate(LAYERS) for pkg in pkgs}
 
 
 def _layer_graph() -> dict[str, set[str]]:
-    """server's modules and what each imports of server and of analysis."""
-    mods = _modules()
-    return {
-        m: {i for i in _imports(p, mods) if (i in mods or i.split(".")[0] == "analysis") and i != m}
-        for m, p in mods.items()
-    }
+    """The modules of server/ and analysis/ and what each imports of either."""
+    mods = _modules(SERVER) | _modules(ANALYSIS)
+    return {m: {i for i in _imports(p, mods) if i in mods and i != m} for m, p in mods.items()}
 
 
 def _upward(graph: dict[str, set[str]], exceptions: Collection[tuple[str, str]] = ()) -> list[str]:

@@ -191,6 +191,10 @@
 
   // Changes made elsewhere (the participant, another experimenter) arrive over the study stream.
   var es = new EventSource("/api/admin/studies/" + sid + "/stream");
-  es.addEventListener("row", function (ev) { if (JSON.parse(ev.data).id === +pid) load(); });
+  es.addEventListener("row", function (ev) {
+    if (JSON.parse(ev.data).id !== +pid) return;
+    load();
+    root.dispatchEvent(new CustomEvent("psn:row"));  // admin-estimators.js: refits and failures
+  });
   load().then(poll);
 })();

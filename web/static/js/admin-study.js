@@ -1,5 +1,6 @@
 // The study page: the participant table (filter, sort, live rows over server-sent events),
-// link generation and opening/closing recruitment.
+// link generation and opening/closing recruitment. Each row change is also told to the page's
+// other scripts ("psn:row" on #study; admin-estimators.js fills the φ column).
 (function () {
   "use strict";
   var A = window.Admin;
@@ -38,7 +39,8 @@
       '…</code></a></td><td>' + A.esc(r.condition) + '</td><td class="st"><span class="pill ' + A.esc(r.status) + '">' +
       A.esc(status(r)) + '</span>' + hostNote(r) + '</td><td class="step">' + A.esc(r.step) + ' <span class="note">(' +
       (Math.min(r.step_index + 1, r.n_steps)) + "/" + r.n_steps + ')</span></td><td class="trials">' + trialsCell(r) +
-      '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.lastSeen(r)) + "</td>";
+      '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.lastSeen(r)) + "</td>" +
+      '<td class="zpd">' + (window.AdminZpd ? AdminZpd.cell(r.id) : "") + "</td>";
   }
 
   function visible(r) {
@@ -111,6 +113,7 @@
       var r = JSON.parse(ev.data);
       rows.set(r.id, r);
       render();
+      root.dispatchEvent(new CustomEvent("psn:row", { detail: r }));
     });
     es.addEventListener("deleted", function (ev) { rows.delete(JSON.parse(ev.data).id); render(); });
     es.onerror = function () { state.textContent = "reconnecting…"; state.dataset.live = ""; };
