@@ -340,13 +340,20 @@ def zpd_train(
     out: Annotated[Path, typer.Option(help="Folder of the phi_zpd heatmap PNG.")] = Path(
         "results/zpd"
     ),
+    norm: Annotated[
+        str,
+        typer.Option(
+            help="How the gap becomes phi: affine (the paper's, Sections 4-5), sigmoid "
+            "(Section 3) or clipped (zero where assistance does not help)."
+        ),
+    ] = "affine",
 ) -> None:
     """Train phi_zpd from a study's completed trials; store it as the task's next version with
     its quality report (held-out error by participant) and draw its heatmap."""
     with _needs_packages():
         from server import commands
 
-        commands.zpd_train(study_id=study, task=task, include_psn=include_psn, out=out)
+        commands.zpd_train(study_id=study, task=task, include_psn=include_psn, out=out, norm=norm)
 
 
 @zpd_app.command("list")

@@ -227,14 +227,14 @@ def _heatmap(art: ZpdArtifact, out: Path) -> Path:
     return plot_zpd(art.task, path, zpd.from_dict(art.params))
 
 
-def zpd_train(study_id: int, task: str, include_psn: bool, out: Path) -> None:
+def zpd_train(study_id: int, task: str, include_psn: bool, out: Path, norm: str = "affine") -> None:
     from server.assist.train import TooLittleData
     from server.study import estimators
 
     _database_ready()
     try:
         with db.session_scope() as s:
-            art = estimators.train_from_study(s, study_id, task, include_psn=include_psn)
+            art = estimators.train_from_study(s, study_id, task, include_psn=include_psn, norm=norm)
             lines = _report_lines(art)
             png = _heatmap(art, out)
     except TooLittleData as exc:

@@ -206,11 +206,12 @@ def fit_estimator(
     ua: np.ndarray,
     rua: np.ndarray,
     table: TableZPD | None = None,
+    norm: str = "affine",
 ) -> ZPDEstimator:
     if task == "racing":
-        return LinearZPD().fit(sa, rsa, ua, rua)
+        return LinearZPD().fit(sa, rsa, ua, rua, norm=norm)
     if task == "parking":
-        return (table or parking_grid()).fit(sa, rsa, ua, rua)
+        return (table or parking_grid()).fit(sa, rsa, ua, rua, norm=norm)
     raise ValueError(f"unknown task {task!r}: use racing or parking")
 
 
@@ -302,7 +303,7 @@ def quality_report(task: str, est: ZPDEstimator, sa: Dataset, ua: Dataset) -> di
         **cross_validate(task, sa, ua),
         "phi_positive_share": float((phi > 0).mean()),
         "phi_quantiles": {str(q): float(np.quantile(phi, q / 100)) for q in (5, 25, 50, 75, 95)},
-        "scale": est.scale,
+        "normalisation": est.norm.to_dict() if est.norm is not None else None,
     }
 
 
@@ -312,6 +313,7 @@ def train_from_frames(
     samples: pd.DataFrame,
     failure_penalty_s: float,
     include_psn: bool = False,
+    norm: str = "affine",
 ) -> tuple[ZPDEstimator, dict[str, Any], dict[str, Any]]:
     """trials: columns trial_id, participant_id, assistance, metrics (dict); samples: the
     storage columns. Returns (estimator, provenance, quality report); TooLittleData when the
@@ -320,7 +322,7 @@ def train_from_frames(
         raise TooLittleData("no completed trials to train from")
     sa, ua = datasets(task, trials, samples, failure_penalty_s, include_psn)
     check_enough(task, sa, ua)
-    est = fit_estimator(task, *_arrays(sa, ua))
+    est = fit_estimator(task, *_arrays(sa, ua), norm=norm)
     report = quality_report(task, est, sa, ua)
     provenance = {
         "source": "trained",
@@ -331,7 +333,11 @@ def train_from_frames(
         "n_unassisted_participants": ua.participants(),
         "trained_at": dt.datetime.now(dt.UTC).isoformat(),
         "code_version": code_version(),
-        "options": {"include_psn": include_psn, "failure_penalty_s": failure_penalty_s},
+        "options": {
+            "include_psn": include_psn,
+            "failure_penalty_s": failure_penalty_s,
+            "norm": norm,
+        },
         "labels": f"racing: {WINDOW_S:g} s distance - {COLLISION_PENALTY_M:g} m/collision"
         if task == "racing"
         else f"parking: -parking time (failure = {failure_penalty_s:g} s)",

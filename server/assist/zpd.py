@@ -3,12 +3,16 @@
 rho_sa is fitted on states of assisted episodes and rho_ua on states of unassisted ones, each
 state labelled with the return that followed it; phi_zpd(s) = normalise(rho_sa(s) - rho_ua(s)).
 
-Normalisation is affine and anchored at a zero gap: phi = clip(gap / scale, 0, 1), with `scale`
-the 99th percentile of the positive gaps over the training states. Why affine, not the sigmoid of
-Section 3.2: a sigmoid maps a zero gap to 0.5 and depends on the units of the return, whereas a
-state whose assisted and unassisted returns are equal (too easy or too hard) must get the
-*lowest* learnability; Section 4 itself uses an affine normalisation. A negative gap (assistance
-hurts) is clipped to 0 for the same reason: help there teaches nothing.
+Normalisation (`Normalisation`), chosen at fit time, fitted on the training states' gaps:
+- "affine" (the default: Section 4's "affine normalization of the output difference", which
+  Section 5 follows for the driving tasks): phi = clip((gap - lo) / (hi - lo), 0, 1) with lo, hi
+  the 1st and 99th percentiles of the gaps, so the state where assistance helps least scores 0
+  and where it helps most 1;
+- "sigmoid" (Section 3): phi = 1 / (1 + exp(-gap / s)), s the gaps' standard deviation (a zero
+  gap scores 0.5);
+- "clipped": phi = clip(gap / scale, 0, 1), scale the 99th percentile of the positive gaps: an
+  affine map anchored at a zero gap, so every state where assistance does not help (too easy,
+  too hard, or hurt by help) scores exactly 0. The shipped defaults were fitted with it.
 
 Three implementations behind one interface: LinearZPD (racing), TableZPD (parking), MLPZPD
 (generic; LunarLander)."""
@@ -18,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Self
 
@@ -28,6 +33,61 @@ from server.sim.track import project_point
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 SCALE_QUANTILE = 99.0
+NORMS = ("affine", "sigmoid", "clipped")
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """How a gap rho_sa - rho_ua becomes phi in [0, 1] (module docstring): `a`, `b` are lo, hi
+    (affine), the spread (sigmoid) or the scale (clipped)."""
+
+    kind: str
+    a: float
+    b: float = 0.0
+
+    @classmethod
+    def fitted(cls, kind: str, gaps: np.ndarray) -> Normalisation:
+        g = np.asarray(gaps, float)
+        if kind == "affine":
+            lo, hi = (float(v) for v in np.percentile(g, [100 - SCALE_QUANTILE, SCALE_QUANTILE]))
+            return cls(kind, lo, hi if hi > lo else lo + 1.0)
+        if kind == "sigmoid":
+            sd = float(g.std())
+            return cls(kind, sd if sd > 0 else 1.0)
+        if kind == "clipped":
+            pos = g[g > 0]
+            scale = float(np.percentile(pos, SCALE_QUANTILE)) if len(pos) else 1.0
+            return cls(kind, scale if scale > 0 else 1.0)
+        raise ValueError(f"unknown phi normalisation {kind!r}: use {', '.join(NORMS)}")
+
+    def __call__(self, gap: np.ndarray) -> np.ndarray:
+        if self.kind == "affine":
+            return np.clip((gap - self.a) / (self.b - self.a), 0.0, 1.0)
+        if self.kind == "sigmoid":
+            return 0.5 * (1.0 + np.tanh(0.5 * gap / self.a))  # 1 / (1 + e^-x), overflow-free
+        return np.clip(gap / self.a, 0.0, 1.0)
+
+    def one(self, gap: float) -> float:
+        """The same for one number, without numpy (PSN asks once a tick)."""
+        if self.kind == "affine":
+            return min(max((gap - self.a) / (self.b - self.a), 0.0), 1.0)
+        if self.kind == "sigmoid":
+            return 0.5 * (1.0 + math.tanh(0.5 * gap / self.a))
+        return min(max(gap / self.a, 0.0), 1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The clipped form is stored as `scale` alone, as it always was, so the shipped
+        estimators' content (and hash) is what it was."""
+        if self.kind == "clipped":
+            return {"scale": self.a}
+        return {"scale": None, "norm": {"kind": self.kind, "a": self.a, "b": self.b}}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normalisation | None:
+        if d.get("norm") is not None:
+            n = d["norm"]
+            return cls(str(n["kind"]), float(n["a"]), float(n.get("b", 0.0)))
+        return None if d.get("scale") is None else cls("clipped", float(d["scale"]))
 
 
 def _as_2d(states: np.ndarray) -> np.ndarray:
@@ -58,12 +118,12 @@ def _check_fit_inputs(
 
 
 class ZPDEstimator:
-    """Common part: the gap rho_sa - rho_ua and its affine normalisation into [0, 1]."""
+    """Common part: the gap rho_sa - rho_ua and its normalisation into [0, 1]."""
 
     kind = "base"
 
     def __init__(self) -> None:
-        self.scale: float | None = None
+        self.norm: Normalisation | None = None
 
     # -- to implement --------------------------------------------------------------------
     def _fit_models(self, xs: np.ndarray, rs: np.ndarray, xu: np.ndarray, ru: np.ndarray) -> None:
@@ -88,7 +148,7 @@ class ZPDEstimator:
         """A new estimator refitted on one learner's data on top of this one as the prior
         (Algorithm 1's UpdateZPD during a study): the prior counts as `prior_weight` of the
         learner's own data points, so a learner with little data stays near it. The
-        normalisation's scale is the prior's, so that phi keeps the population's units."""
+        normalisation is the prior's, so that phi keeps the population's units."""
         raise NotImplementedError(f"a {self.kind} phi_zpd cannot be refitted on a prior")
 
     def _params(self) -> dict[str, Any]:
@@ -105,29 +165,30 @@ class ZPDEstimator:
         returns_sa: np.ndarray,
         states_ua: np.ndarray,
         returns_ua: np.ndarray,
+        norm: str = "affine",
     ) -> Self:
+        """Fit rho_sa, rho_ua and the normalisation `norm` (module docstring) of their gap."""
+        if norm not in NORMS:
+            raise ValueError(f"unknown phi normalisation {norm!r}: use {', '.join(NORMS)}")
         xs, rs, xu, ru = _check_fit_inputs(states_sa, returns_sa, states_ua, returns_ua)
         self._fit_models(xs, rs, xu, ru)
-        g = self.gap(np.concatenate([xs, xu]))
-        pos = g[g > 0]
-        self.scale = float(np.percentile(pos, SCALE_QUANTILE)) if len(pos) else 1.0
-        if self.scale <= 0:
-            self.scale = 1.0
+        self.norm = Normalisation.fitted(norm, self.gap(np.concatenate([xs, xu])))
         return self
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
         """phi_zpd(s) in [0, 1] for states (N, d) -> (N,)."""
-        if self.scale is None:
+        if self.norm is None:
             raise RuntimeError("phi_zpd estimator is not fitted")
-        return np.clip(self.gap(_as_2d(states)) / self.scale, 0.0, 1.0)
+        return self.norm(self.gap(_as_2d(states)))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "scale": self.scale, **self._params()}
+        norm = self.norm.to_dict() if self.norm is not None else {"scale": None}
+        return {"kind": self.kind, **norm, **self._params()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ZPDEstimator:
         est = cls._from_params(d)
-        est.scale = None if d.get("scale") is None else float(d["scale"])
+        est.norm = Normalisation.from_dict(d)
         return est
 
 
@@ -258,13 +319,13 @@ class LinearZPD(ZPDEstimator):
         (Algorithm 1, line 13; `AssistancePolicy.phi_of`): the batch's arithmetic on one state,
         in a feature row and a weight gap kept between calls. No arrays are made: 137 against
         206 us on a tick paced at 60 Hz, whose caches are cold (docs/performance.md)."""
-        if self.scale is None or self.w_sa is None or self.w_ua is None:
+        if self.norm is None or self.w_sa is None or self.w_ua is None:
             raise RuntimeError("LinearZPD is not fitted")
         if self._one is None:
             self._one = (np.empty((1, 6 + self.N_LOCAL * self.n_bumps)), self.w_sa - self.w_ua)
         row, w_gap = self._one
         self._fill(np.ascontiguousarray(state, dtype=np.float64).reshape(1, -1), row)
-        return min(max(float(row[0] @ w_gap) / self.scale, 0.0), 1.0)
+        return self.norm.one(float(row[0] @ w_gap))
 
     def _solve(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         f = self.features(x)
@@ -310,14 +371,14 @@ class LinearZPD(ZPDEstimator):
         returns_ua: np.ndarray,
         prior_weight: float,
     ) -> LinearZPD:
-        if self.w_sa is None or self.w_ua is None or self.scale is None:
+        if self.w_sa is None or self.w_ua is None or self.norm is None:
             raise RuntimeError("the prior LinearZPD is not fitted")
         xs, rs = _as_2d(states_sa).reshape(-1, 7), np.asarray(returns_sa, float).ravel()
         xu, ru = _as_2d(states_ua).reshape(-1, 7), np.asarray(returns_ua, float).ravel()
         if len(xs) + len(xu) == 0:
             raise ValueError("no states of the learner to refit on")
         est = LinearZPD(self.track_name, self.spacing_m, self.ridge)
-        est.v_scale, est.scale = self.v_scale, self.scale  # the prior's units
+        est.v_scale, est.norm = self.v_scale, self.norm  # the prior's units
         est.w_sa = self._solve_towards(xs, rs, self.w_sa, prior_weight)
         est.w_ua = self._solve_towards(xu, ru, self.w_ua, prior_weight)
         return est
@@ -419,7 +480,7 @@ class TableZPD(ZPDEstimator):
         """Per cell: where the learner has attempts in both conditions, the gap is the
         weighted mean of theirs (weight: the fewer of their two counts) and the prior's
         (weight `prior_weight`); elsewhere the prior's."""
-        if self.table_gap is None or self.scale is None:
+        if self.table_gap is None or self.norm is None:
             raise RuntimeError("the prior TableZPD is not fitted")
         m_sa, n_sa = self._mean_table(_as_2d(states_sa), np.asarray(returns_sa, float).ravel())
         m_ua, n_ua = self._mean_table(_as_2d(states_ua), np.asarray(returns_ua, float).ravel())
@@ -429,7 +490,7 @@ class TableZPD(ZPDEstimator):
         own = np.where(n > 0, m_sa - m_ua, 0.0)
         est = TableZPD(self.edges, self.columns)
         est.table_gap = (n * own + prior_weight * self.table_gap) / (n + prior_weight)
-        est.scale, est.count_sa, est.count_ua = self.scale, n_sa, n_ua
+        est.norm, est.count_sa, est.count_ua = self.norm, n_sa, n_ua
         return est
 
     def _params(self) -> dict[str, Any]:

@@ -283,6 +283,7 @@ def train_from_study(
     task: str,
     include_psn: bool = False,
     actor: str = "cli",
+    norm: str = "affine",
 ) -> ZpdArtifact:
     """Fit on a study's completed calibration trials and store the next version with its
     quality report; `train.TooLittleData` (nothing stored) when they cannot fit it."""
@@ -298,7 +299,7 @@ def train_from_study(
     samples = repo.samples_frame(session, [t.id for t in trials])
     protocol = repo.study_protocol(study)
     est, provenance, report = train.train_from_frames(
-        task, tf, samples, protocol.failure_penalty_s(), include_psn=include_psn
+        task, tf, samples, protocol.failure_penalty_s(), include_psn=include_psn, norm=norm
     )
     provenance = {**provenance, "study_id": study_id, "study_name": study.name}
     return store(session, task, est, provenance, report=report, study_id=study_id, actor=actor)

@@ -7,9 +7,9 @@ participant's trials have completed since their estimator was last fitted, it is
 from their completed assisted and unassisted trials so far (the last `window_trials` if the
 protocol says so), on top of the study's frozen estimator as the prior
 (`ZPDEstimator.posterior`: the prior counts as `prior_weight` of the participant's own data
-points, so that a participant with little data stays near it). Each refit is a new artifact (its provenance: the prior's hash, the participant, the
-trials) and becomes the participant's (`participants.estimator_sha256`), so that their next
-trials record it, on any host.
+points, so that a participant with little data stays near it). Each refit is a new artifact
+(its provenance: the prior's hash, the participant, the trials) and becomes the participant's
+(`participants.estimator_sha256`), so that their next trials record it, on any host.
 
 The refit runs on one thread of the app beside the trials, after the trial's end is written;
 the next trial's start waits for a refit in flight at most `START_WAIT_S`, then starts on the

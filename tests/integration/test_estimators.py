@@ -181,7 +181,8 @@ def test_a_corrupt_estimator_stops_the_start_with_a_clear_error(sqlite_url: str)
     with db.session_scope(sqlite_url) as s:
         study = estimators.create_study(s, model, text)
         art = repo.zpd_artifact(s, sha)
-        art.params = {**art.params, "scale": art.params["scale"] * 2}  # one number changed
+        w = list(art.params["w_sa"])
+        art.params = {**art.params, "w_sa": [w[0] * 2, *w[1:]]}  # one number changed
         p = repo.create_participants(s, study, 1)[0]
         with pytest.raises(estimators.EstimatorUnavailable, match="corrupt"):
             estimators.for_trial(s, study, p, "psn")
@@ -225,7 +226,7 @@ def test_a_refit_after_n_trials_is_recorded_by_the_next_trial(sqlite_url: str) -
     refit_est = zpd.from_dict(art.params)
     with db.session_scope(sqlite_url) as s:
         prior_est = zpd.from_dict(repo.zpd_artifact(s, prior["sha256"]).params)
-    assert refit_est.scale == prior_est.scale
+    assert refit_est.norm == prior_est.norm
     track = refit_est.track  # type: ignore[attr-defined]
     far = np.zeros((1, 7))  # half a lap away: a part of the track they never drove
     far[0, :2], far[0, 2], far[0, 3] = track.centerline[len(track.s) // 2], 0.0, 30.0
