@@ -24,12 +24,6 @@ bench_app = typer.Typer(
 )
 plot_app = typer.Typer(help="Figures of the worlds and estimators (PNG).", no_args_is_help=True)
 zpd_app = typer.Typer(help="Learnability (phi_zpd) estimators.", no_args_is_help=True)
-app.add_typer(db_app, name="db")
-app.add_typer(study_app, name="study")
-app.add_typer(admin_app, name="admin")
-app.add_typer(bench_app, name="bench")
-app.add_typer(plot_app, name="plot")
-app.add_typer(zpd_app, name="zpd")
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object on the last line.")]
 
@@ -327,7 +321,7 @@ def plot_zpd(
     with _needs_packages():
         from server.assist import plot
 
-        plot.plot_zpd(task=task, out=out)
+        typer.echo(f"wrote {plot.plot_zpd(task=task, out=out)}")
 
 
 @zpd_app.command("train")
@@ -450,12 +444,29 @@ def lunar(
     episodes: int = 300,
     workers: int = 2,
     out: Path = Path("results/lunar"),
+    methods: Annotated[
+        str, typer.Option(help="Comma-separated methods (default: the five and the ablations).")
+    ] = "",
+    matched_alpha: Annotated[
+        float | None,
+        typer.Option(help="blended_matched's alpha for every seed (default: its seed's PSN)."),
+    ] = None,
 ) -> None:
-    """The LunarLander simulated-student study (PSN, Bragg, Reddy, blended, none)."""
+    """The LunarLander simulated-student study: PSN, Bragg, Reddy, blended, none, and the
+    ablations psn_w1_0, psn_phi_shuffled, blended_matched."""
     with _needs_packages():
+        from server.learners.lunar.methods import METHODS
         from server.learners.lunar.study import main
 
-        main(seeds=seeds, episodes=episodes, workers=workers, out=out)
+        chosen = tuple(m.strip() for m in methods.split(",") if m.strip()) or METHODS
+        main(
+            seeds=seeds,
+            episodes=episodes,
+            workers=workers,
+            out=out,
+            methods=chosen,
+            matched=matched_alpha,
+        )
 
 
 if __name__ == "__main__":

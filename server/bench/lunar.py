@@ -2,8 +2,10 @@
 
 Rows: the plain Double-DQN loop (one env, a torch forward per step, an update per step: the
 ~160 steps/s reference of DESIGN.md) against the study's student loop (4 envs per student, numpy
-acting, an update per 4 env steps) without assistance and with PSN (B = 3, T = 3 beam on the
-planning copy at every step). Rates are per wall-clock second and per CPU second of the process
+acting, an update per 4 env steps) without assistance and with PSN (B = 3, T = 3 beam at every
+step, batched over the 4 episodes on their planning copies, `LanderBeam`). PSN's ablations
+psn_w1_0 and psn_phi_shuffled cost what PSN costs; blended_matched what the unassisted loop
+costs. Rates are per wall-clock second and per CPU second of the process
 (the machine is shared: the CPU rate is what the code costs). Summary: `env_steps_per_s` (the
 student loop, wall clock) and an estimate of the full 10-seed x 300-episode run: its training
 env steps per method (mean per student in `results/lunar/results.csv` when a 300-episode run has
@@ -23,8 +25,8 @@ import torch
 
 from server.bench.report import emit
 from server.learners.lunar.ddqn import DDQN, ENV_ID, DDQNConfig, q_network
-from server.learners.lunar.methods import METHODS
-from server.learners.lunar.student import Student, StudentConfig
+from server.learners.lunar.methods import METHODS, PSN_METHODS
+from server.learners.lunar.student import Student, StudentConfig, limit_blas_threads
 
 RESULTS = Path("results/lunar/results.csv")
 ASSUMED_STEPS_PER_STUDENT = 80_000
@@ -63,6 +65,7 @@ def student_loop(method: str, episodes: int) -> tuple[float, float, int]:
 
 def main(json_out: bool = False) -> dict:
     torch.set_num_threads(1)
+    limit_blas_threads(1)  # as the study's workers do
     rows = []
     plain, plain_cpu = plain_loop(2000)
     rows.append(
@@ -94,7 +97,7 @@ def main(json_out: bool = False) -> dict:
             steps_per_student = done.groupby("method").env_steps.mean().to_dict()
             source = f"training steps per student in {RESULTS} ({done.seed.nunique()} seeds)"
     cpu_s = SEEDS * sum(
-        n / cpu_rates["psn" if m == "psn" else "none"] for m, n in steps_per_student.items()
+        n / cpu_rates["psn" if m in PSN_METHODS else "none"] for m, n in steps_per_student.items()
     )
     summary = {
         "env_steps_per_s": rates["none"],

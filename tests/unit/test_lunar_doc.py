@@ -1,6 +1,7 @@
 """docs/lunar.md states the committed study's results: its table must be what the code computes
 from docs/lunar/results.csv (and its tests from the same file), so the page cannot drift from
-the data it cites."""
+the data it cites. That study was made with the earlier definitions (the paper's five methods,
+no ablations, no pi_shared column); the page labels it so."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from server.learners.lunar.methods import METHODS
+from server.learners.lunar.methods import PAPER_METHODS
 from server.learners.lunar.plots import summary_table, welch_tests
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -33,8 +34,11 @@ def _cells(line: str) -> list[str]:
 def test_the_committed_study_is_whole() -> None:
     res = _results()
     assert (res.episodes == 300).all()
-    assert sorted(res.groupby("method").seed.nunique().items()) == sorted((m, 10) for m in METHODS)
+    assert sorted(res.groupby("method").seed.nunique().items()) == sorted(
+        (m, 10) for m in PAPER_METHODS
+    )
     assert not res.duplicated(["method", "seed"]).any()
+    assert "pi_shared" not in res.columns  # the earlier definitions
 
 
 def test_the_table_is_computed_from_the_results() -> None:

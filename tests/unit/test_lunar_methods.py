@@ -1,4 +1,5 @@
-"""Decision rules of the five kinds of assistance on constructed Q-values (Section 4)."""
+"""Decision rules of the five kinds of assistance and the ablations on constructed Q-values
+(Section 4)."""
 
 from __future__ import annotations
 
@@ -65,7 +66,7 @@ def _psn_student(alpha: float) -> Student:
         n_envs=1,
         eval_episodes=1,
         final_eval_episodes=1,
-        psn=DiscretePSNParams(alpha=alpha, temperature=0.01),
+        psn=DiscretePSNParams(alpha=alpha),
     )
     s = Student("psn", 0, q_network(), cfg)
     s.q_student = lambda o: np.tile([5.0, 0.0, 0.0, 0.0], (len(o), 1))  # student: no-op
@@ -88,7 +89,7 @@ def test_psn_beams_sample_from_the_adaptive_mixture(
     torch.manual_seed(0)
     s = _psn_student(alpha)
     s.phi = lambda states: np.full(len(states), phi)
-    actions = [int(s.choose(s.slots, 0.0, assisted=True)[0]) for _ in range(20)]
+    actions = [int(s.choose(s.slots, 0.0, assisted=True)[0]) for _ in range(20)]  # greedy
     assert actions == [expected] * 20
     s.close()
 
@@ -96,7 +97,8 @@ def test_psn_beams_sample_from_the_adaptive_mixture(
 def test_psn_prefers_the_beam_through_learnable_states() -> None:
     """With the reward left out of the score (w2 = 0), J is the mean phi of the beam's states, so
     PSN picks the first action of a beam that reaches the high-phi states (moving left, which
-    in this state only action 1 does)."""
+    in this state only action 1 does). The student explores fully (epsilon = 1) and alpha = 0,
+    so pi_shared is uniform over the 4 actions."""
     cfg = StudentConfig(
         episodes=1,
         n_envs=1,
@@ -110,7 +112,7 @@ def test_psn_prefers_the_beam_through_learnable_states() -> None:
     s.slots[0].reset(7)
     vx0 = float(s.slots[0].obs[2])
     s.phi = lambda states: (np.asarray(states)[:, 2] < vx0 - 2e-3).astype(float)  # go left
-    picks = [int(s.choose(s.slots, 0.0, assisted=True)[0]) for _ in range(40)]
+    picks = [int(s.choose(s.slots, 1.0, assisted=True)[0]) for _ in range(40)]
     counts = np.bincount(picks, minlength=4)
     assert counts[1] >= 15 and counts[1] == counts.max()  # uniform beams alone would give ~10
     s.close()
@@ -119,3 +121,5 @@ def test_psn_prefers_the_beam_through_learnable_states() -> None:
 def test_unknown_method_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="unknown method"):
         Student("copilot", 0, q_network())
+    with pytest.raises(ValueError, match="matched_alpha"):
+        Student("blended_matched", 0, q_network(), StudentConfig(final_eval_episodes=1))

@@ -4,6 +4,8 @@ disturbs the live episode."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 
@@ -28,7 +30,7 @@ def _episode(seed: int, rng: np.random.Generator) -> tuple[list, list[int], list
 def test_restored_model_reproduces_the_next_three_observations() -> None:
     rng = np.random.default_rng(0)
     model = LanderModel()
-    err = {"flight": [], "contact": []}
+    err: dict[str, list[float]] = {"flight": [], "contact": []}
     reward_err, flags_equal = [], []
     for seed in range(12):
         snaps, actions, rewards = _episode(seed, rng)
@@ -85,8 +87,9 @@ def test_a_snapshot_from_another_episode_brings_its_terrain() -> None:
     obs = {seed: env.reset(seed=seed)[0] for seed, env in envs.items()}
     for seed in (1, 2, 1):
         _, o, _, _ = model.step(snapshot(envs[seed], seed, obs[seed]), 0)
-        ref = envs[seed].unwrapped
+        ref: Any = envs[seed].unwrapped  # a LunarLander
         assert model.env.helipad_y == ref.helipad_y
+        assert model.env.moon is not None
         assert [tuple(v) for f in model.env.moon.fixtures for v in f.shape.vertices] == [
             tuple(v) for f in ref.moon.fixtures for v in f.shape.vertices
         ]

@@ -1,5 +1,6 @@
-"""The study end to end in its smoke configuration: 1 seed, a few short episodes, every method,
-the CSV files and the figures (`psnlab lunar` calls the same `main`)."""
+"""The study end to end in its smoke configuration: 1 seed, a few short episodes, every method
+(the paper's five and the three ablations), the CSV files and the figures (`psnlab lunar` calls
+the same `main`)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from server.assist.psn_discrete import PI_SHARED
 from server.learners.lunar import study
-from server.learners.lunar.methods import METHODS
+from server.learners.lunar.methods import METHODS, SHARED_METHODS
 from server.learners.lunar.student import StudentConfig
 
 SMOKE = StudentConfig(
@@ -30,8 +32,14 @@ def test_smoke_study_writes_results_and_figures(tmp_path: Path) -> None:
     assert (results.episodes == 4).all() and (results.env_steps > 0).all()
     assert results.landing_rate.between(0, 1).all()
     assert (results.crashes <= 4).all()
-    none = results.set_index("method").loc["none"]
+    by = results.set_index("method")
+    none = by.loc["none"]
     assert none.assisted_return == none.unassisted_return  # no assistance exists
+    # one shared policy, named, for PSN, its ablations and blended; none for the others
+    assert set(by.loc[list(SHARED_METHODS), "pi_shared"]) == {PI_SHARED}
+    assert by.drop(list(SHARED_METHODS)).pi_shared.isna().all()
+    assert by.loc["blended_matched", "alpha_mean"] == pytest.approx(by.loc["psn", "alpha_mean"])
+    assert by.loc["blended", "alpha_mean"] == pytest.approx(SMOKE.alpha)
     curves = pd.read_csv(tmp_path / "curves.csv")
     assert set(curves.episode) == {2, 4}
     for png in ("lunar_results.png", "lunar_curves.png", "lunar_phi_heatmap.png"):

@@ -1,10 +1,28 @@
-"""The five kinds of assistance of the paper's Section 4, as decision rules on Q-values.
+"""The five kinds of assistance of the paper's Section 4 and three ablations of PSN, as decision
+rules on Q-values.
 
 Each rule maps the student's proposal (its epsilon-greedy action, or for PSN its Q-values) and
 the expert's Q-values Q*(s, .) to the action that is executed; the student learns from the
-executed action. PSN's beam search is the platform's `server.assist.psn_discrete` (not a copy);
-it needs the planning copy of the environment (`lander_model.LanderModel`), so its decision is
-made in `student.py`, which holds the environment.
+executed action. Blended and every PSN variant sample from one shared policy,
+`server.assist.psn_discrete.SharedPolicy` (Eq. 1; default "mixture_greedy_eps"): blended at
+alpha, PSN at alpha' = alpha (1 - phi_zpd(s)). PSN's beam search is the platform's
+`server.assist.psn_discrete.psn_discrete_batch` (not a copy). It needs the planning copies of
+the environment (`lander_model.LanderBeam`), so its decision is made in `student.py`, which
+holds the environments.
+
+The ablations (ABLATIONS) isolate what phi_zpd contributes:
+- `psn_w1_0`: PSN with w1 = 0. J is w2 R(tau), so the beam is chosen on task reward alone.
+  phi_zpd is still fitted and still tapers alpha' (Algorithm 1, line 13); only Eq. 2 ignores it.
+- `psn_phi_shuffled`: PSN whose phi_zpd is replaced, everywhere it is used (alpha' and J), by
+  `ShuffledPhi`. At each refit, the estimator's values on the states of that checkpoint's
+  evaluation rollouts (the states it was trained on) form a pool. A state s gets the pool value
+  at a seeded hash of s's float32 bytes, so each state keeps one value and the marginal
+  distribution is that of phi over visited states. The value carries no information about s,
+  and neighbouring states get independent values.
+- `blended_matched`: blended at the mean alpha' that PSN applied over its training steps (the
+  `alpha_mean` column of a PSN row). `study.py` reads it from the PSN student of the same seed
+  and episode count in the same results.csv. `StudentConfig.matched_alpha` (`psnlab lunar
+  --matched-alpha`) overrides it.
 
 Choices where the paper is silent (documented here and in the study's README section of the
 report):
@@ -23,28 +41,36 @@ pilot's action on roughly half of the steps.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from server.assist.blending import sample_mixture
+from server.assist.psn_discrete import SharedPolicy
+from server.assist.psn_discrete import epsilon_greedy_probs as epsilon_greedy_probs  # pi_student
+from server.assist.psn_discrete import greedy_probs as greedy_probs  # pi_expert
 
-METHODS = ("none", "blended", "bragg", "reddy", "psn")
+PAPER_METHODS = ("none", "blended", "bragg", "reddy", "psn")  # Section 4's five
+ABLATIONS = ("psn_w1_0", "psn_phi_shuffled", "blended_matched")
+METHODS = PAPER_METHODS + ABLATIONS
+PSN_METHODS = ("psn", "psn_w1_0", "psn_phi_shuffled")  # plan with the beam
+BLENDED_METHODS = ("blended", "blended_matched")  # sample Eq. 1 at a fixed alpha
+SHARED_METHODS = PSN_METHODS + BLENDED_METHODS  # sample pi_shared: results.csv names it
 ALPHA = 0.1  # paper: "assistance level alpha = 0.1" (blended, and PSN's base alpha)
 BRAGG_THRESHOLD = 1.0  # dQ in return units below which the expert never bumps
 BRAGG_SCALE = 10.0  # dQ at which the bump becomes certain (probability = dQ / BRAGG_SCALE)
 REDDY_TOLERANCE = 0.5  # keep the pilot if it gets half of the Q range above the worst action
 
 
-def epsilon_greedy_probs(q: np.ndarray, epsilon: float) -> np.ndarray:
-    """pi_student(a|s) of a DQN student: epsilon spread uniformly, the rest on argmax Q."""
-    q = np.asarray(q, dtype=float)
-    p = np.full(q.shape[-1], epsilon / q.shape[-1])
-    p[int(np.argmax(q))] += 1.0 - epsilon
-    return p
-
-
-def greedy_probs(q: np.ndarray) -> np.ndarray:
-    """pi_expert(a|s): all mass on argmax Q*."""
-    return epsilon_greedy_probs(q, 0.0)
+def blended_actions(
+    q_expert: np.ndarray,
+    q_student: np.ndarray,
+    epsilon: float,
+    rng: np.random.Generator,
+    alpha: float = ALPHA,
+    pi_shared: SharedPolicy = SharedPolicy(),
+) -> np.ndarray:
+    """Eq. 1 for a batch of states (N, A) -> (N,): a draw from pi_shared at alpha."""
+    return pi_shared.sample(q_expert, q_student, alpha, epsilon, rng)
 
 
 def blended_action(
@@ -53,11 +79,40 @@ def blended_action(
     epsilon: float,
     rng: np.random.Generator,
     alpha: float = ALPHA,
+    pi_shared: SharedPolicy = SharedPolicy(),
 ) -> int:
-    """Eq. 1: sample from alpha * pi_expert + (1 - alpha) * pi_student (the platform's mixture)."""
-    return sample_mixture(
-        greedy_probs(q_expert), epsilon_greedy_probs(q_student, epsilon), alpha, rng
-    )
+    """Eq. 1 for one state (A,): a draw from pi_shared at alpha."""
+    return int(blended_actions(q_expert[None], q_student[None], epsilon, rng, alpha, pi_shared)[0])
+
+
+class ShuffledPhi:
+    """phi_zpd with its information removed (the `psn_phi_shuffled` ablation): a state s gets
+    `pool[h(s) mod n]`, where `pool` holds the fitted estimator's values on `states` (a batch of
+    visited states) and h is a seeded hash of s's float32 bytes. The hash is a fixed random map
+    from states to pool entries, so one state always gets one value, the values have the
+    estimator's distribution over the batch, and they are unrelated to where s is."""
+
+    def __init__(self, phi: Callable[[np.ndarray], np.ndarray], states: np.ndarray, seed: int):
+        states = np.asarray(states, np.float32)
+        if len(states) == 0:
+            raise ValueError("ShuffledPhi needs at least one visited state")
+        self.pool = np.asarray(phi(states), dtype=float)
+        self.seed = int(seed)
+
+    def index(self, states: np.ndarray) -> np.ndarray:
+        """The pool entry of each state (N, d) -> (N,)."""
+        u = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float32).view(np.uint32)
+        h = np.full(
+            len(u), (self.seed * 0x9E3779B97F4A7C15 + 0xBF58476D1CE4E5B9) % 2**64, np.uint64
+        )
+        for col in u.T.astype(np.uint64):  # a multiply-xorshift mix of each 32-bit word
+            h ^= col
+            h *= np.uint64(0x94D049BB133111EB)
+            h ^= h >> np.uint64(31)
+        return (h % np.uint64(len(self.pool))).astype(np.int64)
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        return self.pool[self.index(states)]
 
 
 def bragg_override_probability(

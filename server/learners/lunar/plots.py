@@ -19,8 +19,19 @@ LABELS = {
     "bragg": "Bragg et al. 2020",
     "reddy": "Reddy et al. 2018",
     "psn": "PSN (ours)",
+    "psn_w1_0": "PSN, w1 = 0",
+    "psn_phi_shuffled": "PSN, φ shuffled",
+    "blended_matched": "Blended, matched α",
 }
-COLORS = {"blended": "#8da0cb", "bragg": "#66c2a5", "reddy": "#fc8d62", "psn": "#e5c494"}
+COLORS = {
+    "blended": "#8da0cb",
+    "bragg": "#66c2a5",
+    "reddy": "#fc8d62",
+    "psn": "#e5c494",
+    "psn_w1_0": "#b3b3b3",
+    "psn_phi_shuffled": "#a6d854",
+    "blended_matched": "#e78ac3",
+}
 METRICS = [
     ("unassisted_return", "Unassisted return"),
     ("landing_rate", "Successful landings (unassisted, %)"),
@@ -32,6 +43,7 @@ METRICS = [
 def summary_table(results: pd.DataFrame) -> pd.DataFrame:
     """Mean and standard error over seeds of each metric, per method."""
     cols = [m for m, _ in METRICS] + ["training_return", "override_rate"]
+    cols += [c for c in ("alpha_mean",) if c in results.columns]  # not in the earlier results
     g = results.groupby("method")[cols]
     mean, se = g.mean(), g.sem()
     table = pd.concat({"mean": mean, "se": se}, axis=1).swaplevel(axis=1).sort_index(axis=1)
@@ -51,8 +63,8 @@ def welch_tests(results: pd.DataFrame) -> pd.DataFrame:
 
 
 def plot_results(results: pd.DataFrame, path: Path) -> None:
-    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.6))
-    bars = [m for m in ("blended", "bragg", "reddy", "psn") if m in set(results.method)]
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.9))
+    bars = [m for m in LABELS if m != "none" and m in set(results.method)]
     n_seeds = results.groupby("method").seed.nunique()
     for ax, (col, title) in zip(axes, METRICS, strict=True):
         scale = 100.0 if col == "landing_rate" else 1.0

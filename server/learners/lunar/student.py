@@ -3,7 +3,15 @@ Algorithm 1: shared-control execution, evaluation rollouts, UpdateZPD, UpdatePol
 
 Speed: a student runs `n_envs` episodes at once, so one batched forward pass serves them all;
 acting uses numpy views of the networks' weights (no torch call per step), and the Double-DQN
-update runs once per `train_every` environment steps.
+update runs once per `train_every` environment steps. PSN decides for all running episodes at
+once (`psn_discrete_batch`). Each episode owns B planning copies (`LanderBeam`), and every beam
+step evaluates both Q-networks once over all n_envs * B trajectories.
+
+Blended and the PSN variants sample from one shared policy, `cfg.pi_shared` (Eq. 1). Its name
+is the `pi_shared` column of the summary. `alpha_mean` is the mean assistance level over the
+training steps: alpha' for PSN, alpha for blended. `beam_choice_rate` (PSN) is the share of
+training decisions whose B trajectories did not all start with the same action. In the other
+decisions J had nothing to choose.
 
 Per checkpoint (every `eval_every` finished training episodes) the student is evaluated greedily
 with and without assistance; PSN refits phi_zpd (the platform's two-model MLP, `MLPZPD`) on those
@@ -13,18 +21,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from torch import nn
 
-from server.assist.psn_discrete import DiscretePSNParams, psn_discrete_action
+from server.assist.psn_discrete import DiscretePSNParams, SharedPolicy, psn_discrete_batch
 from server.assist.zpd import MLPZPD
 from server.learners.lunar import methods
 from server.learners.lunar.ddqn import DDQN, ENV_ID, N_ACTIONS, DDQNConfig
-from server.learners.lunar.lander_model import LanderModel, snapshot
+from server.learners.lunar.lander_model import LanderBeam, LanderModel, snapshot
 
 QFn = Callable[[np.ndarray], np.ndarray]
 PAD_HALF_WIDTH = 0.2  # the helipad spans x in [-0.2, 0.2] in observation units
@@ -44,9 +52,41 @@ class StudentConfig:
     bragg_scale: float = methods.BRAGG_SCALE
     reddy_tolerance: float = methods.REDDY_TOLERANCE
     psn: DiscretePSNParams = DiscretePSNParams()  # B = 3, T = 3, w1 = w2 = 0.5, alpha = 0.1
+    pi_shared: SharedPolicy = SharedPolicy()  # Eq. 1: blended's and every PSN variant's
+    matched_alpha: float | None = None  # blended_matched's alpha (study.py: PSN's alpha_mean)
+    beam_dedupe: bool = True  # step PSN's trajectories that share a prefix once (LanderBeam)
     zpd_hidden: int = 16  # Section 4: "a small 3-layer MLP, with hidden layer size 16"
     zpd_epochs: int = 400
+    # phi's normalisation (server.assist.zpd.NORMS): Section 4's affine map by default; the
+    # earlier results were made with "clipped"
+    zpd_norm: str = "affine"
     ddqn: DDQNConfig = DDQNConfig()
+
+
+def limit_blas_threads(n: int = 1) -> bool:
+    """Cap numpy's OpenBLAS at `n` threads in this process; True if it could.
+
+    A student's batched Q evaluations (up to 20 episodes x B trajectories = 60 rows) are large
+    enough for OpenBLAS to start its threads. On the shared 2-core machine that made one
+    evaluation 20 times slower than on one thread (1.6 ms against 69 us, measured). The
+    environment variable OPENBLAS_NUM_THREADS only works before numpy loads, so the library
+    numpy loaded is asked directly."""
+    import ctypes
+    import glob
+    import os
+
+    libs = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
+    for path in glob.glob(os.path.join(libs, "*openblas*")):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(int(n))
+                return True
+    return False
 
 
 def numpy_q(net: nn.Sequential) -> QFn:
@@ -82,10 +122,10 @@ class Episode:
 
 @dataclass
 class _Slot:
-    """One environment running one episode at a time, with PSN's planning copy beside it."""
+    """One environment running one episode at a time, with PSN's B planning copies beside it."""
 
     env: gym.Env
-    model: LanderModel | None
+    models: list[LanderModel]
     seed: int = -1
     obs: np.ndarray = field(default_factory=lambda: np.zeros(8, np.float32))
     states: list[np.ndarray] = field(default_factory=list)
@@ -126,19 +166,37 @@ class Student:
         self.q_expert = numpy_q(expert)
         self.phi: Callable[[np.ndarray], np.ndarray] = lambda s: np.zeros(len(s))
         self.phi_fitted: MLPZPD | None = None
-        psn = method == "psn"
-        self.slots = [self._slot(psn) for _ in range(cfg.n_envs)]
+        psn = method in methods.PSN_METHODS
+        if method == "blended_matched" and cfg.matched_alpha is None:
+            raise ValueError("blended_matched needs cfg.matched_alpha (PSN's mean alpha')")
+        # PSN's parameters for this method: psn_w1_0 drops the phi term of Eq. 2
+        self.psn = replace(cfg.psn, w1=0.0) if method == "psn_w1_0" else cfg.psn
+        self.alpha = (
+            float(cfg.matched_alpha)
+            if method == "blended_matched" and cfg.matched_alpha is not None
+            else cfg.psn.alpha
+            if psn
+            else cfg.alpha
+        )
+        self.alpha_sum, self.alpha_steps = 0.0, 0  # the assistance level of training steps
+        self.beam_choices = 0  # training decisions whose beam held more than one first action
+        beam = self.psn.beam if psn else 0
+        self.slots = [self._slot(beam) for _ in range(cfg.n_envs)]
         self.eval_slots = [
-            self._slot(psn) for _ in range(max(cfg.eval_episodes, cfg.final_eval_episodes))
+            self._slot(beam) for _ in range(max(cfg.eval_episodes, cfg.final_eval_episodes))
         ]
 
-    def _slot(self, psn: bool) -> _Slot:
+    def _slot(self, beam: int) -> _Slot:
         env = gym.make(ENV_ID, max_episode_steps=self.cfg.max_episode_steps)
-        return _Slot(env, LanderModel() if psn else None)
+        return _Slot(env, [LanderModel() for _ in range(beam)])
 
     # -- the assistance: student proposal -> executed action --------------------------------
 
-    def choose(self, slots: list[_Slot], epsilon: float, assisted: bool) -> np.ndarray:
+    def choose(
+        self, slots: list[_Slot], epsilon: float, assisted: bool, record: bool = False
+    ) -> np.ndarray:
+        """The executed actions of `slots`. record: add the assistance level of these steps to
+        `alpha_mean` (training steps only)."""
         obs = np.stack([s.obs for s in slots])
         q_s = self.q_student(obs)
         explore = self.rng.random(len(slots)) < epsilon
@@ -150,31 +208,41 @@ class Student:
             return proposal
         q_e = self.q_expert(obs)
         c = self.cfg
-        out = np.empty(len(slots), np.int64)
+        alpha = np.full(len(slots), self.alpha)
+        if m in methods.BLENDED_METHODS:  # Eq. 1 at a fixed alpha, from the shared policy
+            out = methods.blended_actions(q_e, q_s, epsilon, self.rng, self.alpha, c.pi_shared)
+        elif m in methods.PSN_METHODS:  # Algorithm 1, lines 13-19, for every slot at once
+            dec = psn_discrete_batch(
+                [snapshot(s.env, s.seed, s.obs) for s in slots],
+                obs,
+                LanderBeam([model for s in slots for model in s.models], c.beam_dedupe),
+                self.q_student,
+                self.q_expert,
+                self.phi,
+                self.rng,
+                self.psn,
+                c.pi_shared,
+                epsilon,
+            )
+            out, alpha = dec.actions, dec.alpha
+            if record:
+                first = dec.first_actions
+                self.beam_choices += int(np.any(first != first[:, :1], axis=1).sum())
+        else:
+            out = np.empty(len(slots), np.int64)
+            for i in range(len(slots)):
+                if m == "bragg":
+                    out[i] = methods.bragg_action(
+                        q_e[i], int(proposal[i]), self.rng, c.bragg_threshold, c.bragg_scale
+                    )
+                else:  # reddy
+                    out[i] = methods.reddy_action(q_e[i], int(proposal[i]), c.reddy_tolerance)
+        if record and m in methods.SHARED_METHODS:
+            self.alpha_sum += float(np.sum(alpha))
+            self.alpha_steps += len(slots)
         for i, slot in enumerate(slots):
-            if m == "blended":  # Eq. 1, sampled from the mixture
-                out[i] = methods.blended_action(q_e[i], q_s[i], epsilon, self.rng, c.alpha)
-            elif m == "bragg":
-                out[i] = methods.bragg_action(
-                    q_e[i], int(proposal[i]), self.rng, c.bragg_threshold, c.bragg_scale
-                )
-            elif m == "reddy":
-                out[i] = methods.reddy_action(q_e[i], int(proposal[i]), c.reddy_tolerance)
-            else:  # psn: Algorithm 1, lines 13-18, through the platform's discrete beam search
-                assert slot.model is not None
-                dec = psn_discrete_action(
-                    snapshot(slot.env, slot.seed, slot.obs),
-                    slot.obs,
-                    slot.model.step,
-                    lambda o: self.q_student(o[None])[0],
-                    lambda o: self.q_expert(o[None])[0],
-                    self.phi,
-                    self.rng,
-                    c.psn,
-                )
-                out[i] = dec.action
             slot.overrides += int(out[i] != proposal[i])
-        return out
+        return np.asarray(out, np.int64)
 
     # -- episodes on a set of environments -------------------------------------------------
 
@@ -197,7 +265,7 @@ class Student:
         started = len(active)
         while active:
             eps = self.agent.epsilon() if learn else 0.0
-            actions = self.choose(active, eps, assisted)
+            actions = self.choose(active, eps, assisted, record=learn)
             obs = np.stack([s.obs for s in active])
             nxt = np.empty_like(obs)
             rew, term = np.empty(len(active), np.float32), np.zeros(len(active), np.float32)
@@ -253,7 +321,7 @@ class Student:
         xs, rs = data(sa)
         xu, ru = data(ua)
         est = MLPZPD(hidden=self.cfg.zpd_hidden, epochs=self.cfg.zpd_epochs, seed=self.seed)
-        est.fit(xs, rs, xu, ru)
+        est.fit(xs, rs, xu, ru, norm=self.cfg.zpd_norm)
         return est
 
     # -- the whole learning run ------------------------------------------------------------
@@ -275,10 +343,13 @@ class Student:
                     "assisted_return": float(np.mean([e.ret for e in sa])),
                 }
             )
-            if self.method == "psn":
+            if self.method in methods.PSN_METHODS:
                 est = self.update_zpd(sa, ua)
                 self.phi, self.phi_fitted = est, est
-                if heatmap is None and n_done >= c.heatmap_at:
+                if self.method == "psn_phi_shuffled":  # same values, no information
+                    visited = np.concatenate([e.states for e in sa + ua])
+                    self.phi = methods.ShuffledPhi(est, visited, self.seed * 1000 + n_done)
+                if self.method == "psn" and heatmap is None and n_done >= c.heatmap_at:
                     states = np.concatenate([e.states for e in sa + ua])
                     heatmap = {"episode": n_done, "xy": states[:, :2], "phi": est(states)}
 
@@ -321,6 +392,15 @@ class Student:
                 if self.method in ("bragg", "reddy")
                 else float("nan")
             ),
+            # the shared policy (Eq. 1) PSN and blended sample from, and their mean alpha / alpha'
+            "pi_shared": c.pi_shared.name if self.method in methods.SHARED_METHODS else "",
+            "alpha_mean": (self.alpha_sum / self.alpha_steps if self.alpha_steps else float("nan")),
+            # PSN: the share of training decisions where J had a choice of first action
+            "beam_choice_rate": (
+                self.beam_choices / self.alpha_steps
+                if self.method in methods.PSN_METHODS and self.alpha_steps
+                else float("nan")
+            ),
             "env_steps": int(steps),
             "wall_s": time.time() - t0,
         }
@@ -329,5 +409,5 @@ class Student:
     def close(self) -> None:
         for s in self.slots + self.eval_slots:
             s.env.close()
-            if s.model:
-                s.model.close()
+            for model in s.models:
+                model.close()
