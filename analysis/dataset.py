@@ -35,6 +35,19 @@ answers       one row per questionnaire answer
     (`{id: tlx, type: nasa_tlx}`) is six rows, tlx_mental ... tlx_frustration (0-100); the
     participants frame then has those six and `tlx_raw_tlx`, their mean (the raw TLX score;
     NaN unless all six were answered): analysis/questionnaires.py.
+    Sessions over days (a protocol with `sessions:`; every other protocol is one session):
+    session Int64 (from 1), session_name string (the protocol's, "Session k" by default),
+    delay_since_practice_h float64 (hours from the end of the participant's latest completed
+    practice trial before this trial's start; NaN before any practice), evaluation_role
+    string: for evaluation trials, `immediate` (in the last session with practice: the
+    post-test right after training; every evaluation of a one-session protocol),
+    `delayed` (a later session: a retention test) or `interim` (an earlier session); NA for
+    other phases. Trial times are on the participant's study clock (server/study/clock.py).
+sessions      one row per session a participant reached (server/storage/export.py
+    SESSION_TYPES): participant_id, session, status (scheduled | started | completed |
+    missed), opens_at, closes_at, started_at, ended_at, missed_at, delay_h (since the previous
+    session's end), completion_code, reminders_sent; plus session_name, condition and
+    participant_excluded. Empty for export folders older than the table.
 events        the audit log of the study (event_id, at, actor, action, participant_id,
     trial_id, payload as JSON text).
 decisions     PSN beam searches, one row per candidate (server/storage/export.py
@@ -57,6 +70,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, text
 
@@ -65,7 +79,7 @@ from server.storage import export as ex
 from server.storage.models import ASSISTANCE, PHASES, SAMPLE_COLUMNS
 
 CONDITION_ORDER = ("none", "blended", "psn")  # the paper's bar order: self-practice, BSA, PSN
-PHASE_ORDER = (*PHASES, "calibration")
+PHASE_ORDER = ("familiarisation", *PHASES, "calibration")
 
 
 class _Samples:
@@ -167,6 +181,14 @@ class StudyData:
     decisions: pd.DataFrame = field(
         default_factory=lambda: ex.coerce(pd.DataFrame(), ex.DECISION_TYPES)
     )
+    sessions: pd.DataFrame = field(
+        default_factory=lambda: ex.coerce(pd.DataFrame(), ex.SESSION_TYPES)
+    )
+
+    @property
+    def n_sessions(self) -> int:
+        """The protocol's sessions (1 without a `sessions:` section)."""
+        return len(session_names(self.study))
 
     @property
     def task(self) -> str:
@@ -242,6 +264,67 @@ def with_criteria(
     return dataclasses.replace(data, trials=trials)
 
 
+def session_names(study: dict[str, Any]) -> list[str]:
+    """The protocol's session names in order (one, "Session 1", without sessions)."""
+    sessions = (study.get("protocol") or {}).get("sessions") or [{}]
+    return [str(s.get("name") or f"Session {k}") for k, s in enumerate(sessions, 1)]
+
+
+def practice_session(study: dict[str, Any]) -> int | None:
+    """The last session with a practice phase (None: the protocol has no practice)."""
+    phases = (study.get("protocol") or {}).get("phases") or []
+    found = [int(p.get("session") or 1) for p in phases if p.get("name") == "practice"]
+    return max(found) if found else None
+
+
+def _session_columns(study: dict[str, Any], trials: pd.DataFrame) -> pd.DataFrame:
+    """session (1 where unrecorded), session_name, evaluation_role, delay_since_practice_h."""
+    trials = trials.copy()
+    if "session" not in trials:
+        trials["session"] = pd.Series(pd.NA, index=trials.index, dtype="Int64")
+    trials["session"] = trials["session"].astype("Int64").fillna(1)
+    names = session_names(study)
+    trials["session_name"] = pd.Series(
+        [
+            names[int(k) - 1] if 0 < int(k) <= len(names) else f"Session {k}"
+            for k in trials["session"]
+        ],
+        index=trials.index,
+        dtype="string",
+    )
+    practice = practice_session(study)
+    evaluation = trials["phase"].astype("string").str.startswith("evaluation").fillna(False)
+    role = pd.Series(pd.NA, index=trials.index, dtype="string")
+    if practice is None or len(names) < 2:
+        role[evaluation] = "immediate"
+    else:
+        k = trials["session"].astype(int)
+        role[evaluation & (k == practice)] = "immediate"
+        role[evaluation & (k > practice)] = "delayed"
+        role[evaluation & (k < practice)] = "interim"
+    trials["evaluation_role"] = role
+    trials["delay_since_practice_h"] = np.nan
+    done = trials[(trials["phase"] == "practice") & (trials["status"] == "completed")]
+    done = done.dropna(subset=["ended_at"])
+    starts = trials.dropna(subset=["started_at"])
+    if len(done) and len(starts):
+        left = starts[["trial_id", "participant_id", "started_at"]].sort_values("started_at")
+        right = done[["participant_id", "ended_at"]].sort_values("ended_at")
+        m = pd.merge_asof(
+            left,
+            right,
+            left_on="started_at",
+            right_on="ended_at",
+            by="participant_id",
+            direction="backward",
+        )
+        delay = (m["started_at"] - m["ended_at"]).dt.total_seconds() / 3600.0
+        trials["delay_since_practice_h"] = (
+            trials["trial_id"].map(dict(zip(m["trial_id"], delay, strict=True))).astype("float64")
+        )
+    return trials
+
+
 def _categorical(s: pd.Series, order: Sequence[str]) -> pd.Series:
     extra = sorted(set(s.dropna().astype(str)) - set(order))
     return pd.Categorical(
@@ -258,6 +341,7 @@ def _finish(
     source: str,
     samples: _Samples,
     decisions: pd.DataFrame | None = None,
+    sessions: pd.DataFrame | None = None,
 ) -> StudyData:
     proto_conditions = list((study.get("protocol") or {}).get("conditions") or [])
     order = [c for c in CONDITION_ORDER if c in proto_conditions or not proto_conditions]
@@ -279,6 +363,18 @@ def _finish(
         trials, client.criteria((study.get("protocol") or {}).get("exclude_trials_if"))
     )
     trials["included"] = included_mask(trials)
+    trials = _session_columns(study, trials)
+    sessions = ex.coerce(pd.DataFrame() if sessions is None else sessions, ex.SESSION_TYPES)
+    names = session_names(study)
+    sessions["session_name"] = pd.Series(
+        [names[k - 1] if 0 < k <= len(names) else f"Session {k}" for k in sessions["session"]],
+        index=sessions.index,
+        dtype="string",
+    )
+    sessions["condition"] = _categorical(sessions["participant_id"].map(info["condition"]), order)
+    sessions["participant_excluded"] = (
+        sessions["participant_id"].map(info["excluded"]).astype("boolean").fillna(False)
+    )
     answers = answers.copy()
     answers["condition"] = _categorical(answers["participant_id"].map(info["condition"]), order)
     answers["participant_excluded"] = (
@@ -297,6 +393,7 @@ def _finish(
         source,
         samples,
         decisions.reset_index(drop=True),
+        sessions.reset_index(drop=True),
     )
 
 
@@ -323,6 +420,7 @@ def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
             ignore_index=True,
         )
         decisions = pd.concat(list(ex.decision_chunks(conn, study_id)), ignore_index=True)
+        sessions = ex.sessions_frame(conn, study_id)
     return _finish(
         study,
         participants,
@@ -332,6 +430,7 @@ def _load_db(url: str | Engine, study_id: int | None) -> StudyData:
         engine.url.render_as_string(hide_password=True),
         _DbSamples(engine, study_id),
         decisions,
+        sessions,
     )
 
 
@@ -360,7 +459,15 @@ def _load_folder(folder: Path) -> StudyData:
         str(folder),
         _FileSamples(folder),
         _read_decisions(folder),
+        _read_optional(folder, "sessions", ex.SESSION_TYPES),
     )
+
+
+def _read_optional(folder: Path, name: str, types: dict[str, str]) -> pd.DataFrame | None:
+    """A table newer than the export folder: None (an empty frame), not an error."""
+    if not any((folder / f"{name}.{ext}").exists() for ext in ("parquet", "csv")):
+        return None
+    return _read_table(folder, name, types)
 
 
 def _read_decisions(folder: Path) -> pd.DataFrame | None:

@@ -25,7 +25,19 @@ penalised is reported beside each gain: `n_penalised_baseline`, `n_penalised_eva
 `n_penalised` per participant row, `n_penalised` per condition in the summary. Interrupted
 trials (aborted, disconnected, ...: status not completed) are not the participant's failure
 and stay out, as before; the other metrics of an unfinished trial (DTW, jerk, collisions,
-success) are measured as recorded."""
+success) are measured as recorded.
+
+Retention (studies over days), per participant, metric and delayed session (an evaluation in
+a session after the last one with practice), signed like the gains so that larger is better:
+    retention_change = sign * (immediate - delayed)   0 = all kept, negative = forgotten
+    retained_gain    = sign * (baseline - delayed)    what remains of the gain
+(`retention(data)`; the same unfinished-trial rule).
+
+Sessions over days: the evaluation of a learning gain is the immediate one, the evaluation
+trials of the last session with practice (`evaluation_role == "immediate"`, analysis.dataset;
+in a one-session protocol every evaluation trial). Evaluations of later sessions are retention
+tests (analysis/retention.py), those of earlier sessions interim ones (the learning curves
+show them)."""
 
 from __future__ import annotations
 
@@ -93,6 +105,19 @@ def time_limit_s(data: StudyData) -> float:
     return Protocol.model_validate(stored).failure_penalty_s()
 
 
+def immediate(trials: pd.DataFrame) -> pd.DataFrame:
+    """`trials` with only the immediate evaluations counting: a delayed (retention) or interim
+    evaluation trial is not `included` in the learning gain."""
+    if "evaluation_role" not in trials:
+        return trials
+    other = trials["evaluation_role"].notna() & (trials["evaluation_role"] != "immediate")
+    if not other.any():
+        return trials
+    out = trials.copy()
+    out["included"] = out["included"] & ~other.astype(bool)
+    return out
+
+
 def penalised_values(
     trials: pd.DataFrame, metrics: list[str], limit: float
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -114,8 +139,9 @@ def penalised_trials(data: StudyData) -> pd.DataFrame:
     metrics = [
         m for m in metrics_for(data.task) if m in PENALISED_METRICS and m in data.trials.columns
     ]
-    trials = data.trials[
-        data.trials["phase"].isin(["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])
+    trials = immediate(data.trials)
+    trials = trials[
+        trials["phase"].isin(["baseline", *EVALUATIONS.get(data.task, ("evaluation",))])
     ]
     _, penalised = penalised_values(trials, metrics, time_limit_s(data))
     rows = [
@@ -162,6 +188,7 @@ def learning_gains(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFra
     if keep_excluded:
         own = trials["participant_excluded"] & ~trials["excluded"]
         trials["included"] = trials["included"] | (own & (trials["status"] == "completed"))
+    trials = immediate(trials)  # the evaluation right after the last practice (sessions)
     values, penalised = penalised_values(trials, metrics, time_limit_s(data))
     base = _per_participant_means(trials, values, penalised, "baseline", metrics)
     people = data.participants.set_index("participant_id")[["condition", "excluded"]]
@@ -288,3 +315,129 @@ def analyse(data: StudyData, *, holm_correction: bool = True) -> Results:
         summary(saf, "practice_collisions", ["condition"]),
         tests,
     )
+
+
+# -- retention (studies over days; analysis/retention.py has the tests, attrition, figure) --
+
+KINDS = {
+    "retention_change": "delayed \u2212 immediate evaluation",
+    "retained_gain": "delayed evaluation \u2212 baseline",
+}
+
+
+def has_retention(data: StudyData) -> bool:
+    role = data.trials.get("evaluation_role")
+    return role is not None and bool((role == "delayed").any())
+
+
+def _means(
+    trials: pd.DataFrame, values: pd.DataFrame, penalised: pd.DataFrame, sel: pd.Series, m: str
+) -> pd.DataFrame:
+    who = trials.loc[sel, "participant_id"]
+    v = values.loc[sel, m]
+    return pd.DataFrame(
+        {
+            "mean": v.groupby(who).mean(),
+            "n": v.groupby(who).count(),
+            "penalised": penalised.loc[sel, m].astype(int).groupby(who).sum(),
+        }
+    )
+
+
+def retention(data: StudyData, *, keep_excluded: bool = True) -> pd.DataFrame:
+    """Long table, one row per participant x metric x evaluation split x delayed session:
+    participant_id, condition, excluded, metric, evaluation, session, session_name, delay_h,
+    baseline_mean, immediate_mean, delayed_mean, n_baseline, n_immediate, n_delayed,
+    n_penalised, retention_change, retained_gain (NaN where a side has no included trial)."""
+    cols = [
+        "participant_id",
+        "condition",
+        "excluded",
+        "metric",
+        "evaluation",
+        "session",
+        "session_name",
+        "delay_h",
+        "baseline_mean",
+        "immediate_mean",
+        "delayed_mean",
+        "n_baseline",
+        "n_immediate",
+        "n_delayed",
+        "n_penalised",
+        "retention_change",
+        "retained_gain",
+    ]
+    if not has_retention(data):
+        return pd.DataFrame(columns=cols)
+    metrics = [m for m in metrics_for(data.task) if m in data.trials.columns]
+    trials = data.trials.copy()
+    if keep_excluded:
+        own = trials["participant_excluded"] & ~trials["excluded"]
+        trials["included"] = trials["included"] | (own & (trials["status"] == "completed"))
+    values, penalised = penalised_values(trials, metrics, time_limit_s(data))
+    people = data.participants.set_index("participant_id")[["condition", "excluded"]]
+    if not keep_excluded:
+        people = people[~people["excluded"]]
+    inc = trials["included"].astype(bool)
+    role = trials["evaluation_role"]
+    delayed_sessions = sorted(int(k) for k in trials.loc[role == "delayed", "session"].unique())
+    names = dict(zip(trials["session"].astype(int), trials["session_name"], strict=True))
+    frames = []
+    for ev in EVALUATIONS.get(data.task, ("evaluation",)):
+        base_sel = inc & (trials["phase"] == "baseline")
+        imm_sel = inc & (trials["phase"] == ev) & (role == "immediate")
+        for k in delayed_sessions:
+            del_sel = inc & (trials["phase"] == ev) & (role == "delayed") & (trials["session"] == k)
+            delay = trials.loc[del_sel].groupby("participant_id")["delay_since_practice_h"].mean()
+            for m in metrics:
+                sign = METRICS[m].sign
+                b = _means(trials, values, penalised, base_sel, m)
+                i = _means(trials, values, penalised, imm_sel, m)
+                d = _means(trials, values, penalised, del_sel, m)
+                df = pd.DataFrame(index=people.index)
+                df["baseline_mean"], df["n_baseline"] = b["mean"], b["n"]
+                df["immediate_mean"], df["n_immediate"] = i["mean"], i["n"]
+                df["delayed_mean"], df["n_delayed"] = d["mean"], d["n"]
+                df["n_penalised"] = (
+                    b["penalised"].reindex(df.index).fillna(0)
+                    + i["penalised"].reindex(df.index).fillna(0)
+                    + d["penalised"].reindex(df.index).fillna(0)
+                )
+                df["delay_h"] = delay
+                df["retention_change"] = sign * (df["immediate_mean"] - df["delayed_mean"])
+                df["retained_gain"] = sign * (df["baseline_mean"] - df["delayed_mean"])
+                df["metric"], df["evaluation"], df["session"] = m, ev, k
+                df["session_name"] = names.get(k, f"Session {k}")
+                frames.append(df)
+    out = pd.concat(frames).join(people).reset_index()
+    counts = ["n_baseline", "n_immediate", "n_delayed", "n_penalised"]
+    out[counts] = out[counts].fillna(0).astype(int)
+    return out[cols].sort_values(
+        ["evaluation", "metric", "session", "participant_id"], kind="stable"
+    )
+
+
+def long_values(ret: pd.DataFrame) -> pd.DataFrame:
+    """The two retention quantities stacked: one row per participant x metric x session x
+    kind, `value` the quantity."""
+    if ret.empty:
+        return pd.DataFrame(
+            columns=[
+                "participant_id",
+                "condition",
+                "excluded",
+                "metric",
+                "evaluation",
+                "session",
+                "session_name",
+                "kind",
+                "value",
+                "n_penalised",
+            ]
+        )
+    parts = []
+    for kind in KINDS:
+        part = ret.drop(columns=[k for k in KINDS if k != kind]).rename(columns={kind: "value"})
+        parts.append(part.assign(kind=kind))
+    return pd.concat(parts, ignore_index=True)

@@ -27,6 +27,7 @@ PHASE_COLOR = {
     "evaluation": "#e3f1ea",
     "evaluation_ood": "#dde8f6",
     "calibration": "#f2e6f7",
+    "familiarisation": "#f4f4f4",
 }
 
 
@@ -319,7 +320,12 @@ def learning_curves(
         if p in PHASE_COLOR
     ]
     fig.legend(
-        handles, list(dict.fromkeys(phases)), loc="upper right", fontsize=7, ncol=4, frameon=False
+        handles,
+        [p for p in dict.fromkeys(phases) if p in PHASE_COLOR],
+        loc="upper right",
+        fontsize=7,
+        ncol=5,
+        frameon=False,
     )
     fig.suptitle("Learning curves: mean \u00b1 SE per trial", fontsize=10, x=0.2)
     fig.tight_layout(rect=(0, 0, 1, 0.93))

@@ -12,7 +12,12 @@ first n that reaches it, then refined by bisection below it (power grows with n)
 ">300") when even the grid's largest n does not reach 80 % (no effect worth the study), and NaN
 (printed "-") when a group has fewer than 2 finite values. The bootstrap treats the simulated
 effect sizes as truth; with few participants per condition they are themselves uncertain, so n*
-is an estimate."""
+is an estimate.
+
+Studies over days: the retention quantities of analysis/retention.py (retention change =
+delayed - immediate evaluation, retained gain = delayed evaluation - baseline, per delayed
+session) are resampled the same way, as `evaluation` = "retention_change, session K" /
+"retained_gain, session K"."""
 
 from __future__ import annotations
 
@@ -85,7 +90,18 @@ def _values(data: StudyData) -> pd.DataFrame:
         value=s["practice_collisions"],
         n_penalised=0,
     )[g.columns]
-    out = pd.concat([g, s], ignore_index=True)
+    parts = [g, s]
+    from analysis.retention import long_values, retention
+
+    r = long_values(retention(data, keep_excluded=False))
+    if len(r):
+        r = r.assign(
+            evaluation=[
+                f"{kind}, session {int(k)}" for kind, k in zip(r["kind"], r["session"], strict=True)
+            ]
+        )
+        parts.append(r[g.columns])
+    out = pd.concat(parts, ignore_index=True)
     out["value"] = out["value"].astype("float64")
     return out[np.isfinite(out["value"])]
 

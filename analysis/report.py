@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from analysis import plots, psn
+from analysis import plots, psn, retention
 from analysis.dataset import StudyData, load, with_criteria
 from analysis.gains import (
     EVALUATION_LABEL,
@@ -115,6 +115,23 @@ def methods_paragraph(data: StudyData, holm_correction: bool = True) -> str:
         f"{ph.get('trials', 1)} {ph.get('name', '?').replace('_', ' ')}"
         for ph in proto.get("phases", [])
     )
+    if proto.get("sessions"):  # sessions over days: each with its phases and its window
+        names = [str(x.get("name") or f"Session {k}") for k, x in enumerate(proto["sessions"], 1)]
+        of: dict[int, list[str]] = {}
+        for ph in proto.get("phases", []):
+            of.setdefault(int(ph.get("session") or 1), []).append(
+                f"{ph.get('trials', 1)} {ph.get('name', '?').replace('_', ' ')}"
+            )
+        parts = []
+        for k, x in enumerate(proto["sessions"], 1):
+            when = (
+                f" (opening {x['opens_after_h']:g} h after {names[k - 2]} ended, for "
+                f"{x['window_h']:g} h)"
+                if k > 1 and x.get("opens_after_h") is not None
+                else ""
+            )
+            parts.append(f"{html.escape(names[k - 1])}{when}: {', '.join(of.get(k, []))}")
+        phases = "; ".join(parts) + ";"
     n = _n_per_condition(data)
     total = sum(v[0] for v in n.values())
     per = "; ".join(f"{plots._label(c)} n = {v[0]}" for c, v in n.items())
@@ -478,6 +495,17 @@ def build_report(
     est_rows, est_warnings = psn.estimators_used(data)
     report = ReportOutput(out / "report.html", not_computed=not_computed(data, results))
     report.warnings += est_warnings
+    over_days = data.n_sessions > 1  # sessions over days: retention and attrition
+    ret = retention.analyse_retention(data, holm_correction=holm_correction) if over_days else None
+    if ret is not None:
+        report.warnings += ret.warnings
+        if retention.has_retention(data) and data.trials["included"].any():
+            figs["retention_curves"] = retention.session_curves(data)
+        elif not retention.has_retention(data):
+            report.not_computed.append(
+                f"{NOT_COMPUTED} retention: no delayed evaluation (a session after the last "
+                "practice) has a trial that counts yet."
+            )
     tables = {
         "gains": results.gains,
         "safety": results.safety,
@@ -489,6 +517,15 @@ def build_report(
         "psn_chosen": chosen,
         "estimators": est_rows,
     }
+    if ret is not None:
+        tables.update(
+            {
+                "retention": ret.retention,
+                "retention_summary": ret.summary,
+                "retention_tests": ret.tests,
+                "attrition": ret.attrition,
+            }
+        )
     for name, df in tables.items():
         path = out / f"{name}.csv"
         df.to_csv(path, index=False)
@@ -583,6 +620,8 @@ def build_report(
         "<h3>Exclusions</h3>",
         _table(tables["exclusions"]) if len(tables["exclusions"]) else "<p>None.</p>",
     ]
+    if ret is not None:
+        parts += _retention_html(data, ret, figure, holm_correction)
     if len(tables["questionnaire"]):
         parts += ["<h3>Questionnaire (numeric items)</h3>", _table(tables["questionnaire"])]
     parts += ["<h2>What PSN did (practice trials)</h2>", psn.summary_html(data, decisions, chosen)]
@@ -615,6 +654,52 @@ def build_report(
     report.html.write_text(doc, encoding="utf-8")
     report.seconds = {"analyse": t1 - t0, "figures": t2 - t1, "write": time.perf_counter() - t2}
     return report
+
+
+def _retention_html(
+    data: StudyData, ret: retention.RetentionResults, figure: Any, holm_correction: bool
+) -> list[str]:
+    """The report's section on a study over days: learning curves over sessions, the
+    retention table (a row per arm and session), Welch's tests on retention, attrition."""
+    kinds = "; ".join(f"<i>{k.replace('_', ' ')}</i> = {v}" for k, v in retention.KINDS.items())
+    parts = [
+        "<h2>Retention over sessions</h2>",
+        "<p>Retention compares the evaluations of the sessions after the last practice (the "
+        "retention tests) with the evaluation right after that practice (the immediate one) "
+        f"and with the baseline, per participant and metric: {kinds}, each signed like the "
+        "learning gains so that larger is better (0 on <i>retention change</i>: all was kept; "
+        "negative: forgotten). Delays are hours from the end of the participant's last "
+        "practice trial to the retention test. Conditions are compared with Welch's t-tests"
+        + (", Holm-corrected within each metric, session and quantity" if holm_correction else "")
+        + ".</p>",
+        figure(
+            "retention_curves",
+            "Learning curves over sessions: the mean ± SE per condition of each metric "
+            "per session and phase; dashed lines start each later session, with the median "
+            "delay since the previous session ended.",
+        ),
+        "<h3>Retention per condition and session (mean ± SE)</h3>",
+    ]
+    table = retention.retention_table(data, ret)
+    parts.append(_table(table) if len(table) else f"<p>{NOT_COMPUTED} retention yet.</p>")
+    tests = retention.tests_table(ret)
+    parts += ["<h3>Welch's t-tests on retention (difference a − b)</h3>"]
+    parts.append(_table(tests) if len(tests) else f"<p>{NOT_COMPUTED} a test on retention.</p>")
+    parts += [
+        "<h3>Attrition per condition and session</h3>",
+        "<p>Consented: took part in session 1; reached: the session was scheduled for them; "
+        "missed: its window closed before they started it; withdrawn: withdrew before "
+        "completing it; retention: completed / consented.</p>",
+        _table(retention.attrition_table(ret)),
+    ]
+    parts += [f"<p class='warn'>{html.escape(w)}</p>" for w in ret.warnings]
+    if not ret.warnings:
+        parts.append(
+            "<p>No differential attrition: the arms' attrition differs by less than "
+            f"{retention.DIFFERENTIAL_PP:g} percentage points at every session and no test of "
+            "completion across the arms gives p &lt; .05.</p>"
+        )
+    return parts
 
 
 def main(

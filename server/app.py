@@ -12,6 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 from server import __version__
 from server.api import health, participant, recruitment
+from server.api.limits import BodyLimits, Limits
 from server.config import ROOT, get_settings
 from server.logs import setup_logging
 from server.study.hosts import HostLease
@@ -106,6 +107,11 @@ def create_app(with_view: bool | None = None) -> FastAPI:
         openapi_url=None,
     )
 
+    # Request bodies bounded per route class before they are read (server/api/limits.py):
+    # added first, so that its 413s pass through the security headers below.
+    app.add_middleware(BodyLimits, settings=settings)
+    app.state.limits = Limits(settings)  # the participant door's rate limits
+
     @app.middleware("http")
     async def security_headers(request: Request, call_next) -> Response:
         response = await call_next(request)
@@ -119,19 +125,30 @@ def create_app(with_view: bool | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(participant.router)
     app.include_router(recruitment.router)  # /s/{token} open links, withdrawal
+    from server.api import participant_sessions
+
+    app.include_router(participant_sessions.router)  # studies over days: calendar, reminders
     from server.api import admin, admin_estimators, admin_live, admin_pages, auth
 
     app.include_router(auth.router)
     app.include_router(admin.router)
     app.include_router(admin_estimators.router)
+    from server.api import admin_sessions
+
+    app.include_router(admin_sessions.router)  # studies over days: the experimenter's day
     app.include_router(admin_live.router)
     app.include_router(admin_pages.router)
     app.include_router(admin_live.make_replay_view_router(app))
 
+    from server.api.view_access import make_allow
     from server.stream.proxy import make_view_router
 
-    app.include_router(
-        make_view_router(lambda token: app.state.live.port_of(token), direct=settings.view_direct)
+    app.include_router(  # a view opens to its participant's page and to staff with live rights
+        make_view_router(
+            lambda token: app.state.live.port_of(token),
+            direct=settings.view_direct,
+            allow=make_allow(app),
+        )
     )
 
     @app.get("/favicon.ico", include_in_schema=False)

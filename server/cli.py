@@ -24,6 +24,16 @@ bench_app = typer.Typer(
 )
 plot_app = typer.Typer(help="Figures of the worlds and estimators (PNG).", no_args_is_help=True)
 zpd_app = typer.Typer(help="Learnability (phi_zpd) estimators.", no_args_is_help=True)
+reminders_app = typer.Typer(
+    help="Return-visit reminders of studies over days (SMTP).", no_args_is_help=True
+)
+app.add_typer(db_app, name="db")
+app.add_typer(study_app, name="study")
+app.add_typer(admin_app, name="admin")
+app.add_typer(bench_app, name="bench")
+app.add_typer(plot_app, name="plot")
+app.add_typer(zpd_app, name="zpd")
+app.add_typer(reminders_app, name="reminders")
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object on the last line.")]
 
@@ -413,6 +423,20 @@ def report(
         from analysis.report import main
 
         main(study_id=study, out=out, exclude_trials_if=crit)
+
+
+@reminders_app.command("send")
+def reminders_send(
+    study: Annotated[int | None, typer.Option(help="Study id (default: every study).")] = None,
+    tz: Annotated[str, typer.Option(help="Time zone of the times in the messages.")] = "UTC",
+    dry_run: Annotated[bool, typer.Option(help="Count what would be sent; send nothing.")] = False,
+) -> None:
+    """E-mail the reminder of every open session window not reminded yet, to the participants
+    who left an address (SMTP from PSNLAB_SMTP_*); run it from cron every few minutes."""
+    with _needs_packages():
+        from server import commands
+
+        commands.reminders_send(study_id=study, tz=tz, dry_run=dry_run)
 
 
 @app.command()

@@ -300,3 +300,24 @@ def zpd_export_default(task: str, ref: str) -> None:
         f"wrote {path} from {task} version {art.version} ({art.sha256[:12]}); databases that "
         "already hold a version 0 keep theirs"
     )
+
+
+# -- reminders of studies over days (server/study/reminders.py) -------------------------------
+
+
+def reminders_send(study_id: int | None, tz: str, dry_run: bool) -> None:
+    from server.study import reminders
+
+    _database_ready()
+    if not dry_run and not reminders.configured():
+        fail("no reminder sender is configured: set PSNLAB_SMTP_HOST and PSNLAB_SMTP_FROM")
+    res = reminders.send_due(db.session_scope, study_id, participant_link, tz, dry_run=dry_run)
+    verb = "would send" if dry_run else "sent"
+    typer.echo(
+        f"reminders: {verb} {res.skipped if dry_run else res.sent}, failed {res.failed}"
+        + ("" if dry_run else f", skipped {res.skipped}")
+    )
+    for err in res.errors or []:
+        typer.echo(f"  {err}", err=True)
+    if res.failed:
+        raise typer.Exit(1)

@@ -87,10 +87,103 @@ class Settings(BaseSettings):
         description="A host silent this long is taken for dead by the "
         "others, which interrupt its running trials (renewed every third of it).",
     )
+    # -- bounded input (server/api/limits.py; docs/reliability.md, "Limits") ------------------
+    max_body_participant: int = Field(
+        default=256 * 1024,
+        ge=1024,
+        description="Bytes of a request body to the participant's routes (/api/p, /p, /s) and "
+        "to anything not named below; a larger one is answered 413 before it is read.",
+    )
+    max_body_admin: int = Field(
+        default=64 * 1024,
+        ge=1024,
+        description="Bytes of a request body to the staff's routes (/admin, /api/admin).",
+    )
+    max_body_upload: int = Field(
+        default=320 * 1024,
+        ge=1024,
+        description="Bytes of a protocol upload (a 256 KiB protocol and its form); read only "
+        "after the sender's staff session is checked.",
+    )
+    event_payload_max: int = Field(
+        default=16 * 1024,
+        ge=512,
+        description="Bytes of one audit-log payload as JSON; a larger one is stored as a "
+        "summary (its keys and size), never whole.",
+    )
+    participant_writes_per_min: int = Field(
+        default=60,
+        ge=1,
+        description="Requests that change something (POST) per participant link and minute, "
+        "after a burst of participant_writes_burst; more answer 429 with Retry-After.",
+    )
+    participant_writes_burst: int = Field(default=30, ge=1)
+    system_checks_max: int = Field(
+        default=10,
+        ge=1,
+        description="System checks one participant may store (a re-run replaces the last); "
+        "more answer 429.",
+    )
+    open_link_new_per_address: int = Field(
+        default=10,
+        ge=1,
+        description="New places the open link /s/{token} makes for one client address per "
+        "open_link_address_window_s (a returning panel id is not new); more answer 429.",
+    )
+    open_link_address_window_s: float = Field(default=600.0, gt=0)
+    open_link_new_per_token: int = Field(
+        default=120,
+        ge=1,
+        description="New places one study's open link makes per open_link_token_window_s, "
+        "whatever the addresses; more answer 429.",
+    )
+    open_link_token_window_s: float = Field(default=60.0, gt=0)
+    open_link_arrivals_per_address: int = Field(
+        default=60,
+        ge=1,
+        description="Open-link requests (new or returning) per client address and minute.",
+    )
+    open_link_place_margin: float = Field(
+        default=0.25,
+        ge=0,
+        le=10,
+        description="The cap of an open link's places: the protocol's recruitment.target_n "
+        "plus this share of it (at least open_link_place_margin_min); see docs/protocols.md.",
+    )
+    open_link_place_margin_min: int = Field(default=10, ge=0)
+    open_link_max_places: int = Field(
+        default=1000,
+        ge=1,
+        description="The cap of an open link's places when its protocol gives no target_n.",
+    )
     log_json: bool = True
     allow_bot_time_scale: bool = Field(
         default=True, description="Bot sessions may run faster than real time."
     )
+    clock_offset_s: float = Field(
+        default=0.0,
+        description="Seconds added to the real time wherever the platform asks what time it "
+        "is for a participant's schedule (server/study/clock.py): a rehearsal of a study "
+        "over days, or a test.",
+    )
+    clock_file: str = Field(
+        default="",
+        description="A file holding more seconds to add (one number), re-read when it "
+        "changes: how a test moves a running server's clock.",
+    )
+    smtp_host: str = Field(
+        default="", description="SMTP server of the reminder sender (empty: off)."
+    )
+    smtp_port: int = 587
+    smtp_username: str = ""
+    smtp_password: str = ""
+    smtp_from: str = Field(default="", description="The reminders' From address.")
+    smtp_security: Literal["starttls", "ssl", "none"] = Field(
+        default="starttls",
+        description="starttls (port 587), ssl (implicit TLS, port 465) or none (a relay on "
+        "this machine or a test server only).",
+    )
+    smtp_timeout_s: float = 20.0
 
     def app_host_name(self) -> str:
         return self.host_name or f"{socket.gethostname()}:{self.port}"

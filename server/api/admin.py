@@ -28,7 +28,7 @@ from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
 from server.api import errors, idempotency
-from server.api.auth import AdminOnly, Reader, Runner, Staff, end_sessions
+from server.api.auth import RUN_ROLES, AdminOnly, Reader, Runner, Staff, end_sessions
 from server.api.deps import SessionDep
 from server.api.idempotency import IdempotencyKey
 from server.config import get_settings
@@ -49,6 +49,7 @@ MAX_LINKS = 500
 MAX_ID = 2**31 - 1  # ids are 32-bit integers on PostgreSQL: larger ones cannot exist
 RowId = Annotated[int, FastPath(ge=1, le=MAX_ID)]
 _CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+LIVE_ROLES = RUN_ROLES  # who may watch a participant's 3D view (server/api/view_access.py)
 
 
 def clean_text(value: str) -> str:
@@ -443,6 +444,20 @@ def participant_rows(
     return out
 
 
+def for_role(row: dict[str, Any], staff: Staff) -> dict[str, Any]:
+    """A participant row as `staff` may see it. Participant codes (bearer credentials: a code
+    opens the participant's page and acts as them) go to the roles that hand out links and
+    run sessions; an analyst gets `code: null`, and no panel identifiers (which open the
+    participant's page through the study's open link). The participant id is the
+    pseudonym everyone shares."""
+    if staff.can_run:
+        return row
+    out = {**row, "code": None}
+    if out.get("panel"):
+        out["panel"] = {**out["panel"], "pid": None, "params": {}}
+    return out
+
+
 class RowLive(BaseModel):
     running: bool
     paused: bool
@@ -455,7 +470,7 @@ class ParticipantRow(BaseModel):
     """A row of the dashboard's participant table (also streamed as `row` events)."""
 
     id: int
-    code: str
+    code: str | None = Field(description="the link code; null for read-only roles")
     condition: str
     status: str
     excluded: bool
@@ -495,7 +510,7 @@ class LiveStatus(BaseModel):
 def list_participants(
     study_id: RowId, request: Request, staff: Reader, s: SessionDep
 ) -> list[dict[str, Any]]:
-    return participant_rows(s, _live(request), study_id)
+    return [for_role(row, staff) for row in participant_rows(s, _live(request), study_id)]
 
 
 def _view_url(ls: Any) -> str | None:
@@ -519,7 +534,7 @@ def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) 
         "conditions": st.protocol.get("conditions", []),
     }
     row["steps"] = steps(repo.study_protocol(st))
-    row["view_url"] = _view_url(ls)
+    row["view_url"] = _view_url(ls) if staff.role in LIVE_ROLES else None
     row["can_change_condition"] = not repo.started_practice(s, pid)
     # staff only (never in the participant table's rows, which stream to every dashboard)
     row["panel"] = (
@@ -532,7 +547,7 @@ def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) 
         if p.panel or p.withdrawn_at
         else None
     )
-    return row
+    return for_role(row, staff)
 
 
 @router.get("/participants/{pid}/live", response_model=LiveStatus)
@@ -566,7 +581,7 @@ def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
         "goal": list(st.goal) if st.goal else None,
         "watchdog": st.watchdog,
         "beam": st.beam,
-        "view_url": _view_url(ls),
+        "view_url": _view_url(ls) if staff.role in LIVE_ROLES else None,
     }
 
 
@@ -674,13 +689,18 @@ class DeleteBody(Reason):
 def delete_participant(
     pid: RowId, body: DeleteBody, request: Request, staff: Runner
 ) -> dict[str, Any]:
-    """Delete one participant's data on request (trials, samples, answers); the audit log
-    keeps that it happened, by whom and why (its entries lose the participant's id link)."""
+    """Delete one participant and their data on request (trials, samples, answers, their own
+    audit entries: server/study/scrub.py); the audit log keeps that it happened, by whom, why
+    and in which arm, and the staff's entries about them without the link."""
     reason = _reason(body)
     with _refusals():
         counts = interventions.delete_participant(
             _live(request), pid, body.confirm, staff.actor, reason
         )
+    replays = getattr(request.app.state, "replays", None)  # admin_live.Replays
+    trial_ids = set(counts.pop("trial_ids", []))
+    if replays is not None and trial_ids:  # no replay shows what is gone
+        replays.stop_trials(trial_ids)
     return {"ok": True, **counts}
 
 
@@ -778,14 +798,15 @@ def _log_export(staff: Staff, study_id: int, what: str) -> None:
 )
 def export_table_csv(study_id: RowId, table: str, staff: Reader) -> StreamingResponse:
     """One table (participants, participants_wide, trials, samples, answers, events) as CSV,
-    streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`)."""
+    streamed chunk by chunk by the export writer (`server.storage.export.stream_csv`). An
+    analyst's export is pseudonymous: participant ids, without link codes or panel ids."""
     from server.storage import export
 
     if table not in export.TABLES:
         raise HTTPException(404, f"unknown table {table!r}; known: {', '.join(export.TABLES)}")
     _log_export(staff, study_id, f"{table}.csv")
     return StreamingResponse(
-        export.stream_csv(db.get_engine(), study_id, table),
+        export.stream_csv(db.get_engine(), study_id, table, pseudonymous=not staff.can_run),
         media_type="text/csv",
         headers={
             "Content-Disposition": f'attachment; filename="study{study_id}_{table}.csv"',
@@ -811,7 +832,13 @@ def export_zip(
     _log_export(staff, study_id, f"zip:{format}")
     tmp = Path(tempfile.mkdtemp(prefix="psnlab-export-"))
     try:
-        summary = export.export_study(db.get_engine(), study_id, tmp / "study", formats=(format,))
+        summary = export.export_study(
+            db.get_engine(),
+            study_id,
+            tmp / "study",
+            formats=(format,),
+            pseudonymous=not staff.can_run,  # an analyst's: no link codes, no panel ids
+        )
         zpath = tmp / f"study{study_id}_{format}.zip"
         with zipfile.ZipFile(
             zpath, "w", zipfile.ZIP_DEFLATED if format == "csv" else zipfile.ZIP_STORED

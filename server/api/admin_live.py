@@ -25,7 +25,7 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.api import errors
-from server.api.admin import RowId, participant_rows
+from server.api.admin import RowId, for_role, participant_rows
 from server.api.auth import READ_ROLES, Reader, require_connection
 from server.api.deps import SessionDep
 from server.storage import db, repo
@@ -84,7 +84,8 @@ async def participant_stream(study_id: RowId, request: Request, staff: Reader) -
     def rows_for(pids: set[int]) -> list[dict[str, Any]]:
         with db.session_scope() as s:
             mine = repo.study_participant_ids(s, study_id, pids)
-            return participant_rows(s, live, study_id, only=mine) if mine else []
+            rows = participant_rows(s, live, study_id, only=mine) if mine else []
+            return [for_role(row, staff) for row in rows]  # no codes to read-only roles
 
     async def events() -> AsyncIterator[bytes]:
         live.listeners.append(listener)
@@ -223,6 +224,13 @@ class Replays:
         with self._lock:
             self._by_token[r.token] = r
         return r
+
+    def stop_trials(self, trial_ids: set[int]) -> None:
+        """Stop the replays of these trials (deleted: nothing of them may be shown; another
+        host's replay of them ends with its idle timeout, its samples gone)."""
+        for token, r in list(self._by_token.items()):
+            if r.trial_id in trial_ids:
+                self.stop(token)
 
     def shutdown(self) -> None:
         for token in list(self._by_token):

@@ -168,6 +168,7 @@ def study_page(study_id: RowId, request: Request, s: SessionDep) -> Response:
         "steps": steps(repo.study_protocol(st)),
         "open_link": api.open_link(st),
         "zpd": admin_estimators.study_view(st),
+        "n_sessions": repo.study_protocol(st).n_sessions(),  # >1: the day's sessions panel
     }
     from server.storage.export import TABLES
 
@@ -184,7 +185,7 @@ def participant_page(pid: RowId, request: Request, s: SessionDep) -> Response:
     st = s.get_one(Study, p.study_id)
     info = {
         "id": p.id,
-        "code": p.code,
+        "code": p.code if staff.can_run else None,  # codes to the roles that run sessions
         "study_id": st.id,
         "study_name": st.name,
         "task": st.task,
@@ -210,7 +211,7 @@ def replay_page(trial_id: RowId, request: Request, s: SessionDep) -> Response:
         "status": t.status,
         "assistance": t.assistance,
         "participant_id": p.id,
-        "code": p.code,
+        "code": p.code if staff.can_run else None,
         "study_id": t.study_id,
         "route": route_key(p.code),
         "estimator": admin_estimators.trial_estimator(s, t),

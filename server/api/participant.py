@@ -19,13 +19,23 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Redirect
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.api import errors
+from server.api import errors, view_access
 from server.api.deps import SessionDep
+from server.api.limits import retry_after
 from server.config import ROOT
 from server.storage import db, repo
 from server.storage.models import Participant, Trial
 from server.study import client_conditions as cc
-from server.study import client_record, engine, panel, recruitment, withdrawal
+from server.study import (
+    client_record,
+    engine,
+    panel,
+    recruitment,
+    reminders,
+    sessions,
+    step_payloads,
+    withdrawal,
+)
 from server.study.hosts import RunningElsewhere
 from server.study.live import Live, TrialStartError, WorkersBusy
 
@@ -68,12 +78,20 @@ class StoreRoute(APIRoute):
     them a stack of its own, closed within the `try`
     (tests/integration/test_session_dep.py checks both)."""
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # every such route may answer these: the body limit and the link's rate limit
+        for status, spec in errors(413, 429).items():
+            self.responses.setdefault(status, spec)
+
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
 
         async def route(request: Request) -> Response:
             code = request.path_params.get("code")
             live = getattr(request.app.state, "live", None)
+            if code and request.method == "POST" and (limited := _write_limited(request, code)):
+                return limited
             if (
                 code
                 and live is not None
@@ -87,6 +105,7 @@ class StoreRoute(APIRoute):
                 async with AsyncExitStack() as stack:
                     request.scope[FUNCTION_STACK] = stack
                     response = await handler(request)
+                _set_view_cookie(request, response)
                 return response
             except Exception as exc:
                 if not db.unavailable(exc):
@@ -98,8 +117,45 @@ class StoreRoute(APIRoute):
         return route
 
 
+def _write_limited(request: Request, code: str) -> Response | None:
+    """429 with Retry-After once this link has sent more changing requests than
+    `participant_writes_per_min` allows (server/api/limits.py); None: go on."""
+    limits = getattr(request.app.state, "limits", None)
+    wait = limits.participant_writes.take(code) if limits is not None else 0.0
+    if not wait:
+        return None
+    after = retry_after(wait)
+    return JSONResponse(
+        {"detail": f"too many requests from this page: try again in {after} s"},
+        status_code=429,
+        headers={"Retry-After": str(after)},
+    )
+
+
+VIEW_COOKIE = view_access.COOKIE
+
+
+def _set_view_cookie(request: Request, response: Response) -> None:
+    """The participant's own 3D view answers only to this page (server/api/view_access.py):
+    an answer that gave the page its view URL carries the view's key, as an HttpOnly cookie
+    for that view's path only."""
+    view = getattr(request.state, "view_cookie", None)
+    if view is not None:
+        path, key = view
+        response.set_cookie(
+            VIEW_COOKIE,
+            key,
+            path=path,
+            httponly=True,
+            samesite="strict",
+            secure=_live(request).settings.secure_cookies,
+        )
+
+
 router = APIRouter(
-    tags=["participant"], responses=errors(403, 404, 409, 410, 422, 503), route_class=StoreRoute
+    tags=["participant"],
+    responses=errors(403, 404, 409, 410, 413, 422, 429, 503),
+    route_class=StoreRoute,
 )
 
 
@@ -161,20 +217,24 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
     live = _live(request)
     ctx = engine.context(session, p)
     if p.status == "withdrawn":  # the session is over: the final message, no worker
-        return withdrawal.final_view(
-            p, ctx.protocol.withdrawal.message, recruitment.final_urls(ctx.protocol.recruitment, p)
-        )
+        urls = recruitment.final_urls(ctx.protocol.recruitment, p)
+        urls.update(sessions.return_url(session, ctx))  # a later session's own, if it has one
+        return withdrawal.final_view(p, ctx.protocol.withdrawal.message, urls)
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
     running = s.trial_host is not None
     out = engine.view(session, ctx, live=running)
     if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
         live.warm(s)
     out["view_url"] = f"/view/{s.view_token}/" if live.with_view else None
+    if live.with_view:  # the cookie that opens that view to this page (StoreRoute sets it)
+        request.state.view_cookie = (f"/view/{s.view_token}", s.view_key)
     out["paused_by_experimenter"] = s.paused_by_experimenter
     out["excluded"] = p.excluded
     out.update(client_record.participant_view(ctx.protocol.system_check, p))
     out["show_nudge_target"] = ctx.protocol.show_nudge_target  # the page explains the pole
     out.update(recruitment.final_urls(ctx.protocol.recruitment, p))  # the panel's end URLs
+    out.update(sessions.panel_urls(session, ctx))  # per-session panel ends (studies over days)
+    out.update(reminders.participant_view(session, ctx))  # the return page's address field
     out["withdrawal_data"] = ctx.protocol.withdrawal.data  # what withdrawing does (the dialog)
     return out
 
@@ -210,7 +270,10 @@ def participant_page(code: str, request: Request, session: SessionDep) -> Any:
         return HTMLResponse(
             _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
         )
-    if moved is not None:
+    if moved is not None:  # a return through a per-participant link: kept for its session
+        rec = repo.study_protocol(p.study).recruitment
+        if rec is not None:
+            sessions.note_panel_visit(session, p, rec.parse(request.query_params.multi_items()))
         return RedirectResponse(moved, status_code=303)
     return FileResponse(PAGE, headers={"Cache-Control": "no-store"})
 
@@ -239,7 +302,8 @@ class ClientStored(BaseModel):
 def get_state(code: str, request: Request, session: SessionDep) -> dict[str, Any]:
     """Where the participant is, and what the page shows."""
     p = _lookup(session, code)
-    repo.touch(p, _live(request).host_name)
+    if p.status != "withdrawn":  # a withdrawal's row stays as it was left (a tombstone)
+        repo.touch(p, _live(request).host_name)
     return _view(request, session, p)
 
 
@@ -254,8 +318,12 @@ def complete_step(
     """Complete the current step (consent, instructions, controls, questionnaire)."""
     p = _lookup(session, code)
     ctx = engine.context(session, p)
+    try:  # the step's schema first: nothing beyond it reaches the engine or the audit log
+        payload = step_payloads.check(step, body.payload)
+    except step_payloads.BadPayload as exc:
+        raise HTTPException(422, str(exc)) from None
     try:
-        engine.complete_step(session, ctx, step, body.payload)
+        engine.complete_step(session, ctx, step, payload)
     except engine.StepConflict:
         return _step_conflict(request, session, p, ctx.step)
     except engine.BadAnswer as exc:
@@ -274,10 +342,13 @@ def system_check(code: str, body: dict[str, Any], request: Request, session: Ses
     either screens the participant out or lets them go on, flagged. Answers with the view."""
     p = _lookup(session, code)
     ctx = engine.context(session, p)
-    if ctx.step != "consent":
+    if ctx.step != "consent" or p.status == "withdrawn":
         return _step_conflict(request, session, p, ctx.step)
     try:
-        client_record.record_system_check(session, p, ctx.protocol.system_check, body)
+        most = _live(request).settings.system_checks_max
+        client_record.record_system_check(session, p, ctx.protocol.system_check, body, most=most)
+    except client_record.TooManyChecks as exc:
+        raise HTTPException(429, str(exc)) from None
     except client_record.CheckConflict as exc:
         raise HTTPException(409, str(exc)) from None
     except cc.BadReport as exc:

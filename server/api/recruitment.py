@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field
 
 from server.api import errors
 from server.api.deps import SessionDep
+from server.api.limits import retry_after
 from server.api.participant import (
     CLOSED,
     NOT_FOUND,
@@ -20,13 +21,37 @@ from server.api.participant import (
     _plain_page,
     get_state,
 )
+from server.security import client_ip
 from server.storage import repo
-from server.study import panel, withdrawal
+from server.study import panel, reminders, sessions, withdrawal
 from server.study.recruitment import RecruitmentError
 
 router = APIRouter(
-    tags=["participant"], responses=errors(400, 404, 409, 410, 503), route_class=StoreRoute
+    tags=["participant"],
+    responses=errors(400, 404, 409, 410, 413, 429, 503),
+    route_class=StoreRoute,
 )
+
+
+FULL = _plain_page(
+    "This study is full",
+    "This study has all the participants it needs. Thank you for your interest.",
+)
+
+
+def _busy(wait_s: float) -> HTMLResponse:
+    """The open link's rate limits (server/api/limits.py): come back later, nothing made."""
+    after = retry_after(wait_s)
+    minutes = max(1, round(after / 60))
+    return HTMLResponse(
+        _plain_page(
+            "Too many new participants at once",
+            "This study's link is taking no more new participants from your network just "
+            f"now. Please open it again in {minutes} minute{'s' if minutes > 1 else ''}.",
+        ),
+        status_code=429,
+        headers={"Retry-After": str(after), "Cache-Control": "no-store"},
+    )
 
 
 @router.get("/s/{token}", response_class=HTMLResponse, include_in_schema=False)
@@ -35,13 +60,26 @@ def open_link(token: str, request: Request, session: SessionDep) -> Any:
     the participant's place (made with the next assignment on their first visit, found again
     on the next) and a redirect to their /p/{code}, without the panel's parameters."""
     query = request.query_params.multi_items()
+    limits = request.app.state.limits
+    address = client_ip(request)
+    if wait := limits.arrivals.take(f"addr:{address}"):
+        return _busy(wait)
+
+    def admit() -> None:  # before a new place is made: per address, per study link
+        if wait := limits.new_place(address, token):
+            raise panel.Limited(wait)
+
     try:
-        code, how = panel.open_link(token, query)
+        code, how = panel.open_link(token, query, admit=admit)
     except RecruitmentError as exc:  # the message names parameters, never echoes a value
         return HTMLResponse(
             _plain_page("This link is not complete", html.escape(str(exc))), status_code=400
         )
+    except panel.Limited as exc:
+        return _busy(exc.wait_s)
     if code is None:
+        if how == "full":
+            return HTMLResponse(FULL, status_code=410)
         return HTMLResponse(
             CLOSED if how == "closed" else NOT_FOUND, status_code=410 if how == "closed" else 404
         )
@@ -50,7 +88,12 @@ def open_link(token: str, request: Request, session: SessionDep) -> Any:
     st = panel.study_by_token(session, token)
     if st is None:  # deleted meanwhile
         return HTMLResponse(NOT_FOUND, status_code=404)
-    rest = panel.page_query(repo.study_protocol(st).recruitment, query)
+    rec = repo.study_protocol(st).recruitment
+    rest = panel.page_query(rec, query)
+    if how == "found" and rec is not None:  # back for a later session: its link's parameters
+        found = repo.participant_by_code(session, code)
+        if found is not None:
+            sessions.note_panel_visit(session, found, rec.parse(query))
     return RedirectResponse(
         f"/p/{code}{rest}", status_code=303, headers={"Cache-Control": "no-store"}
     )
@@ -70,7 +113,13 @@ def withdraw(
     (interrupted, `withdrawn`), the protocol's data rule applies, and the answer is the final
     view (its message, and the panel's return URL if any). Repeating it changes nothing."""
     try:
-        withdrawal.withdraw(request.app.state.live, code, body.reason)
+        done = withdrawal.withdraw(request.app.state.live, code, body.reason)
     except withdrawal.NotWithdrawable:
         raise HTTPException(404, "unknown participant link") from None
+    replays = getattr(request.app.state, "replays", None)  # admin_live.Replays
+    if done.get("deleted") and replays is not None:  # their data are gone: so are replays
+        replays.stop_trials(set(done["deleted"].get("trial_ids", [])))
+    gone = repo.participant_by_code(session, code)
+    if gone is not None:  # no reminder for someone who has withdrawn: their address goes now
+        reminders.forget_address(session, gone, "withdrawn")
     return get_state(code, request, session)  # read after the withdrawal's own transactions

@@ -80,5 +80,4 @@ def plot_zpd(task: str, out: Path | None = None, estimator: ZPDEstimator | None 
     est = estimator or load_default(task)
     out = Path(out or f"zpd_{task}.png")
     (_racing if task == "racing" else _parking)(est, out)
-    print(f"wrote {out}")
     return out

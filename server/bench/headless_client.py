@@ -169,6 +169,7 @@ class HeadlessClient:
                 subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
                 max_size=None,
                 compression=None,
+                additional_headers={"Cookie": await view_cookie(self.base, self.code)},
             ) as view,
             ws_connect(f"{ws_base}/ws/p/{self.code}?view=1", close_timeout=0.5) as control,
         ):
@@ -278,6 +279,16 @@ def start_trial(base: str, code: str) -> str:
     if not view_url:
         raise RuntimeError("the server serves no view (started without one?)")
     return str(view_url)
+
+
+async def view_cookie(base: str, code: str) -> str:
+    """The `Cookie` header that opens the participant's view to their page (the participant
+    API sets it with the view's URL: server/api/view_access.py)."""
+    async with httpx.AsyncClient(base_url=base, timeout=30) as c:
+        r = await c.get(f"/api/p/{code}")
+        r.raise_for_status()
+        key = next((k.value for k in c.cookies.jar if k.name == "psn_view"), "")
+    return f"psn_view={key}"
 
 
 def server_path_samples(base: str, view_url: str) -> list[tuple[int, int, int]]:

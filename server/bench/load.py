@@ -79,10 +79,12 @@ async def _participant(
     ws_url = base.replace("http", "ws")
     async with websockets.connect(f"{ws_url}/ws/p/{code}") as ws:
         state = (await http.post(f"/api/p/{code}/trial", json={})).json()
-        view = await websockets.connect(
+        key = next((k.value for k in http.cookies.jar if k.name == "psn_view"), "")
+        view = await websockets.connect(  # the view opens to its page's cookie
             f"{ws_url}{state['view_url'].rstrip('/')}",
             subprotocols=[Subprotocol("viser-v1.1.1")],
             max_size=None,
+            additional_headers={"Cookie": f"psn_view={key}"},
         )
 
         async def drain(sock) -> None:  # a websockets connection

@@ -7,11 +7,19 @@ Time scale: a bot session (created with `is_bot=True`) may ask for `time_scale` 
 starts a trial; the server then ticks k times faster and sends status k times as often, so the
 driver still perceives 20 statuses per simulated second. The bot sends a control every
 1 / min(60 k, MAX_SEND_HZ) wall seconds (each one covering k / rate simulated seconds), under the
-server's limit of 240 messages per second per connection."""
+server's limit of 240 messages per second per connection.
+
+Sessions over days: on a return step (`session:K`) the bot decides, with probability
+`return_p` (PSNLAB_BOT_RETURN_P, default 0.9), to come back at a random time within the first
+half of the window, or else to stay away; either way its own clock moves forward
+(`POST /api/p/{code}/clock`, bot sessions only: no waiting in real time). Back inside the
+window, its driver forgets over the delay since its last session (driver.py's forgetting rule)
+and the session starts; past the window the server records the session as missed."""
 
 from __future__ import annotations
 
 import asyncio
+import datetime as dt
 import json
 import time
 from dataclasses import dataclass, field
@@ -30,6 +38,8 @@ MAX_SERVER_ERRORS = 3  # 5xx answers to "start trial" retried per trial before g
 SILENCE_S = 30.0  # wall seconds without any message from the server: the trial has failed
 MAX_LOST = 5  # trials cut by a lost server (its socket closed) that are run again
 RETRY = (502, 503, 504)  # the server is saving or busy, or a proxy found no host: ask again
+RETURN_P = 0.9  # the chance that a bot comes back for a later session within its window
+OVER = ("missed", "withdrawn", "excluded")  # participant statuses that end a bot's run
 
 
 class BotError(RuntimeError):
@@ -48,6 +58,8 @@ class BotResult:
     loop_latency_s: dict[str, float] = field(default_factory=dict)
     server_errors: list[str] = field(default_factory=list)  # retried 5xx answers
     lost_trials: int = 0  # trials whose server went away mid-trial (run again, as a reload)
+    # later sessions: {session, delay_h, retained} on a return, {session, missed: True} if not
+    sessions: list[dict[str, Any]] = field(default_factory=list)
 
 
 _TASKS: dict[str, tuple[Any, ExpertReference | None]] = {}
@@ -110,8 +122,15 @@ def answers(
 
 class Bot:
     def __init__(
-        self, base_url: str, code: str, seed: int, time_scale: float = 1.0, on_trial: Any = None
+        self,
+        base_url: str,
+        code: str,
+        seed: int,
+        time_scale: float = 1.0,
+        on_trial: Any = None,
+        return_p: float = RETURN_P,
     ) -> None:
+        self.return_p = return_p
         self.base = base_url.rstrip("/")
         self.code = code
         self.rng = np.random.default_rng(seed)
@@ -132,7 +151,7 @@ class Bot:
             res.skill_before = self.driver.describe()
             for _ in range(1000):  # bounded: a protocol has far fewer steps
                 step = state["step"]
-                if step == "debrief":
+                if step == "debrief" or state.get("status") in OVER:
                     break
                 if step == "consent":
                     state = await self._step(http, step, {"agree": True})
@@ -146,6 +165,8 @@ class Bot:
                     mean_alpha = float(np.mean(self.alphas)) if self.alphas else 0.0
                     a = answers(state.get("items", []), self.driver, mean_alpha, improved, self.rng)
                     state = await self._step(http, step, {"answers": a})
+                elif step.startswith("session:"):
+                    state = await self._return(http, state, res)
                 elif step.startswith("trial:"):
                     end = await self._trial(http, state)
                     if end.get("status") == "lost":  # the page reloads and starts again
@@ -172,6 +193,45 @@ class Bot:
                 "p95": float(np.percentile(lat, 95)),
             }
         return res
+
+    async def _return(
+        self, http: httpx.AsyncClient, state: dict[str, Any], res: BotResult
+    ) -> dict[str, Any]:
+        """A return step: come back within the window (or stay away past it), on the bot's
+        own clock; back inside it, forget over the delay and start the session."""
+        info = state.get("session") or {}
+        number = int(info.get("number", 0))
+        if info.get("state") == "waiting":
+            opens, closes = float(info["opens_in_s"]), float(info["closes_in_s"])
+            if self.rng.random() < self.return_p:
+                advance = opens + float(self.rng.uniform(0.0, 0.5)) * (closes - opens) + 60.0
+            else:
+                advance = closes + 3600.0
+                res.sessions.append({"session": number, "missed": True})
+            return await self._post(http, "/clock", {"advance_s": max(advance, 0.0)})
+        if info.get("state") == "open":
+            assert self.driver is not None
+            prev = (info.get("previous") or {}).get("ended_at")
+            delay_h = 0.0
+            if prev:
+                now = dt.datetime.fromisoformat(info["now"])
+                delay_h = (now - dt.datetime.fromisoformat(prev)).total_seconds() / 3600.0
+            retained = self.driver.forget(delay_h)
+            res.sessions.append({"session": number, "delay_h": delay_h, "retained": retained})
+            return await self._step(http, state["step"], {})
+        return await self._get(http)  # missed: the loop ends on the status
+
+    async def _post(
+        self, http: httpx.AsyncClient, path: str, body: dict[str, Any]
+    ) -> dict[str, Any]:
+        for _ in range(60):
+            r = await http.post(f"/api/p/{self.code}{path}", json=body)
+            if r.status_code not in (*RETRY, 429):
+                break
+            await asyncio.sleep(float(r.headers.get("Retry-After", "1")))
+        if r.status_code != 200:
+            raise BotError(f"{self.code}: POST {path} -> {r.status_code} {r.text[:200]}")
+        return r.json()
 
     async def _get(self, http: httpx.AsyncClient) -> dict[str, Any]:
         for _ in range(60):  # 503: the store is away or the study busy; retry as the page does
@@ -323,6 +383,11 @@ def _improved(metrics: list[dict[str, Any]]) -> bool:
 
 
 async def run_bot(
-    base_url: str, code: str, seed: int, time_scale: float = 1.0, on_trial: Any = None
+    base_url: str,
+    code: str,
+    seed: int,
+    time_scale: float = 1.0,
+    on_trial: Any = None,
+    return_p: float = RETURN_P,
 ) -> BotResult:
-    return await Bot(base_url, code, seed, time_scale, on_trial).run()
+    return await Bot(base_url, code, seed, time_scale, on_trial, return_p).run()

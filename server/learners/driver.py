@@ -85,6 +85,23 @@ manoeuvre's statuses, kappa_a over the approach's:
     a collision in the manoeuvre with kappa_m > 0 moves b_1 by -0.5 m * kappa_m (learnt caution)
     sigma follows the power law above in own-control time.
 
+Forgetting between sessions (both drivers; a protocol with sessions over days). Between the
+end of one session and the start of the next, after a delay of Delta t hours, every learnt
+parameter theta decays towards the driver's own novice value theta_0 (its draw, below) by the
+power law of forgetting (Wixted & Ebbesen 1991; Rubin & Wenzel 1996: retention falls as a
+power function of time, fast at first and ever more slowly):
+    theta <- theta_0 + (theta - theta_0) * R(Delta t),    R(Delta t) = (1 + Delta t / tau)^(-d)
+with tau = 6 h and d = 0.10 (ForgettingRates): R(24 h) = 0.85, R(7 d) = 0.71, R(30 d) = 0.62,
+i.e. a motor skill keeps most of what was learnt over days and loses a slowly growing share
+(Arthur et al. 1998's meta-analysis of skill decay: small losses within a day or two, larger
+over weeks; continuous control tasks like driving decay least). Racing: the per-segment pace c_j
+and line weight w_j; parking: b_x, b_1, b_2, lock, k_h; for both, the own-control practice time
+P decays the same way (P <- P * R(Delta t)), so motor noise and the steering calibration drift
+back along their power law of practice. Nothing else changes: the fixed traits (delay, T_p,
+T_v, steer rate) are not learnt, so they are not forgotten. The rule is the same in every
+condition: a difference in what remains comes from what was learnt, not from how it decays.
+Written down with these constants before the first multi-session study was run; not tuned.
+
 Population. `draw_racing_driver(rng)` / `draw_parking_driver(rng)` draw novices with the ranges
 in POPULATION_* (uniform; seeded by the study seed and the participant's index)."""
 
@@ -140,6 +157,17 @@ class LearningRates:
     beta: float = 0.5
     eta_b: float = 0.25
     eta_h: float = 0.25
+
+
+@dataclass
+class ForgettingRates:
+    """The forgetting rule's constants (see the module doc): R(h) = (1 + h / tau_h)^(-d)."""
+
+    tau_h: float = 6.0
+    d: float = 0.10
+
+    def retained(self, hours: float) -> float:
+        return (1.0 + max(hours, 0.0) / self.tau_h) ** (-self.d)
 
 
 def power_law(x0: float, x_inf: float, practice_s: float, p0: float, beta: float) -> float:
@@ -317,6 +345,8 @@ class RacingDriver:
         self.rates = rates or LearningRates()
         self.ref = ref or ExpertReference(task)
         self.p = params
+        self.novice = skill.copy()  # what forgetting decays towards
+        self.forgetting = ForgettingRates()
         self.reset()
 
     # -- the parameters in effect -------------------------------------------------------------
@@ -368,6 +398,14 @@ class RacingDriver:
     def end_trial(self) -> None:
         self._learn(self.visit)
         self.visit = _SegmentVisit()
+
+    def forget(self, hours: float) -> float:
+        """The forgetting rule (module doc) over a delay of `hours`; returns R."""
+        r, s, n = self.forgetting.retained(hours), self.skill, self.novice
+        s.pace = n.pace + (s.pace - n.pace) * r
+        s.line = n.line + (s.line - n.line) * r
+        s.practice_s *= r
+        return r
 
     def _learn(self, v: _SegmentVisit) -> None:
         """The learning rule (module doc): credit kappa = mean(1 - alpha) of the segment."""
@@ -503,6 +541,8 @@ class ParkingDriver:
         self.rates = rates or LearningRates()
         self.p = params
         self.radius = params.wheelbase / math.tan(params.delta_max)
+        self.novice = skill.copy()  # what forgetting decays towards
+        self.forgetting = ForgettingRates()
         self.reset()
 
     @property
@@ -554,6 +594,15 @@ class ParkingDriver:
         if m.collided_in_manoeuvre:
             s.b_1 -= 0.5 * km
         self.mem = _ParkingMemory()
+
+    def forget(self, hours: float) -> float:
+        """The forgetting rule (module doc) over a delay of `hours`; returns R."""
+        r, s, n = self.forgetting.retained(hours), self.skill, self.novice
+        for name in ("b_x", "b_1", "b_2", "lock", "k_h"):
+            a, b = getattr(n, name), getattr(s, name)
+            setattr(s, name, a + (b - a) * r)
+        s.practice_s *= r
+        return r
 
     def _speed(self, v: float, target: float) -> tuple[float, float]:
         err = target - v  # reverse: brake drives backwards (vehicle.py), so the sign rule holds

@@ -6,7 +6,9 @@ a time over HTTP and the control WebSocket, then the analysis report.
 Environment: PSNLAB_SIMULATE_URL uses an already running server instead of starting one (it must
 share the configured database); PSNLAB_BOT_TIME_SCALE (default 4) sets how much faster than real
 time the bots' trials run; PSNLAB_SIMULATE_OUT the folder results go under (default
-results/simulate)."""
+results/simulate); PSNLAB_BOT_RETURN_P the chance that a bot comes back for each later session of
+a protocol with sessions (default 0.9). A multi-session protocol's delays cost no real time:
+each bot moves its own study clock to its return (server/study/clock.py, bot.py)."""
 
 from __future__ import annotations
 
@@ -75,13 +77,14 @@ async def run_bots(
     on_trial: Any = None,
 ) -> list[Any]:
     """All bots, `workers` at a time, in this process's event loop."""
-    from server.learners.bot import run_bot
+    from server.learners.bot import RETURN_P, run_bot
 
     gate = asyncio.Semaphore(workers)
+    return_p = float(os.environ.get("PSNLAB_BOT_RETURN_P", RETURN_P))
 
     async def one(i: int, code: str) -> Any:
         async with gate:
-            return await run_bot(base_url, code, seed * 100_003 + i, time_scale, on_trial)
+            return await run_bot(base_url, code, seed * 100_003 + i, time_scale, on_trial, return_p)
 
     return await asyncio.gather(
         *(one(i, c) for i, (c, _) in enumerate(people)), return_exceptions=True
@@ -143,6 +146,7 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
             "wall_s": r.wall_s,
             "loop_latency_s": r.loop_latency_s,
             "server_errors": r.server_errors,
+            "sessions": r.sessions,
             "trials": [
                 {k: m.get(k) for k in ("trial_id", "end_reason", "metrics")} for m in r.trials
             ],

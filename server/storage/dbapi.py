@@ -35,6 +35,10 @@ def sqlite_pragmas(conn: Any) -> None:
     cur.execute("PRAGMA journal_mode=WAL")  # readers never block the sample writer
     cur.execute("PRAGMA synchronous=NORMAL")  # durable at each checkpoint; WAL keeps it safe
     cur.execute("PRAGMA foreign_keys=ON")
+    # an updated or deleted row's old bytes are zeroed where that costs no I/O, so that no
+    # stale copy of a participant's data lingers in a page (a deletion turns it fully on:
+    # server/study/scrub.py)
+    cur.execute("PRAGMA secure_delete=FAST")
     cur.execute(f"PRAGMA busy_timeout={int(SQLITE_TIMEOUT_S * 1000)}")
     cur.close()
 

@@ -45,6 +45,7 @@ TABLES = (
     "answers",
     "events",
     "decisions",
+    "sessions",
 )
 FORMATS = ("csv", "parquet")
 EXPORT_VERSION = 1
@@ -88,6 +89,35 @@ TRIAL_CODEBOOK: dict[str, str] = {
     "column existed carry `completed` instead, which meant end_reason == "
     "finished and counted time-outs as finished.)",
     "success": "parking: parked within the spot's tolerances (= parking_time_s is not NA).",
+    "session": "the protocol session (from 1) the trial belongs to; a protocol without "
+    "sessions is one. started_at and ended_at are on the participant's study clock "
+    "(server/study/clock.py), like the sessions table's times.",
+}
+# One row per session of each participant (server/study/sessions.py): the window of a later
+# session, when it started and ended or that it was missed. Times UTC, on the study clock.
+SESSION_TYPES: dict[str, str] = {
+    "participant_id": "int64",
+    "session": "int64",
+    "status": "string",
+    "opens_at": "datetime",
+    "closes_at": "datetime",
+    "started_at": "datetime",
+    "ended_at": "datetime",
+    "missed_at": "datetime",
+    "delay_h": "float64",
+    "completion_code": "string",
+    "reminders_sent": "Int64",
+}
+SESSION_CODEBOOK: dict[str, str] = {
+    "(table)": "one row per session a participant reached: session 1 from consent, each later "
+    "one once the one before ended (a protocol without sessions has session 1 only).",
+    "status": "scheduled: its window is set, not started (yet); started; completed: its last "
+    "trial completed; missed: the window closed before it was started.",
+    "opens_at, closes_at": "the later session's window: opens_after_h after the previous "
+    "session ended, open for window_h (NA for session 1, which begins at consent).",
+    "delay_h": "hours from the end of the previous session to this one's start (NA for "
+    "session 1 and for sessions not started).",
+    "reminders_sent": "reminder e-mails sent for it (the addresses are never exported).",
 }
 
 PARTICIPANT_TYPES: dict[str, str] = {
@@ -134,6 +164,7 @@ TRIAL_TYPES: dict[str, str] = {
     "host": "string",
     "estimator_sha256": "string",
     "estimator_version": "Int64",
+    "session": "Int64",
     **METRIC_TYPES,
     **CLIENT_TYPES,
 }
@@ -212,7 +243,7 @@ _SQL_TRIALS = """
 SELECT t.id AS trial_id, t.participant_id, t.study_id, t.task, t.phase, t.phase_index, t.seq,
        t.attempt, t.assistance, t.start_variant, t.status, t.started_at, t.ended_at,
        t.excluded, t.exclusion_reason, t.end_reason, t.host, t.estimator_sha256,
-       t.estimator_version, t.metrics, t.client
+       t.estimator_version, t.session, t.metrics, t.client
 FROM trials t WHERE t.study_id = :sid ORDER BY t.participant_id, t.seq, t.attempt, t.id"""
 _SQL_ANSWERS = """
 SELECT q.id AS response_id, q.participant_id, q.item_id, q.value_num, q.value_text, q.answered_at
@@ -222,6 +253,10 @@ _SQL_EVENTS = """
 SELECT e.id AS event_id, e.at, e.actor, e.action, e.study_id, e.participant_id, e.trial_id,
        e.payload
 FROM events e WHERE e.study_id = :sid ORDER BY e.id"""
+_SQL_SESSIONS = """
+SELECT s.participant_id, s.number AS session, s.status, s.opens_at, s.closes_at, s.started_at,
+       s.ended_at, s.missed_at, s.completion_code, s.reminders_sent
+FROM participant_sessions s WHERE s.study_id = :sid ORDER BY s.participant_id, s.number"""
 _SAMPLE_SELECT = ", ".join(f"s.{c}" for c in SAMPLE_COLUMNS)
 
 
@@ -344,8 +379,17 @@ def estimator_artifacts(conn: Connection, study_id: int) -> list[dict[str, Any]]
     return sorted(out, key=lambda r: (r["task"], r["version"]))
 
 
-def participants_frame(conn: Connection, study_id: int) -> pd.DataFrame:
+# Withheld from a pseudonymous export (an analyst's): the participant's link code (a bearer
+# credential for their page) and the panel's identifiers (personal, and a way to their page
+# through the open link). participant_id is the pseudonym that joins every table.
+WITHHELD = ("code", "panel_pid", "panel_params")
+
+
+def participants_frame(conn: Connection, study_id: int, pseudonymous: bool = False) -> pd.DataFrame:
     df = pd.read_sql(text(_SQL_PARTICIPANTS), conn, params={"sid": study_id})
+    if pseudonymous:
+        for col in WITHHELD:
+            df[col] = None
     # the panel link's kept parameters, by name, as JSON text (one column whatever the panel)
     df["panel_params"] = [
         None if v is None else json.dumps(_json(v), sort_keys=True) for v in df["panel_params"]
@@ -371,6 +415,18 @@ def trials_frame(conn: Connection, study_id: int) -> pd.DataFrame:
         index=df.index,
     )
     return coerce(pd.concat([df, metrics, client], axis=1), TRIAL_TYPES)
+
+
+def sessions_frame(conn: Connection, study_id: int) -> pd.DataFrame:
+    """One row per participant session (SESSION_TYPES), with the delay since the previous
+    session's end."""
+    df = coerce(pd.read_sql(text(_SQL_SESSIONS), conn, params={"sid": study_id}), SESSION_TYPES)
+    if len(df):
+        prev_end = df.groupby("participant_id")["ended_at"].shift(1)
+        same = df.groupby("participant_id")["session"].shift(1) == df["session"] - 1
+        delay = (df["started_at"] - prev_end).dt.total_seconds() / 3600.0
+        df["delay_h"] = delay.where(same.fillna(False)).astype("float64")
+    return df
 
 
 def answers_frame(conn: Connection, study_id: int) -> pd.DataFrame:
@@ -449,7 +505,10 @@ def wide_frame(
         )
         metric_cols = [c for c in last.columns if c not in TRIAL_TYPES or c in METRIC_TYPES]
         metric_cols = [c for c in metric_cols if last[c].notna().any()]
-        last = last.assign(slot=last["phase"].astype(str) + (last["phase_index"] + 1).astype(str))
+        slot = last["phase"].astype(str) + (last["phase_index"] + 1).astype(str)
+        if "session" in last and (last["session"].fillna(1) > 1).any():  # phases recur by day
+            slot = "s" + last["session"].fillna(1).astype(int).astype(str) + "_" + slot
+        last = last.assign(slot=slot)
         order = last.drop_duplicates("slot").sort_values("seq")["slot"].tolist()
         piv = last.pivot(index="participant_id", columns="slot", values=metric_cols)
         piv = piv.swaplevel(axis=1).reindex(
@@ -667,8 +726,10 @@ def export_study(
     formats: Sequence[str] = FORMATS,
     chunk_rows: int = 100_000,
     tables: Sequence[str] = TABLES,
+    pseudonymous: bool = False,
 ) -> ExportSummary:
-    """Write the study's tables into `out_dir` (created) and a `manifest.json`."""
+    """Write the study's tables into `out_dir` (created) and a `manifest.json`;
+    `pseudonymous`: without the columns of WITHHELD (empty), as read-only roles get it."""
     bad = set(formats) - set(FORMATS)
     if bad or not formats:
         raise ValueError(f"formats must be among {FORMATS}, got {list(formats)}")
@@ -681,13 +742,14 @@ def export_study(
     engine = _engine(source)
     with engine.connect() as conn:
         study = read_study(conn, study_id)
-        participants = participants_frame(conn, study_id)
+        participants = participants_frame(conn, study_id, pseudonymous)
         trials = trials_frame(conn, study_id)
         answers = answers_frame(conn, study_id)
         small = {
             "participants": (participants, PARTICIPANT_TYPES),
             "trials": (trials, TRIAL_TYPES),
             "answers": (answers, ANSWER_TYPES),
+            "sessions": (sessions_frame(conn, study_id), SESSION_TYPES),
         }
         if "participants_wide" in tables:
             small["participants_wide"] = (
@@ -718,12 +780,14 @@ def export_study(
         "exported_at": dt.datetime.now(dt.UTC).isoformat(),
         "study": study,
         "formats": list(formats),
+        "pseudonymous": pseudonymous,  # True: WITHHELD columns are empty
         "counts": summary.counts,
         "metrics": list(METRIC_TYPES),
         "codebook": {
             "trials": TRIAL_CODEBOOK,
             "decisions": DECISION_CODEBOOK,
             "client_conditions": CLIENT_CODEBOOK,
+            "sessions": SESSION_CODEBOOK,
         },
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
@@ -731,10 +795,14 @@ def export_study(
 
 
 def stream_csv(
-    source: str | Engine, study_id: int, table: str, chunk_rows: int = 50_000
+    source: str | Engine,
+    study_id: int,
+    table: str,
+    chunk_rows: int = 50_000,
+    pseudonymous: bool = False,
 ) -> Iterator[bytes]:
     """One table of a study as CSV bytes (the same bytes as export_study's file), chunk by
-    chunk, for an HTTP streaming response."""
+    chunk, for an HTTP streaming response (`pseudonymous`: as export_study's)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -749,6 +817,7 @@ def stream_csv(
             "trials": TRIAL_TYPES,
             "answers": ANSWER_TYPES,
             "decisions": DECISION_TYPES,
+            "sessions": SESSION_TYPES,
         }.get(table, PARTICIPANT_TYPES)
         if table == "samples":
             chunks: Iterable[pd.DataFrame] = sample_chunks(conn, study_id, chunk_rows=chunk_rows)
@@ -756,8 +825,11 @@ def stream_csv(
             chunks = _events_chunks(conn, study_id, chunk_rows)
         elif table == "decisions":
             chunks = decision_chunks(conn, study_id, chunk_rows)
+        elif table == "sessions":
+            chunks = [sessions_frame(conn, study_id)]
         else:
-            p, t = participants_frame(conn, study_id), trials_frame(conn, study_id)
+            p = participants_frame(conn, study_id, pseudonymous)
+            t = trials_frame(conn, study_id)
             a = answers_frame(conn, study_id)
             chunks = [
                 {"participants": p, "trials": t, "answers": a}.get(table)

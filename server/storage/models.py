@@ -134,6 +134,12 @@ class Participant(Base):
     estimator_sha256: Mapped[str | None] = mapped_column(
         String(64), doc="Their phi_zpd refitted during the study (NULL: the study's frozen one)."
     )
+    clock_offset_s: Mapped[float] = mapped_column(
+        Float,
+        default=0.0,
+        server_default="0",
+        doc="A bot's own clock ahead of the study clock, s (server/study/clock.py); 0 for people.",
+    )
     study: Mapped[Study] = relationship(back_populates="participants")
     trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.id")
 
@@ -168,6 +174,9 @@ class Trial(Base):
         String(64), doc="The phi_zpd artifact the trial ran with (zpd_artifacts.sha256)."
     )
     estimator_version: Mapped[int | None] = mapped_column(Integer)
+    session: Mapped[int | None] = mapped_column(
+        SmallInteger, doc="The protocol session (from 1) the trial belongs to."
+    )
     participant: Mapped[Participant] = relationship(back_populates="trials")
 
 
@@ -285,6 +294,52 @@ class QuestionnaireResponse(Base):
     value_num: Mapped[float | None] = mapped_column(Float)
     value_text: Mapped[str | None] = mapped_column(Text)
     answered_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+SESSION_STATUSES = ("scheduled", "started", "completed", "missed")
+
+
+class ParticipantSession(Base):
+    """One session of a participant's protocol (server/study/sessions.py): session 1 from
+    consent; each later one scheduled when the one before ended (its window: opens_at to
+    closes_at, on the participant's study clock), then started, completed or missed. Times
+    are UTC."""
+
+    __tablename__ = "participant_sessions"
+    __table_args__ = (UniqueConstraint("participant_id", "number"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    number: Mapped[int] = mapped_column(SmallInteger, doc="From 1, in protocol order.")
+    status: Mapped[str] = mapped_column(String(16), doc="scheduled | started | completed | missed")
+    opens_at: Mapped[dt.datetime | None] = mapped_column(doc="NULL for session 1 (consent).")
+    closes_at: Mapped[dt.datetime | None] = mapped_column(index=True)
+    started_at: Mapped[dt.datetime | None] = mapped_column()
+    ended_at: Mapped[dt.datetime | None] = mapped_column(doc="Its last trial's end.")
+    missed_at: Mapped[dt.datetime | None] = mapped_column(doc="The window's close, if missed.")
+    completion_code: Mapped[str | None] = mapped_column(String(32))
+    panel_params: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, doc="The panel link's parameters the participant came back with for it."
+    )
+    reminded_at: Mapped[dt.datetime | None] = mapped_column(doc="The last reminder e-mail.")
+    reminders_sent: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class ContactAddress(Base):
+    """A participant's e-mail address for reminders, apart from the pseudonymous data: only
+    where the protocol asks for one (`reminders.ask_email`), never exported or logged, deleted
+    once no session is left to remind of, with the participant and with the study."""
+
+    __tablename__ = "contact_addresses"
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), primary_key=True
+    )
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    address: Mapped[str] = mapped_column(String(254))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class ZpdArtifact(Base):

@@ -25,6 +25,7 @@ from sqlalchemy import (
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.storage import event_payloads
 from server.storage.models import (
     SAMPLE_COLUMNS,
     Event,
@@ -64,7 +65,7 @@ def log_event(
         study_id=study_id,
         participant_id=participant_id,
         trial_id=trial_id,
-        payload=payload,
+        payload=event_payloads.capped(payload),  # never above PSNLAB_EVENT_PAYLOAD_MAX
         at=at or utcnow(),
     )
     session.add(ev)

@@ -57,6 +57,9 @@ from websockets.asyncio.client import connect as ws_connect
 from server.stream.viser_host import LOOPBACK
 
 PortLookup = Callable[[str], int | None] | Callable[[str], Awaitable[int | None]]
+# Who may open a view: `allow(token, connection)`, asked on every request and connection
+# after the token is known (an unknown view and a refused one answer alike: 404 / 403).
+ViewAllow = Callable[[str, Any], bool] | Callable[[str, Any], Awaitable[bool]]
 
 INJECT_JS = (Path(__file__).parent / "inject.js").read_text(encoding="utf-8")
 # The participant sees the 3D view only: no viser panel, no viser notifications (e.g. its
@@ -193,21 +196,34 @@ class _PageCache:
 
 
 def make_view_router(
-    port_of: PortLookup, prefix: str = "/view", *, direct: bool = False
+    port_of: PortLookup,
+    prefix: str = "/view",
+    *,
+    direct: bool = False,
+    allow: ViewAllow | None = None,
 ) -> APIRouter:
     """An APIRouter serving viser's page at `{prefix}/{token}/` and bridging its WebSocket at
     `{prefix}/{token}` to the viser server on 127.0.0.1:`port_of(token)`. With `direct`,
     `{prefix}/{token}/-/upstream` tells nginx on this machine that address instead, so that
-    nginx connects the WebSocket to the view server itself (see the module docstring)."""
+    nginx connects the WebSocket to the view server itself (see the module docstring).
+    `allow(token, connection)`, if given, must say yes to every request and connection (the
+    participant's own page or staff with live rights: server/api/view_access.py); a refusal
+    looks like an unknown view."""
     router = APIRouter()
     cache = _PageCache()
     if os.environ.get(SERVER_PATH_ENV, "").lower() in ("1", "true", "yes"):
         SERVER_PATH.enabled = True
 
-    async def lookup(token: str) -> int | None:
+    async def lookup(token: str, conn: Any = None) -> int | None:
         port = port_of(token)
         if inspect.isawaitable(port):
             port = await port
+        if port is not None and allow is not None:
+            ok = allow(token, conn)
+            if inspect.isawaitable(ok):
+                ok = await ok
+            if not ok:
+                return None
         return port
 
     def not_found() -> PlainTextResponse:
@@ -220,11 +236,12 @@ def make_view_router(
             return {"samples": SERVER_PATH.samples(token)}
 
     @router.get(prefix + "/{token}/-/upstream", include_in_schema=False)
-    async def view_upstream(token: str) -> Response:
+    async def view_upstream(token: str, request: Request) -> Response:
         # nginx's auth_request before the view's WebSocket (deploy/nginx/psnlab.conf.template):
-        # 204 and where the view server listens; 404 (not direct, unknown or finished view):
-        # nginx hands the socket to the app, which relays it or refuses it as before.
-        port = await lookup(token) if direct else None
+        # 204 and where the view server listens; 404 (not direct, unknown, finished or not
+        # allowed to this request, whose cookies nginx passes on): nginx hands the socket to
+        # the app, which relays it or refuses it as before.
+        port = await lookup(token, request) if direct else None
         if port is None:
             return not_found()
         return Response(status_code=204, headers={UPSTREAM_HEADER: f"{LOOPBACK}:{port}"})
@@ -232,14 +249,14 @@ def make_view_router(
     @router.get(prefix + "/{token}", include_in_schema=False)
     async def view_root(token: str, request: Request) -> Response:
         # Relative addresses and viser's WebSocket URL both need the trailing slash.
-        if await lookup(token) is None:
+        if await lookup(token, request) is None:
             return not_found()
         query = f"?{request.url.query}" if request.url.query else ""
         return RedirectResponse(f"{prefix}/{token}/{query}", status_code=307)
 
     @router.get(prefix + "/{token}/{path:path}", include_in_schema=False)
     async def view_http(token: str, path: str, request: Request) -> Response:
-        port = await lookup(token)
+        port = await lookup(token, request)
         if port is None:
             return not_found()
         async with httpx.AsyncClient(timeout=10.0) as client:
@@ -269,7 +286,7 @@ def make_view_router(
             )
 
     async def view_ws(websocket: WebSocket, token: str) -> None:
-        port = await lookup(token)
+        port = await lookup(token, websocket)
         if port is None:
             await websocket.close(code=1008)  # before accept(): the handshake gets a 403
             return

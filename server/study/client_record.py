@@ -22,16 +22,25 @@ class CheckConflict(Exception):
     """The system check cannot be recorded now (another step, already screened out)."""
 
 
+class TooManyChecks(CheckConflict):
+    """The participant has stored as many system checks as a participant may."""
+
+
 def record_system_check(
-    session: Any, p: Participant, settings: SystemCheckSettings, data: Any
+    session: Any, p: Participant, settings: SystemCheckSettings, data: Any, most: int = 10
 ) -> dict[str, Any]:
     """Store the page's system check with participant `p` (a re-run during consent, e.g. after
     a reload, replaces it) and apply the protocol's rule: `exclude` screens the participant
-    out (status excluded, the reason recorded, a screen-out code), `allow` flags them."""
+    out (status excluded, the reason recorded, a screen-out code), `allow` flags them. At most
+    `most` runs are stored (`runs` counts them; PSNLAB_SYSTEM_CHECKS_MAX): a page that sends
+    more is refused (TooManyChecks), so a loop cannot fill the audit log."""
     if not settings.enabled:
         raise CheckConflict("this study has no system check")
     if (p.system_check or {}).get("action") == "excluded" or p.excluded:
         raise CheckConflict("this participation has ended")
+    runs = int((p.system_check or {}).get("runs", 1 if p.system_check else 0))
+    if runs >= most:
+        raise TooManyChecks(f"the system check has run {runs} times: it is not stored again")
     report = parse(SystemCheckReport, data)
     failures = evaluate(settings, report)
     action = "passed" if not failures else "excluded" if settings.below == "exclude" else "allowed"
@@ -42,6 +51,7 @@ def record_system_check(
         "failures": failures,
         "settings": settings.model_dump(),
         "report": report.model_dump(),
+        "runs": runs + 1,
     }
     actor = f"participant:{p.id}"
     if action == "excluded":
@@ -71,11 +81,12 @@ def record_system_check(
 
 
 def record_client(session: Any, trial: Trial, data: Any) -> dict[str, Any] | None:
-    """Store a trial's client conditions; returns them, or None when they are not newer than
-    the stored ones (a report the page sent as it left arrives after the complete one)."""
+    """Store a trial's client conditions; returns them, or None once a complete report is
+    stored (a report the page sent as it left arrives after the complete one; a complete
+    report is recorded, and audited, once)."""
     report = parse(ClientReport, data)
     old = trial.client or {}
-    if old.get("complete") and not report.complete:
+    if old.get("complete"):  # the complete report stands: repeats store nothing, log nothing
         return None
     stored = {**report.model_dump(), "received_at": utcnow().isoformat()}
     trial.client = stored

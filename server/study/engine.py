@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from server.storage import repo
 from server.storage.models import Participant, QuestionnaireResponse, Study, Trial, utcnow
-from server.study import instruments
+from server.study import clock, instruments, sessions
 from server.study.plan import TrialSpec, steps, trial_plan
 from server.study.protocol import Protocol
 
@@ -95,6 +95,7 @@ def _trials(session: Session, ctx: Context, seq: int | None = None) -> list[Tria
 def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any]:
     """Everything the participant page needs to show the current step."""
     p, proto = ctx.participant, ctx.protocol
+    sessions.refresh(session, ctx)  # a window that has closed meanwhile is recorded as missed
     out: dict[str, Any] = {
         "step": ctx.step,
         "step_index": p.current_step,
@@ -115,6 +116,9 @@ def view(session: Session, ctx: Context, *, live: bool = False) -> dict[str, Any
     elif ctx.step == "debrief":
         out["text"] = proto.texts.debrief
         out["completion_code"] = p.completion_code
+    elif ctx.step.startswith("session:"):  # the return step of a later session
+        out["text"] = proto.texts.instructions
+    out.update(sessions.view(session, ctx, p.code))
     spec = ctx.trial_spec()
     if spec is not None:
         attempts = _trials(session, ctx, spec.seq)
@@ -155,23 +159,30 @@ def complete_step(
         step != ctx.step
         or step.startswith("trial:")
         or step == "debrief"
-        or p.status == "withdrawn"
-    ):  # a withdrawal ends the way through
+        or p.status in ("withdrawn", "missed")
+    ):  # a withdrawal (or a missed session that ends the study) ends the way through
         raise StepConflict(ctx.step)
     if step == "consent":
         if not (payload or {}).get("agree"):
             raise BadAnswer("consent must be given to continue")
-        p.consent_at = utcnow()
+        p.consent_at = clock.now(p)
         p.status = "active"
+        sessions.start_first(session, ctx, p.consent_at)
     elif step == "questionnaire":
         _store_answers(session, ctx, (payload or {}).get("answers") or {})
     elif step == "controls":
         payload = {"device": str((payload or {}).get("device", "keyboard"))[:40]}
+    elif step.startswith("session:"):  # only inside the session's window
+        try:
+            sessions.begin(session, ctx, clock.now(p))
+        except sessions.NotOpen:
+            raise StepConflict(ctx.step) from None
     p.current_step += 1
     if ctx.step == "debrief":
         p.status = "completed"
-        p.finished_at = utcnow()
+        p.finished_at = clock.now(p)
         p.completion_code = p.completion_code or secrets.token_hex(4).upper()
+        sessions.finished(session, ctx)
     repo.touch(p)
     _event(session, ctx, f"step.{step}.done", payload if step != "questionnaire" else None)
 
@@ -256,8 +267,9 @@ def start_trial(
         assistance=spec.assistance,
         start_variant=spec.start_variant,
         status="running",
-        started_at=utcnow(),
+        started_at=clock.now(ctx.participant),
         host=host,
+        session=spec.session,
         estimator_sha256=estimator.sha256 if estimator else None,
         estimator_version=estimator.version if estimator else None,
     )
@@ -280,7 +292,8 @@ def start_trial(
 
 
 def _interrupt(session: Session, ctx: Context, trial: Trial, reason: str) -> None:
-    trial.status, trial.end_reason, trial.ended_at = "interrupted", reason, utcnow()
+    trial.status, trial.end_reason = "interrupted", reason
+    trial.ended_at = clock.now(ctx.participant)
     _event(session, ctx, "trial.interrupted", {"reason": reason}, trial.id)
 
 
@@ -297,7 +310,13 @@ def finish_trial(
     nothing) when something else (an abort, a second end, this end's earlier attempt) got
     there first, so a repeated write is harmless. `ended_at`: when it ended, if it is
     recorded later (a held write)."""
-    ended_at = ended_at or utcnow()
+    owner = session.scalar(
+        select(Participant)
+        .join(Trial, Trial.participant_id == Participant.id)
+        .where(Trial.id == trial_id)
+    )
+    # on the participant's study clock (server/study/clock.py), like the trial's start
+    ended_at = clock.at(ended_at or utcnow(), owner)
     matched = repo.rows_matched(
         session,
         update(Trial)
@@ -312,6 +331,11 @@ def finish_trial(
     ctx = context(session, p)
     if status == "completed" and ctx.step == f"trial:{trial.seq}":
         p.current_step += 1
+        sessions.after_trial(session, ctx, trial.session or 1, ended_at)
+        if ctx.step == "debrief" and p.status == "active":  # no questionnaire: done here
+            p.status, p.finished_at = "completed", ended_at
+            p.completion_code = p.completion_code or secrets.token_hex(4).upper()
+            sessions.finished(session, ctx)
     repo.log_event(
         session,
         actor_name,

@@ -19,12 +19,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.orm import Session
 
 from server.storage import db, repo
 from server.storage.models import Participant, Study, Trial
-from server.study import engine
+from server.study import engine, scrub
 from server.study.live import Live
 
 ABORT_WAIT_S = 10.0  # how long an abort waits for the stopped runner's end to be recorded
@@ -249,24 +250,33 @@ def change_condition(
 
 def delete_participant(
     live: Live, participant_id: int, confirm: str, actor: str, reason: str, url: str | None = None
-) -> dict[str, int]:
-    """Delete one participant's data on request (trials, samples, answers) once `confirm` is
-    their code; a running trial is aborted first. The audit log keeps that it happened, by
-    whom and why (its entries lose the participant's id link). Returns {trials, samples}."""
+) -> dict[str, Any]:
+    """Delete one participant on request once `confirm` is their code; a running trial is
+    aborted first. Their row and everything of theirs go (server/study/scrub.py); the audit
+    log keeps that it happened, by whom, why and in which arm (`participant.deleted`), and the
+    staff's own entries about them without the link. Returns the counts ({trials, samples,
+    decisions, answers, events, refits}) and `trial_ids`, the deleted trials."""
     with db.session_scope(url) as s:
         p = _participant(s, participant_id)
         if confirm.strip() != p.code:
             raise Invalid("type the participant's code to confirm")
     _abort(live, participant_id, actor, reason, url)
     with db.session_scope(url) as s:
-        study_id = _participant(s, participant_id).study_id
-        counts = repo.delete_participant(s, participant_id)
+        p = _participant(s, participant_id)
+        study_id, condition = p.study_id, p.condition
+        counts = scrub.scrub(s, participant_id, keep_row=False)  # server/study/scrub.py
         repo.log_event(
             s,
             actor,
             "participant.deleted",
             study_id=study_id,
-            payload={"participant_id": participant_id, "reason": reason, **counts},
+            payload={
+                "participant_id": participant_id,
+                "reason": reason,
+                "condition": condition,
+                **scrub.public_counts(counts),
+            },
         )
+    scrub.compact(url)
     live.broadcast({"type": "deleted", "participant_id": participant_id, "study_id": study_id})
     return counts

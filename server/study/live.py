@@ -74,6 +74,8 @@ class LiveSession:
     task_kwargs: dict[str, Any]  # make_task's arguments: Protocol.task_kwargs()
     study_id: int | None = None
     view_token: str = field(default_factory=lambda: secrets.token_urlsafe(24))  # hosts.routed_token
+    # the key of the page's view cookie (server/api/view_access.py): the view opens to it
+    view_key: str = field(default_factory=lambda: secrets.token_urlsafe(24))
     host: Host | None = None
     trial_id: int | None = None
     connection: int = 0  # id of the WebSocket that owns the session (a new tab takes over)
@@ -90,6 +92,9 @@ class LiveSession:
     reserved: bool = False  # counts against max_workers (a host exists or is being made)
     idle_since: float = field(default_factory=time.monotonic)  # no trial running since
     ending: bool = False  # a trial has ended and is being recorded
+    # when its trial was cut for nobody being there (monotonic): the worker is released as
+    # soon as that end is recorded (idle_since passes it), not after worker_idle_s
+    abandoned: float | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     start_lock: threading.Lock = field(default_factory=threading.Lock)
     host_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -144,6 +149,10 @@ class Live:
     def port_of(self, token: str) -> int | None:
         s = self._by_token.get(token)
         return s.host.port if s and s.host else None
+
+    def view_session(self, token: str) -> LiveSession | None:
+        """The participant whose view `token` is (None: no such view on this host)."""
+        return self._by_token.get(token)
 
     def session(
         self, participant: Participant, task: str, task_kwargs: dict[str, Any]
@@ -487,6 +496,9 @@ class Live:
         s.trial_id, s.paused_by_experimenter = trial_id, False
         self._sync_holds(s)  # a heartbeat may have changed them while the trial started
         s.grace_s = proto.trial.reconnect_grace_s
+        with s.lock:  # nobody connected (a start by a script, or a page gone): the
+            if s.notify is None:  # reconnect grace runs from now, as for a closed socket
+                s.disconnected_at = time.monotonic()
         self.broadcast(
             {
                 "type": "trial",
@@ -605,6 +617,7 @@ class Live:
             s.connection += 1
             s.notify = notify
             s.disconnected_at = None
+            s.abandoned = None
             s.heartbeat_at = None  # its heartbeat is watched from its first one
             s.watch_view = watch_view
             self._set_hold(s, "view", watch_view)  # before "disconnected" clears: no gap
@@ -709,14 +722,17 @@ class Live:
             )
             r.stop("disconnected")
             s.disconnected_at = None
+            s.abandoned = now if s.notify is None else None  # nobody there: release it
         if (
             r is None
             and s.host is not None
-            and idle_s > 0
-            and now - s.idle_since > idle_s
             and not (s.starting or s.warming or s.ending)
+            and (
+                (idle_s > 0 and now - s.idle_since > idle_s)
+                or (s.abandoned is not None and s.notify is None and s.idle_since >= s.abandoned)
+            )
         ):
-            self._release_soon(s, "idle")
+            self._release_soon(s, "idle" if s.abandoned is None else "abandoned")
 
     def _live_trial(self, participant_id: int) -> LiveSession | None:
         s = self.sessions.get(participant_id)

@@ -6,14 +6,16 @@ The audit log records that identifiers were taken and under which names, never t
 
 from __future__ import annotations
 
+import hashlib
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from urllib.parse import urlencode
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.config import get_settings
 from server.storage import db, repo
 from server.storage.models import Participant, Study
 from server.study.recruitment import Recruitment, RecruitmentError
@@ -24,9 +26,30 @@ from server.study.recruitment import Recruitment, RecruitmentError
 _create_lock = threading.Lock()
 
 
+class Limited(Exception):
+    """A new place may not be made now (the open link's rate limits): retry after `wait_s`."""
+
+    def __init__(self, wait_s: float) -> None:
+        super().__init__(f"retry in {wait_s:.0f} s")
+        self.wait_s = wait_s
+
+
+def tombstone_pid(study: Study, pid: str) -> str:
+    """What a deleted withdrawal keeps of its panel identifier (server/study/scrub.py): a hash
+    keyed by the study's secret seed, so that the panel's link finds the end again while the
+    identifier itself is gone."""
+    digest = hashlib.sha256(f"psnlab-tombstone:{study.id}:{study.seed}:{pid}".encode())
+    return TOMBSTONE_PREFIX + digest.hexdigest()
+
+
+TOMBSTONE_PREFIX = "withdrawn:"
+
+
 def _clash(session: Session, study_id: int, pid: str, but: int | None = None) -> int | None:
+    study = session.get_one(Study, study_id)
     stmt = select(Participant.id).where(
-        Participant.study_id == study_id, Participant.panel_pid == pid
+        Participant.study_id == study_id,
+        Participant.panel_pid.in_((pid, tombstone_pid(study, pid))),
     )
     if but is not None:
         stmt = stmt.where(Participant.id != but)
@@ -80,11 +103,41 @@ def page_query(rec: Recruitment | None, query: Sequence[tuple[str, str]]) -> str
     return f"?{urlencode(rest)}" if rest else ""
 
 
-def open_link(token: str, query: Sequence[tuple[str, str]]) -> tuple[str | None, str]:
+def places(session: Session, study_id: int) -> int:
+    """The open link's places in use: participants who came with a panel identifier and are
+    neither withdrawn nor excluded (the cap counts these; docs/protocols.md)."""
+    return (
+        session.scalar(
+            select(func.count())
+            .select_from(Participant)
+            .where(
+                Participant.study_id == study_id,
+                Participant.panel_pid.is_not(None),
+                Participant.status.not_in(("withdrawn", "excluded")),
+            )
+        )
+        or 0
+    )
+
+
+def place_cap(rec: Recruitment) -> int:
+    s = get_settings()
+    return rec.place_cap(
+        s.open_link_place_margin, s.open_link_place_margin_min, s.open_link_max_places
+    )
+
+
+def open_link(
+    token: str,
+    query: Sequence[tuple[str, str]],
+    admit: Callable[[], None] | None = None,
+) -> tuple[str | None, str]:
     """The participant code behind the study's open link for these panel parameters:
-    (code, "found" | "created"), or (None, "unknown" | "closed"). The same panel identifier
-    gets the same place back; a new one the next assignment (permuted blocks). Raises
-    RecruitmentError for missing or bad parameters, creating nothing."""
+    (code, "found" | "created"), or (None, "unknown" | "closed" | "full"). The same panel
+    identifier (in its panel's spelling) gets the same place back; a new one the next
+    assignment (permuted blocks), unless the study holds its cap of places (`place_cap`).
+    `admit()` is called before a place is made and may raise Limited (the rate limits).
+    Raises RecruitmentError for missing or bad parameters, creating nothing."""
     with db.session_scope() as session:
         st = study_by_token(session, token)
         rec = repo.study_protocol(st).recruitment if st is not None else None
@@ -98,10 +151,16 @@ def open_link(token: str, query: Sequence[tuple[str, str]]) -> tuple[str | None,
             return session.get_one(Participant, found).code, "found"
         if st.status != "open":
             return None, "closed"
+        if places(session, study_id) >= place_cap(rec):
+            return None, "full"
+    if admit is not None:
+        admit()
     try:
         with _create_lock, db.session_scope() as session:
             if (found := _clash(session, study_id, pid)) is not None:  # came in meanwhile
                 return session.get_one(Participant, found).code, "found"
+            if places(session, study_id) >= place_cap(rec):
+                return None, "full"
             st = session.get_one(Study, study_id)
             p = repo.create_participants(session, st, 1, actor=f"open_link:{rec.panel}")[0]
             _keep(session, p, rec, ids, pid, "open_link")

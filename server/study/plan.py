@@ -15,6 +15,10 @@ from server.study.protocol import Protocol
 
 PRE_STEPS = ("consent", "instructions", "controls")
 POST_STEPS = ("questionnaire", "debrief")
+# A later session begins at its return step `session:K` (server/study/sessions.py: the link
+# says when to come back, starts the session inside its window, or says it was missed), then
+# checks the controls again (the participant may be back on another device).
+SESSION_STEP = "session:"
 
 
 @dataclass(frozen=True)
@@ -26,12 +30,14 @@ class TrialSpec:
     assistance: str  # none | blended | psn
     start_variant: str
     start_index: int | None = None  # `candidates`: which start-of-parking candidate
+    session: int = 1  # the protocol session (from 1)
 
 
 def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialSpec]:
     specs: list[TrialSpec] = []
     rng = np.random.default_rng(seed)
     for phase in protocol.phases:
+        session = phase.session or 1
         if phase.mix:
             modes: list[str] = [m for m, k in phase.mix.items() for _ in range(k)]
             modes = [modes[i] for i in rng.permutation(len(modes))]
@@ -50,7 +56,16 @@ def trial_plan(protocol: Protocol, condition: str, seed: int = 0) -> list[TrialS
             ]
         for k, mode in enumerate(modes):
             specs.append(
-                TrialSpec(len(specs), phase.name, k, phase.trials, mode, phase.start, cells[k])
+                TrialSpec(
+                    len(specs),
+                    phase.name,
+                    k,
+                    phase.trials,
+                    mode,
+                    phase.start,
+                    cells[k],
+                    session=session,
+                )
             )
     return specs
 
@@ -66,10 +81,40 @@ def reset_options(spec: TrialSpec) -> dict[str, Any] | None:
     return {"start": spec.start_variant}
 
 
+def session_trials(protocol: Protocol) -> list[int]:
+    """The number of trials of each session, in order."""
+    counts = [0] * protocol.n_sessions()
+    for phase in protocol.phases:
+        counts[(phase.session or 1) - 1] += phase.trials
+    return counts
+
+
 def steps(protocol: Protocol) -> list[str]:
-    """Step names: consent, instructions, controls, trial:0 .. trial:n-1, questionnaire, debrief."""
+    """Step names: consent, instructions, controls, trial:0 .. trial:n-1, questionnaire, debrief;
+    with sessions, each later session K's trials follow `session:K` and `controls`."""
     post = POST_STEPS if protocol.questionnaire else POST_STEPS[1:]
-    return [*PRE_STEPS, *(f"trial:{i}" for i in range(protocol.n_trials())), *post]
+    out: list[str] = [*PRE_STEPS]
+    seq = 0
+    for k, n in enumerate(session_trials(protocol), 1):
+        if k > 1:
+            out += [f"{SESSION_STEP}{k}", "controls"]
+        out += [f"trial:{i}" for i in range(seq, seq + n)]
+        seq += n
+    return [*out, *post]
+
+
+def session_of_step(protocol: Protocol, index: int) -> int:
+    """The session (from 1) that step `index` belongs to (a return step: the one it begins)."""
+    names = steps(protocol)
+    k = 1
+    for name in names[: min(max(index, 0), len(names) - 1) + 1]:
+        if name.startswith(SESSION_STEP):
+            k = int(name[len(SESSION_STEP) :])
+    return k
+
+
+def step_index(protocol: Protocol, name: str) -> int:
+    return steps(protocol).index(name)
 
 
 def step_name(protocol: Protocol, index: int) -> str:

@@ -27,10 +27,13 @@ from server.study.client_conditions import ExcludeTrialsIf, SystemCheckSettings
 from server.study.instruments import MAX_ID as INSTRUMENT_MAX_ID
 from server.study.instruments import answer_ids
 from server.study.recruitment import Recruitment
+from server.study.schedule import MAX_HOURS, MAX_SESSIONS
 
 Task = Literal["racing", "parking"]
 Mode = Literal["none", "blended", "psn"]
-PhaseName = Literal["baseline", "practice", "evaluation", "evaluation_ood", "calibration"]
+PhaseName = Literal[
+    "baseline", "practice", "evaluation", "evaluation_ood", "calibration", "familiarisation"
+]
 StartVariant = Literal["default", "in_distribution", "out_of_distribution", "candidates"]
 # The start variants each task's reset accepts (server/study/plan.py:reset_options maps them).
 TASK_STARTS: dict[str, tuple[str, ...]] = {
@@ -56,12 +59,87 @@ class Phase(_Strict):
     # calibration only: a mix of modes shuffled per participant, e.g. {blended: 2, none: 2}
     mix: dict[Mode, Annotated[int, Field(ge=1)]] | None = None
     start: StartVariant = "default"
+    # which session (from 1) the phase belongs to: set from `sessions:` (the frozen protocol
+    # stores the phases flat, each with its session); None in a one-sitting protocol
+    session: Annotated[int, Field(ge=1, le=MAX_SESSIONS)] | None = None
 
     @model_validator(mode="after")
     def _mix_counts(self) -> Phase:
         if self.mix is not None and sum(self.mix.values()) != self.trials:
             raise ValueError(f"mix adds up to {sum(self.mix.values())}, not trials={self.trials}")
         return self
+
+
+class SessionSpec(_Strict):
+    """One session of a protocol (`sessions:` item; the rules: server/study/schedule.py)."""
+
+    name: Annotated[str, Field(max_length=80)] = ""  # shown to the participant; "Session k"
+    # hours after the previous session ended (its last trial) that this one opens; the first
+    # session has none: it begins at consent
+    opens_after_h: Annotated[float, Field(le=MAX_HOURS)] | None = None
+    # hours the session stays open once it has opened (then it is missed)
+    window_h: Annotated[float, Field(gt=0, le=MAX_HOURS)] | None = None
+    # what a missed window means: the participation ends there, or goes on with the next
+    # session (scheduled from the missed window's close)
+    if_missed: Literal["end", "continue"] = "end"
+    # the return page's words when the session is open ("Welcome back ...")
+    text: Annotated[str, Field(max_length=5000)] = ""
+    # a recruitment panel's completion URL for this session (e.g. a Prolific follow-up study's);
+    # a template like recruitment.completion_url, `{completion_code}` = this session's code
+    completion_url: str | None = None
+    # and its "Return to the panel" link after a withdrawal during it (recruitment.return_url)
+    return_url: str | None = None
+    # the session's phases (the nested form); the frozen protocol stores them flat, in the
+    # protocol's `phases` with each phase's `session`
+    phases: list[Phase] | None = None
+
+    @field_validator("opens_after_h")
+    @classmethod
+    def _not_before_the_end(cls, v: float | None) -> float | None:
+        if v is not None and v < 0:
+            raise ValueError(
+                "a session cannot open before the previous one has ended: opens_after_h "
+                "counts hours from the previous session's end and must be 0 or more"
+            )
+        return v
+
+    def label(self, number: int) -> str:
+        return self.name or f"Session {number}"
+
+
+class Reminders(_Strict):
+    """Return-visit reminders (server/study/reminders.py): the message the dashboard shows for
+    copying, and whether the participant page asks for an e-mail address to send it to (stored
+    apart from the pseudonymous data, deleted once no session is left to remind of, and with
+    the study; never stored when this is false)."""
+
+    ask_email: bool = False
+    # placeholders: {study} {session} {session_number} {n_sessions} {opens} {closes} {link}
+    message: Annotated[str, Field(min_length=1, max_length=5000)] = (
+        "Hello, this is a reminder from the {study} team: {session} (session "
+        "{session_number} of {n_sessions}) is open from {opens} until {closes}. Please take "
+        "part with your personal link: {link}\nThank you!"
+    )
+    subject: Annotated[str, Field(min_length=1, max_length=200)] = "{study}: {session} is open"
+
+    @field_validator("message", "subject")
+    @classmethod
+    def _placeholders(cls, v: str) -> str:
+        import string
+
+        known = {"study", "session", "session_number", "n_sessions", "opens", "closes", "link"}
+        try:
+            names = [n for _, n, _, _ in string.Formatter().parse(v) if n is not None]
+        except ValueError as exc:
+            raise ValueError(f"not a valid template ({exc})") from None
+        bad = sorted(set(names) - known)
+        if bad:
+            raise ValueError(
+                f"unknown placeholder {{{bad[0]}}} (known: "
+                + ", ".join(f"{{{k}}}" for k in sorted(known))
+                + ")"
+            )
+        return v
 
 
 class TrialSettings(_Strict):
@@ -171,7 +249,12 @@ class Protocol(_Strict):
     show_assistance: bool = False  # whether the participant sees that assistance is active
     show_nudge_target: bool = False
     texts: Texts
-    phases: Annotated[list[Phase], Field(min_length=1)]
+    # one sitting; or grouped into `sessions` (schedule.py), which then fill it (_group_sessions)
+    phases: list[Phase]
+    sessions: Annotated[list[SessionSpec], Field(min_length=1, max_length=MAX_SESSIONS)] | None = (
+        None
+    )
+    reminders: Reminders = Reminders()
     trial: TrialSettings = TrialSettings()
     assist: AssistSettings = AssistSettings()
     zpd_refit: ZpdRefit | None = None  # None: every trial runs on the study's frozen phi_zpd
@@ -182,6 +265,15 @@ class Protocol(_Strict):
     system_check: SystemCheckSettings = SystemCheckSettings()
     # trials the analysis excludes by their recorded client conditions (analysis/client.py)
     exclude_trials_if: ExcludeTrialsIf | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _phases_from_sessions(cls, data: Any) -> Any:
+        """The nested form (each session with its phases) has no top-level phases: they are
+        filled from the sessions after validation; without either, `phases` is required."""
+        if isinstance(data, dict) and "sessions" in data and "phases" not in data:
+            return {**data, "phases": []}
+        return data
 
     @field_validator("task_options")
     @classmethod
@@ -204,6 +296,7 @@ class Protocol(_Strict):
 
     @model_validator(mode="after")
     def _consistent(self) -> Protocol:
+        self._group_sessions()
         if len(set(self.conditions)) != len(self.conditions):
             raise ValueError("conditions must not repeat")
         ids = [a for i in self.questionnaire for a in answer_ids(i)]  # an instrument's too
@@ -212,6 +305,13 @@ class Protocol(_Strict):
         for i, p in enumerate(self.phases):
             if p.name == "calibration" and p.mix is None:
                 raise ValueError("a calibration phase needs a mix of assistance modes")
+            if p.name == "familiarisation":
+                first = i == 0 or self.phases[i - 1].session != p.session
+                if p.mix is not None or not first:
+                    raise ValueError(
+                        f"phases.{i}: a familiarisation phase comes first in its session "
+                        "(a warm-up before the session's trials) and has no mix"
+                    )
             if p.start not in TASK_STARTS[self.task]:
                 raise ValueError(
                     f"phases.{i}.start: {p.start!r} is not a start of the "
@@ -222,6 +322,91 @@ class Protocol(_Strict):
                 "trial.laps: a parking trial is one attempt, it has no laps; leave trial.laps at 1"
             )
         return self
+
+    def _group_sessions(self) -> None:
+        """`sessions:` with their phases nested become the flat form the frozen protocol is
+        stored in: the protocol's phases in order, each with its session; then the sessions'
+        own rules (the first begins at consent, every later one opens and closes)."""
+        if self.sessions is None:
+            for i, p in enumerate(self.phases):
+                if p.session is not None:
+                    raise ValueError(f"phases.{i}.session: the protocol has no sessions")
+            if not self.phases:
+                raise ValueError("phases: a protocol needs at least one phase")
+            return
+        nested = [s.phases is not None for s in self.sessions]
+        if any(nested):
+            if not all(nested):
+                k = nested.index(False)
+                raise ValueError(f"sessions.{k}.phases: every session lists its own phases")
+            if self.phases:
+                raise ValueError(
+                    "phases: with sessions, each session lists its phases (leave out the "
+                    "top-level phases)"
+                )
+            flat = []
+            for k, s in enumerate(self.sessions):
+                if not s.phases:
+                    raise ValueError(f"sessions.{k}.phases: a session needs at least one phase")
+                flat += [p.model_copy(update={"session": k + 1}) for p in s.phases]
+                s.phases = None
+            self.phases = flat
+        else:  # the flat form: every phase names its session, in order, none left empty
+            if not self.phases:
+                raise ValueError("phases: a protocol needs at least one phase")
+            last = 0
+            for i, p in enumerate(self.phases):
+                if p.session is None or not last <= p.session <= last + 1 or p.session < 1:
+                    raise ValueError(
+                        f"phases.{i}.session: phases go session by session, from 1, none "
+                        f"empty (expected {max(last, 1)} or {last + 1})"
+                    )
+                last = p.session
+            if last != len(self.sessions):
+                raise ValueError(
+                    f"sessions: {len(self.sessions)} sessions, but the phases fill {last}"
+                )
+        for k, s in enumerate(self.sessions):
+            if k == 0 and (s.opens_after_h is not None or s.window_h is not None):
+                field = "opens_after_h" if s.opens_after_h is not None else "window_h"
+                raise ValueError(
+                    f"sessions.0.{field}: session 1 begins when the participant "
+                    "consents; it has no opening time or window"
+                )
+            if k > 0 and s.opens_after_h is None:
+                raise ValueError(
+                    f"sessions.{k}.opens_after_h: every session after the first says when it "
+                    "opens (hours after the previous session ends)"
+                )
+            if k > 0 and s.window_h is None:
+                raise ValueError(
+                    f"sessions.{k}.window_h: every session after the first says how long it "
+                    "stays open (hours, more than 0)"
+                )
+            for name in ("completion_url", "return_url"):
+                template = getattr(s, name)
+                if template is None:
+                    continue
+                if self.recruitment is None:
+                    raise ValueError(
+                        f"sessions.{k}.{name}: needs a recruitment panel (recruitment:)"
+                    )
+                try:  # the recruitment section's own checks of such a template
+                    Recruitment.model_validate({**self.recruitment.model_dump(), name: template})
+                except ValidationError as exc:
+                    msg = _msg(exc.errors()[0]["msg"]).removeprefix(f"{name}: ")
+                    raise ValueError(f"sessions.{k}.{name}: {msg}") from None
+
+    def session_specs(self) -> list[SessionSpec]:
+        """The protocol's sessions (one, without a `sessions:` section)."""
+        return list(self.sessions) if self.sessions else [SessionSpec()]
+
+    def n_sessions(self) -> int:
+        return len(self.sessions) if self.sessions else 1
+
+    def phase_session(self, index: int) -> int:
+        """The session (from 1) of phase `index`."""
+        return self.phases[index].session or 1
 
     def n_trials(self) -> int:
         return sum(p.trials for p in self.phases)

@@ -16,6 +16,7 @@ the plain /p/{code})."""
 
 from __future__ import annotations
 
+import math
 import re
 import string
 from collections.abc import Mapping, Sequence
@@ -47,6 +48,12 @@ EXTRA_PLACEHOLDERS = {
     "screen_out_url": ("screen_out_code",),
 }
 VALUE = re.compile(r"^[A-Za-z0-9._~-]+$")
+# How each panel spells its identifiers, so that one person is one place whatever the case
+# their link arrives in: Prolific's are lower-case hex, MTurk's worker ids upper-case, SONA's
+# survey codes digits (case-folded all the same); a custom panel's are kept as given unless
+# its protocol says `id_case` (docs/protocols.md).
+ID_CASE: dict[str, str] = {"prolific": "lower", "mturk": "upper", "sona": "lower", "custom": "keep"}
+MAX_PLACES = 100_000
 
 
 class RecruitmentError(ValueError):
@@ -87,6 +94,12 @@ class Recruitment(BaseModel):
     return_url: str | None = None
     # seconds the debrief (or the screen-out message) is shown before the page redirects
     redirect_after_s: Annotated[float, Field(ge=0, le=120)] = 10.0
+    # how the identifier is normalised (default: the panel's, ID_CASE)
+    id_case: Literal["lower", "upper", "keep"] | None = None
+    # the participants the study aims for: the open link makes at most this many places plus
+    # a margin (PSNLAB_OPEN_LINK_PLACE_MARGIN); `max_places` sets the cap itself instead
+    target_n: Annotated[int, Field(ge=1, le=MAX_PLACES)] | None = None
+    max_places: Annotated[int, Field(ge=1, le=MAX_PLACES)] | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> Recruitment:
@@ -96,6 +109,8 @@ class Recruitment(BaseModel):
             self.params = list(PANEL_PARAMS[self.panel])
         if len(set(self.params)) != len(self.params):
             raise ValueError("params must not repeat")
+        if self.id_case is None:
+            self.id_case = ID_CASE[self.panel]  # type: ignore[assignment]
         if self.id_param is None:
             self.id_param = self.params[0]
         elif self.id_param not in self.params:
@@ -142,7 +157,17 @@ class Recruitment(BaseModel):
             if not VALUE.match(value):
                 raise RecruitmentError(f"{name} may contain only letters, digits and . _ ~ -")
             out[name] = value
+        if self.id_param in out:  # the identifier as the panel spells it (ID_CASE)
+            out[self.id_param] = self.normalise_id(out[self.id_param])
         return out
+
+    def normalise_id(self, value: str) -> str:
+        """The panel's identifier in its one spelling (`id_case`)."""
+        if self.id_case == "lower":
+            return value.lower()
+        if self.id_case == "upper":
+            return value.upper()
+        return value
 
     def require_id(self, ids: Mapping[str, str]) -> str:
         pid = ids.get(self.id_param or "")
@@ -151,9 +176,20 @@ class Recruitment(BaseModel):
                 f"the link has no {self.id_param}: please open the study "
                 f"from {self.panel_name} again"
             )
-        if self.panel == "mturk" and ids.get("assignmentId") == MTURK_PREVIEW:
+        if self.panel == "mturk" and any(  # a preview, whatever its spelling
+            v.upper() == MTURK_PREVIEW for v in ids.values()
+        ):
             raise RecruitmentError("this is a preview of the HIT: accept it to begin")
         return pid
+
+    def place_cap(self, margin: float, margin_min: int, default: int) -> int:
+        """How many places the open link may hold (docs/protocols.md): `max_places`, else
+        `target_n` plus max(margin x target_n, margin_min), else `default`."""
+        if self.max_places is not None:
+            return self.max_places
+        if self.target_n is not None:
+            return self.target_n + max(math.ceil(self.target_n * margin), margin_min)
+        return default
 
     def render(
         self, template: str | None, ids: Mapping[str, str] | None, **codes: str | None
@@ -192,7 +228,16 @@ def final_urls(recruitment: Recruitment | None, p: Any) -> dict[str, Any]:
     for this participant only (the values are theirs); empty without a recruitment section
     or without panel parameters."""
     ids = panel_ids(p)
-    if recruitment is None or not ids:
+    if recruitment is None:
+        return {}
+    if not ids:  # a deleted withdrawal keeps no identifiers: a return link needing none
+        if p.status == "withdrawn" and p.panel and recruitment.return_url:
+            if not _placeholders(recruitment.return_url):
+                return {
+                    "panel": recruitment.panel_name,
+                    "redirect_after_s": recruitment.redirect_after_s,
+                    "return_url": recruitment.return_url,
+                }
         return {}
     out: dict[str, Any] = {
         "panel": recruitment.panel_name,

@@ -4,10 +4,10 @@ In order: the participant is marked `withdrawn` (committed first, so that no ste
 start meanwhile and the page shows only the final message), a running trial is ended through
 the live session's abort path (`Live.abort`, end_reason `withdrawn`, status interrupted) and
 its end recorded, then the protocol's data rule applies (`withdrawal.data`): `keep` keeps
-everything; `delete` deletes their trials, samples, PSN decisions and answers, and removes the
-trial metrics from their audit entries. The participant row stays (status withdrawn, so the
-panel link or their own link finds the final message again, and the study's flow counts stay
-true), and so do the audit events, under the pseudonymous participant id."""
+everything; `delete` removes or scrubs every personal field (server/study/scrub.py): their
+trials, samples, PSN decisions, answers, refits and own audit events go, and the participant
+row stays only as a tombstone (status withdrawn, when, the arm; so the panel link or their own
+link finds the final message again, and the study's flow counts stay true)."""
 
 from __future__ import annotations
 
@@ -15,19 +15,11 @@ import logging
 import time
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import select
 
 from server.storage import db, repo
-from server.storage.models import (
-    Event,
-    Participant,
-    PsnDecision,
-    QuestionnaireResponse,
-    Sample,
-    Trial,
-    utcnow,
-)
-from server.study import engine
+from server.storage.models import Participant, Trial, utcnow
+from server.study import engine, scrub
 from server.study.live import Live
 
 log = logging.getLogger(__name__)
@@ -64,7 +56,12 @@ def withdraw(live: Live, code: str, reason: str = "") -> dict[str, Any]:
             study_id=study_id,
             participant_id=pid,
             trial_id=running,
-            payload={"step": step, "data": rule, "reason": reason[:500]},
+            # the participant's own words are kept only where their data are
+            payload={
+                "step": step,
+                "data": rule,
+                **({"reason": reason[:500]} if rule == "keep" else {}),
+            },
         )
     trial_id = _end_running(live, pid, running)
     deleted = _delete_data(pid) if rule == "delete" else None
@@ -107,40 +104,11 @@ def _end_running(live: Live, pid: int, running: int | None) -> int | None:
     return running
 
 
-def _delete_data(pid: int) -> dict[str, int]:
-    """The `delete` rule: their trials, samples, decisions and answers (explicit deletes, the
-    same on every database); the audit entries stay, without trial links or metrics."""
+def _delete_data(pid: int) -> dict[str, Any]:
+    """The `delete` rule: everything of theirs but the tombstone (server/study/scrub.py);
+    the counts (and `trial_ids`, the deleted trials) are returned and audited."""
     with db.session_scope() as session:
-        tids = list(session.scalars(select(Trial.id).where(Trial.participant_id == pid)))
-        counts = {"trials": len(tids), "samples": 0, "decisions": 0}
-        if tids:
-            counts["samples"] = (
-                session.scalar(
-                    select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))
-                )
-                or 0
-            )
-            counts["decisions"] = (
-                session.scalar(
-                    select(func.count())
-                    .select_from(PsnDecision)
-                    .where(PsnDecision.trial_id.in_(tids))
-                )
-                or 0
-            )
-            session.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
-            session.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
-        counts["answers"] = repo.rows_matched(
-            session,
-            delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid),
-        )
-        for ev in session.scalars(
-            select(Event).where(Event.participant_id == pid, Event.trial_id.is_not(None))
-        ):
-            if isinstance(ev.payload, dict) and "metrics" in ev.payload:
-                ev.payload = {k: v for k, v in ev.payload.items() if k != "metrics"}
-        session.execute(update(Event).where(Event.participant_id == pid).values(trial_id=None))
-        session.execute(delete(Trial).where(Trial.participant_id == pid))
+        counts = scrub.scrub(session, pid, keep_row=True)
         p = session.get_one(Participant, pid)
         repo.log_event(
             session,
@@ -148,8 +116,9 @@ def _delete_data(pid: int) -> dict[str, int]:
             "participant.withdrawal_data_deleted",
             study_id=p.study_id,
             participant_id=pid,
-            payload=counts,
+            payload=scrub.public_counts(counts),
         )
+    scrub.compact()
     return counts
 
 

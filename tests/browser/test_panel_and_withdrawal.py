@@ -179,22 +179,24 @@ def test_withdrawing_in_the_middle_of_a_trial(
     eng = sa.create_engine(live_server.db_url)
     with eng.connect() as c:
         p = c.execute(sa.text("select id, status, withdrawn_at, panel_pid from participants")).one()
-        assert p.status == "withdrawn" and p.withdrawn_at is not None and p.panel_pid == PID
+        assert p.status == "withdrawn" and p.withdrawn_at is not None
+        # delete: the identifier itself is gone, a keyed hash finds the end again
+        assert p.panel_pid == PID if rule == "keep" else p.panel_pid.startswith("withdrawn:")
         actions = c.execute(
             sa.text("select action, payload from events where participant_id = :p order by id"),
             {"p": p.id},
         ).all()
         names = [a.action for a in actions]
-        assert "participant.withdrawn" in names and "trial.started" in names
+        assert "participant.withdrawn" in names
         trials = c.execute(sa.text("select id, status, end_reason from trials")).all()
         samples = c.execute(sa.text("select count(*) from samples")).scalar()
         if rule == "keep":  # the trial ended through the live abort path, its data kept
             assert [(t.status, t.end_reason) for t in trials] == [("interrupted", "withdrawn")]
-            assert samples > 60
+            assert samples > 60 and "trial.started" in names
             ended = [a for a in names if a == "trial.interrupted"]
             assert ended == ["trial.interrupted"]
         else:
             assert trials == [] and samples == 0
-            assert "participant.withdrawal_data_deleted" in names
-            assert "trial.interrupted" in names  # the audit keeps that it happened
+            # their own events go too: the audit keeps the tombstone (docs/reliability.md)
+            assert names == ["participant.withdrawn", "participant.withdrawal_data_deleted"]
     assert seen == []  # nobody was sent to the panel: the return link is theirs to follow

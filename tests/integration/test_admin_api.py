@@ -221,12 +221,13 @@ def test_delete_one_participants_data(env: AdminEnv) -> None:
     ]
     assert not rows(env, "select id from events where participant_id = :i", i=p1)
     ev = env.client("ana").get("/api/admin/events", params={"action": "participant.deleted"}).json()
-    assert ev[0]["payload"] == {
+    assert {k: ev[0]["payload"][k] for k in ("participant_id", "reason", "trials", "samples")} == {
         "participant_id": p1,
         "reason": "withdrew consent by email",
         "trials": 1,
         "samples": 60,
     }
+    assert ev[0]["payload"]["condition"] in ("none", "psn")  # the arm, for the flow counts
     assert env.client("ana").get(f"/api/admin/participants/{p1}").status_code == 404
 
 

@@ -328,12 +328,14 @@ def test_withdrawal_applies_the_protocol_data_rule(app, rule: str) -> None:
             assert completed.trial_id == tid and completed.payload["metrics"]["lap_time_s"] == 61.5
         else:
             assert (trials, samples, answers) == (0, 0, 0)
-            assert completed is not None and completed.trial_id is None  # the audit stays...
-            assert "metrics" not in completed.payload  # ...without the data
+            assert completed is None  # their own events go too: a tombstone stays
+            assert "reason" not in withdrawn[0].payload
             deleted = s.scalar(
                 select(Event).where(Event.action == "participant.withdrawal_data_deleted")
             )
-            assert deleted.payload == {"trials": 1, "samples": 120, "decisions": 0, "answers": 1}
+            counts = {k: deleted.payload[k] for k in ("trials", "samples", "decisions", "answers")}
+            assert counts == {"trials": 1, "samples": 120, "decisions": 0, "answers": 1}
+            assert p.system_check is None and p.panel_params is None and p.consent_at is None
     # the export: the participant is there, withdrawn, with (keep) or without (delete) data
     data = analysis.load(url, sid)
     row = data.participants.set_index("participant_id").loc[pid]

@@ -1,7 +1,8 @@
 """The participant's 3D view socket through nginx with the shipped configuration: with
 PSNLAB_VIEW_DIRECT=1 nginx connects it to the participant's view server itself and the app
 holds no connection to that server; without, the app relays it as before. Either way an
-unknown view is refused and the page comes from the app."""
+unknown view, or one asked for without its participant's page cookie, is refused and the page
+comes from the app."""
 
 from __future__ import annotations
 
@@ -75,12 +76,16 @@ def test_the_view_socket_through_nginx(direct: bool, tmp_path: Path) -> None:
                 async with websockets.connect(f"{ws_base}/ws/p/{code}") as control:
                     state = await asyncio.to_thread(p.start_trial)
                     view_path = state["view_url"].rstrip("/")
+                    # the view opens to its participant's page: the cookie the API gave it
+                    key = next(c.value for c in p.http.cookies.jar if c.name == "psn_view")
+                    cookie = {"Cookie": f"psn_view={key}"}
                     await control.send(
                         json.dumps({"type": "control", "seq": 0, "t": 0, "steer": 0.0})
                     )
                     assert server.proc is not None
                     port = _view_port(server.proc.pid)
-                    lookup = httpx.get(server.base + view_path + "/-/upstream")
+                    lookup = httpx.get(server.base + view_path + "/-/upstream", headers=cookie)
+                    assert httpx.get(server.base + view_path + "/-/upstream").status_code == 404
                     if direct:
                         assert lookup.status_code == 204
                         assert lookup.headers[UPSTREAM_HEADER] == f"127.0.0.1:{port}"
@@ -89,10 +94,18 @@ def test_the_view_socket_through_nginx(direct: bool, tmp_path: Path) -> None:
                     # from outside, the lookup is nginx's own
                     assert httpx.get(proxy.base + view_path + "/-/upstream").status_code == 404
                     # the page itself (and its assets) always come from the app
-                    page = httpx.get(proxy.base + view_path + "/")
+                    page = httpx.get(proxy.base + view_path + "/", headers=cookie)
                     assert page.status_code == 200 and "<script>" in page.text
+                    # without it (a copied URL) the view is not there, on either path
+                    assert httpx.get(proxy.base + view_path + "/").status_code == 404
+                    with pytest.raises(websockets.InvalidStatus):
+                        async with websockets.connect(ws_base + view_path, subprotocols=VISER):
+                            pass
                     async with websockets.connect(
-                        ws_base + view_path, subprotocols=VISER, max_size=None
+                        ws_base + view_path,
+                        subprotocols=VISER,
+                        max_size=None,
+                        additional_headers=cookie,
                     ) as view:
                         frame = await asyncio.wait_for(view.recv(), 30)  # the scene's replay
                         assert isinstance(frame, bytes) and frame_messages(frame)

@@ -35,8 +35,8 @@
   }
 
   function rowHtml(r) {
-    return '<td>' + r.id + '</td><td><a href="/admin/participants/' + r.id + '"><code>' + A.esc(r.code.slice(0, 10)) +
-      '…</code></a></td><td>' + A.esc(r.condition) + '</td><td class="st"><span class="pill ' + A.esc(r.status) + '">' +
+    return '<td>' + r.id + '</td><td><a href="/admin/participants/' + r.id + '">' +
+      (r.code ? "<code>" + A.esc(r.code.slice(0, 10)) + "…</code>" : "participant " + r.id) + '</a></td><td>' + A.esc(r.condition) + '</td><td class="st"><span class="pill ' + A.esc(r.status) + '">' +
       A.esc(status(r)) + '</span>' + hostNote(r) + '</td><td class="step">' + A.esc(r.step) + ' <span class="note">(' +
       (Math.min(r.step_index + 1, r.n_steps)) + "/" + r.n_steps + ')</span></td><td class="trials">' + trialsCell(r) +
       '</td><td class="seen" data-iso="' + A.esc(r.last_seen_at || "") + '">' + A.esc(A.lastSeen(r)) + "</td>" +
@@ -47,7 +47,7 @@
     var t = document.getElementById("f-text").value.trim();
     var st = document.getElementById("f-status").value;
     var c = document.getElementById("f-condition").value;
-    return (!t || r.code.indexOf(t) >= 0) && (!st || r.status === st) && (!c || r.condition === c);
+    return (!t || (r.code || String(r.id)).indexOf(t) >= 0) && (!st || r.status === st) && (!c || r.condition === c);
   }
 
   function render() {

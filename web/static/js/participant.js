@@ -77,17 +77,20 @@
     state = s;
     if (PsnEnd.render(s)) return;  // withdrawn: the final message (withdraw.js); panel redirects
     $("study-name").textContent = s.study;
-    $("progress").textContent = `Step ${Math.min(s.step_index + 1, s.n_steps)} of ${s.n_steps}`;
+    $("progress").textContent = `Step ${Math.min(s.step_index + 1, s.n_steps)} of ${s.n_steps}` +
+      (s.session ? ` · ${s.session.name} (session ${s.session.number} of ${s.session.of})` : "");
     const check = s.system_check_result;
     if (check && check.action === "excluded") { showScreenOut(check); return; }
     if (s.excluded) { showMessage("Your participation has been ended by the researcher. Thank you."); return; }
-    const step = s.step.startsWith("trial:") ? "trial" : s.step;
+    const step = s.step.startsWith("trial:") ? "trial"
+      : s.step.startsWith("session:") ? "session" : s.step;  // a later session's return step
     conditionsShown(s);
     if (step === "consent") { PsnMarkdown.into($("consent-text"), s.text); systemCheck(s); }
     if (step === "instructions") { PsnMarkdown.into($("instructions-text"), s.text);
       $("nudge-note").hidden = !s.show_nudge_target; }
     if (step === "controls") { $("controls-text").textContent = s.text; startControlsCheck(); }
     if (step === "trial") renderTrial(s);
+    if (step === "session") PsnSessions.render(s);  // sessions.js: when to come back, or start
     if (step === "questionnaire") renderQuestionnaire(s);
     if (step === "debrief") { PsnMarkdown.into($("debrief-text"), s.text);
       $("completion-code").textContent = s.completion_code || ""; }
@@ -228,9 +231,12 @@
   function renderTrial(s) {
     const t = s.trial;
     const phase = { baseline: "Baseline", practice: "Practice", evaluation: "Evaluation",
-                    evaluation_ood: "Evaluation", calibration: "Calibration" }[t.phase] || t.phase;
+                    evaluation_ood: "Evaluation", calibration: "Calibration",
+                    familiarisation: "Warm-up" }[t.phase] || t.phase;
     $("h-trial").textContent = `Trial ${t.k} of ${t.n} — ${phase} ${t.phase_k} of ${t.phase_n}`;
-    $("trial-text").textContent = state.task === "racing"
+    $("trial-text").textContent = t.phase === "familiarisation"
+      ? "A warm-up to get used to the car again: it does not count. Drive as you like."
+      : state.task === "racing"
       ? `Drive one lap as fast as you can (at most ${limitText(t.time_limit_s)}).`
       : "Park in the marked spot as quickly as you can without touching anything.";
     const fb = feedbackText(s.last_trial);
@@ -452,6 +458,7 @@
     worker.postMessage({ type: "connect", url: `${proto}://${location.host}/ws/p/${code}${q}` });
   }
 
+  PsnSessions.init({ call, render, api });
   PsnEnd.init({ call, render, stopDriving, show, pageState, state: () => state,
                 disconnect: () => worker.postMessage({ type: "close" }) });
   async function boot() {
