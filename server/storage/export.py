@@ -19,6 +19,7 @@ from __future__ import annotations
 import datetime as dt
 import io
 import json
+import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -261,8 +262,11 @@ _SAMPLE_SELECT = ", ".join(f"s.{c}" for c in SAMPLE_COLUMNS)
 
 
 def _json(value: Any) -> Any:
-    """JSON columns come back as dicts (PostgreSQL) or as text (SQLite)."""
-    if value is None or isinstance(value, dict | list):
+    """JSON columns come back as dicts (PostgreSQL) or as text (SQLite); a NULL as None, or as
+    NaN when pandas read it beside text (a running trial's metrics among ended ones)."""
+    if value is None or isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict | list):
         return value
     return json.loads(value)
 

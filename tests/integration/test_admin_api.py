@@ -403,3 +403,25 @@ def test_hostile_input_is_refused_with_a_4xx_never_a_5xx(env_any: AdminEnv) -> N
     r = env.post("eve", "/api/admin/studies", files={"protocol": ("p.yaml", b"name: \x00")})
     assert r.status_code == 422 and "YAML" in r.json()["errors"][0]
     assert env.anon.get(f"/api/p/{code}").status_code == 200  # the server is still fine
+
+
+def test_a_study_with_a_running_trial_exports_it_as_running(env_any: AdminEnv) -> None:
+    """During a study: one participant's trial has ended, another's still runs (its metrics
+    not yet written); every export answers and lists the running one as running."""
+    env = env_any
+    (p1, _), (p2, _), _ = env.participants
+    t1 = to_trial(env, p1)
+    with db.session_scope(env.url) as s:
+        engine.finish_trial(s, t1, "completed", "time_limit", {"collisions": 2})
+    t2 = to_trial(env, p2)
+    ana, sid = env.client("ana"), env.study_id
+    r = ana.get(f"/api/admin/studies/{sid}/export/trials.csv")
+    assert r.status_code == 200
+    trials = pd.read_csv(io.BytesIO(r.content)).set_index("trial_id")
+    assert trials.loc[t2, "status"] == "running" and pd.isna(trials.loc[t2, "collisions"])
+    assert trials.loc[t1, "status"] == "completed" and trials.loc[t1, "collisions"] == 2
+    for table in ("participants_wide", "participants"):
+        assert ana.get(f"/api/admin/studies/{sid}/export/{table}.csv").status_code == 200
+    for fmt in ("parquet", "csv"):
+        r = ana.get(f"/api/admin/studies/{sid}/export.zip", params={"format": fmt})
+        assert r.status_code == 200

@@ -1,7 +1,7 @@
-"""A recorded racing calibration study written straight into a database (as
-tests/unit/test_assist_train.py makes one): participants who each drove assisted (`blended`)
-and unassisted (`none`) trials along +x at 20 m/s, crashing now and then between x = 150 and
-250 m when unassisted, so that assistance pays off just before that stretch."""
+"""A recorded racing calibration study written straight into a database: participants who
+each drove assisted (`blended`) and unassisted (`none`) trials along +x at 20 m/s, crashing now
+and then between x = 150 and 250 m when unassisted, so that assistance pays off just before
+that stretch."""
 
 from __future__ import annotations
 

@@ -12,66 +12,12 @@ import pytest
 
 from server.assist import train, zpd
 from server.storage import db, repo
-from server.storage.models import SAMPLE_COLUMNS, Trial, ZpdArtifact
-from server.storage.samples import write_rows
+from server.storage.models import ZpdArtifact
 from server.study import estimators
-from server.study.protocol import load_protocol, parse_protocol
+from server.study.protocol import parse_protocol
+from tests.support.calibration import make_calibration
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _sample_rows(trial_id: int, assisted: bool, n: int = 900, jitter: float = 0.0) -> list[tuple]:
-    """A car driving along +x at 20 m/s; without help it crashes for x in [150, 250]."""
-    rows = []
-    for k in range(n):
-        x = 20.0 * k / 60.0 + jitter
-        crash = (not assisted) and 150 <= x <= 250 and k % 30 == 0
-        vals = dict.fromkeys(SAMPLE_COLUMNS, 0.0)
-        vals.update(
-            trial_id=trial_id,
-            tick=k,
-            t=k / 60.0,
-            x=x,
-            y=0.0,
-            vx=20.0,
-            alpha=0.8 if assisted else 0.0,
-            phi_zpd=None,
-            collision=crash,
-            candidate=None,
-            goal_x=None,
-            goal_y=None,
-        )
-        rows.append(tuple(vals[c] for c in SAMPLE_COLUMNS))
-    return rows
-
-
-def make_calibration(url: str, people: int, modes: tuple[str, ...]) -> int:
-    """A calibration study on `url` whose `people` participants each drove `modes`."""
-    model, text = load_protocol(ROOT / "study_protocols" / "zpd_calibration.yaml")
-    ids = []
-    with db.session_scope(url) as s:
-        study = estimators.create_study(s, model, text, seed=1)
-        for i, p in enumerate(repo.create_participants(s, study, people)):
-            for k, mode in enumerate(modes):
-                t = Trial(
-                    participant_id=p.id,
-                    study_id=study.id,
-                    task="racing",
-                    phase="calibration",
-                    phase_index=k,
-                    seq=k,
-                    assistance=mode,
-                    status="completed",
-                    metrics={},
-                )
-                s.add(t)
-                s.flush()
-                ids.append((t.id, mode != "none", 0.5 * i))
-        sid = study.id
-    eng = db.engine_for(url)
-    for tid, assisted, jitter in ids:
-        write_rows(eng, _sample_rows(tid, assisted, jitter=jitter))
-    return sid
 
 
 def _train(url: str, sid: int, **kw: bool) -> ZpdArtifact:
