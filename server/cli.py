@@ -475,6 +475,13 @@ def lunar(
         float | None,
         typer.Option(help="blended_matched's alpha for every seed (default: its seed's PSN)."),
     ] = None,
+    cluster: Annotated[
+        str | None,
+        typer.Option(
+            help="A Dask scheduler's address (tcp://HOST:PORT): run the students there "
+            "(pip install 'psnlab[cluster]'). Default: local processes."
+        ),
+    ] = None,
 ) -> None:
     """The LunarLander simulated-student study: PSN, Bragg, Reddy, blended, none, and the
     ablations psn_w1_0, psn_phi_shuffled, blended_matched."""
@@ -490,6 +497,7 @@ def lunar(
             out=out,
             methods=chosen,
             matched=matched_alpha,
+            cluster=cluster,
         )
 
 

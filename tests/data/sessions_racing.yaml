@@ -1,5 +1,5 @@
 # Two short sessions a day apart (tests/integration/test_sessions.py,
-# tests/browser/test_sessions.py): session 2 opens 24 h after session 1 ends, for 48 h.
+# tests/browser/test_sessions_page.py): session 2 opens 24 h after session 1 ends, for 48 h.
 name: Sessions racing test
 task: racing
 conditions: [none]

@@ -118,9 +118,11 @@ def main(
     config: StudentConfig | None = None,
     quiet: bool = False,
     matched: float | None = None,
+    cluster: str | None = None,
 ) -> pd.DataFrame:
     """Run the study and write its CSV files and figures under `out`; returns results.csv.
-    matched: blended_matched's alpha for every seed (default: each seed's PSN alpha_mean)."""
+    matched: blended_matched's alpha for every seed (default: each seed's PSN alpha_mean).
+    cluster: a Dask scheduler's address; the students run there (server/learners/cluster.py)."""
     if seeds < 1 or episodes < 1 or workers < 1:
         raise ValueError("--seeds, --episodes and --workers must be at least 1")
     unknown = set(methods) - set(METHODS)
@@ -169,7 +171,9 @@ def main(
     import typer  # the progress bar of the CLI
 
     total = len(jobs) * episodes
-    if workers == 1 or len(jobs) <= 1:
+    if cluster is not None:
+        _run_on_cluster(cluster, jobs, cfg_of, out, total, quiet)
+    elif workers == 1 or len(jobs) <= 1:
         with typer.progressbar(length=total, label="students", hidden=quiet) as bar:
             for m, s in jobs:  # sorted: a seed's PSN runs before its blended_matched
                 c = cfg_of(m, s)
@@ -222,6 +226,40 @@ def main(
             print(tests.loc[tests.a == "psn", cols].to_string(index=False))
         print(f"\nwrote {out}/results.csv, curves.csv, tests.csv and lunar_*.png")
     return results
+
+
+def _run_on_cluster(
+    address: str,
+    jobs: list[tuple[str, int]],
+    cfg_of: Any,
+    out: Path,
+    total: int,
+    quiet: bool,
+) -> None:
+    """The students as tasks of the Dask scheduler at `address`, saved as each one arrives.
+    A task is `run_student(method, seed, config)`: the workers load their own installed expert."""
+    import typer
+
+    from server.learners import cluster
+
+    waiting = list(jobs)
+
+    def ready() -> list[cluster.Task]:
+        batch: list[cluster.Task] = []
+        for m, s in list(waiting):
+            c = cfg_of(m, s)
+            if c is not None:
+                waiting.remove((m, s))
+                batch.append(((m, s), (m, s, c)))
+        return batch
+
+    with typer.progressbar(length=total, label="students", hidden=quiet) as bar:
+        for _key, res in cluster.run(run_student, ready(), address, more=lambda k, r: ready()):
+            _save(out, res)
+            bar.update(int(res["summary"]["episodes"]))
+    if waiting:
+        left = ", ".join(f"{m} seed {s}" for m, s in waiting)
+        raise ValueError(f"{left}: no PSN alpha_mean of the same seed")
 
 
 def _has_psn(out: Path, seed: int, episodes: int) -> bool:
