@@ -501,5 +501,23 @@ def lunar(
         )
 
 
+@app.command()
+def sweep(
+    grid: Annotated[Path, typer.Option(help="The sweep file: seeds, episodes, grid or points.")],
+    out: Path = Path("results/sweep"),
+    workers: int = 2,
+    cluster: Annotated[
+        str | None,
+        typer.Option(help="A Dask scheduler's address: run the tasks there. Default: local."),
+    ] = None,
+) -> None:
+    """LunarLander students over a grid of parameter sets and seeds: OUT/sweep.csv (a row per
+    parameter set and seed) and OUT/summary.csv (mean and SE per parameter set)."""
+    with _needs_packages():
+        from server.learners.lunar.sweep import main
+
+        main(grid=grid, out=out, workers=workers, cluster=cluster)
+
+
 if __name__ == "__main__":
     app()

@@ -95,7 +95,7 @@ def _run_dask(
                 futs.append(fut)
             return futs
 
-        done = as_completed(submit(tasks))
+        done = as_completed(submit(tasks), loop=client.loop)
         for fut in done:
             key = keys[fut.key]
             result = fut.result()  # a task that failed three times raises here

@@ -1,5 +1,5 @@
 """The LunarLander simulated-student study (Section 4): `psnlab lunar --seeds --episodes
---workers --out`.
+--workers --out [--cluster ADDRESS]` (a Dask scheduler's: server/learners/cluster.py).
 
 Every (method, seed) pair is one student; students run in `workers` processes (torch 1 thread
 each). Results are appended to `OUT/results.csv` (one row per student), `OUT/curves.csv`
