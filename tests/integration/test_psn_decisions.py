@@ -109,19 +109,22 @@ def live_trial(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> Any:
 def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
     from server.api.admin import live_status
     from server.api.admin_live import Replays, _state
+    from server.api.auth import Staff
 
     url, live, pid = live_trial
     tid = live.start_trial(pid)
     host = live.sessions[pid].host  # released once this, the last trial, has ended
     # the live monitor's endpoint shows the latest decision while the trial runs
     request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(live=live)))
+    analyst = Staff(1, "ana", "analyst", "csrf", False)  # reads the monitor; no live view
 
     def monitor() -> dict[str, Any] | None:
-        st = live_status(pid, request, None)
+        st = live_status(pid, request, analyst)
         return st if st.get("beam") else None
 
     seen = wait_until(monitor, 60)
     assert seen["running"] and seen["beam"]["chosen"] == 1
+    assert seen["view_url"] is None  # an analyst sees the monitor, not the participant's view
     assert seen["beam"]["phi_mean"] == pytest.approx([0.3, 0.9, 0.5])
     assert seen["beam"]["j"][2] is None  # NaN becomes null: PostgreSQL's JSON has no NaN
 
