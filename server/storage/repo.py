@@ -15,7 +15,6 @@ from sqlalchemy import (
     Delete,
     Update,
     and_,
-    delete,
     exists,
     func,
     insert,
@@ -32,7 +31,6 @@ from server.storage.models import (
     Experimenter,
     Participant,
     PsnDecision,
-    QuestionnaireResponse,
     Sample,
     Study,
     Trial,
@@ -496,30 +494,3 @@ def set_condition_before_practice(session: Session, participant_id: int, conditi
         .values(condition=condition),
     )
     return matched == 1
-
-
-def delete_participant(session: Session, participant_id: int) -> dict[str, int]:
-    """Delete a participant and their trials, samples, PSN decisions and answers; their audit
-    entries stay without the links to them. Returns {trials, samples}: how many."""
-    pid = participant_id
-    tids = list(session.scalars(select(Trial.id).where(Trial.participant_id == pid)))
-    counts = {
-        "trials": len(tids),
-        "samples": session.scalar(
-            select(func.count()).select_from(Sample).where(Sample.trial_id.in_(tids))
-        )
-        or 0,
-    }
-    # Explicit deletes (not only ON DELETE CASCADE): the same on every database.
-    if tids:
-        session.execute(delete(Sample).where(Sample.trial_id.in_(tids)))
-        session.execute(delete(PsnDecision).where(PsnDecision.trial_id.in_(tids)))
-    session.execute(
-        delete(QuestionnaireResponse).where(QuestionnaireResponse.participant_id == pid)
-    )
-    session.execute(
-        update(Event).where(Event.participant_id == pid).values(participant_id=None, trial_id=None)
-    )
-    session.execute(delete(Trial).where(Trial.participant_id == pid))
-    session.execute(delete(Participant).where(Participant.id == pid))
-    return counts
