@@ -35,7 +35,7 @@ from server.storage.outbox import Outbox
 from server.storage.samples import SampleWriter
 from server.study import engine, estimators, hosts, plan
 from server.study.host import EndSummary, Host, ParticipantHost, RemoteHost
-from server.study.refit import Refits
+from server.study.refit import Refits, record_failure
 from server.study.runner import RunnerConfig, RunnerEvent
 
 log = logging.getLogger(__name__)
@@ -513,22 +513,7 @@ class Live:
         """A trial that could not start for a reason the experimenter must fix: the audit
         log and the dashboards say why (the participant's page says only that it failed)."""
         log.error("trial start failed", extra={"fields": {"participant": participant_id}})
-        try:
-            with db.session_scope(self.url) as session:
-                p = session.get_one(Participant, participant_id)
-                repo.log_event(
-                    session,
-                    "system",
-                    "trial.start_failed",
-                    study_id=p.study_id,
-                    participant_id=participant_id,
-                    payload={"reason": why},
-                )
-        except Exception:
-            log.exception("the failed start could not be recorded")
-        self.broadcast(
-            {"type": "trial_start_failed", "participant_id": participant_id, "reason": why}
-        )
+        record_failure(self.url, self.broadcast, participant_id, "trial.start_failed", why)
 
     def _on_end(self, s: LiveSession, summary: EndSummary) -> None:
         """Once per trial, on the host's thread: record the end and tell everyone. The write

@@ -112,6 +112,34 @@ def refit(url: str, participant_id: int) -> dict[str, Any] | None:
         return out
 
 
+def record_failure(
+    url: str,
+    notify: Callable[[dict[str, Any]], None],
+    participant_id: int,
+    action: str,
+    why: str,
+    extra: Callable[[Participant], dict[str, Any]] | None = None,
+) -> None:
+    """Something the experimenter must know failed for a participant (a refit, a trial's
+    start): the audit log gets `action` with the reason (and `extra(participant)`), and the
+    dashboards a message of type `action` with dots as underscores, e.g. zpd_refit_failed."""
+    try:
+        with db.session_scope(url) as session:
+            p = session.get_one(Participant, participant_id)
+            payload = {"reason": why, **(extra(p) if extra else {})}
+            repo.log_event(
+                session,
+                "system",
+                action,
+                study_id=p.study_id,
+                participant_id=participant_id,
+                payload=payload,
+            )
+    except Exception:
+        log.exception("%s of participant %s could not be recorded", action, participant_id)
+    notify({"type": action.replace(".", "_"), "participant_id": participant_id, "reason": why})
+
+
 class Refits:
     """The app's refits: one thread, at most one refit in flight per participant."""
 
@@ -147,21 +175,14 @@ class Refits:
             done.set()
 
     def _failed(self, participant_id: int, why: str) -> None:
-        msg = {"type": "zpd_refit_failed", "participant_id": participant_id, "reason": why}
-        try:
-            with db.session_scope(self.url) as session:
-                p = session.get_one(Participant, participant_id)
-                repo.log_event(
-                    session,
-                    "system",
-                    "zpd.refit_failed",
-                    study_id=p.study_id,
-                    participant_id=participant_id,
-                    payload={"reason": why, "kept": p.estimator_sha256 or "the study's"},
-                )
-        except Exception:
-            log.exception("the failed refit could not be recorded")
-        self._notify(msg)
+        record_failure(
+            self.url,
+            self._notify,
+            participant_id,
+            "zpd.refit_failed",
+            why,
+            lambda p: {"kept": p.estimator_sha256 or "the study's"},
+        )
 
     def wait(self, participant_id: int, timeout: float = START_WAIT_S) -> bool:
         """Wait for a refit of theirs in flight, at most `timeout`; True if none is left."""

@@ -268,3 +268,50 @@ def test_a_failed_refit_keeps_the_previous_estimator_and_says_so(sqlite_url: str
     ]
     t2 = _start(sqlite_url, pid)
     assert t2.estimator_sha256 == frozen["sha256"]
+
+
+def test_a_trial_on_a_corrupt_estimator_does_not_start_and_the_dashboard_is_told(
+    sqlite_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The live layer's start: no trial row, the reason in the audit log and on the dashboards'
+    feed, and the participant's error says only that the assistance's estimator is away."""
+    from server.config import Settings, get_settings
+    from server.study.live import Live, TrialStartError
+
+    monkeypatch.setenv("DATABASE_URL", sqlite_url)
+    get_settings.cache_clear()
+    monkeypatch.setattr(estimators, "CACHE", estimators.ArtifactCache())  # nothing read yet
+    version, sha = _store(sqlite_url, _fitted())
+    sid, pid = _participant(sqlite_url)
+    with db.session_scope(sqlite_url) as s:
+        study = s.get_one(Study, sid)
+        study.estimators = {m: {"sha256": sha, "version": version} for m in ("blended", "psn")}
+        art = repo.zpd_artifact(s, sha)
+        w = list(art.params["w_sa"])
+        art.params = {**art.params, "w_sa": [w[0] * 2, *w[1:]]}
+    live = Live(Settings(database_url=sqlite_url, process_per_participant=False), with_view=False)
+    told: list[dict] = []
+    live.listeners.append(told.append)
+    try:
+        with db.session_scope(sqlite_url) as s:
+            p = s.get_one(Participant, pid)
+            ctx = engine.context(s, p)
+            live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
+        with pytest.raises(TrialStartError, match="learnability estimator is unavailable") as e:
+            live.start_trial(pid)
+        assert "corrupt" not in str(e.value)  # the details are the researcher's
+    finally:
+        live.shutdown()
+        get_settings.cache_clear()
+    assert _count(sqlite_url, "trials") == 0
+    with db.session_scope(sqlite_url) as s:
+        ev = s.scalars(
+            sa.select(Event).where(
+                Event.participant_id == pid, Event.action == "trial.start_failed"
+            )
+        ).one()
+    assert "corrupt" in ev.payload["reason"] and sha[:12] in ev.payload["reason"]
+    failed = [m for m in told if m.get("type") == "trial_start_failed"]
+    assert failed == [
+        {"type": "trial_start_failed", "participant_id": pid, "reason": ev.payload["reason"]}
+    ]
