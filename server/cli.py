@@ -284,12 +284,16 @@ def bench_cluster(
     json_out: JsonOpt = False,
     hosts: Annotated[int, typer.Option(help="App hosts behind nginx (one is killed).")] = 3,
     participants: Annotated[int, typer.Option(help="Bot participants.")] = 6,
+    dask: Annotated[
+        str | None,
+        typer.Option(help="A Dask scheduler's address: the bots drive from its workers."),
+    ] = None,
 ) -> None:
     """Several app hosts behind nginx with one PostgreSQL; one host killed with SIGKILL."""
     with _needs_packages():
         from server.bench.cluster import main
 
-        main(json_out=json_out, hosts=hosts, participants=participants)
+        main(json_out=json_out, hosts=hosts, participants=participants, dask=dask)
 
 
 @bench_app.command("lunar")
@@ -445,12 +449,25 @@ def simulate(
     participants: Annotated[int, typer.Option(help="Simulated participants.")] = 60,
     workers: Annotated[int, typer.Option(help="Bots driving at once.")] = 2,
     seed: int = 0,
+    cluster: Annotated[
+        str | None,
+        typer.Option(
+            help="A Dask scheduler's address: every bot is a task there, driving against "
+            "this server (or PSNLAB_SIMULATE_URL). Default: --workers bots in this process."
+        ),
+    ] = None,
 ) -> None:
     """Run a whole study with simulated, learning participants through the real server."""
     with _needs_packages():
         from server.learners.simulate import main
 
-        main(protocol=protocol, participants=participants, workers=workers, seed=seed)
+        main(
+            protocol=protocol,
+            participants=participants,
+            workers=workers,
+            seed=seed,
+            cluster=cluster,
+        )
 
 
 @app.command()

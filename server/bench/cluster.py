@@ -20,7 +20,11 @@ ticks of completed trials without their sample), `proxy` (nginx's name and versi
 `db_rows_per_s` (samples written per second by all hosts together, from the moment every host
 had written until the kill), `lost_trials_freed_after_s` (from the kill until the other hosts
 interrupted the dead host's trials: its lease, `lease_s`, plus a renewal period at most) and
-`wall_s`."""
+`wall_s`.
+
+With `--dask ADDRESS` the bots are tasks of that Dask cluster (server/learners/simulate.py:
+`run_bots_on`, one bot a task): its workers, on whatever machines, drive through this nginx.
+`bots_on` says where they drove from."""
 
 from __future__ import annotations
 
@@ -156,7 +160,10 @@ async def _bots(base: str, codes: list[str]) -> list[Any]:
 
 
 def main(
-    json_out: bool = False, hosts: int = HOSTS, participants: int = PARTICIPANTS
+    json_out: bool = False,
+    hosts: int = HOSTS,
+    participants: int = PARTICIPANTS,
+    dask: str | None = None,
 ) -> dict[str, Any]:
     from server.testing.tempserver import TempPostgres
 
@@ -190,7 +197,13 @@ def main(
             with nginx.Nginx([f"127.0.0.1:{s.port}" for s in servers]) as proxy:
                 codes = _balanced(proxy.base, created, participants)
                 watcher.start()
-                results = asyncio.run(_bots(proxy.base, codes))
+                if dask is None:
+                    results = asyncio.run(_bots(proxy.base, codes))
+                else:  # the same seeds as _bots: the i-th bot's is i
+                    from server.learners.simulate import run_bots_on
+
+                    people = [(c, "") for c in codes]
+                    results = run_bots_on(dask, proxy.base, people, 0, TIME_SCALE)
         finally:
             chaos.done.set()
             watcher.join(30)
@@ -228,6 +241,7 @@ def main(
         "killed_host": chaos.killed,
         "lost_trials_freed_after_s": round(chaos.resumed_s, 1) if chaos.resumed_s else None,
         "lease_s": LEASE_S,
+        "bots_on": f"dask {dask}" if dask else "this process",
         "wall_s": round(time.monotonic() - t0, 1),
     }
     by_host = [

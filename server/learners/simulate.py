@@ -8,7 +8,15 @@ share the configured database); PSNLAB_BOT_TIME_SCALE (default 4) sets how much 
 time the bots' trials run; PSNLAB_SIMULATE_OUT the folder results go under (default
 results/simulate); PSNLAB_BOT_RETURN_P the chance that a bot comes back for each later session of
 a protocol with sessions (default 0.9). A multi-session protocol's delays cost no real time:
-each bot moves its own study clock to its return (server/study/clock.py, bot.py)."""
+each bot moves its own study clock to its return (server/study/clock.py, bot.py).
+
+On a cluster (`--cluster ADDRESS`, server/learners/cluster.py) every bot is one task of the
+engine, `bot_task`, run on whichever worker is free: the workers drive against the server's URL
+(PSNLAB_SIMULATE_URL, e.g. the nginx in front of the app hosts, or the server this command
+starts on 127.0.0.1 for a local cluster), so each machine's share of the bots drives at once.
+A worker lost mid-bot has its bot run again elsewhere by the engine: the bot rejoins its
+participant where the server has it (as a reload does), with its driver's seeded initial skill.
+"""
 
 from __future__ import annotations
 
@@ -68,6 +76,17 @@ def create(
         return study.id, model.task, [(p.code, p.condition) for p in people], model.n_trials()
 
 
+def bot_seed(seed: int, i: int) -> int:
+    """The seed of the study's i-th bot (its driver's skill and noise)."""
+    return seed * 100_003 + i
+
+
+def _return_p() -> float:
+    from server.learners.bot import RETURN_P
+
+    return float(os.environ.get("PSNLAB_BOT_RETURN_P", RETURN_P))
+
+
 async def run_bots(
     base_url: str,
     people: list[tuple[str, str]],
@@ -77,25 +96,68 @@ async def run_bots(
     on_trial: Any = None,
 ) -> list[Any]:
     """All bots, `workers` at a time, in this process's event loop."""
-    from server.learners.bot import RETURN_P, run_bot
+    from server.learners.bot import run_bot
 
     gate = asyncio.Semaphore(workers)
-    return_p = float(os.environ.get("PSNLAB_BOT_RETURN_P", RETURN_P))
+    return_p = _return_p()
 
     async def one(i: int, code: str) -> Any:
         async with gate:
-            return await run_bot(base_url, code, seed * 100_003 + i, time_scale, on_trial, return_p)
+            return await run_bot(base_url, code, bot_seed(seed, i), time_scale, on_trial, return_p)
 
     return await asyncio.gather(
         *(one(i, c) for i, (c, _) in enumerate(people)), return_exceptions=True
     )
 
 
+def bot_task(base_url: str, code: str, seed: int, time_scale: float, return_p: float) -> Any:
+    """One bot from its first step to its last: a task of the engine. A bot that fails is
+    returned as its exception (a result, recorded as a failed bot); only a lost worker makes
+    the engine run the task again."""
+    from server.learners.bot import run_bot
+
+    try:
+        return asyncio.run(run_bot(base_url, code, seed, time_scale, None, return_p))
+    except Exception as e:  # the bot's failure is its result, not a retry
+        return RuntimeError(f"{type(e).__name__}: {e}")
+
+
+def run_bots_on(
+    address: str,
+    base_url: str,
+    people: list[tuple[str, str]],
+    seed: int,
+    time_scale: float,
+    on_bot: Any = None,
+) -> list[Any]:
+    """All bots as tasks of the cluster at `address`, as many at once as it has threads;
+    `on_bot(code, result)` as each finishes. Results in the order of `people`."""
+    from server.learners import cluster as engine
+
+    return_p = _return_p()
+    tasks: list[engine.Task] = [
+        (code, (base_url, code, bot_seed(seed, i), time_scale, return_p))
+        for i, (code, _) in enumerate(people)
+    ]
+    got: dict[str, Any] = {}
+    for code, result in engine.run(bot_task, tasks, address):
+        got[str(code)] = result
+        if on_bot is not None:
+            on_bot(code, result)
+    return [got[c] for c, _ in people]
+
+
 def _interrupt(*_: object) -> None:
     raise KeyboardInterrupt
 
 
-def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0) -> int:
+def main(
+    protocol: Path,
+    participants: int = 60,
+    workers: int = 2,
+    seed: int = 0,
+    cluster: str | None = None,
+) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
@@ -108,9 +170,10 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
     study_id, task, people, n_trials = create(Path(protocol), participants, seed)
     out = results_dir(task, study_id)
     out.mkdir(parents=True, exist_ok=True)
+    at_once = f"on the cluster {cluster}" if cluster else f"{workers} at once"
     console.print(
-        f"study {study_id}: {participants} bots x {n_trials} trials, {workers} at "
-        f"once, time scale {time_scale:g}"
+        f"study {study_id}: {participants} bots x {n_trials} trials, {at_once}, "
+        f"time scale {time_scale:g}"
     )
     t0 = time.monotonic()
     url = os.environ.get("PSNLAB_SIMULATE_URL")
@@ -126,13 +189,19 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
         def tick(_code: str, _end: dict[str, Any]) -> None:
             bar.advance(job)
 
+        def finished(_code: str, result: Any) -> None:  # a cluster reports whole bots
+            bar.advance(job, 0 if isinstance(result, BaseException) else len(result.trials))
+
+        def drive(base: str) -> list[Any]:
+            if cluster:
+                return run_bots_on(cluster, base, people, seed, time_scale, finished)
+            return asyncio.run(run_bots(base, people, workers, seed, time_scale, tick))
+
         if url:
-            results = asyncio.run(run_bots(url, people, workers, seed, time_scale, tick))
+            results = drive(url)
         else:
             with headless_server(out / "server.log") as server:
-                results = asyncio.run(
-                    run_bots(server.base, people, workers, seed, time_scale, tick)
-                )
+                results = drive(server.base)
     wall = time.monotonic() - t0
     failed = [
         (c, r) for (c, _), r in zip(people, results, strict=True) if isinstance(r, BaseException)
@@ -160,6 +229,7 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
                 "study_id": study_id,
                 "wall_s": wall,
                 "workers": workers,
+                "cluster": cluster,
                 "time_scale": time_scale,
                 "bots": rows,
             },
@@ -169,7 +239,7 @@ def main(protocol: Path, participants: int = 60, workers: int = 2, seed: int = 0
     )
     console.print(
         f"study {study_id}: {len(rows)} of {participants} bots finished in "
-        f"{wall:.0f} s wall ({workers} at once, time scale {time_scale:g})"
+        f"{wall:.0f} s wall ({at_once}, time scale {time_scale:g})"
     )
     for code, exc in failed:
         console.print(f"[red]bot {code} failed: {exc!r}[/red]")

@@ -1,30 +1,26 @@
-"""`psnlab lunar --cluster ADDRESS` on a real local Dask cluster: a scheduler and two workers
-started as separate processes on 127.0.0.1 with Dask's own commands (`dask scheduler`,
-`dask worker --nthreads 1`). The students' results equal the local run's, and with one worker
+"""`psnlab lunar --cluster ADDRESS` on a real local Dask cluster (tests/support/dask_cluster.py:
+a scheduler and two workers started as separate processes on 127.0.0.1 with Dask's own
+commands). The students' results equal the local run's, and with one worker
 killed while it runs a student the study still ends with each (method, seed) exactly once."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
+from tests.support.dask_cluster import REPO, LocalCluster, local_cluster
 from tests.support.waiting import wait_until
 
 pytest.importorskip("distributed")
 
-BIN = Path(sys.executable).parent
-PSNLAB = BIN / "psnlab"
-DASK = BIN / "dask"
-REPO = Path(__file__).resolve().parents[2]
+PSNLAB = Path(sys.executable).parent / "psnlab"
 KEY = ["method", "seed"]
 # Everything a student's run decides: its returns, landings, crashes and steps (not wall_s).
 COLUMNS = [
@@ -42,94 +38,10 @@ COLUMNS = [
 ]
 
 
-@dataclass
-class LocalCluster:
-    address: str
-    workers: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
-
-
-def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    with log.open("wb") as f:  # its own process group: a kill takes the nanny and its worker
-        return subprocess.Popen(
-            args, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, start_new_session=True
-        )
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=20)
-
-
 @pytest.fixture
 def cluster(tmp_path: Path) -> Iterator[LocalCluster]:
-    sched_file = tmp_path / "scheduler.json"
-    procs: list[subprocess.Popen[bytes]] = []
-    try:
-        procs.append(
-            _start(
-                [
-                    str(DASK),
-                    "scheduler",
-                    "--host",
-                    "127.0.0.1",
-                    "--port",
-                    "0",
-                    "--dashboard-address",
-                    "127.0.0.1:0",
-                    "--scheduler-file",
-                    str(sched_file),
-                ],
-                tmp_path / "scheduler.log",
-            )
-        )
-
-        def address() -> str | None:
-            try:
-                return str(json.loads(sched_file.read_text())["address"])
-            except (OSError, ValueError, KeyError):
-                return None
-
-        c = LocalCluster(wait_until(address, timeout=60, what="the scheduler's address"))
-        for name in ("w0", "w1"):
-            w = _start(
-                [
-                    str(DASK),
-                    "worker",
-                    "--scheduler-file",
-                    str(sched_file),
-                    "--nthreads",
-                    "1",
-                    "--name",
-                    name,
-                    "--host",
-                    "127.0.0.1",
-                    "--dashboard-address",
-                    "127.0.0.1:0",
-                    "--local-directory",
-                    str(tmp_path / name),
-                ],
-                tmp_path / f"{name}.log",
-            )
-            procs.append(w)
-            c.workers[name] = w
-        from distributed import Client
-
-        with Client(c.address, set_as_default=False) as client:
-            wait_until(
-                lambda: len(client.scheduler_info()["workers"]) == 2,
-                timeout=90,
-                what="two workers registered",
-                interval=0.2,
-            )
+    with local_cluster(tmp_path) as c:
         yield c
-    finally:
-        for p in reversed(procs):
-            _stop(p)
 
 
 def _lunar(out: Path, *extra: str, episodes: int = 2) -> list[str]:
@@ -261,6 +173,7 @@ def test_a_two_point_sweep_gives_equal_tables(tmp_path: Path, cluster: LocalClus
         pd.read_csv(local / "summary.csv"), pd.read_csv(remote / "summary.csv"), check_exact=True
     )
     assert len(pd.read_csv(remote / "summary.csv")) == 2
+    assert (remote / "sweep.png").stat().st_size > 10_000
     # A rerun finds every row done and adds none.
     _run(
         [

@@ -3,6 +3,8 @@ reach nested configs, and unknown names are clear errors."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
 import pytest
 
@@ -47,3 +49,30 @@ def test_the_summary_is_mean_and_standard_error_over_seeds() -> None:
     assert s.unassisted_return_mean.tolist() == [2.0, 0.0]
     assert s.unassisted_return_se.tolist() == pytest.approx([1.0, 0.0])  # sd sqrt(2) / sqrt(2)
     assert format_summary(s).unassisted_return.iloc[0] == "2.00 ± 1.00"
+
+
+def test_the_sweep_figure_draws_each_parameter_set(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from server.learners.lunar.plots import plot_sweep
+
+    rows = pd.DataFrame(
+        {
+            "params": ['{"alpha": 0.1}'] * 2 + ['{"alpha": 0.5}'] * 2,
+            "param_method": ["blended"] * 4,
+            "param_alpha": [0.1, 0.1, 0.5, 0.5],
+            "seed": [0, 1, 0, 1],
+            "episodes": [10] * 4,
+            "unassisted_return": [1.0, 3.0, -2.0, 0.0],
+            "landing_rate": [0.0, 0.5, 0.0, 0.0],
+            "crashes": [3, 1, 4, 4],
+        }
+    )
+    path = tmp_path / "sweep.png"
+    # the x labels name what varies between the sets (alpha), not what all share (method)
+    assert plot_sweep(rows, path) == ["alpha = 0.1", "alpha = 0.5"]
+    with Image.open(path) as im:
+        assert im.format == "PNG" and im.width > 1000
+    import matplotlib.pyplot as plt
+
+    assert not plt.get_fignums()  # the figure was closed, not left open per sweep

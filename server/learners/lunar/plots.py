@@ -174,3 +174,46 @@ def plot_all(out: Path, episodes: int) -> None:
     heat = sorted(out.glob(f"phi_heatmap_seed*_ep{episodes}.npz"))
     if heat:
         plot_heatmap(heat, out / "lunar_phi_heatmap.png")
+
+
+SWEEP_METRICS = [
+    ("unassisted_return", "Unassisted return"),
+    ("landing_rate", "Successful landings (unassisted, %)"),
+    ("crashes", "Crashes during learning"),
+]
+
+
+def plot_sweep(rows: pd.DataFrame, path: Path) -> list[str]:
+    """A sweep's parameter sets side by side: each seed a dot, mean ± SE over seeds a bar
+    (`rows`: sweep.csv's rows of one episode count). Returns the sets' labels, in order."""
+    keys = sorted(rows.params.unique())
+    params = [c for c in rows.columns if c.startswith("param_")]
+    varying = [c for c in params if rows[c].nunique() > 1] or params
+    first = rows.drop_duplicates("params").set_index("params")
+    labels = [
+        "\n".join(f"{c.removeprefix('param_')} = {first.loc[k, c]}" for c in varying) for k in keys
+    ]
+    fig, axes = plt.subplots(1, len(SWEEP_METRICS), figsize=(4.2 * len(SWEEP_METRICS), 3.9))
+    for ax, (col, title) in zip(axes, SWEEP_METRICS, strict=True):
+        scale = 100.0 if col == "landing_rate" else 1.0
+        for i, k in enumerate(keys):
+            v = rows.loc[rows.params == k, col].to_numpy(dtype=float) * scale
+            se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0
+            ax.bar(i, v.mean(), yerr=se, color="#8da0cb", capsize=4, edgecolor="black", lw=0.6)
+            ax.plot(np.full(len(v), i), v, "o", color="black", markersize=3)
+        ax.set_xticks(range(len(keys)), labels, fontsize=8)
+        ax.set_title(title, fontsize=10)
+        ax.axhline(0, color="grey", linewidth=0.5)
+    n = rows.groupby("params").seed.nunique()
+    fig.suptitle(
+        f"LunarLander sweep, {int(rows.episodes.iloc[0])} training episodes; mean ± SE over "
+        f"{n.min()}–{n.max()} seeds per parameter set (dots: seeds)"
+        if n.min() != n.max()
+        else f"LunarLander sweep, {int(rows.episodes.iloc[0])} training episodes; mean ± SE "
+        f"over {n.min()} seeds per parameter set (dots: seeds)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return labels

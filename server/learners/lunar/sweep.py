@@ -14,7 +14,7 @@ The grid file:
 A parameter is `method` or a field of `StudentConfig` (student.py). Each (parameter set, seed)
 is one task, `run_student(method, seed, config)`; its row is appended to `OUT/sweep.csv` as it
 finishes (a rerun skips the rows already there). `OUT/summary.csv` has the mean and the standard
-error over seeds of every parameter set."""
+error over seeds of every parameter set, `OUT/sweep.png` the sets side by side (plots.py)."""
 
 from __future__ import annotations
 
@@ -124,11 +124,16 @@ def main(
             print(f"{k} seed {seed}: {res['summary']['unassisted_return']:.2f}", flush=True)
     rows = pd.read_csv(table)
     rows = rows[rows.episodes == episodes]
-    summary = summarise(rows[rows.params.isin(configs)])
+    rows = rows[rows.params.isin(configs)]
+    summary = summarise(rows)
     summary.to_csv(out / "summary.csv", index=False)
+    if not rows.empty:
+        from server.learners.lunar.plots import plot_sweep
+
+        plot_sweep(rows, out / "sweep.png")
     if not quiet:
         print(format_summary(summary).to_string(index=False))
-        print(f"\nwrote {table} and {out / 'summary.csv'}")
+        print(f"\nwrote {table}, {out / 'summary.csv'} and {out / 'sweep.png'}")
     return summary
 
 
