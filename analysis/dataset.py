@@ -12,16 +12,16 @@ trials        one row per trial (attempts included), the stored metrics expanded
     trial_id, participant_id, study_id int64; task string; phase category (baseline,
     practice, evaluation, evaluation_ood, calibration); phase_index Int64 (k within the phase,
     from 0); seq Int64 (position in the protocol); attempt Int64; assistance category (none,
-    blended, psn); start_variant, status, end_reason, exclusion_reason string; started_at,
-    ended_at datetime64[UTC]; excluded boolean; estimator_sha256 string and estimator_version
-    Int64: the phi_zpd estimator the trial ran with (`data.study["estimator_artifacts"]` lists
-    each with its provenance and quality report; `data.study["estimators"]` the study's frozen
-    ones). Metrics (server/sim/metrics.py, computed at
-    trial end): lap_time_s [s], dtw [m], jerk (mean |d^2u/dt^2| of the controls [1/s^2]),
-    parking_time_s [s] float64; collisions Int64; success,
-    task_completed boolean. status `completed` = the trial ran to its natural end (data
-    complete): end_reason `finished` (the task ended by itself) or `time_limit`; task_completed
-    = the laps were driven / the car parked. Exact meanings: server/storage/export.py
+    blended, blended_matched, psn); start_variant, status, end_reason, exclusion_reason
+    string; started_at, ended_at datetime64[UTC]; excluded boolean; estimator_sha256 string
+    and estimator_version Int64: the phi_zpd estimator the trial ran with
+    (`data.study["estimator_artifacts"]` lists each with its provenance and quality report;
+    `data.study["estimators"]` the study's frozen ones). Metrics (server/sim/metrics.py,
+    computed at trial end): lap_time_s [s], dtw [m], jerk (mean |d^2u/dt^2| of the controls
+    [1/s^2]), parking_time_s [s] float64; collisions Int64; success, task_completed boolean.
+    status `completed` = the trial ran to its natural end (data complete): end_reason
+    `finished` (the task ended by itself) or `time_limit`; task_completed = the laps were
+    driven / the car parked. Exact meanings: server/storage/export.py
     TRIAL_CODEBOOK (also in an export's manifest.json). Added here: condition category (the
     participant's), participant_excluded boolean, and `included` boolean = status completed,
     neither the trial nor its participant excluded, and the last attempt at its protocol
@@ -78,7 +78,8 @@ from analysis import client, questionnaires
 from server.storage import export as ex
 from server.storage.models import ASSISTANCE, PHASES, SAMPLE_COLUMNS
 
-CONDITION_ORDER = ("none", "blended", "psn")  # the paper's bar order: self-practice, BSA, PSN
+# the paper's bar order: self-practice, BSA, PSN; the matched-assistance control beside BSA
+CONDITION_ORDER = ("none", "blended", "blended_matched", "psn")
 PHASE_ORDER = ("familiarisation", *PHASES, "calibration")
 
 
@@ -196,7 +197,7 @@ class StudyData:
 
     @property
     def conditions(self) -> list[str]:
-        """Conditions present, in the paper's order (none, blended, psn)."""
+        """Conditions present, in the paper's order (none, blended, blended_matched, psn)."""
         present = set(self.participants["condition"].dropna().astype(str))
         return [c for c in self.participants["condition"].cat.categories if c in present]
 

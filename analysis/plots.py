@@ -19,8 +19,18 @@ from matplotlib.patches import Rectangle
 
 from analysis.gains import EVALUATION_LABEL, METRICS, Results
 
-CONDITION_LABEL = {"none": "Self-practice", "blended": "Blended SA", "psn": "PSN"}
-CONDITION_COLOR = {"none": "#1f3b73", "blended": "#e69f00", "psn": "#009e73"}
+CONDITION_LABEL = {
+    "none": "Self-practice",
+    "blended": "Blended SA",
+    "blended_matched": "Matched α",  # blended at PSN's alpha' distribution
+    "psn": "PSN",
+}
+CONDITION_COLOR = {
+    "none": "#1f3b73",
+    "blended": "#e69f00",
+    "blended_matched": "#cc79a7",
+    "psn": "#009e73",
+}
 PHASE_COLOR = {
     "baseline": "#eeeeee",
     "practice": "#fff3d6",

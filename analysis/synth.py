@@ -447,9 +447,13 @@ def trial_samples(
     throttle_raw = np.clip(0.6 + rng.normal(0, 0.15, n), 0, 1)
     brake_raw = np.clip(rng.normal(0, 0.1, n), 0, 1)
     phi = g["phi"]
-    alpha = {"none": np.zeros(n), "blended": np.full(n, 0.8), "psn": psn_alpha * (1 - phi)}[
-        assistance
-    ]  # Algorithm 1, line 13
+    if assistance == "blended_matched":  # PSN's alpha' values, each held 0.5 s, not the state's
+        every = max(int(round(0.5 * hz)), 1)
+        alpha = np.repeat(rng.choice(psn_alpha * (1 - phi), -(-n // every)), every)[:n]
+    else:
+        alpha = {"none": np.zeros(n), "blended": np.full(n, 0.8), "psn": psn_alpha * (1 - phi)}[
+            assistance
+        ]  # Algorithm 1, line 13
     steer = (1 - alpha) * steer_raw + alpha * np.clip(yaw_rate / 2, -1, 1)
     collision = np.zeros(n, dtype=bool)
     if collisions:

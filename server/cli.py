@@ -479,6 +479,20 @@ def power(study: Annotated[int, typer.Option(help="Study id.")]) -> None:
         main(study_id=study)
 
 
+@app.command("matched-alpha")
+def matched_alpha(
+    study: Annotated[int, typer.Option(help="Study id: a pilot or calibration with PSN trials.")],
+    quantiles: Annotated[
+        int, typer.Option(min=2, max=1001, help="Quantiles of alpha', from 0 to 1 inclusive.")
+    ] = 21,
+) -> None:
+    """PSN's applied alpha' in a study, as a blended_matched arm's alpha_samples (YAML)."""
+    with _needs_packages():
+        from server import commands
+
+        commands.matched_alpha(study_id=study, quantiles=quantiles)
+
+
 @app.command()
 def lunar(
     seeds: int = 10,

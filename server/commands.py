@@ -302,6 +302,19 @@ def zpd_export_default(task: str, ref: str) -> None:
     )
 
 
+def matched_alpha(study_id: int, quantiles: int) -> None:
+    """Print the blended_matched arm's alpha_samples measured on a study's PSN trials."""
+    from server.study import matched_alpha
+
+    _database_ready()
+    try:
+        with db.session_scope() as s:
+            m = matched_alpha.measure(s, study_id, quantiles)
+    except matched_alpha.NoPsnAlpha as exc:
+        fail(str(exc))
+    typer.echo(m.snippet(), nl=False)
+
+
 # -- reminders of studies over days (server/study/reminders.py) -------------------------------
 
 

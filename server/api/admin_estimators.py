@@ -175,7 +175,9 @@ def study_view(study: Study) -> dict[str, Any]:
     rule = protocol.zpd_refit
     return {
         "frozen": frozen(study),
-        "refs": {m: str(getattr(protocol.assist, m).estimator) for m in estimators.MODES},
+        "refs": {
+            m: str(getattr(protocol.assist, m).estimator) for m in estimators.frozen_modes(protocol)
+        },
         "refit_every": rule.every_trials if rule else None,
     }
 

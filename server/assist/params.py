@@ -10,10 +10,12 @@ ValueError it reports with the field's path."""
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Literal
 
-Mode = Literal["none", "blended", "psn"]
+Mode = Literal["none", "blended", "blended_matched", "psn"]
 TaskName = Literal["racing", "parking"]
 UserModel = Literal["hold", "zero"]
 
@@ -35,6 +37,23 @@ _BOUNDS: dict[str, tuple[float | None, float | None, bool]] = {
     "nmpc_dt": (0.0, None, False),
 }
 _INTEGERS = {"beam", "nmpc_every", "nmpc_horizon"}
+
+
+def _alpha_samples(values: object) -> tuple[float, ...]:
+    """`alpha_samples` checked: a non-empty sequence of numbers in [0, 1]."""
+    if isinstance(values, str | bytes) or not isinstance(values, Iterable):
+        raise ValueError(f"alpha_samples must be a list of numbers in [0, 1], not {values!r}")
+    out = []
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+            raise ValueError(f"alpha_samples must hold finite numbers, not {v!r}")
+        a = float(v)
+        if not 0.0 <= a <= 1.0:
+            raise ValueError(f"alpha_samples must each be in [0, 1], not {v}")
+        out.append(a)
+    if not out:
+        raise ValueError("alpha_samples must not be empty (measure them: psnlab matched-alpha)")
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -70,6 +89,9 @@ class AssistParams:
     estimator: str = "default"
     zpd: dict[str, Any] | None = None
     seed: int = 0
+    # blended_matched: the alphas it draws from (PSN's alpha' distribution, measured by
+    # `psnlab matched-alpha`); None for every other mode
+    alpha_samples: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name, (lo, hi, lo_closed) in _BOUNDS.items():
@@ -88,6 +110,9 @@ class AssistParams:
             raise ValueError(f"user_model must be 'hold' or 'zero', not {self.user_model!r}")
         if self.w1 + self.w2 <= 0:
             raise ValueError("w1 + w2 must be positive")
+        if self.alpha_samples is not None:
+            # a tuple whatever came in (a list from JSON or YAML): frozen stays hashable
+            object.__setattr__(self, "alpha_samples", _alpha_samples(self.alpha_samples))
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> AssistParams:

@@ -81,13 +81,14 @@ def states_from_samples(samples: pd.DataFrame) -> np.ndarray:
 
 
 def assisted_modes(include_psn: bool = False) -> tuple[str, ...]:
-    """The modes whose trials feed rho_sa: fixed-alpha blended, and PSN's only when asked."""
+    """The modes whose trials feed rho_sa: fixed-alpha blended, and PSN's only when asked.
+    blended_matched's alpha varies (drawn from PSN's alpha'), so it never feeds the fit."""
     return ("blended", "psn") if include_psn else ("blended",)
 
 
 def _split(trials: pd.DataFrame, include_psn: bool) -> tuple[set[int], set[int]]:
     mode = trials.set_index("trial_id")["assistance"]
-    unknown = set(mode) - {"none", "blended", "psn"}
+    unknown = set(mode) - {"none", "blended", "blended_matched", "psn"}
     if unknown:
         raise ValueError(f"trials with unknown assistance modes: {sorted(unknown)}")
     sa = set(mode.index[mode.isin(assisted_modes(include_psn))])

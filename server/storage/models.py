@@ -37,7 +37,7 @@ NAMING = {
 
 ROLES = ("admin", "experimenter", "analyst")
 PHASES = ("baseline", "practice", "evaluation", "evaluation_ood")
-ASSISTANCE = ("none", "blended", "psn")
+ASSISTANCE = ("none", "blended", "blended_matched", "psn")
 TRIAL_STATUSES = ("pending", "running", "completed", "interrupted", "excluded")
 PARTICIPANT_STATUSES = ("invited", "active", "completed", "withdrawn", "excluded")
 

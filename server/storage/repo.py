@@ -219,6 +219,22 @@ def samples_frame(session: Session, trial_ids: list[int]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
+def sample_values(session: Session, trial_ids: list[int], column: str) -> list[float]:
+    """One column of the given trials' samples (e.g. `alpha`), in trial and tick order."""
+    if column not in SAMPLE_COLUMNS:
+        raise ValueError(f"no samples column {column!r}")
+    out: list[float] = []
+    col = Sample.__table__.c[column]
+    for i in range(0, len(trial_ids), 500):
+        stmt = (
+            select(col)
+            .where(Sample.trial_id.in_(trial_ids[i : i + 500]))
+            .order_by(Sample.trial_id, Sample.tick)
+        )
+        out += session.scalars(stmt)
+    return out
+
+
 DECISION_FIELDS = ("tick", "t", "chosen", "alpha", "phi_mean", "reward", "j", "goals", "ids")
 
 

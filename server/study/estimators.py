@@ -9,7 +9,9 @@ only place a trial's phi comes from.
 
 A protocol names the estimator of each assisted mode in `assist.<mode>.estimator`: `default`
 (the shipped version 0), a version number (`"1"`) or a hash prefix (at least 8 hex digits).
-`create_study` resolves both modes' names before anything is written and refuses, with
+Every study freezes blended's and PSN's; one that runs `blended_matched` freezes its too (its
+phi is only recorded, as blended's is: `frozen_modes`).
+`create_study` resolves these names before anything is written and refuses, with
 `EstimatorError`, one that does not exist or was fitted on another task or feature set; the
 study freezes the resolved hashes (`studies.estimators`). At a trial's start `for_trial` picks
 the participant's refitted estimator (server/study/refit.py) or the study's frozen one, loads
@@ -35,7 +37,9 @@ from server.study.protocol import Protocol
 
 log = logging.getLogger(__name__)
 
-MODES = ("blended", "psn")  # the modes whose AssistParams name an estimator
+MODES = ("blended", "psn")  # the modes whose AssistParams name an estimator in every study
+# ... and in a study that runs it: blended_matched reports phi as blended does (module doc)
+OPTIONAL_MODES = ("blended_matched",)
 MIN_PREFIX = 8
 
 
@@ -156,11 +160,18 @@ def resolve(session: Session, task: str, ref: str, features: str | None) -> ZpdA
     return art
 
 
+def frozen_modes(protocol: Protocol) -> tuple[str, ...]:
+    """The modes whose estimators a study of `protocol` freezes: blended and psn always (an
+    older study's dict has just these), blended_matched when a trial can run it."""
+    used = protocol.modes()
+    return MODES + tuple(m for m in OPTIONAL_MODES if m in used)
+
+
 def freeze(session: Session, protocol: Protocol) -> dict[str, dict[str, Any]]:
     """{mode: {sha256, version}} of the estimators the protocol names, resolved now."""
     features = expected_features(protocol)
     out: dict[str, dict[str, Any]] = {}
-    for mode in MODES:
+    for mode in frozen_modes(protocol):
         ref = getattr(protocol.assist, mode).estimator
         try:
             art = resolve(session, protocol.task, ref, features)
@@ -181,12 +192,13 @@ def create_study(
 ) -> Study:
     """A study with its estimators resolved and frozen; EstimatorError before anything is
     written when the protocol names one that cannot serve it. `estimator` (the dashboard's
-    choice) replaces both modes' `estimator` of the protocol; the frozen protocol says so."""
+    choice) replaces every frozen mode's `estimator` of the protocol; the frozen protocol says
+    so."""
     if estimator is not None:
         assist = protocol.assist.model_copy(
             update={
                 m: dataclasses.replace(getattr(protocol.assist, m), estimator=estimator)
-                for m in MODES
+                for m in frozen_modes(protocol)
             }
         )
         protocol = protocol.model_copy(update={"assist": assist})
@@ -256,7 +268,7 @@ def for_trial(
 ) -> TrialEstimator:
     """The estimator a trial of `participant` under `mode` runs with (module docstring)."""
     frozen = frozen_for(session, study)
-    ref = frozen.get(mode if mode in MODES else "psn") or frozen["psn"]
+    ref = frozen.get(mode if mode in MODES + OPTIONAL_MODES else "psn") or frozen["psn"]
     return CACHE.get(session, participant.estimator_sha256 or ref["sha256"])
 
 

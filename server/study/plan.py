@@ -27,7 +27,7 @@ class TrialSpec:
     phase: str
     phase_index: int  # k of the phase's trials, from 0
     phase_trials: int
-    assistance: str  # none | blended | psn
+    assistance: str  # none | blended | blended_matched | psn
     start_variant: str
     start_index: int | None = None  # `candidates`: which start-of-parking candidate
     session: int = 1  # the protocol session (from 1)

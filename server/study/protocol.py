@@ -30,7 +30,7 @@ from server.study.recruitment import Recruitment
 from server.study.schedule import MAX_HOURS, MAX_SESSIONS
 
 Task = Literal["racing", "parking"]
-Mode = Literal["none", "blended", "psn"]
+Mode = Literal["none", "blended", "blended_matched", "psn"]
 PhaseName = Literal[
     "baseline", "practice", "evaluation", "evaluation_ood", "calibration", "familiarisation"
 ]
@@ -55,7 +55,7 @@ class Phase(_Strict):
     name: PhaseName
     trials: Annotated[int, Field(ge=1, le=100)] = 1
     # "condition" means the participant's assigned condition; a mode name fixes it.
-    assistance: Literal["none", "blended", "psn", "condition"] = "none"
+    assistance: Literal["none", "blended", "blended_matched", "psn", "condition"] = "none"
     # calibration only: a mix of modes shuffled per participant, e.g. {blended: 2, none: 2}
     mix: dict[Mode, Annotated[int, Field(ge=1)]] | None = None
     start: StartVariant = "default"
@@ -176,6 +176,9 @@ class AssistSettings(_Strict):
     """Per-mode parameters of the assistance policies (the paper's values are the defaults)."""
 
     blended: AssistParams = AssistParams()
+    # blended at an alpha redrawn every replan_s from alpha_samples (PSN's alpha'
+    # distribution): the control arm for the amount of PSN's assistance (docs/psn.md)
+    blended_matched: AssistParams = AssistParams()
     psn: AssistParams = AssistParams()
 
 
@@ -317,6 +320,13 @@ class Protocol(_Strict):
                     f"phases.{i}.start: {p.start!r} is not a start of the "
                     f"{self.task} task (allowed: {', '.join(TASK_STARTS[self.task])})"
                 )
+        if "blended_matched" in self.modes() and self.assist.blended_matched.alpha_samples is None:
+            raise ValueError(
+                "assist.blended_matched.alpha_samples: the blended_matched condition draws its "
+                "alpha from these samples of PSN's alpha'; measure them on a pilot or "
+                "calibration study with PSN trials (psnlab matched-alpha --study N) and paste "
+                "its snippet into the protocol"
+            )
         if self.task == "parking" and self.trial.laps != 1:
             raise ValueError(
                 "trial.laps: a parking trial is one attempt, it has no laps; leave trial.laps at 1"
@@ -396,6 +406,13 @@ class Protocol(_Strict):
                 except ValidationError as exc:
                     msg = _msg(exc.errors()[0]["msg"]).removeprefix(f"{name}: ")
                     raise ValueError(f"sessions.{k}.{name}: {msg}") from None
+
+    def modes(self) -> set[str]:
+        """Every assistance mode a trial of this protocol can run with."""
+        out: set[str] = set(self.conditions)
+        for p in self.phases:
+            out |= set(p.mix or ()) | ({p.assistance} - {"condition"})
+        return out
 
     def session_specs(self) -> list[SessionSpec]:
         """The protocol's sessions (one, without a `sessions:` section)."""
