@@ -12,6 +12,10 @@ config = context.config
 url = config.attributes.get("url") or get_settings().database_url
 
 with engine_for(url).connect() as connection:
+    sqlite = connection.dialect.name == "sqlite"
+    if sqlite:  # a table rebuilt by batch mode is dropped: with foreign keys on, SQLite would
+        # cascade that drop to every row that refers to it (e.g. a trial's samples)
+        connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
     context.configure(
         connection=connection,
         target_metadata=Base.metadata,
@@ -19,6 +23,14 @@ with engine_for(url).connect() as connection:
         compare_type=True,
         include_object=schema_comparison_filter(connection.dialect.name),
     )
-    with context.begin_transaction():
-        context.run_migrations()
-    connection.commit()
+    try:
+        with context.begin_transaction():
+            context.run_migrations()
+        connection.commit()
+        if sqlite:
+            broken = connection.exec_driver_sql("PRAGMA foreign_key_check").all()
+            if broken:
+                raise RuntimeError(f"foreign keys broken by the migration: {broken[:5]}")
+    finally:
+        if sqlite:  # the pooled connection goes back to the app with its usual setting
+            connection.exec_driver_sql("PRAGMA foreign_keys=ON")
