@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import errno
 import hashlib
 import io
 import re
@@ -782,6 +783,9 @@ def list_events(
 
 # -- export ------------------------------------------------------------------------------------
 
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # the zip's scratch files could not be written
+DISK_FULL_RETRY_S = 60
+
 
 def _log_export(staff: Staff, study_id: int, what: str) -> None:
     # committed at once, not SessionDep: no write transaction may stay open while the export
@@ -826,7 +830,8 @@ def export_zip(
     format: Annotated[str, Query(pattern="^(csv|parquet)$")] = "parquet",
 ) -> FileResponse:
     """Every table of the study and manifest.json in one zip, written by
-    `server.storage.export.export_study` (chunked: memory does not grow with the samples)."""
+    `server.storage.export.export_study` (chunked: memory does not grow with the samples) to
+    scratch files; when the disk is full, 503 with Retry-After, the scratch files removed."""
     from server.storage import export
 
     _log_export(staff, study_id, f"zip:{format}")
@@ -845,8 +850,15 @@ def export_zip(
         ) as z:
             for path in sorted(summary.out_dir.iterdir()):
                 z.write(path, path.name)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL:
+            raise HTTPException(
+                503,
+                "the server's disk is full: the export could not be written; nothing was "
+                "changed. Try again once space is freed.",
+                headers={"Retry-After": str(DISK_FULL_RETRY_S)},
+            ) from None
         raise
     return FileResponse(
         zpath,
