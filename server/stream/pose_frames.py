@@ -15,12 +15,13 @@ skips this one: every frame carries the whole per-tick pose, so the next one rep
 A viewer that connects later gets the scene from viser's persistent buffer. That buffer holds
 one SetPosition / SetOrientation message per node and attribute; `publish` writes the newest
 values into it in place, so the newcomer's first frame shows the current pose without any
-message being queued (and re-sent to everyone) per tick. Relies on viser's internals, which the
-exact pin of viser (`server/stream/viser_host.py`) keeps stable.
+message being queued (and re-sent to everyone) per tick. Relies on viser's internals, reached
+only through `server/stream/viser_adapter.py`, which refuses any viser but the pinned one.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -29,11 +30,13 @@ import msgspec
 import numpy as np
 import websockets
 import zstandard
-from viser import _messages as viser_messages
+
+from server.stream import viser_adapter
+from server.stream.viser_adapter import node_state, queue_scene_message
 
 MESSAGE_TYPES = {
-    "position": viser_messages.SetPositionMessage,
-    "wxyz": viser_messages.SetOrientationMessage,
+    "position": viser_adapter.SetPositionMessage,
+    "wxyz": viser_adapter.SetOrientationMessage,
 }
 
 
@@ -41,7 +44,7 @@ class PoseFrames:
     """One viser server's per-tick pose frames: `publish([(node, "position", (x, y, z)), ...])`."""
 
     def __init__(self, server: Any) -> None:
-        self._ws = server._websock_server  # viser's WebsockServer: its loop and live sockets
+        self._ws = viser_adapter.ServerSockets(server)  # viser's loop and live sockets
         self._zstd = zstandard.ZstdCompressor(level=1)  # the level viser's producer uses
         self._kept: dict[tuple[str, str], Any] = {}  # (node, attr) -> its persistent message
         self._writing: set[int] = set()  # viewers whose last frame is still being written
@@ -53,7 +56,7 @@ class PoseFrames:
         this order, as one frame to every connected viewer. Called from one thread (the tick's)."""
         messages = []
         for node, attr, values in poses:
-            impl = node._impl
+            impl = node_state(node)
             vals = tuple(map(float, values))
             current = getattr(impl, attr)
             if len(vals) != len(current):
@@ -62,7 +65,7 @@ class PoseFrames:
             kept = self._kept.get((impl.name, attr))
             if kept is None:  # first time: one message through viser's buffer, kept there
                 kept = MESSAGE_TYPES[attr](impl.name, vals)
-                impl.api._queue_scene_message(kept)  # stamps the scene's owner
+                queue_scene_message(impl, kept)  # stamps the scene's owner
                 self._kept[(impl.name, attr)] = kept
             else:
                 setattr(kept, attr, vals)  # the newest pose for viewers that connect later
@@ -70,11 +73,11 @@ class PoseFrames:
                 {"name": impl.name, attr: vals, "owner": kept.owner, "type": type(kept).__name__}
             )
         frame = self._encode(messages)
-        loop = self._ws._background_event_loop
+        loop = self._ws.loop
         if loop is None:
             return
         try:
-            loop.call_soon_threadsafe(self._send, frame)
+            loop.call_soon_threadsafe(self._send, loop, frame)
         except RuntimeError:  # viser's loop is closed (the server stopped): nobody to send to
             pass
 
@@ -89,9 +92,8 @@ class PoseFrames:
 
     # -- on viser's event loop ----------------------------------------------------------------
 
-    def _send(self, frame: bytes) -> None:
-        loop = self._ws._background_event_loop
-        for client_id, connection in list(self._ws._live_connections.items()):
+    def _send(self, loop: asyncio.AbstractEventLoop, frame: bytes) -> None:
+        for client_id, connection in list(self._ws.connections.items()):
             if client_id in self._writing:
                 self.frames_skipped += 1
                 continue

@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 import viser
-from viser import _messages as viser_messages
 
 from server.sim.geometry import WorldGeometry
 from server.sim.vehicle import STEER, YAW, X, Y
 from server.stream import meshes, png
 from server.stream.camera import ChaseCamera, ChaseParams, wrap
 from server.stream.pose_frames import PoseFrames
+from server.stream.viser_adapter import BackgroundImageMessage, queue_message
 
 # Node names the browser-side hooks look for (web/static/js/view.js and the injected script).
 CAR_NODE = "/car"
@@ -179,10 +179,11 @@ class ParticipantScene:
         scene.set_up_direction("+z")
         # what set_background_image(_sky_image(), format="png") queues, encoded by our PNG
         # encoder: viser's would import imageio and Pillow in every worker
-        scene._websock_interface.queue_message(
-            viser_messages.BackgroundImageMessage(
+        queue_message(
+            scene,
+            BackgroundImageMessage(
                 format="png", rgb_data=png.encode_rgb(_sky_image()), depth_data=None
-            )
+            ),
         )
         # No environment map: image-based lighting per pixel about doubles the frame time of a
         # software-rendered view (figures: docs/performance.md), and a frame that takes long

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import viser
 
-VISER_VERSION = "1.1.1"
-LOOPBACK = "127.0.0.1"
+from server.stream import viser_adapter  # refuses, at import, any viser but the pinned one
 
-if viser.__version__ != VISER_VERSION:  # the browser client must match the server exactly
-    raise ImportError(f"PSN Lab needs viser=={VISER_VERSION}, found {viser.__version__}")
+LOOPBACK = "127.0.0.1"
 
 
 class _LocalViserServer(viser.ViserServer):
@@ -40,8 +38,13 @@ class ViserHost:
         self.server: viser.ViserServer = _LocalViserServer(
             host=LOOPBACK, port=0, label=label, verbose=False
         )
-        self.port: int = self.server.get_port()
         self._stopped = False
+        try:  # the internals the view uses, before the proxy is given its port
+            viser_adapter.check_server(self.server)
+        except viser_adapter.ViserMismatch:
+            self.stop()
+            raise
+        self.port: int = self.server.get_port()
         self.server.gui.configure_theme(
             control_layout="floating",
             show_logo=False,

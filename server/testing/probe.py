@@ -11,16 +11,17 @@ from typing import Any
 
 import msgspec.msgpack
 import viser
-from viser import _messages
 from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
 from websockets.typing import Subprotocol
+
+from server.stream.viser_adapter import ViewerCameraMessage
 
 
 def camera_message(width: int = 960, height: int = 540) -> bytes:
     """The message a browser sends when its camera is mounted or moves (viser needs one before
     it lets the server set that client's camera), for a canvas of width x height pixels."""
-    msg = _messages.ViewerCameraMessage(
+    msg = ViewerCameraMessage(
         wxyz=(1.0, 0.0, 0.0, 0.0),
         position=(0.0, 0.0, 10.0),
         fov=1.0,
