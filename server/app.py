@@ -17,7 +17,7 @@ from server.config import ROOT, get_settings
 from server.logs import setup_logging
 from server.study.hosts import HostLease
 from server.study.live import Live
-from server.study.runner import lock_memory
+from server.study.tick_tuning import lock_memory
 
 log = logging.getLogger("psnlab")
 

@@ -66,14 +66,14 @@ def _parking_realtime(seconds: float) -> dict[str, Any]:
     from server.assist.policy import make_policy
     from server.sim.parking import ParkingTask
     from server.sim.simulation import Simulation
-    from server.study.runner import (
+    from server.study.tick_causes import TickProbe
+    from server.study.tick_tuning import (
         SWITCH_INTERVAL_S,
         lock_memory,
         normal_thread,
         realtime_tick_thread,
         warm_up,
     )
-    from server.study.tick_causes import TickProbe
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the trial runner sets them
     lock_memory()

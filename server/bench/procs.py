@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 
-from server.study.host import WORKER_NAME
+from server.study.worker import WORKER_NAME
 
 
 def descendants(pid: int) -> list[int]:
@@ -34,7 +34,7 @@ def _stat(pid: int) -> list[str]:
 
 
 def is_worker(pid: int) -> bool:
-    """A participant's worker (named by `server.study.host`), alive: not the fork server,
+    """A participant's worker (named by `server.study.worker`), alive: not the fork server,
     the resource tracker or a zombie."""
     try:
         with open(f"/proc/{pid}/comm", "rb") as f:

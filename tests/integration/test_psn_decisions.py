@@ -175,12 +175,12 @@ def test_runner_stores_every_decision_with_its_trial(live_trial) -> None:
 def test_decisions_cross_the_worker_pipe() -> None:
     """RemoteHost pickles the end summary and rebuilds LiveStatus from asdict(): both keep
     the decisions."""
-    from server.study import runner
+    from server.study.trial_record import json_safe
 
     beam = {
         "tick": 31,
         "t": 0.5,
-        **runner._json_safe(
+        **json_safe(
             BeamRecord.of(
                 np.ones((2, 3)), np.array([0.0, np.inf]), np.array([0.5, 1.0]), 1, 0.4
             ).to_dict()

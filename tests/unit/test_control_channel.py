@@ -10,7 +10,7 @@ import pytest
 
 from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
-from server.study import runner
+from server.study import tick_tuning
 from server.study.control_channel import ControlReceiver, control_pair
 from server.study.runner import RunnerConfig, TrialRunner
 
@@ -53,7 +53,7 @@ def test_a_trial_runner_takes_its_controls_from_the_channel(
 ) -> None:
     """No thread of the worker calls set_control: the runner's own thread drains the channel
     before each tick, and the samples carry what was sent."""
-    monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
+    monkeypatch.setattr(tick_tuning, "lock_memory", lambda: False)  # not in the test process
     sim = Simulation(make_task("racing", time_limit=2.0))
     sender, sock = control_pair()
     receiver = ControlReceiver(sock)
@@ -66,18 +66,15 @@ def test_a_trial_runner_takes_its_controls_from_the_channel(
         def add(self, row: object) -> None:
             rows.append(row)
 
-    def pull() -> None:  # as ParticipantHost.pull_controls does in a worker
-        if (control := receiver.drain()) is not None:
-            r.set_control(*control)
-
     r = TrialRunner(
         sim,
         make_policy("none", sim.task),
         RunnerConfig(trial_id=1, time_limit_s=2.0, countdown_s=0.0, time_scale=4.0),
         Sink(),
         lambda result: ended.set(),
-        pull_controls=pull,
+        controls=receiver,  # as a worker's ParticipantHost gives it
     )
+    sender.send(-5, 1.0, 1.0, 1.0)  # waited since an earlier trial: dropped at the start
     r.start()
     seq = 0
     while not ended.is_set():
@@ -90,3 +87,5 @@ def test_a_trial_runner_takes_its_controls_from_the_channel(
     assert len(steer) == 120 and set(steer) <= {0.0, 0.25, -0.5}
     assert steer[-1] == -0.5 and 0.25 in steer  # each control reached the tick, in order
     assert steer.index(-0.5) > steer.index(0.25)
+    receiver.close()
+    sender.close()

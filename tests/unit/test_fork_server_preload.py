@@ -16,7 +16,7 @@ from server.config import ROOT
 PROBE = """
 import json, sys
 import server.study.preload
-import server.logs, server.storage.samples  # what a worker imports once forked (host._child_main)
+import server.logs, server.storage.samples  # what a worker imports once forked (worker.worker_main)
 from numba.np import arraymath
 from server.sim import make_task
 from server.sim.world import _kept

@@ -10,11 +10,11 @@ import pytest
 
 from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
-from server.study import runner
+from server.study import tick_tuning
 from server.study.metrics import trial_metrics
 from server.study.plan import reset_options, trial_plan
 from server.study.protocol import parse_protocol
-from server.study.runner import RunnerConfig, TrialResult, TrialRunner
+from server.study.runner import RunnerConfig, TrialResult, TrialRunner, time_limit_ticks
 
 PARKING = """name: t
 task: parking
@@ -65,7 +65,7 @@ def run_trial(task_limit_s: float | None, runner_limit_s: float) -> tuple[TrialR
 
 @pytest.fixture(autouse=True)
 def _no_mlockall(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
+    monkeypatch.setattr(tick_tuning, "lock_memory", lambda: False)  # not in the test process
 
 
 @pytest.mark.parametrize(
@@ -85,3 +85,15 @@ def test_a_trial_that_hits_the_limit_ends_time_limit(
     assert result.sim_time_s == pytest.approx(limit)
     metrics = trial_metrics(task, result)
     assert metrics["task_completed"] is False and metrics["success"] is False
+
+
+def test_the_limit_is_counted_in_whole_ticks() -> None:
+    """The tick count is the trial's clock: 3.7 s at 60 Hz is tick 222, though 222 * (1 / 60)
+    is below 3.7 in floating point (compared as floats, the trial would run one tick more)."""
+    assert time_limit_ticks(3.7, 1 / 60) == 222
+    assert time_limit_ticks(1.5, 1 / 60) == 90
+    assert time_limit_ticks(3.71, 1 / 60) == 223  # the first tick at or past the limit
+    assert time_limit_ticks(1e-3, 1 / 60) == 1
+    result, _ = run_trial(60.0, 3.7)
+    assert (result.end_reason, result.ticks) == ("time_limit", 222)
+    assert len(result.arrays["t"]) == 222  # every tick's row kept for the metrics

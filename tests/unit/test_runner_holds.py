@@ -12,7 +12,7 @@ import pytest
 
 from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
-from server.study import runner
+from server.study import tick_tuning
 from server.study.runner import RunnerConfig, RunnerEvent, TrialResult, TrialRunner, stop_control
 from tests.support.waiting import wait_until
 
@@ -29,7 +29,7 @@ class Sink:
 
 @pytest.fixture(autouse=True)
 def _no_mlockall(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
+    monkeypatch.setattr(tick_tuning, "lock_memory", lambda: False)  # not in the test process
 
 
 class Trial:

@@ -1,4 +1,4 @@
-"""The trial runner keeps its pages in RAM (see `server.study.runner.lock_memory`)."""
+"""The trial runner keeps its pages in RAM (see `server.study.tick_tuning.lock_memory`)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import sys
 
 import pytest
 
-from server.study import runner
+from server.study import tick_tuning
 
 CHILD = """
 import re
-from server.study.runner import lock_memory
+from server.study.tick_tuning import lock_memory
 locked = lock_memory()
 block = bytearray(32 * 1024 * 1024)  # touched: with MCL_ONFAULT its pages are locked now
 for i in range(0, len(block), 4096):
@@ -40,10 +40,10 @@ def test_touched_memory_is_locked_where_it_may_be() -> None:
 
 def test_under_a_finite_limit_memory_is_not_locked(monkeypatch: pytest.MonkeyPatch) -> None:
     """MCL_FUTURE under a finite RLIMIT_MEMLOCK would make later allocations fail: skip it."""
-    monkeypatch.setattr(runner, "_memory_locked", None)
-    monkeypatch.setattr(runner.os, "geteuid", lambda: 1000)
-    monkeypatch.setattr(runner.resource, "getrlimit", lambda _: (8 << 20, 8 << 20))
+    monkeypatch.setattr(tick_tuning, "_memory_locked", None)
+    monkeypatch.setattr(tick_tuning.os, "geteuid", lambda: 1000)
+    monkeypatch.setattr(tick_tuning.resource, "getrlimit", lambda _: (8 << 20, 8 << 20))
     called = []
-    monkeypatch.setattr(runner.ctypes, "CDLL", lambda *a, **k: called.append(a))
-    assert runner.lock_memory() is False
+    monkeypatch.setattr(tick_tuning.ctypes, "CDLL", lambda *a, **k: called.append(a))
+    assert tick_tuning.lock_memory() is False
     assert called == []

@@ -13,7 +13,7 @@ from server.assist.policy import make_policy
 from server.sim import Simulation, make_task
 from server.storage.models import Sample
 from server.storage.sample_row import SAMPLE_COLUMNS, SampleRow
-from server.study import runner
+from server.study import tick_tuning
 from server.study.runner import RunnerConfig, TrialResult, TrialRunner
 
 
@@ -33,7 +33,7 @@ def test_the_row_is_the_tables_columns() -> None:
 
 
 def test_the_runner_fills_each_column_with_its_value(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
+    monkeypatch.setattr(tick_tuning, "lock_memory", lambda: False)  # not in the test process
     sim = Simulation(make_task("racing", time_limit=1.0))
     sink, ended = Sink(), threading.Event()
     results: list[TrialResult] = []

@@ -163,9 +163,9 @@ def test_the_bench_reports_a_cause_for_every_missed_tick(
     """A short real-time parking run (NMPC process included): the late ticks it lists, and
     their counts by cause, are exactly the ticks it counts as missed (whatever that is here)."""
     from server.bench import assist
-    from server.study import runner
+    from server.study import tick_tuning
 
-    monkeypatch.setattr(runner, "lock_memory", lambda: False)  # not in the test process
+    monkeypatch.setattr(tick_tuning, "lock_memory", lambda: False)  # not in the test process
     monkeypatch.setenv("PSNLAB_TICK_REALTIME", "0")  # nor a real-time pytest thread
     rt = assist._parking_realtime(2.0)
     assert rt["ticks"] == 120
@@ -184,16 +184,16 @@ def test_the_tick_thread_is_real_time_where_allowed_and_its_children_are_not(
     import sys
     import threading
 
-    from server.study import runner
+    from server.study import tick_tuning
 
     seen: dict[str, Any] = {}
 
     def tick_thread() -> None:
-        seen["rt"] = runner.realtime_tick_thread()
+        seen["rt"] = tick_tuning.realtime_tick_thread()
         seen["policy"] = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
         child = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"]
         seen["child"] = int(subprocess.run(child, capture_output=True, check=True).stdout)
-        runner.normal_thread()
+        tick_tuning.normal_thread()
         seen["after"] = os.sched_getscheduler(0)
 
     t = threading.Thread(target=tick_thread)
@@ -207,7 +207,7 @@ def test_the_tick_thread_is_real_time_where_allowed_and_its_children_are_not(
     assert seen["child"] == os.SCHED_OTHER  # the NMPC solver, spawned by a tick, is normal
     assert seen["after"] == os.SCHED_OTHER
     monkeypatch.setenv("PSNLAB_TICK_REALTIME", "0")
-    assert runner.realtime_tick_thread() is False
+    assert tick_tuning.realtime_tick_thread() is False
 
 
 def test_a_backlog_counts_under_the_cause_that_started_it() -> None:
