@@ -76,6 +76,12 @@ class Settings(BaseSettings):
         description="A page that sent heartbeats and then none for this "
         "long (a frozen tab) has its trial held.",
     )
+    silence_timeout_s: float = Field(
+        default=2.0,
+        gt=0,
+        description="A connected page that sends nothing at all (no control, no heartbeat) "
+        "for this long has its running trial held until it sends again.",
+    )
     host_name: str = Field(
         default="",
         description="This app host's name among several sharing a database "

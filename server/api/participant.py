@@ -507,6 +507,7 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
             if count > MAX_RATE:
                 dropped += 1
                 continue
+            live.heard(s, connection, now)  # anything it sends says the page is there
             try:
                 msg = parse_control(data)
             except ValueError as exc:

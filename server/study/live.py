@@ -63,8 +63,10 @@ class WorkersBusy(TrialStartError):
 
 # Why a running trial may be held (paused): the experimenter, the control socket closed, the
 # tab hidden or unfocused, the page unresponsive (no heartbeat for heartbeat_timeout_s, or its
-# thread stalled), the page's view not showing poses.
-HOLDS = ("experimenter", "disconnected", "hidden", "unresponsive", "view")
+# thread stalled), the page's view not showing poses, the page silent (its socket open but no
+# message of any kind for silence_timeout_s: a client without heartbeats that froze; its trial
+# must not run on to be stored as completed without its driver).
+HOLDS = ("experimenter", "disconnected", "hidden", "unresponsive", "view", "silent")
 
 
 @dataclass
@@ -83,6 +85,7 @@ class LiveSession:
     disconnected_at: float | None = None
     holds: set[str] = field(default_factory=set)  # HOLDS in force (kept between trials)
     heartbeat_at: float | None = None  # the page's last heartbeat (None: it sends none)
+    heard_at: float | None = None  # the page's last message of any kind (None: no socket)
     watch_view: bool = False  # the page shows the view: resumes wait until it shows poses
     time_scale: float = 1.0
     grace_s: float = 20.0  # the protocol's reconnect grace for the running trial
@@ -499,6 +502,8 @@ class Live:
         with s.lock:  # nobody connected (a start by a script, or a page gone): the
             if s.notify is None:  # reconnect grace runs from now, as for a closed socket
                 s.disconnected_at = time.monotonic()
+            else:  # a connected page's silence counts from the start's answer
+                s.heard_at = time.monotonic()
         self.broadcast(
             {
                 "type": "trial",
@@ -604,9 +609,10 @@ class Live:
             s.disconnected_at = None
             s.abandoned = None
             s.heartbeat_at = None  # its heartbeat is watched from its first one
+            s.heard_at = time.monotonic()  # its silence from the moment it connects
             s.watch_view = watch_view
             self._set_hold(s, "view", watch_view)  # before "disconnected" clears: no gap
-            for reason in ("hidden", "unresponsive", "disconnected"):
+            for reason in ("hidden", "unresponsive", "silent", "disconnected"):
                 self._set_hold(s, reason, False)
             return s.connection
 
@@ -617,6 +623,7 @@ class Live:
             s.notify = None
             s.disconnected_at = time.monotonic()
             s.heartbeat_at = None
+            s.heard_at = None
             log.info(
                 "participant disconnected",
                 extra={
@@ -628,6 +635,17 @@ class Live:
                 },
             )
             self._set_hold(s, "disconnected", True)  # freeze the trial while nobody drives
+
+    def heard(self, s: LiveSession, connection: int, now: float) -> None:
+        """Any message from the page (a control, a heartbeat, a ping): it is there. A trial held
+        for its silence resumes (after its countdown). Cheap: called at the controls' rate."""
+        if connection != s.connection:
+            return
+        s.heard_at = now
+        if "silent" in s.holds:
+            with s.lock:
+                if connection == s.connection:
+                    self._set_hold(s, "silent", False)
 
     def page_state(
         self,
@@ -671,6 +689,7 @@ class Live:
             for s in list(self.sessions.values()):
                 try:
                     self._check(s, now, st.heartbeat_timeout_s, st.worker_idle_s)
+                    self._check_silence(s, now, st.silence_timeout_s)
                 except Exception:
                     log.exception("live check of participant %s failed", s.participant_id)
 
@@ -718,6 +737,28 @@ class Live:
             )
         ):
             self._release_soon(s, "idle" if s.abandoned is None else "abandoned")
+
+    def _check_silence(self, s: LiveSession, now: float, silence_s: float) -> None:
+        """A connected page that has sent nothing for `silence_s` holds its running trial."""
+        heard = s.heard_at
+        if heard is None or now - heard <= silence_s or "silent" in s.holds:
+            return
+        if s.trial_host is None or s.starting:  # only a running trial, once its start answered
+            return
+        with s.lock:
+            if s.heard_at is None or now - s.heard_at <= silence_s:
+                return  # it spoke, or left, meanwhile
+            log.info(
+                "nothing from the page: trial held",
+                extra={
+                    "fields": {
+                        "participant_id": s.participant_id,
+                        "trial_id": s.trial_id,
+                        "silent_s": round(now - s.heard_at, 2),
+                    }
+                },
+            )
+            self._set_hold(s, "silent", True)
 
     def _live_trial(self, participant_id: int) -> LiveSession | None:
         s = self.sessions.get(participant_id)

@@ -77,11 +77,17 @@ def test_hostile_client_changes_nothing_else(tmp_path: Path, artifacts: Path) ->
                     )
                     counts["valid"] += 1
                     await asyncio.sleep(0.02)
-                try:  # what the server said about them
-                    while True:
-                        hostile.messages.append(json.loads(await asyncio.wait_for(ws.recv(), 0.2)))
-                except TimeoutError:
-                    pass
+
+                # what the server said about them: read until its rejections have come (the
+                # trial's statuses go on meanwhile)
+                async def until_rejected() -> None:
+                    while not any(
+                        m["type"] == "error" and "rejected" in m["message"]
+                        for m in hostile.messages
+                    ):
+                        hostile.messages.append(json.loads(await ws.recv()))
+
+                await asyncio.wait_for(until_rejected(), 30)
                 # a flood: 10,000 messages as fast as they go
                 msg = json.dumps(
                     {"type": "control", "seq": 2, "steer": 0.2, "throttle": 1, "brake": 0}

@@ -1,9 +1,10 @@
 """A participant's worker process, end to end through a real server: one killed (SIGKILL)
 mid-trial ends that trial `worker_lost` (its flushed samples kept), the page is told and the
-next start runs in a new worker; a silent client's car is stopped, never reversed; workers end
-after the participant's last trial or when idle, and at the bound a start answers 503 with
-Retry-After; a hidden or frozen tab holds the trial within a second of simulated time, and every
-resume (and the start) waits for the view and counts down with the car frozen.
+next start runs in a new worker; a silent client's car is stopped, never reversed, and its
+trial held; workers end after the participant's last trial or when idle, and at the bound a
+start answers 503 with Retry-After; a hidden or frozen tab holds the trial within a second of
+simulated time, and every resume (and the start) waits for the view and counts down with the
+car frozen.
 
 Each fault starts from an observed state (the trial is driving, tick N was stored), never from
 a sleep, so that a loaded machine changes only how long the test takes."""
@@ -151,10 +152,12 @@ def test_a_killed_worker_interrupts_its_trial_and_the_next_start_gets_a_new_one(
         server.stop()
 
 
-def test_a_silent_client_is_stopped_and_never_reversed(tmp_path: Path) -> None:
+def test_a_silent_client_is_stopped_never_reversed_and_held(tmp_path: Path) -> None:
     """Full throttle, then the socket stays open and nothing more comes (a tab whose control
-    loop died): the watchdog brakes to a standstill and holds the car; before, brake = 1 drove
-    it backwards for the rest of the trial."""
+    loop died, a client without heartbeats that froze): the watchdog brakes to a standstill,
+    never backwards (brake = 1 once drove it in reverse), and past silence_timeout_s the trial
+    is held, its clock stopped, instead of running on to be stored as completed without its
+    driver. The next message resumes it and it completes."""
     url = f"sqlite:///{tmp_path / 's.sqlite'}"
     server = LiveServer(url, tmp_path / "server.log")
     code = server.create_study(PROTOCOL, 1)[0]
@@ -165,15 +168,28 @@ def test_a_silent_client_is_stopped_and_never_reversed(tmp_path: Path) -> None:
         page = PageClient(server.base, code)
         page.control = (0.05, 1.0, 0.0)
 
-        async def scenario() -> tuple[int, int]:
+        def status(pred: Any) -> Any:
+            return lambda m: m["type"] == "status" and pred(m)
+
+        async def scenario() -> tuple[int, int, int, dict[str, Any]]:
             async with page.open():
                 tid = (await asyncio.to_thread(p.start_trial))["trial"]["id"]
-                _, st = await page.wait_for(lambda m: m["type"] == "status" and m["tick"] >= 120)
+                _, st = await page.wait_for(status(lambda m: m["tick"] >= 120))
                 page.controls = False  # silence from an observed state
-                await page.wait_for(lambda m: m["type"] == "trial_end", 30)
-                return tid, st["tick"]
+                n = len(page.messages)
+                _, held = await page.wait_for(
+                    status(lambda m: "silent" in m["holds"] and m["phase"] == "paused"), 30, n
+                )
+                assert held["tick"] < 360  # held before the trial's end
+                n = len(page.messages)
+                await page.wait_for(status(lambda m: True), 30, n)  # another status, still
+                assert page.status["tick"] == held["tick"] and page.status["phase"] == "paused"
+                page.controls = True  # it speaks again: the trial resumes and runs to its end
+                _, end = await page.wait_for(lambda m: m["type"] == "trial_end", 60)
+                return tid, st["tick"], held["tick"], end
 
-        tid, silent_from = asyncio.run(scenario())
+        tid, silent_from, held_at, end = asyncio.run(scenario())
+        assert end["status"] == "completed"
         with sa.create_engine(url).connect() as c:
             rows = c.execute(
                 sa.text(
@@ -187,9 +203,9 @@ def test_a_silent_client_is_stopped_and_never_reversed(tmp_path: Path) -> None:
         vx = [r.vx * math.cos(r.yaw) + r.vy * math.sin(r.yaw) for r in rows]
         speed = [math.hypot(r.vx, r.vy) for r in rows]
         assert speed[silent_from - 1] > 8.0
-        assert min(vx[silent_from:]) >= -0.05  # never backwards
-        assert max(speed[-60:]) < 0.05  # at a standstill, and held there
-        assert all(r.throttle_raw == 0 for r in rows[silent_from + 20 :] if vx[r.tick - 1] > 0)
+        assert min(vx[silent_from:held_at]) >= -0.05  # never backwards
+        silent = rows[silent_from + 20 : held_at]
+        assert silent and all(r.throttle_raw == 0 for r in silent if vx[r.tick - 1] > 0)
     finally:
         server.stop()
 

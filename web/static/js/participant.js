@@ -301,7 +301,8 @@
   // Why a trial is held (server/study/live.py HOLDS), as the participant reads it.
   function pausedText(holds) {
     if (holds.includes("experimenter")) return "Paused by the experimenter";
-    if (holds.includes("hidden") || holds.includes("unresponsive")) return "Paused";
+    if (holds.includes("hidden") || holds.includes("unresponsive") || holds.includes("silent"))
+      return "Paused";
     if (holds.includes("view")) return "Loading the view…";
     return "Paused";
   }
