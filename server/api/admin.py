@@ -396,11 +396,8 @@ def participant_rows(
     trials = repo.trials_by_participant(session, study_id, only=only)
     out = []
     for p in repo.study_participants(session, study_id, only=only):
-        ls = live.sessions.get(p.id)
-        r = ls.trial_host if ls else None
-        if r is not None and not r.alive:
-            r = None
-        running = r is not None
+        here = live.row_live(p.id)
+        running = here.running
         # A trial running on another app host is known from the database only.
         elsewhere = (
             None
@@ -433,11 +430,9 @@ def participant_rows(
                 "route": route_key(p.code),  # the app host that last served them
                 "live": {
                     "running": running or elsewhere is not None,
-                    "paused": bool(r is not None and r.paused),
-                    "paused_by_experimenter": bool(ls and ls.paused_by_experimenter),
-                    "trial_id": (
-                        ls.trial_id if ls and running else (elsewhere.id if elsewhere else None)
-                    ),
+                    "paused": here.paused,
+                    "paused_by_experimenter": here.paused_by_experimenter,
+                    "trial_id": here.trial_id if running else (elsewhere.id if elsewhere else None),
                     "host": live.host_name if running else (elsewhere.host if elsewhere else None),
                 },
             }
@@ -496,7 +491,7 @@ class ParticipantDetail(ParticipantRow):
     panel: dict[str, Any] | None = Field(description="name, pid, params, withdrawn_at")
 
 
-class LiveStatus(BaseModel):
+class LiveAnswer(BaseModel):
     """The running trial's latest tick (fields of its status: tick, t, speed, pose, raw and
     applied control, alpha, phi_zpd, goal, watchdog, beam, view_url) and the live workers."""
 
@@ -514,20 +509,12 @@ def list_participants(
     return [for_role(row, staff) for row in participant_rows(s, _live(request), study_id)]
 
 
-def _view_url(ls: Any) -> str | None:
-    """The participant's own 3D view (viser accepts several clients: we watch alongside)."""
-    if ls is None or ls.host is None or getattr(ls.host, "port", None) is None:
-        return None
-    return f"/view/{ls.view_token}/"
-
-
 @router.get("/participants/{pid}", response_model=ParticipantDetail)
 def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) -> dict[str, Any]:
     live = _live(request)
     p = _participant(s, pid)
     row = participant_rows(s, live, p.study_id, only=[pid])[0]
     st = s.get_one(Study, p.study_id)
-    ls = live.sessions.get(pid)
     row["study"] = {
         "id": st.id,
         "name": st.name,
@@ -535,7 +522,7 @@ def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) 
         "conditions": st.protocol.get("conditions", []),
     }
     row["steps"] = steps(repo.study_protocol(st))
-    row["view_url"] = _view_url(ls) if staff.role in LIVE_ROLES else None
+    row["view_url"] = live.view_url(pid) if staff.role in LIVE_ROLES else None
     row["can_change_condition"] = not repo.started_practice(s, pid)
     # staff only (never in the participant table's rows, which stream to every dashboard)
     row["panel"] = (
@@ -551,38 +538,20 @@ def get_participant(pid: RowId, request: Request, staff: Reader, s: SessionDep) 
     return for_role(row, staff)
 
 
-@router.get("/participants/{pid}/live", response_model=LiveStatus)
+@router.get("/participants/{pid}/live", response_model=LiveAnswer)
 def live_status(pid: RowId, request: Request, staff: Reader) -> dict[str, Any]:
     """The running trial's latest tick (raw input, applied control, alpha, phi_zpd, pose) and
     its latest PSN decision (`beam`: tick, t, phi_mean, reward, j, chosen, alpha, goals);
     `workers` / `max_workers`: the study server's live participant workers and their bound."""
     live = _live(request)
-    ls = live.sessions.get(pid)
-    r = ls.trial_host if ls else None
-    if r is None or not r.alive:
+    status = live.participant_status(pid)
+    if status is None:
         return {"running": False, **live.worker_counts()}
-    st = r.status
     return {
         "running": True,
         **live.worker_counts(),
-        "trial_id": r.trial_id,
-        "phase": st.phase,
-        "holds": list(st.holds),
-        "tick": st.tick,
-        "t": st.t,
-        "speed": st.speed,
-        "x": st.x,
-        "y": st.y,
-        "yaw": st.yaw,
-        "collisions": st.collisions,
-        "raw": list(st.raw),
-        "applied": list(st.applied),
-        "alpha": st.alpha,
-        "phi_zpd": st.phi_zpd,
-        "goal": list(st.goal) if st.goal else None,
-        "watchdog": st.watchdog,
-        "beam": st.beam,
-        "view_url": _view_url(ls) if staff.role in LIVE_ROLES else None,
+        **status,
+        "view_url": live.view_url(pid) if staff.role in LIVE_ROLES else None,
     }
 
 

@@ -221,7 +221,7 @@ def _view(request: Request, session: Any, p: Participant) -> dict[str, Any]:
         urls.update(sessions.return_url(session, ctx))  # a later session's own, if it has one
         return withdrawal.final_view(p, ctx.protocol.withdrawal.message, urls)
     s = live.session(p, ctx.protocol.task, ctx.protocol.task_kwargs())
-    running = s.trial_host is not None
+    running = s.running
     out = engine.view(session, ctx, live=running)
     if out["step"] in ("instructions", "controls") or out["step"].startswith("trial:"):
         live.warm(s)
@@ -488,7 +488,7 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
     connection = live.connect(
         s, notify, websocket.query_params.get("view") == "1" and live.with_view
     )
-    sender = asyncio.create_task(_send_loop(websocket, s, outbox))
+    sender = asyncio.create_task(_send_loop(websocket, live, s, outbox))
     from server.stream.proxy import SERVER_PATH  # control -> pose written (psnlab bench e2e)
 
     window, count, dropped, rejected = time.monotonic(), 0, 0, 0
@@ -521,13 +521,13 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
             if msg["type"] == "heartbeat":
                 live.page_state(s, connection, msg["visible"], msg["view"], msg["responsive"])
                 continue
-            r = s.trial_host
-            if r is not None and s.connection == connection:
-                SERVER_PATH.control(s.view_token, msg["seq"], now)  # bench timing; off: a no-op
-                try:  # a host never raises here; a bug in one must not close the socket
-                    r.set_control(msg["seq"], msg["steer"], msg["throttle"], msg["brake"])
-                except Exception:
-                    log.exception("control not delivered")
+            try:  # a host never raises here; a bug in one must not close the socket
+                if live.control(
+                    s, connection, msg["seq"], msg["steer"], msg["throttle"], msg["brake"]
+                ):
+                    SERVER_PATH.control(s.view_token, msg["seq"], now)  # bench timing
+            except Exception:
+                log.exception("control not delivered")
     except WebSocketDisconnect:
         pass
     finally:
@@ -535,11 +535,13 @@ async def control_socket(websocket: WebSocket, code: str) -> None:
         live.disconnect(s, connection)
 
 
-async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]]) -> None:
+async def _send_loop(
+    ws: WebSocket, live: Live, s: Any, outbox: asyncio.Queue[dict[str, Any]]
+) -> None:
     """Events from `outbox` the moment they arrive, and the trial's status on its own beat
     (`_status_beat`). Two plain loops: one loop waiting on `wait_for(outbox.get(), period)`
     made and cancelled a task at every beat, 20 times a second per participant."""
-    beat = asyncio.create_task(_status_beat(ws, s))
+    beat = asyncio.create_task(_status_beat(ws, live, s))
     try:
         while True:
             msg = await outbox.get()
@@ -555,38 +557,14 @@ async def _send_loop(ws: WebSocket, s: Any, outbox: asyncio.Queue[dict[str, Any]
         beat.cancel()
 
 
-async def _status_beat(ws: WebSocket, s: Any) -> None:
+async def _status_beat(ws: WebSocket, live: Live, s: Any) -> None:
     try:
         while True:
             await asyncio.sleep(1.0 / (STATUS_HZ * s.time_scale))  # 20 Hz of simulated time
-            r = s.trial_host
-            if r is not None:
-                await ws.send_text(encode_json(_status_message(r)))
+            msg = live.status_message(s)
+            if msg is not None:
+                await ws.send_text(encode_json(msg))
     except (asyncio.CancelledError, RuntimeError, WebSocketDisconnect):
         return
     except Exception:
         log.exception("status sender failed")
-
-
-def _status_message(r: Any) -> dict[str, Any]:
-    st = r.status
-    return {
-        "type": "status",
-        "trial_id": r.trial_id,
-        "phase": st.phase,
-        "holds": list(st.holds),
-        "countdown": round(st.countdown, 2),
-        "t": round(st.t, 3),
-        "speed": round(st.speed, 2),
-        "collisions": st.collisions,
-        "x": round(st.x, 3),
-        "y": round(st.y, 3),
-        "yaw": round(st.yaw, 4),
-        "seq": st.seq,
-        "tick": st.tick,
-        "watchdog": st.watchdog,
-        "alpha": round(st.alpha, 3),
-        "outcome": {
-            k: v for k, v in st.outcome.items() if isinstance(v, int | float | bool | str | None)
-        },
-    }

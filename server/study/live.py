@@ -61,6 +61,16 @@ class WorkersBusy(TrialStartError):
         self.retry_after = retry_after
 
 
+@dataclass(frozen=True)
+class LiveRow:
+    """A participant's live state on this host, as the dashboard's table shows it."""
+
+    running: bool = False
+    paused: bool = False
+    paused_by_experimenter: bool = False
+    trial_id: int | None = None
+
+
 # Why a running trial may be held (paused): the experimenter, the control socket closed, the
 # tab hidden or unfocused, the page unresponsive (no heartbeat for heartbeat_timeout_s, or its
 # thread stalled), the page's view not showing poses, the page silent (its socket open but no
@@ -108,6 +118,11 @@ class LiveSession:
         else None."""
         h = self.host
         return h if h is not None and h.alive and not self.ending else None
+
+    @property
+    def running(self) -> bool:
+        """A trial of this participant runs on this host."""
+        return self.trial_host is not None
 
     @property
     def paused_by_experimenter(self) -> bool:
@@ -590,6 +605,44 @@ class Live:
             if decisions and not repo.has_psn_decisions(session, tid):
                 repo.add_psn_decisions(session, tid, decisions)
         return won
+
+    # -- what the API may ask and tell (its one door to the live layer) ----------------------
+    def row_live(self, participant_id: int) -> LiveRow:
+        """Whether the participant's trial runs here, is paused, and which it is."""
+        s = self.sessions.get(participant_id)
+        r = s.trial_host if s is not None else None
+        if s is None or r is None:
+            return LiveRow(paused_by_experimenter=bool(s and s.paused_by_experimenter))
+        return LiveRow(True, bool(r.paused), s.paused_by_experimenter, s.trial_id)
+
+    def status_message(self, s: LiveSession, detail: bool = False) -> dict[str, Any] | None:
+        """The running trial's latest status (`LiveStatus.to_message`), None if none runs."""
+        r = s.trial_host
+        return None if r is None else r.status.to_message(r.trial_id, detail)
+
+    def participant_status(self, participant_id: int) -> dict[str, Any] | None:
+        """The live monitor's view of the participant's running trial here (None: none)."""
+        s = self.sessions.get(participant_id)
+        return None if s is None else self.status_message(s, detail=True)
+
+    def view_url(self, participant_id: int) -> str | None:
+        """The participant's own 3D view (viser accepts several clients: staff watch
+        alongside), None while they have no worker with a view."""
+        s = self.sessions.get(participant_id)
+        if s is None or s.host is None or getattr(s.host, "port", None) is None:
+            return None
+        return f"/view/{s.view_token}/"
+
+    def control(
+        self, s: LiveSession, connection: int, seq: int, steer: float, throttle: float, brake: float
+    ) -> bool:
+        """A control from the socket `connection` to the running trial (dropped when no trial
+        runs or another tab took over); never raises. Whether it was passed on."""
+        r = s.trial_host
+        if r is None or s.connection != connection:
+            return False
+        r.set_control(seq, steer, throttle, brake)
+        return True
 
     # -- connection and interventions --------------------------------------------------------
     def connect(self, s: LiveSession, notify: Notify, watch_view: bool = False) -> int:

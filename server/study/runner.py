@@ -106,6 +106,42 @@ class LiveStatus:
     beam: dict[str, Any] | None = None  # the latest PSN decision (as in TrialResult.decisions)
     holds: tuple[str, ...] = ()  # why the trial is paused (phase "paused")
 
+    def to_message(self, trial_id: int | None, detail: bool = False) -> dict[str, Any]:
+        """The status as the participant's socket sends it (`"type": "status"`); with
+        `detail`, as the live monitor shows it: also the raw and applied controls, phi_zpd,
+        the goal and the latest PSN decision."""
+        msg: dict[str, Any] = {
+            "type": "status",
+            "trial_id": trial_id,
+            "phase": self.phase,
+            "holds": list(self.holds),
+            "countdown": round(self.countdown, 2),
+            "t": round(self.t, 3),
+            "speed": round(self.speed, 2),
+            "collisions": self.collisions,
+            "x": round(self.x, 3),
+            "y": round(self.y, 3),
+            "yaw": round(self.yaw, 4),
+            "seq": self.seq,
+            "tick": self.tick,
+            "watchdog": self.watchdog,
+            "alpha": round(self.alpha, 3),
+            "outcome": {
+                k: v
+                for k, v in self.outcome.items()
+                if isinstance(v, int | float | bool | str | None)
+            },
+        }
+        if detail:
+            msg.update(
+                raw=list(self.raw),
+                applied=list(self.applied),
+                phi_zpd=self.phi_zpd,
+                goal=list(self.goal) if self.goal else None,
+                beam=self.beam,
+            )
+        return msg
+
 
 @dataclass(frozen=True)
 class RunnerEvent:
