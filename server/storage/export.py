@@ -75,6 +75,7 @@ TRIAL_CODEBOOK: dict[str, str] = {
     "from the study during it), disconnected (participant away past the "
     "reconnect grace), storage (samples could not be written), error (server "
     "fault), worker_lost (the participant's simulation process died), "
+    "worker_hung (it stopped answering and was ended), "
     "server_restart / server_lost / server_stopped (the server went down or "
     "stopped), host_lost (its app host died: another host interrupted it once "
     "the dead host's lease expired): all of these are status interrupted.",

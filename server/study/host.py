@@ -9,12 +9,19 @@ Both are a `Host` (the interface `server.study.live` uses; it takes `Host`, both
 outcome, `on_event(event)` when the trial's clock pauses, counts down or resumes, and
 (RemoteHost) `on_exit()` once when its process is gone, whatever the cause; a trial it was
 running then ends `interrupted` / `worker_lost`. The pipe carries the small dataclasses of
-`server/study/worker.py`, one class per message."""
+`server/study/worker.py`, one class per message.
+
+Nothing the app does waits on a worker: messages to it go through a bounded queue that a
+sender thread of its own drains into the pipe, so a worker that stops reading (stopped,
+swapped out, deadlocked) blocks that thread only. Its receiver pings it every `PING_EVERY_S`;
+a worker that has answered no ping for `HUNG_S` while a trial runs, or whose queue is full,
+is hung: it is killed, and its trial ends `interrupted` / `worker_hung`, as for a dead one."""
 
 from __future__ import annotations
 
 import logging
 import multiprocessing.connection as mpc
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +37,8 @@ from server.study.worker import (
     Ended,
     Failed,
     Hold,
+    Ping,
+    Pong,
     Ready,
     Started,
     StartTrial,
@@ -43,6 +52,10 @@ from server.study.worker import (
 __all__ = ["EndSummary", "Host", "ParticipantHost", "RemoteHost"]
 
 log = logging.getLogger(__name__)
+
+PING_EVERY_S = 0.25  # how often a worker is asked whether it is there
+HUNG_S = 1.5  # no answer for this long while a trial runs: the worker is hung
+SEND_QUEUE = 256  # messages waiting for a worker's pipe; more means it stopped reading
 
 
 class Host(Protocol):
@@ -130,7 +143,12 @@ class RemoteHost:
         self.proc.start()
         child.close()
         child_controls.close()
-        self._send_lock = threading.Lock()
+        self._outgoing: queue.Queue[ToWorker | None] = queue.Queue(SEND_QUEUE)
+        self._hung: str | None = None  # why it was found hung (then killed)
+        self._ping_n, self._pinged_at = 0, 0.0
+        self._pong_at = time.monotonic()
+        self._sender = threading.Thread(target=self._send_loop, daemon=True, name=f"{label}-send")
+        self._sender.start()
         self.on_end: Callable[[EndSummary], None] = lambda summary: None
         self.on_event: Callable[[RunnerEvent], None] = lambda event: None
         self.on_exit: Callable[[], None] = lambda: None
@@ -153,24 +171,67 @@ class RemoteHost:
             )
 
     def _send(self, msg: ToWorker) -> bool:
-        """Send, or say that the worker is gone (the receiver then reports it): never raises."""
-        try:
-            with self._send_lock:
-                self._conn.send(msg)
-            return True
-        except (OSError, ValueError, EOFError):
+        """Queue a message for the worker, never waiting: False when it is gone, or when it
+        has stopped reading (a full queue: it is then ended as hung)."""
+        if self._exited:
             return False
+        try:
+            self._outgoing.put_nowait(msg)
+            return True
+        except queue.Full:
+            self._hang(f"{SEND_QUEUE} messages waiting for its pipe")
+            return False
+
+    def _send_loop(self) -> None:
+        """The sender thread: the only one that may block on the worker's pipe."""
+        while (msg := self._outgoing.get()) is not None:
+            try:
+                self._conn.send(msg)
+            except (OSError, ValueError, EOFError):
+                return  # gone: the receiver reports it
+
+    def _watch(self) -> None:
+        """On the receiver's thread, between messages: ping the worker; a worker silent for
+        HUNG_S while a trial runs (its start answered) is hung."""
+        now = time.monotonic()
+        if now - self._pinged_at >= PING_EVERY_S:
+            self._pinged_at, self._ping_n = now, self._ping_n + 1
+            self._send(Ping(self._ping_n))
+        running = self._alive and self._started.is_set() and self._ready.is_set()
+        if running and now - self._pong_at > HUNG_S and self._hung is None:
+            self._hang(f"no answer for {now - self._pong_at:.1f} s")
+
+    def _hang(self, why: str) -> None:
+        """End a worker that stopped answering: kill it (SIGKILL ends a stopped process too);
+        its sentinel then ends its trial `worker_hung` (`_receive`)."""
+        if self._hung is not None or self._exited:
+            return
+        self._hung = why
+        log.warning(
+            "participant worker hung: killed",
+            extra={"fields": {"pid": self.proc.pid, "trial_id": self._trial_id, "why": why}},
+        )
+        try:
+            self.proc.kill()
+        except (OSError, ValueError, AttributeError):
+            pass
 
     def _receive(self) -> None:
         while True:
             try:
-                ready = mpc.wait([self._conn, self.proc.sentinel])
+                ready = mpc.wait([self._conn, self.proc.sentinel], PING_EVERY_S / 2)
+                if not ready:
+                    self._watch()
+                    continue
                 if self._conn not in ready:
                     break  # the process is gone and nothing is left to read
                 msg = self._conn.recv()
             except (EOFError, OSError):
                 break
-            if isinstance(msg, Ended):
+            self._watch()
+            if isinstance(msg, Pong):
+                self._pong_at = time.monotonic()
+            elif isinstance(msg, Ended):
                 self._status = replace(self.status, phase="ended")  # its last, ended
                 self._alive = False
                 self.on_end(msg.summary)
@@ -178,6 +239,7 @@ class RemoteHost:
                 self.on_event(msg.event)
             elif isinstance(msg, Started):
                 self._start_error = msg.error
+                self._pong_at = time.monotonic()  # its silence counts from the start's answer
                 self._started.set()
             elif isinstance(msg, Ready):
                 self.port = msg.port
@@ -187,6 +249,10 @@ class RemoteHost:
                 self._fail = msg.error
                 self._ready.set()
         self._exited = True
+        try:
+            self._outgoing.put_nowait(None)  # the sender thread ends
+        except queue.Full:
+            pass  # it is blocked on the dead pipe, which now fails it
         self._ready.set()
         starting = not self._started.is_set()
         self._started.set()  # a start waiting for its answer fails now
@@ -211,7 +277,7 @@ class RemoteHost:
                 {
                     "trial_id": self._trial_id,
                     "status": "interrupted",
-                    "end_reason": "worker_lost",
+                    "end_reason": "worker_lost" if self._hung is None else "worker_hung",
                     "ticks": self._status.tick,
                     "metrics": {"samples_flushed": False},
                 }

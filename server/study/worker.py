@@ -51,6 +51,13 @@ class Close:
     pass
 
 
+@dataclass(frozen=True)
+class Ping:
+    """Are you there? Answered at once by the worker's main thread (`Pong`)."""
+
+    n: int
+
+
 # -- worker -> app ---------------------------------------------------------------------------
 
 
@@ -79,8 +86,13 @@ class TrialEvent:
     event: RunnerEvent
 
 
-ToWorker = StartTrial | Hold | Stop | Close  # what RemoteHost sends, what the worker answers
-FromWorker = Ready | Failed | Started | Ended | TrialEvent
+@dataclass(frozen=True)
+class Pong:
+    n: int
+
+
+ToWorker = StartTrial | Hold | Stop | Close | Ping  # what RemoteHost sends, the worker answers
+FromWorker = Ready | Failed | Started | Ended | TrialEvent | Pong
 
 
 # -- the process -------------------------------------------------------------------------------
@@ -179,7 +191,9 @@ def worker_main(
     try:
         while True:
             msg = conn.recv()
-            if isinstance(msg, Hold):
+            if isinstance(msg, Ping):
+                send(Pong(msg.n))
+            elif isinstance(msg, Hold):
                 host.hold(msg.reason, msg.on)
             elif isinstance(msg, StartTrial):
                 try:

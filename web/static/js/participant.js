@@ -391,7 +391,7 @@
     }
     else if (m.type === "trial_end") {  // the server says what is next
       sendConditions(PsnConditions.end(m.trial_id));
-      lost = m.end_reason === "worker_lost";
+      lost = m.end_reason === "worker_lost" || m.end_reason === "worker_hung";
       render(await call(""));
     }
     else if (m.type === "taken_over") {
