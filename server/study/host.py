@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing.connection as mpc
+import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -52,6 +54,16 @@ from server.study.worker import (
 __all__ = ["EndSummary", "Host", "ParticipantHost", "RemoteHost"]
 
 log = logging.getLogger(__name__)
+
+
+def _zombie(pid: int) -> bool:
+    """A process that has exited and waits for its parent to reap it (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+    except (OSError, IndexError):
+        return False
+
 
 PING_EVERY_S = 0.25  # how often a worker is asked whether it is there
 HUNG_S = 1.5  # no answer for this long while a trial runs: the worker is hung
@@ -211,19 +223,49 @@ class RemoteHost:
             "participant worker hung: killed",
             extra={"fields": {"pid": self.proc.pid, "trial_id": self._trial_id, "why": why}},
         )
+        self._kill()
+
+    def _pid_alive(self) -> bool:
+        """The worker's process exists (signal 0), whatever its fork server says."""
+        pid = self.proc.pid
+        if pid is None:
+            return False
         try:
-            self.proc.kill()
-        except (OSError, ValueError, AttributeError):
-            pass
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return not _zombie(pid)
+
+    def _kill(self) -> None:
+        """SIGKILL the worker by its pid: a forkserver child's Popen refuses once its fork
+        server has gone (it then takes the child for dead)."""
+        if self.proc.pid is not None:
+            try:
+                os.kill(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
 
     def _receive(self) -> None:
+        # A forkserver child's sentinel is a pipe from its fork server: when that server dies,
+        # the sentinel fires for every child although they run on. Then the pipe alone tells
+        # (its end closes when the worker dies), and the trial goes on.
+        waits: list[Any] = [self._conn, self.proc.sentinel]
         while True:
             try:
-                ready = mpc.wait([self._conn, self.proc.sentinel], PING_EVERY_S / 2)
+                ready = mpc.wait(waits, PING_EVERY_S / 2)
                 if not ready:
                     self._watch()
                     continue
                 if self._conn not in ready:
+                    if len(waits) == 2 and self._pid_alive():
+                        log.warning(
+                            "the fork server of a participant worker is gone; it runs on",
+                            extra={"fields": {"pid": self.proc.pid, "trial_id": self._trial_id}},
+                        )
+                        waits = [self._conn]
+                        continue
                     break  # the process is gone and nothing is left to read
                 msg = self._conn.recv()
             except (EOFError, OSError):
@@ -346,9 +388,11 @@ class RemoteHost:
             self.stop("server_stopped")
             self.join(5.0)
         self._send(Close())
-        self.proc.join(10.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(5.0)
+        deadline = time.monotonic() + 10.0
+        while self._pid_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if self._pid_alive():
+            self._kill()
+        self.proc.join(5.0)
         self._controls.close()
         self._board.close()
