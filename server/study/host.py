@@ -31,8 +31,9 @@ from dataclasses import replace
 from typing import Any, Literal, Protocol
 
 from server.study.control_channel import control_pair
+from server.study.live_status import LiveStatus
 from server.study.participant_host import EndSummary, ParticipantHost
-from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent
+from server.study.runner import RunnerConfig, RunnerEvent
 from server.study.status_board import StatusBoard
 from server.study.worker import (
     Close,

@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TypedDict
 import numpy as np
 
 from server.study.control_channel import ControlReceiver
-from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent, TrialResult, TrialRunner
+from server.study.live_status import LiveStatus
+from server.study.runner import RunnerConfig, RunnerEvent, TrialResult, TrialRunner
 from server.study.tick_protocols import SampleSink
 
 if TYPE_CHECKING:  # imported when a view is made: a host without one never loads viser

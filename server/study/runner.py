@@ -30,6 +30,7 @@ from server.sim.simulation import StepInfo
 from server.sim.vehicle import VX, VY, YAW, X, Y
 from server.study import tick_tuning
 from server.study.control_channel import ControlReceiver
+from server.study.live_status import LiveStatus
 from server.study.tick_protocols import SampleSink, Scene, TickPolicy, TickSim
 from server.study.trial_record import TrialRecord
 
@@ -80,67 +81,6 @@ class RunnerConfig:
     reset_options: dict[str, Any] | None = None  # the task's start variant
     reconnect_grace_s: float = 20.0
     holds: tuple[str, ...] = ()  # hold reasons in force at the start (e.g. "view")
-
-
-@dataclass
-class LiveStatus:
-    """What the HUD and the live monitor show; replaced (never mutated) each tick."""
-
-    tick: int = 0
-    t: float = 0.0
-    phase: str = "countdown"  # countdown | driving | paused | ended
-    countdown: float = 0.0
-    speed: float = 0.0
-    x: float = 0.0
-    y: float = 0.0
-    yaw: float = 0.0
-    collisions: int = 0
-    raw: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    applied: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    alpha: float = 0.0
-    phi_zpd: float | None = None
-    goal: tuple[float, float] | None = None
-    seq: int = -1
-    outcome: dict[str, Any] = field(default_factory=dict)
-    watchdog: bool = False
-    beam: dict[str, Any] | None = None  # the latest PSN decision (as in TrialResult.decisions)
-    holds: tuple[str, ...] = ()  # why the trial is paused (phase "paused")
-
-    def to_message(self, trial_id: int | None, detail: bool = False) -> dict[str, Any]:
-        """The status as the participant's socket sends it (`"type": "status"`); with
-        `detail`, as the live monitor shows it: also the raw and applied controls, phi_zpd,
-        the goal and the latest PSN decision."""
-        msg: dict[str, Any] = {
-            "type": "status",
-            "trial_id": trial_id,
-            "phase": self.phase,
-            "holds": list(self.holds),
-            "countdown": round(self.countdown, 2),
-            "t": round(self.t, 3),
-            "speed": round(self.speed, 2),
-            "collisions": self.collisions,
-            "x": round(self.x, 3),
-            "y": round(self.y, 3),
-            "yaw": round(self.yaw, 4),
-            "seq": self.seq,
-            "tick": self.tick,
-            "watchdog": self.watchdog,
-            "alpha": round(self.alpha, 3),
-            "outcome": {
-                k: v
-                for k, v in self.outcome.items()
-                if isinstance(v, int | float | bool | str | None)
-            },
-        }
-        if detail:
-            msg.update(
-                raw=list(self.raw),
-                applied=list(self.applied),
-                phi_zpd=self.phi_zpd,
-                goal=list(self.goal) if self.goal else None,
-                beam=self.beam,
-            )
-        return msg
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,9 @@ from typing import Any, Literal
 
 from server.study import heap
 from server.study.control_channel import ControlReceiver
+from server.study.live_status import LiveStatus
 from server.study.participant_host import EndSummary, ParticipantHost
-from server.study.runner import LiveStatus, RunnerConfig, RunnerEvent
+from server.study.runner import RunnerConfig, RunnerEvent
 from server.study.status_board import StatusBoard
 
 log = logging.getLogger(__name__)

@@ -27,9 +27,9 @@ from server.storage import db, repo
 from server.storage.export import export_study, stream_csv
 from server.storage.models import Participant, PsnDecision, Study, Trial
 from server.study.live import Live
+from server.study.live_status import LiveStatus
 from server.study.plan import steps
 from server.study.protocol import parse_protocol
-from server.study.runner import LiveStatus
 from tests.support.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from server.study.runner import LiveStatus
+from server.study.live_status import LiveStatus
 from server.study.status_board import HEADER, SIZE, StatusBoard
 
 ROOT = Path(__file__).resolve().parents[2]
